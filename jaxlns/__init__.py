@@ -1,0 +1,1 @@
+"""jaxlns: trajectory planning through unions of convex safe regions (SPEC.md)."""

@@ -1,0 +1,467 @@
+"""The planning problem (SPEC §1) and its file format ``jaxlns.problem/1`` (SPEC §2).
+
+A :class:`Problem` is immutable: its arrays are read-only numpy arrays and every field is checked
+once, when it is built. ``load_problem`` / ``problem_from_dict`` raise :class:`ProblemError`, a
+``ValueError`` whose message names the file and the field, e.g.
+``p.json: regions[2].b: has 3 entries, A has 4 rows``.
+
+Dynamics are continuous, ``xdot = A x + B u``, discretised with the trapezoid rule
+
+.. math::  x_{t+1} - x_t = \\tfrac{dt}{2}(A x_{t+1} + B u_{t+1} + A x_t + B u_t),
+
+so the control has ``T`` entries, one per waypoint, like the state. The report writes the state
+as a point of R²; a double integrator needs position *and* velocity, so the state here is
+``x = (px, py, vx, vy)`` by default (any ``nx >= 2`` whose first two entries are the position).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "jaxlns.problem/1"
+SAFETY_MODES = ("segment", "waypoint")
+#: positions of x0/xf may lie this far outside a region and still count as inside it
+INSIDE_TOL = 1e-7
+#: largest magnitude accepted for any number of a problem file
+MAX_ABS = 1e8
+
+_KNOWN = (
+    "format", "name", "regions", "obstacles", "dynamics", "R", "T", "dt", "x0", "xf",
+    "u_max", "v_max", "safety", "family", "seed",
+)
+
+
+class ProblemError(ValueError):
+    """A problem file or dict breaks ``jaxlns.problem/1``; the message names file and field."""
+
+    def __init__(self, source: str, field: str, what: str):
+        self.source, self.field, self.what = source, field, what
+        super().__init__(f"{source}: {field}: {what}" if field else f"{source}: {what}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """An H-polytope ``{p in R^2 : A p <= b}``; ``A``: (m, 2), ``b``: (m,)."""
+
+    A: np.ndarray
+    b: np.ndarray
+
+    def contains(self, p: np.ndarray, tol: float = INSIDE_TOL) -> bool:
+        return bool(np.all(self.A @ np.asarray(p, float) - self.b <= tol))
+
+    def violation(self, p: np.ndarray) -> np.ndarray:
+        """``max_i (A_i p - b_i)`` for points ``p``: (..., 2) -> (...)."""
+        return np.max(np.asarray(p, float) @ self.A.T - self.b, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Problem:
+    """One planning problem of SPEC §1. Build with :func:`problem_from_dict` or
+    :func:`make_problem`, which validate; every array is read-only."""
+
+    regions: tuple[Region, ...]
+    A: np.ndarray  # (nx, nx) continuous dynamics
+    B: np.ndarray  # (nx, nu)
+    R: np.ndarray  # (nu, nu) symmetric positive definite
+    T: int
+    dt: float
+    x0: np.ndarray  # (nx,)
+    xf: np.ndarray  # (nx,)
+    u_max: float | None = None
+    v_max: float | None = None
+    safety: str = "segment"
+    obstacles: tuple[np.ndarray, ...] = ()
+    name: str | None = None
+    family: str | None = None
+    seed: int | None = None
+    extra: dict = dataclasses.field(default_factory=dict)  # unknown fields, kept as read
+
+    # -- sizes -----------------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nu(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def n_regions(self) -> int:
+        return len(self.regions)
+
+    @property
+    def n_assign(self) -> int:
+        """Length of an assignment: T-1 segments ("segment") or T waypoints ("waypoint")."""
+        return self.T - 1 if self.safety == "segment" else self.T
+
+    # -- conversions -----------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {"format": FORMAT}
+        if self.name is not None:
+            d["name"] = self.name
+        d["regions"] = [{"A": r.A.tolist(), "b": r.b.tolist()} for r in self.regions]
+        if self.obstacles:
+            d["obstacles"] = [o.tolist() for o in self.obstacles]
+        d["dynamics"] = {"A": self.A.tolist(), "B": self.B.tolist()}
+        d["R"] = self.R.tolist()
+        d["T"] = self.T
+        d["dt"] = self.dt
+        d["x0"] = self.x0.tolist()
+        d["xf"] = self.xf.tolist()
+        d["u_max"] = self.u_max
+        d["v_max"] = self.v_max
+        d["safety"] = self.safety
+        if self.family is not None:
+            d["family"] = self.family
+        if self.seed is not None:
+            d["seed"] = self.seed
+        d.update(self.extra)
+        return d
+
+    def to_json(self) -> str:
+        """Canonical text: the same problem always gives the same bytes."""
+        return json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+    def label(self) -> str:
+        """What a plan file records in its ``problem`` field: the name, else the sha256."""
+        return self.name if self.name else "sha256:" + self.digest()
+
+    def replace(self, **changes: Any) -> Problem:
+        """A validated copy with some fields changed (``problem.replace(T=100)``)."""
+        d = self.to_dict()
+        for k, v in changes.items():
+            if k in ("A", "B"):
+                d["dynamics"][k] = np.asarray(v).tolist()
+            elif k == "regions":
+                d["regions"] = [
+                    {"A": np.asarray(r.A).tolist(), "b": np.asarray(r.b).tolist()} for r in v
+                ]
+            elif isinstance(v, np.ndarray):
+                d[k] = v.tolist()
+            else:
+                d[k] = v
+        return problem_from_dict(d, source=self.name or "<problem>")
+
+
+# ---------------------------------------------------------------------------------------------
+# dynamics
+# ---------------------------------------------------------------------------------------------
+def double_integrator(drag: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """The default 2-D double integrator with drag ``c`` (SPEC §1): returns (A, B)."""
+    c = float(drag)
+    A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [0, 0, -c, 0], [0, 0, 0, -c]], float)
+    B = np.array([[0, 0], [0, 0], [1, 0], [0, 1]], float)
+    return A, B
+
+
+def trapezoid_residual(problem: Problem, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Residual of the trapezoid dynamics, (T-1, nx):
+    ``x_{t+1} - x_t - dt/2 (A x_{t+1} + B u_{t+1} + A x_t + B u_t)``."""
+    x = np.asarray(x, float)
+    u = np.asarray(u, float)
+    f = x @ problem.A.T + u @ problem.B.T
+    return x[1:] - x[:-1] - 0.5 * problem.dt * (f[1:] + f[:-1])
+
+
+def discrete_step(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, N)`` with ``x_{t+1} = M x_t + N (u_t + u_{t+1})``, the trapezoid rule solved for
+    ``x_{t+1}``: ``M = (I - hA)^{-1}(I + hA)``, ``N = (I - hA)^{-1} h B``, ``h = dt/2``."""
+    h = 0.5 * problem.dt
+    eye = np.eye(problem.nx)
+    E = eye - h * problem.A
+    return np.linalg.solve(E, eye + h * problem.A), np.linalg.solve(E, h * problem.B)
+
+
+def objective(problem: Problem, u: np.ndarray) -> float:
+    """``sum_t u_t^T R u_t`` over all T controls."""
+    u = np.asarray(u, float)
+    return float(np.einsum("ti,ij,tj->", u, problem.R, u))
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+# ---------------------------------------------------------------------------------------------
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, field: str, what: str):
+        raise ProblemError(self.source, field, what)
+
+    def number(self, v: Any, field: str, *, positive: bool = False) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.fail(field, f"must be a number, got {_kind(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            self.fail(field, f"must be finite, got {v}")
+        if abs(v) > MAX_ABS:
+            self.fail(field, f"magnitude {v:g} exceeds {MAX_ABS:g}")
+        if positive and v <= 0:
+            self.fail(field, f"must be > 0, got {v:g}")
+        return v
+
+    def vector(self, v: Any, field: str, n: int | None = None) -> np.ndarray:
+        if not isinstance(v, list):
+            self.fail(field, f"must be a list of numbers, got {_kind(v)}")
+        if n is not None and len(v) != n:
+            self.fail(field, f"must have {n} entries, got {len(v)}")
+        return np.array([self.number(e, f"{field}[{i}]") for i, e in enumerate(v)], float)
+
+    def matrix(self, v: Any, field: str, rows: int | None = None, cols: int | None = None):
+        if not isinstance(v, list) or not v:
+            self.fail(field, f"must be a non-empty list of rows, got {_kind(v)}")
+        if rows is not None and len(v) != rows:
+            self.fail(field, f"must have {rows} rows, got {len(v)}")
+        if cols is None:
+            cols = len(v[0]) if isinstance(v[0], list) else None
+        out = [self.vector(r, f"{field}[{i}]", cols) for i, r in enumerate(v)]
+        if cols == 0:
+            self.fail(field, "rows must not be empty")
+        return np.array(out, float).reshape(len(v), cols)
+
+
+def _kind(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return f"the number {v!r}"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, list):
+        return f"a list of {len(v)}"
+    if isinstance(v, dict):
+        return "an object"
+    return type(v).__name__
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, float)
+    a.setflags(write=False)
+    return a
+
+
+def region_interior(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray | None, bool]:
+    """Chebyshev ball and boundedness of ``{p : A p <= b}`` by LPs (HiGHS through scipy).
+
+    Returns ``(radius, centre, bounded)``; ``radius <= 0`` means an empty interior."""
+    from scipy.optimize import linprog
+
+    norms = np.linalg.norm(A, axis=1)
+    # maximise r  s.t.  A p + r |a_i| <= b,  r <= 1e6 (cap keeps the LP bounded)
+    res = linprog(
+        c=[0, 0, -1], A_ub=np.c_[A, norms], b_ub=b,
+        bounds=[(None, None), (None, None), (None, 1e6)], method="highs",
+    )
+    if res.status != 0:
+        return -1.0, None, True
+    radius, centre = float(res.x[2]), np.array(res.x[:2])
+    bounded = True
+    for c in ([1, 0], [-1, 0], [0, 1], [0, -1]):
+        r2 = linprog(c=c, A_ub=A, b_ub=b, bounds=[(None, None)] * 2, method="highs")
+        if r2.status == 3 or (r2.status == 0 and abs(r2.fun) > 10 * MAX_ABS):
+            bounded = False
+            break
+    return radius, centre, bounded
+
+
+def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
+    """Validate a parsed ``jaxlns.problem/1`` document and build the :class:`Problem`."""
+    ck = _Checker(source)
+    if not isinstance(d, dict):
+        ck.fail("", f"must be a JSON object, got {_kind(d)}")
+    fmt = d.get("format")
+    if fmt != FORMAT:
+        ck.fail("format", f"must be {FORMAT!r}, got {fmt!r}")
+
+    # dynamics first: nx, nu fix the other shapes
+    dyn = d.get("dynamics")
+    if not isinstance(dyn, dict):
+        ck.fail("dynamics", f"must be an object with A and B, got {_kind(dyn)}")
+    A = ck.matrix(dyn.get("A"), "dynamics.A")
+    nx = A.shape[0]
+    if A.shape != (nx, nx):
+        ck.fail("dynamics.A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
+    if nx < 2:
+        ck.fail("dynamics.A", f"state dimension must be >= 2 (position first), got {nx}")
+    B = ck.matrix(dyn.get("B"), "dynamics.B", rows=nx)
+    nu = B.shape[1]
+    R = ck.matrix(d.get("R"), "R", rows=nu, cols=nu)
+    if not np.allclose(R, R.T, rtol=1e-9, atol=1e-12):
+        ck.fail("R", "must be symmetric")
+    if np.linalg.eigvalsh(R).min() <= 1e-12 * max(1.0, np.abs(R).max()):
+        ck.fail("R", "must be positive definite")
+
+    T = d.get("T")
+    if isinstance(T, bool) or not isinstance(T, (int, float)) or T != int(T):
+        ck.fail("T", f"must be an integer, got {_kind(T)}")
+    T = int(T)
+    if T < 2:
+        ck.fail("T", f"must be >= 2, got {T}")
+    if T > 100_000:
+        ck.fail("T", f"must be <= 100000, got {T}")
+    dt = ck.number(d.get("dt"), "dt", positive=True)
+    eye = np.eye(nx)
+    if abs(np.linalg.det(eye - 0.5 * dt * A)) < 1e-12:
+        ck.fail("dt", "I - dt/2·A is singular: the trapezoid step is not defined")
+
+    x0 = ck.vector(d.get("x0"), "x0", nx)
+    xf = ck.vector(d.get("xf"), "xf", nx)
+    u_max = d.get("u_max")
+    u_max = None if u_max is None else ck.number(u_max, "u_max", positive=True)
+    v_max = d.get("v_max")
+    v_max = None if v_max is None else ck.number(v_max, "v_max", positive=True)
+    safety = d.get("safety", "segment")
+    if safety not in SAFETY_MODES:
+        ck.fail("safety", f"must be 'segment' or 'waypoint', got {safety!r}")
+
+    raw_regions = d.get("regions")
+    if not isinstance(raw_regions, list) or not raw_regions:
+        ck.fail("regions", f"must be a non-empty list, got {_kind(raw_regions)}")
+    regions = []
+    for i, r in enumerate(raw_regions):
+        f = f"regions[{i}]"
+        if not isinstance(r, dict):
+            ck.fail(f, f"must be an object with A and b, got {_kind(r)}")
+        Ai = ck.matrix(r.get("A"), f + ".A", cols=2)
+        bi = ck.vector(r.get("b"), f + ".b")
+        if len(bi) != len(Ai):
+            ck.fail(f + ".b", f"has {len(bi)} entries, A has {len(Ai)} rows")
+        radius, _, bounded = region_interior(Ai, bi)
+        if radius <= 1e-9:
+            ck.fail(f, "is empty or has no interior")
+        if not bounded:
+            ck.fail(f, "is unbounded")
+        regions.append(Region(_readonly(Ai), _readonly(bi)))
+
+    obstacles = []
+    raw_obs = d.get("obstacles", [])
+    if raw_obs is None:
+        raw_obs = []
+    if not isinstance(raw_obs, list):
+        ck.fail("obstacles", f"must be a list of polygons, got {_kind(raw_obs)}")
+    for i, o in enumerate(raw_obs):
+        obstacles.append(_readonly(ck.matrix(o, f"obstacles[{i}]", cols=2)))
+
+    for field, x in (("x0", x0), ("xf", xf)):
+        if not any(r.contains(x[:2]) for r in regions):
+            ck.fail(field, f"position ({x[0]:g}, {x[1]:g}) lies outside every region")
+    if v_max is not None:
+        for field, x in (("x0", x0), ("xf", xf)):
+            if np.any(np.abs(x[2:]) > v_max + 1e-9):
+                ck.fail(field, f"velocity entries exceed v_max = {v_max:g}")
+
+    name = d.get("name")
+    if name is not None and not isinstance(name, str):
+        ck.fail("name", f"must be a string, got {_kind(name)}")
+    family = d.get("family")
+    if family is not None and not isinstance(family, str):
+        ck.fail("family", f"must be a string, got {_kind(family)}")
+    seed = d.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        ck.fail("seed", f"must be an integer, got {_kind(seed)}")
+
+    return Problem(
+        regions=tuple(regions), A=_readonly(A), B=_readonly(B), R=_readonly(R), T=T, dt=dt,
+        x0=_readonly(x0), xf=_readonly(xf), u_max=u_max, v_max=v_max, safety=safety,
+        obstacles=tuple(obstacles), name=name, family=family, seed=seed,
+        extra={k: v for k, v in d.items() if k not in _KNOWN},
+    )
+
+
+def make_problem(
+    regions: list,
+    x0,
+    xf,
+    T: int,
+    dt: float,
+    *,
+    A=None,
+    B=None,
+    R=None,
+    u_max: float | None = None,
+    v_max: float | None = None,
+    safety: str = "segment",
+    obstacles: list | None = None,
+    name: str | None = None,
+    family: str | None = None,
+    seed: int | None = None,
+) -> Problem:
+    """Build a validated problem from Python values. ``regions``: list of ``(A, b)`` pairs or
+    :class:`Region`; ``A, B`` default to :func:`double_integrator`, ``R`` to the identity."""
+    if A is None or B is None:
+        A, B = double_integrator()
+    A, B = np.asarray(A, float), np.asarray(B, float)
+    R = np.eye(B.shape[1]) if R is None else np.asarray(R, float)
+    regs = []
+    for r in regions:
+        Ai, bi = (r.A, r.b) if isinstance(r, Region) else r
+        regs.append({"A": np.asarray(Ai, float).tolist(), "b": np.asarray(bi, float).tolist()})
+    d: dict[str, Any] = {"format": FORMAT}
+    if name is not None:
+        d["name"] = name
+    d["regions"] = regs
+    if obstacles:
+        d["obstacles"] = [np.asarray(o, float).tolist() for o in obstacles]
+    d.update(
+        dynamics={"A": A.tolist(), "B": B.tolist()}, R=R.tolist(), T=int(T), dt=float(dt),
+        x0=np.asarray(x0, float).tolist(), xf=np.asarray(xf, float).tolist(),
+        u_max=u_max, v_max=v_max, safety=safety,
+    )
+    if family is not None:
+        d["family"] = family
+    if seed is not None:
+        d["seed"] = seed
+    return problem_from_dict(d, source=name or "<problem>")
+
+
+def box(xmin: float, ymin: float, xmax: float, ymax: float) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned box as ``(A, b)``."""
+    A = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], float)
+    return A, np.array([xmax, ymax, -xmin, -ymin], float)
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not valid JSON")
+
+
+def read_json(path: str | Path, what: str = "file") -> Any:
+    """Parse a JSON file; any failure is a :class:`ProblemError` naming the file."""
+    path = str(path)
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ProblemError(path, "", f"no such {what}") from None
+    except IsADirectoryError:
+        raise ProblemError(path, "", f"is a directory, not a {what}") from None
+    except UnicodeDecodeError:
+        raise ProblemError(path, "", "is not UTF-8 text") from None
+    except OSError as e:
+        raise ProblemError(path, "", f"cannot be read ({e.strerror})") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except (ValueError, RecursionError) as e:
+        raise ProblemError(path, "", f"is not valid JSON ({e})") from None
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a ``jaxlns.problem/1`` file."""
+    return problem_from_dict(read_json(path, "problem file"), source=str(path))
+
+
+def save_problem(problem: Problem, path: str | Path) -> None:
+    """Write the problem's canonical JSON atomically."""
+    from jaxlns.io import atomic_write_text
+
+    atomic_write_text(path, problem.to_json())

@@ -1,0 +1,173 @@
+"""Reference solver of the fixed-assignment subproblem: a sparse QP handed to Clarabel.
+
+For a fixed assignment ``s`` (SPEC §1) the MIQP is the convex QP
+
+.. math::
+    \\min_{x,u} \\sum_t u_t^T R u_t \\quad \\text{s.t. trapezoid dynamics},\\ x_0 = x0,\\
+    x_{T-1} = xf,\\ |u| \\le u_{max},\\ |x_{k \\ge 2}| \\le v_{max},\\
+    A_{s_t} p_t \\le b_{s_t}\\ (\\text{and } A_{s_t} p_{t+1} \\le b_{s_t} \\text{ in segment mode}).
+
+The matrices are built directly (scipy.sparse, variables ``v = [vec(x), vec(u)]``, row-major)
+rather than through cvxpy, so a caller solving many QPs pays Clarabel's solve time and a cheap
+assembly, nothing more. :func:`build_qp` and :func:`solve_built` split the two for benchmarks.
+Clarabel proves infeasibility with a certificate; that is reported as ``status="infeasible"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from jaxlns.problem import Problem
+
+
+@dataclasses.dataclass(frozen=True)
+class QPResult:
+    """``status``: "optimal", "infeasible" or "error"; ``x``: (T, nx), ``u``: (T, nu)."""
+
+    status: str
+    objective: float
+    x: np.ndarray | None
+    u: np.ndarray | None
+    solve_time: float
+    solver_status: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class BuiltQP:
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    b: np.ndarray
+    cones: list
+    T: int
+    nx: int
+    nu: int
+
+
+def _dynamics_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
+    """Equality rows ``G v = g``: trapezoid dynamics then the two boundary states."""
+    T, nx, nu = problem.T, problem.nx, problem.nu
+    h = 0.5 * problem.dt
+    eye = np.eye(nx)
+    # (I - hA) x_{t+1} - (I + hA) x_t - hB (u_t + u_{t+1}) = 0
+    shift_next = sp.eye(T - 1, T, k=1)
+    shift_cur = sp.eye(T - 1, T, k=0)
+    Gx = sp.kron(shift_next, eye - h * problem.A) - sp.kron(shift_cur, eye + h * problem.A)
+    Gu = -sp.kron(shift_next + shift_cur, h * problem.B)
+    sel0 = sp.csr_matrix(([1.0], ([0], [0])), shape=(1, T))
+    selT = sp.csr_matrix(([1.0], ([0], [T - 1])), shape=(1, T))
+    Bx = sp.vstack([sp.kron(sel0, eye), sp.kron(selT, eye)])
+    G = sp.vstack([sp.hstack([Gx, Gu]), sp.hstack([Bx, sp.csr_matrix((2 * nx, T * nu))])])
+    g = np.concatenate([np.zeros((T - 1) * nx), problem.x0, problem.xf])
+    return G, g
+
+
+def _region_rows(problem: Problem, regions: np.ndarray) -> tuple[sp.spmatrix, np.ndarray]:
+    """Inequality rows ``H v <= h`` of the safety constraints for assignment ``regions``."""
+    T, nx, nu = problem.T, problem.nx, problem.nu
+    pts = (
+        [(k, k) for k in range(T - 1)] + [(k, k + 1) for k in range(T - 1)]
+        if problem.safety == "segment"
+        else [(k, k) for k in range(T)]
+    )
+    rows, cols, vals, rhs = [], [], [], []
+    r = 0
+    for k, t in pts:
+        reg = problem.regions[int(regions[k])]
+        m = len(reg.b)
+        for j in range(2):
+            rows.append(np.arange(r, r + m))
+            cols.append(np.full(m, t * nx + j))
+            vals.append(reg.A[:, j])
+        rhs.append(reg.b)
+        r += m
+    H = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(r, T * (nx + nu)),
+    )
+    return H, np.concatenate(rhs)
+
+
+def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
+    T, nx, nu = problem.T, problem.nx, problem.nu
+    n = T * (nx + nu)
+    idx, lim = [], []
+    if problem.v_max is not None and nx > 2:
+        i = (np.arange(T)[:, None] * nx + np.arange(2, nx)[None, :]).ravel()
+        idx.append(i)
+        lim.append(np.full(i.size, problem.v_max))
+    if problem.u_max is not None:
+        i = T * nx + np.arange(T * nu)
+        idx.append(i)
+        lim.append(np.full(i.size, problem.u_max))
+    if not idx:
+        return sp.csr_matrix((0, n)), np.zeros(0)
+    i = np.concatenate(idx)
+    L = np.concatenate(lim)
+    S = sp.csr_matrix((np.ones(i.size), (np.arange(i.size), i)), shape=(i.size, n))
+    return sp.vstack([S, -S]), np.concatenate([L, L])
+
+
+def build_qp(problem: Problem, regions) -> BuiltQP:
+    """Clarabel data ``min 1/2 v'Pv  s.t.  A v + s = b, s in cones`` for one assignment."""
+    regions = np.asarray(regions, int)
+    if regions.shape != (problem.n_assign,):
+        raise ValueError(
+            f"regions must have {problem.n_assign} entries ({problem.safety} mode), "
+            f"got shape {regions.shape}"
+        )
+    if np.any((regions < 0) | (regions >= problem.n_regions)):
+        raise ValueError(f"regions must lie in 0..{problem.n_regions - 1}")
+    T, nx, nu = problem.T, problem.nx, problem.nu
+    P = sp.block_diag(
+        [sp.csr_matrix((T * nx, T * nx)), sp.kron(sp.eye(T), 2.0 * problem.R)], format="csc"
+    )
+    G, g = _dynamics_rows(problem)
+    H, h = _region_rows(problem, regions)
+    Bd, bd = _bound_rows(problem)
+    A = sp.vstack([G, H, Bd], format="csc")
+    b = np.concatenate([g, h, bd])
+    cones = [clarabel.ZeroConeT(G.shape[0]), clarabel.NonnegativeConeT(H.shape[0] + Bd.shape[0])]
+    return BuiltQP(P, np.zeros(P.shape[0]), A, b, cones, T, nx, nu)
+
+
+def _settings(verbose: bool = False) -> clarabel.DefaultSettings:
+    s = clarabel.DefaultSettings()
+    s.verbose = verbose
+    s.presolve_enable = True
+    return s
+
+
+def solve_built(qp: BuiltQP, settings: clarabel.DefaultSettings | None = None) -> QPResult:
+    """Solve prebuilt data; ``solve_time`` is Clarabel's own."""
+    t0 = time.perf_counter()
+    solver = clarabel.DefaultSolver(qp.P, qp.q, qp.A, qp.b, qp.cones, settings or _settings())
+    sol = solver.solve()
+    elapsed = time.perf_counter() - t0
+    st = str(sol.status)
+    n_x = qp.T * qp.nx
+    if st in ("Solved", "AlmostSolved"):
+        v = np.asarray(sol.x)
+        x = v[:n_x].reshape(qp.T, qp.nx)
+        u = v[n_x:].reshape(qp.T, qp.nu)
+        return QPResult("optimal", float(2 * sol.obj_val), x, u, elapsed, st)
+    if st in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+        return QPResult("infeasible", float("inf"), None, None, elapsed, st)
+    return QPResult("error", float("inf"), None, None, elapsed, st)
+
+
+def solve_fixed(problem: Problem, regions) -> QPResult:
+    """Solve the fixed-assignment QP of ``regions`` (int, (n_assign,)) with Clarabel.
+
+    The objective returned is recomputed from ``u`` (``sum u'Ru``), so it matches the plan check.
+    """
+    res = solve_built(build_qp(problem, regions))
+    if res.u is not None:
+        obj = float(np.einsum("ti,ij,tj->", res.u, problem.R, res.u))
+        res = dataclasses.replace(res, objective=obj)
+    return res

@@ -1,0 +1,34 @@
+"""Shared fixtures. Instances with proven optima come from ../shared/instances when present,
+with copies in tests/data so a clone on its own still tests against them."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+DATA = Path(__file__).parent / "data"
+
+#: proven MIQP optima of shared/instances (independent SCIP formulation, rel. tol ~1e-6)
+KNOWN_OPTIMA = {
+    "simple4-T30": 1.107381,
+    "cross6-T30": 1.107381,
+    "cross6-T30-waypoint": 0.618218,
+}
+
+
+@pytest.fixture(scope="session")
+def instance():
+    from jaxlns.problem import load_problem
+
+    cache = {}
+
+    def get(name: str):
+        if name not in cache:
+            cache[name] = load_problem(DATA / f"{name}.json")
+        return cache[name]
+
+    return get
