@@ -1,0 +1,283 @@
+"""The region graph of SPEC §1 and start→goal paths through it (host side, networkx).
+
+Nodes are the safe regions ``R_i = {p : A_i p <= b_i}``; an edge joins ``i`` and ``j`` when
+``R_i ∩ R_j`` is non-empty (touching counts), decided by the LP
+
+.. math::  s^* = \\min_{p, s} s \\quad \\text{s.t.}\\quad \\hat A_i p - \\hat b_i \\le s,\\
+    \\hat A_j p - \\hat b_j \\le s,
+
+with rows normalised to unit length, so ``s^*`` is minus the radius of the largest ball in the
+intersection; the regions overlap when ``s^* <= OVERLAP_TOL``. Pairs whose bounding boxes are
+further apart than the tolerance are disjoint without an LP.
+
+A region path ``[r_0, …, r_k]`` becomes an assignment (SPEC §1) by choosing ``k`` switch
+positions: entries ``[sw_{j-1}, sw_j)`` of the assignment hold ``r_j``; in segment mode the
+waypoint ``sw_j`` is then shared by ``r_j`` and ``r_{j+1}`` and must lie in their overlap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import networkx as nx
+import numpy as np
+from scipy.optimize import linprog
+
+from jaxlns.problem import INSIDE_TOL, Problem, Region
+
+#: two regions overlap when the minimal normalised violation of both is at most this
+OVERLAP_TOL = 1e-9
+_CACHE_SIZE = 64
+_SOURCE, _SINK = "source", "sink"
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry of one region
+# ---------------------------------------------------------------------------------------------
+def region_vertices(region: Region, tol: float = 1e-9) -> np.ndarray:
+    """Vertices of a bounded 2-D H-polytope, counter-clockwise, (V, 2).
+
+    Every pair of facet lines is intersected and the points satisfying all rows (within
+    ``tol``, scaled) are kept; fine for the handful of facets a region has."""
+    A = np.asarray(region.A, float)
+    b = np.asarray(region.b, float)
+    norms = np.linalg.norm(A, axis=1)
+    keep = norms > 0
+    A, b, norms = A[keep], b[keep], norms[keep]
+    An, bn = A / norms[:, None], b / norms
+    scale = 1.0 + float(np.max(np.abs(bn), initial=0.0))
+    pts = []
+    for i, j in itertools.combinations(range(len(bn)), 2):
+        M = An[[i, j]]
+        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        if abs(det) < 1e-12:
+            continue
+        p = np.linalg.solve(M, bn[[i, j]])
+        if np.all(An @ p - bn <= tol * scale):
+            pts.append(p)
+    if not pts:
+        return np.zeros((0, 2))
+    pts = np.array(pts)
+    # dedupe (several lines through one vertex)
+    uniq: list[np.ndarray] = []
+    for p in pts:
+        if all(np.max(np.abs(p - q)) > 1e-9 * scale for q in uniq):
+            uniq.append(p)
+    pts = np.array(uniq)
+    c = pts.mean(axis=0)
+    order = np.argsort(np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0]), kind="stable")
+    return pts[order]
+
+
+def polygon_area(vertices: np.ndarray) -> float:
+    """Shoelace area of a simple polygon given by its vertices in order, (V, 2) -> float."""
+    v = np.asarray(vertices, float)
+    if len(v) < 3:
+        return 0.0
+    x, y = v[:, 0], v[:, 1]
+    return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def chebyshev_centre(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of the largest ball in ``{p : A p <= b}`` (one HiGHS LP).
+
+    A negative radius means the set is empty: then the centre minimises the largest
+    normalised violation. ``A``: (m, 2), ``b``: (m,) -> ((2,), float)."""
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    norms = np.linalg.norm(A, axis=1)
+    keep = norms > 0
+    A, b, norms = A[keep] / norms[keep, None], b[keep] / norms[keep], norms[keep]
+    # min s  s.t.  A p - b <= s   (s = -radius)
+    res = linprog(
+        c=[0.0, 0.0, 1.0], A_ub=np.c_[A, -np.ones(len(b))], b_ub=b,
+        bounds=[(None, None), (None, None), (-1e6, None)], method="highs",
+    )
+    if res.status != 0:  # pragma: no cover - bounded regions always solve
+        raise RuntimeError(f"Chebyshev LP failed: {res.message}")
+    return np.array(res.x[:2]), float(-res.x[2])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Geometry:
+    overlap: np.ndarray  # (N, N) bool
+    centres: np.ndarray  # (N, 2) Chebyshev centres
+    radii: np.ndarray  # (N,)
+    areas: np.ndarray  # (N,)
+    vertices: tuple[np.ndarray, ...]
+
+
+_cache: dict[str, _Geometry] = {}
+
+
+def _geometry(problem: Problem) -> _Geometry:
+    key = problem.digest()
+    g = _cache.get(key)
+    if g is not None:
+        return g
+    regs = problem.regions
+    n = len(regs)
+    verts = tuple(region_vertices(r) for r in regs)
+    cr = [chebyshev_centre(r.A, r.b) for r in regs]
+    centres = np.array([c for c, _ in cr]).reshape(n, 2)
+    radii = np.array([r for _, r in cr])
+    areas = np.array([polygon_area(v) for v in verts])
+    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(verts, centres)])
+    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres)])
+    ov = np.eye(n, dtype=bool)
+    for i, j in itertools.combinations(range(n), 2):
+        slack = 1e-7 * (1.0 + max(np.abs(hi[i]).max(), np.abs(hi[j]).max()))
+        if np.any(lo[i] > hi[j] + slack) or np.any(lo[j] > hi[i] + slack):
+            continue  # bounding boxes apart: disjoint
+        A = np.vstack([regs[i].A, regs[j].A])
+        b = np.concatenate([regs[i].b, regs[j].b])
+        _, r = chebyshev_centre(A, b)
+        ov[i, j] = ov[j, i] = -r <= OVERLAP_TOL
+    g = _Geometry(ov, centres, radii, areas, verts)
+    if len(_cache) >= _CACHE_SIZE:
+        _cache.pop(next(iter(_cache)))
+    _cache[key] = g
+    return g
+
+
+# ---------------------------------------------------------------------------------------------
+# the graph
+# ---------------------------------------------------------------------------------------------
+def overlap_matrix(problem: Problem) -> np.ndarray:
+    """``(N, N)`` bool: True where regions ``i`` and ``j`` intersect (touching counts);
+    the diagonal is True. Decided by one LP per pair whose bounding boxes meet."""
+    return _geometry(problem).overlap.copy()
+
+
+def region_graph(problem: Problem) -> nx.Graph:
+    """Undirected graph with a node per region (attributes ``centre``: (2,) Chebyshev centre,
+    ``radius``, ``area``) and an edge where two regions overlap; no self loops."""
+    g = _geometry(problem)
+    G = nx.Graph()
+    for i in range(problem.n_regions):
+        G.add_node(
+            i, centre=g.centres[i].copy(), radius=float(g.radii[i]), area=float(g.areas[i])
+        )
+    ii, jj = np.nonzero(np.triu(g.overlap, k=1))
+    for i, j in zip(ii.tolist(), jj.tolist()):
+        G.add_edge(i, j, length=float(np.linalg.norm(g.centres[i] - g.centres[j])))
+    return G
+
+
+def _containing(problem: Problem, p: np.ndarray) -> list[int]:
+    return [i for i, r in enumerate(problem.regions) if r.contains(p, INSIDE_TOL)]
+
+
+def start_regions(problem: Problem) -> list[int]:
+    """Indices of the regions holding ``x0[:2]`` (within ``INSIDE_TOL``), ascending."""
+    return _containing(problem, problem.x0[:2])
+
+
+def goal_regions(problem: Problem) -> list[int]:
+    """Indices of the regions holding ``xf[:2]`` (within ``INSIDE_TOL``), ascending."""
+    return _containing(problem, problem.xf[:2])
+
+
+def _augmented(problem: Problem, graph: nx.Graph | None) -> nx.Graph:
+    """The region graph plus a super-source joined to every start region and a super-sink
+    joined to every goal region."""
+    G = (region_graph(problem) if graph is None else graph).copy()
+    G.add_node(_SOURCE)
+    G.add_node(_SINK)
+    for i in start_regions(problem):
+        G.add_edge(_SOURCE, i)
+    for i in goal_regions(problem):
+        G.add_edge(i, _SINK)
+    return G
+
+
+def simple_paths(
+    problem: Problem, max_paths: int = 1000, graph: nx.Graph | None = None
+) -> list[list[int]]:
+    """Simple region paths from a start region to a goal region, fewest regions first, at
+    most ``max_paths`` of them; ``[[i]]``-style paths of length 1 where one region holds both
+    ends. Empty when start and goal are disconnected."""
+    G = _augmented(problem, graph)
+    out: list[list[int]] = []
+    if not nx.has_path(G, _SOURCE, _SINK):
+        return out
+    for p in nx.shortest_simple_paths(G, _SOURCE, _SINK):
+        out.append([int(v) for v in p[1:-1]])
+        if len(out) >= max_paths:
+            break
+    return out
+
+
+def random_path(
+    problem: Problem, rng: np.random.Generator, graph: nx.Graph | None = None
+) -> list[int] | None:
+    """A random simple start→goal region path: the shortest path under i.i.d. exponential
+    edge weights drawn from ``rng``. None when start and goal are disconnected."""
+    G = _augmented(problem, graph)
+    if not nx.has_path(G, _SOURCE, _SINK):
+        return None
+    edges = sorted(G.edges(), key=lambda e: (str(e[0]), str(e[1])))
+    w = rng.exponential(1.0, size=len(edges)) + 1e-3
+    for (a, b_), wi in zip(edges, w):
+        G.edges[a, b_]["w"] = float(wi)
+    p = nx.shortest_path(G, _SOURCE, _SINK, weight="w")
+    return [int(v) for v in p[1:-1]]
+
+
+def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
+    """The route through ``path``: ``x0[:2]``, a Chebyshev centre of each consecutive
+    overlap, ``xf[:2]``; (len(path)+1, 2)."""
+    regs = problem.regions
+    pts = [np.asarray(problem.x0[:2], float)]
+    for a, b_ in zip(path[:-1], path[1:]):
+        A = np.vstack([regs[a].A, regs[b_].A])
+        b = np.concatenate([regs[a].b, regs[b_].b])
+        c, _ = chebyshev_centre(A, b)
+        pts.append(c)
+    pts.append(np.asarray(problem.xf[:2], float))
+    return np.array(pts)
+
+
+def path_to_assignment(problem: Problem, path, switch_times=None) -> np.ndarray:
+    """Expand a region path into an assignment, int (n_assign,) (T-1 in segment mode, T in
+    waypoint mode).
+
+    ``switch_times``: sorted ints, (len(path)-1,), strictly increasing in ``1 … n_assign-1``;
+    entry ``j`` is the first assignment position holding ``path[j+1]``. By default they split
+    ``n_assign`` in proportion to the length of the route ``x0 → overlap centres → xf``
+    (:func:`transition_points`), each region keeping at least one entry."""
+    path = [int(r) for r in path]
+    n = problem.n_assign
+    k = len(path)
+    if k == 0:
+        raise ValueError("path must hold at least one region")
+    if any(r < 0 or r >= problem.n_regions for r in path):
+        raise ValueError(f"path holds a region outside 0..{problem.n_regions - 1}")
+    if k > n:
+        raise ValueError(f"a path of {k} regions does not fit {n} assignment entries")
+    if switch_times is None:
+        if k == 1:
+            sw = np.zeros(0, int)
+        else:
+            pts = transition_points(problem, path)
+            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1) + 1e-9
+            frac = np.cumsum(seg)[:-1] / seg.sum()
+            sw = np.rint(frac * n).astype(int)
+            # each region keeps >= 1 entry: clip, then force strict increase both ways
+            sw = np.clip(sw, np.arange(1, k), n - k + np.arange(1, k))
+            for j in range(1, k - 1):
+                sw[j] = max(sw[j], sw[j - 1] + 1)
+            for j in range(k - 3, -1, -1):
+                sw[j] = min(sw[j], sw[j + 1] - 1)
+    else:
+        sw = np.asarray(switch_times, int).reshape(-1)
+        if sw.shape != (k - 1,):
+            raise ValueError(f"switch_times must have {k - 1} entries, got {sw.size}")
+        if k > 1 and (sw[0] < 1 or sw[-1] > n - 1 or np.any(np.diff(sw) <= 0)):
+            raise ValueError(f"switch_times must increase strictly within 1..{n - 1}")
+    out = np.empty(n, int)
+    bounds = np.concatenate([[0], sw, [n]])
+    for j, r in enumerate(path):
+        out[bounds[j] : bounds[j + 1]] = r
+    return out
