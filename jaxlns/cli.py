@@ -1,0 +1,325 @@
+"""The ``jaxlns`` command (SPEC §4). The only module that prints or exits.
+
+Exit codes: 0 success; 1 no valid plan found (for ``check``: the plan is invalid); 2 bad input
+(one line on stderr naming the file and the field, nothing written); 3 an internal error (one
+line; set JAXLNS_DEBUG=1 for the traceback); 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_NO_PLAN, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+class BadInput(Exception):
+    """Raised for bad command-line input; printed as one line, exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line and exit code 2."""
+
+    def error(self, message: str):
+        raise BadInput(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
+def _positive_float(name: str):
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a positive number, got {s!r}")
+        return v
+
+    return parse
+
+
+def _int(name: str, minimum: int | None = None):
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
+        if minimum is not None and v < minimum:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {v}")
+        return v
+
+    return parse
+
+
+def _regions(s: str) -> list[int]:
+    try:
+        return [int(t) for t in s.replace(" ", "").split(",") if t != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--regions must be comma-separated integers like 0,0,1,2, got {s[:40]!r}"
+        ) from None
+
+
+def _out_path(path: str, flag: str = "--out") -> Path:
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise BadInput(f"{path}: {flag}: is a directory, expected a file name")
+    if not parent.is_dir():
+        raise BadInput(f"{path}: {flag}: directory {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"{path}: {flag}: directory {str(parent)!r} is not writable")
+    return p
+
+
+def _progress_enabled(args) -> bool:
+    return not getattr(args, "quiet", False) and sys.stderr.isatty()
+
+
+def _say(args, msg: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(msg, file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------------------------
+# commands
+# ---------------------------------------------------------------------------------------------
+def cmd_generate(args) -> int:
+    from jaxlns.envs import FAMILIES, generate
+    from jaxlns.problem import save_problem
+
+    if args.family not in FAMILIES:
+        raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")
+    out = _out_path(args.out)
+    try:
+        problem = generate(args.family, seed=args.seed, T=args.T, safety=args.safety)
+    except ValueError as e:
+        raise BadInput(f"generate: {e}") from None
+    save_problem(problem, out)
+    print(
+        f"wrote {out}: {problem.name}, {problem.n_regions} regions, T={problem.T}, "
+        f"dt={problem.dt:.4g}, safety={problem.safety}"
+    )
+    return EXIT_OK
+
+
+def _summary(plan) -> str:
+    parts = [f"{plan.method}: {plan.status}"]
+    if plan.objective is not None:
+        parts.append(f"objective {plan.objective:.6g}")
+    if plan.lower_bound is not None:
+        parts.append(f"lower bound {plan.lower_bound:.6g}")
+        if plan.gap is not None:
+            parts.append(f"gap {100 * plan.gap:.2f}%")
+    parts.append(f"{plan.runtime_s:.2f} s")
+    if plan.status == "error" and plan.stats.get("error"):
+        parts.append(f"({plan.stats['error']})")
+    return ", ".join(parts)
+
+
+def cmd_solve(args) -> int:
+    import jaxlns
+    from jaxlns.problem import load_problem
+    from jaxlns.solve import METHODS, check_regions, default_method
+
+    method = args.method or default_method()
+    if method not in METHODS:
+        raise BadInput(
+            f"--method: {method!r} is not available in this build "
+            f"(available: {', '.join(sorted(METHODS))})"
+        )
+    out = _out_path(args.out)
+    problem = load_problem(args.problem)
+    regions = None
+    if args.regions is not None:
+        try:
+            regions = check_regions(problem, args.regions)
+        except ValueError as e:
+            raise BadInput(f"{args.problem}: --{e}") from None
+    if method == "policy" and not args.policy:
+        raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
+    if args.policy and not Path(args.policy).exists():
+        raise BadInput(f"{args.policy}: --policy: no such checkpoint")
+    _say(args, f"solving {args.problem} with {method} (time limit {args.time_limit:g} s)")
+    plan = jaxlns.solve(
+        problem, method=method, time_limit=args.time_limit, seed=args.seed, regions=regions,
+        policy=args.policy, progress=_progress_enabled(args),
+    )
+    plan.save(out)
+    print(_summary(plan) + f" -> {out}")
+    return EXIT_OK if plan.status in ("optimal", "feasible") else EXIT_NO_PLAN
+
+
+def cmd_check(args) -> int:
+    from jaxlns.plan import check_plan, load_plan
+    from jaxlns.problem import load_problem
+
+    problem = load_problem(args.problem)
+    plan = load_plan(args.result)
+    report = check_plan(problem, plan)
+    if report.valid:
+        print(f"valid: {plan.method} plan, objective {plan.objective:.9g} (status {plan.status})")
+        return EXIT_OK
+    print(f"invalid: {args.result} ({plan.method}, status {plan.status})")
+    for f in report.failures:
+        print(f"  - {f}")
+    return EXIT_NO_PLAN
+
+
+def cmd_plot(args) -> int:
+    from jaxlns.plan import load_plan
+    from jaxlns.plot import plot_problem, save_figure
+    from jaxlns.problem import load_problem
+
+    out = _out_path(args.out)
+    if out.suffix.lower() != ".png":
+        raise BadInput(f"{args.out}: --out: the figure is written as PNG; name it *.png")
+    problem = load_problem(args.problem)
+    plans = [load_plan(r) for r in args.results]
+    for r, plan in zip(args.results, plans):
+        if plan.x is not None and plan.x.shape != (problem.T, problem.nx):
+            raise BadInput(
+                f"{r}: x: shape {plan.x.shape} does not fit the problem ({problem.T}, {problem.nx})"
+            )
+    fig = plot_problem(problem, plans, show_graph=not args.no_graph)
+    save_figure(fig, out)
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
+def cmd_demo(args) -> int:
+    import jaxlns
+    from jaxlns.envs import generate
+    from jaxlns.plot import plot_problem, save_figure
+    from jaxlns.solve import default_method
+
+    out = _out_path(args.out)
+    problem = generate("average", seed=args.seed, T=args.T)
+    method = default_method()
+    print(
+        f"demo problem {problem.name}: {problem.n_regions} convex safe regions, T={problem.T} "
+        f"waypoints, double integrator with drag"
+    )
+    print(f"planning with {method}, time limit {args.time_limit:g} s ...")
+    plan = jaxlns.solve(problem, method=method, time_limit=args.time_limit, seed=args.seed,
+                        progress=_progress_enabled(args))
+    print(_summary(plan))
+    if plan.regions is not None and plan.status in ("optimal", "feasible"):
+        seq = [int(plan.regions[0])]
+        for r in plan.regions[1:]:
+            if int(r) != seq[-1]:
+                seq.append(int(r))
+        print(f"region sequence: {' -> '.join(map(str, seq))}")
+        report = jaxlns.check_plan(problem, plan)
+        print(f"plan check (SPEC §1): {'valid' if report.valid else 'INVALID'}")
+    fig = plot_problem(problem, [plan])
+    save_figure(fig, out)
+    print(f"figure: {out}")
+    return EXIT_OK if plan.status in ("optimal", "feasible") else EXIT_NO_PLAN
+
+
+# ---------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="jaxlns",
+        description="Plan robot trajectories through a union of convex safe regions (MIQP), "
+        "fast: batched fixed-assignment QPs in JAX, large neighbourhood search, MIQP "
+        "certification. Files follow jaxlns.problem/1 and jaxlns.result/1.",
+        epilog="Exit codes: 0 success, 1 no valid plan (check: invalid plan), 2 bad input, "
+        "3 internal error, 130 interrupted.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    g = sub.add_parser("generate", help="write a seeded random problem",
+                       description="Write a seeded problem of one family (same family, seed "
+                       "and T give the same file, byte for byte).")
+    g.add_argument("--family", required=True, help="simple (3-4 regions, one route), average "
+                   "(6-10 regions, several routes) or hard (12-30 regions, narrow passages)")
+    g.add_argument("--seed", required=True, type=_int("--seed", 0), help="random seed (>= 0)")
+    g.add_argument("--T", type=_int("--T", 2), default=100, help="number of waypoints "
+                   "(default 100)")
+    g.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
+                   help="segment: every segment in one region (default); waypoint: the "
+                   "report's eq. 7, waypoints only")
+    g.add_argument("--out", required=True, help="problem file to write (JSON)")
+    g.set_defaults(func=cmd_generate)
+
+    s = sub.add_parser("solve", help="plan on a problem file",
+                       description="Solve a problem file and write a jaxlns.result/1 plan. "
+                       "Exit 0 with a valid plan, 1 when none was found.")
+    s.add_argument("problem", help="problem file (jaxlns.problem/1)")
+    s.add_argument("--method", default=None, help="planning method: miqp (full MIQP, SCIP or "
+                   "Gurobi, with a proven lower bound), qp (the QP of one fixed assignment, "
+                   "--regions or the shortest graph path), and the LNS/policy methods this "
+                   "build has; default batched-lns when built, else miqp")
+    s.add_argument("--time-limit", type=_positive_float("--time-limit"), default=60.0,
+                   help="wall-clock limit in seconds (default 60)")
+    s.add_argument("--seed", type=_int("--seed", 0), default=0, help="random seed (default 0)")
+    s.add_argument("--regions", type=_regions, default=None, help="an assignment, comma "
+                   "separated region indices (T-1 for segment safety, T for waypoint): the QP's "
+                   "assignment, or a warm start for the other methods")
+    s.add_argument("--policy", default=None, help="policy checkpoint (method policy)")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.add_argument("--out", required=True, help="plan file to write (JSON)")
+    s.set_defaults(func=cmd_solve)
+
+    c = sub.add_parser("check", help="check a plan against SPEC §1",
+                       description="Exit 0 when the plan is valid (dynamics, boundary states, "
+                       "bounds, regions, stated objective, within SPEC §1 tolerances), else 1.")
+    c.add_argument("problem", help="problem file")
+    c.add_argument("result", help="plan file")
+    c.set_defaults(func=cmd_check)
+
+    pl = sub.add_parser("plot", help="draw a problem and plans as PNG",
+                        description="Draw the regions, obstacles, region graph, start/goal "
+                        "and any number of plans.")
+    pl.add_argument("problem", help="problem file")
+    pl.add_argument("results", nargs="*", help="plan files to draw")
+    pl.add_argument("--no-graph", action="store_true", help="leave out the region graph")
+    pl.add_argument("--out", required=True, help="figure to write (.png)")
+    pl.set_defaults(func=cmd_plot)
+
+    d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
+                       description="Generate the built-in demo problem (average family), plan "
+                       "on it with the default method, print the result and write a figure.")
+    d.add_argument("--seed", type=_int("--seed", 0), default=0, help="problem seed (default 0)")
+    d.add_argument("--T", type=_int("--T", 2), default=50, help="waypoints (default 50)")
+    d.add_argument("--time-limit", type=_positive_float("--time-limit"), default=30.0,
+                   help="seconds (default 30)")
+    d.add_argument("--out", default="jaxlns-demo.png", help="figure (default jaxlns-demo.png)")
+    d.set_defaults(func=cmd_demo, quiet=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from jaxlns.problem import ProblemError
+
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except (BadInput, ProblemError) as e:
+        print(f"jaxlns: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("jaxlns: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+    except Exception as e:
+        if os.environ.get("JAXLNS_DEBUG"):
+            raise
+        msg = str(e).splitlines()[0] if str(e) else ""
+        print(f"jaxlns: internal error: {type(e).__name__}: {msg}", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,378 @@
+"""The full MIQP (the report's eq. 3-7, SPEC §1) through cvxpy, solved by SCIP, Gurobi or any
+other MIQP-capable cvxpy solver.
+
+Binary ``z[k, i] = 1`` when assignment entry ``k`` (a segment, or a waypoint in "waypoint" mode)
+lies in region ``i``; ``sum_i z[k, i] = 1``. Two formulations of "the points of entry k lie in
+``R_i`` when ``z[k, i] = 1``":
+
+* ``"hull"`` (convex hull / perspective): every constrained point is split into one copy per
+  region, ``p = sum_i q_i`` with ``A_i q_i <= b_i z[k, i]``. Its relaxation is the convex hull of
+  each disjunction, the tightest possible; it costs 2N extra continuous variables per point.
+* ``"bigm"``: ``A_i p <= b_i + M_i (1 - z[k, i])`` with ``M_i`` per facet from the bounding box of
+  all regions (a point always lies in that box). Small model, weak relaxation.
+
+``transitions=True`` adds ``z[k+1, j] <= sum_{i ~ j} z[k, i]`` (a region may change only to an
+overlapping one). In "segment" mode this is implied by the model (consecutive segments share a
+point), so it only tightens the relaxation; in "waypoint" mode it is a restriction of the problem
+and therefore off by default there.
+
+Solver calls run in a child process (``isolate=True``, default) so that a solver crash - SCIP's
+Ipopt path has corrupted the heap on large MIQPs - is reported as ``status="error"`` instead of
+taking the caller down. Every returned trajectory is re-solved as the fixed-assignment QP by
+Clarabel (which can only lower the objective) and passed through :func:`jaxlns.plan.check_plan`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+
+from jaxlns.problem import Problem, problem_from_dict
+
+FORMULATIONS = ("hull", "bigm")
+#: SCIP parameters always set. ``nlp/disable``: SCIP's NLP path (Ipopt) corrupted the heap on
+#: 18-region MIQPs (pyscipopt 5.7 and 6.3); the quadratic objective reaches SCIP as a second-order
+#: cone, which SCIP handles by outer approximation without an NLP solver.
+SCIP_SAFE_PARAMS = {"nlp/disable": True}
+
+
+@dataclasses.dataclass(frozen=True)
+class MIQPOptions:
+    """Options of :func:`solve_miqp`.
+
+    ``solver``: "auto" (GUROBI when gurobipy has a licence, else SCIP), "SCIP", "GUROBI" or any
+    MIQP-capable cvxpy solver name. ``warm_start``: an assignment (n_assign,) handed to the
+    solver as a starting incumbent. ``allowed``: (n_assign, N) bool, the regions each entry may
+    take (LNS fixes entries by allowing one region); ``None`` allows all.
+    """
+
+    solver: str = "auto"
+    formulation: str = "hull"
+    transitions: bool | None = None
+    time_limit: float = 60.0
+    mip_gap: float = 1e-4
+    warm_start: Any = None
+    allowed: Any = None
+    isolate: bool = True
+    threads: int = 1
+    solver_params: dict = dataclasses.field(default_factory=dict)
+    verbose: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class MIQPResult:
+    """``status``: "optimal" | "feasible" | "infeasible" | "no_solution" | "error"."""
+
+    status: str
+    objective: float | None
+    lower_bound: float | None
+    regions: np.ndarray | None
+    x: np.ndarray | None
+    u: np.ndarray | None
+    runtime_s: float
+    stats: dict
+
+    @property
+    def gap(self) -> float | None:
+        if self.objective is None or self.lower_bound is None:
+            return None
+        return max(0.0, self.objective - self.lower_bound) / max(abs(self.objective), 1e-12)
+
+
+def gurobi_available() -> bool:
+    """True when gurobipy imports and a licence lets it build a model."""
+    try:
+        import gurobipy
+
+        with gurobipy.Env(params={"OutputFlag": 0}) as env, gurobipy.Model(env=env):
+            return True
+    except Exception:
+        return False
+
+
+def resolve_solver(name: str) -> str:
+    name = name.upper()
+    if name == "AUTO":
+        return "GUROBI" if gurobi_available() else "SCIP"
+    import cvxpy as cp
+
+    if name not in cp.installed_solvers():
+        raise ValueError(
+            f"MIQP solver {name!r} is not installed (installed: {', '.join(cp.installed_solvers())})"
+        )
+    return name
+
+
+# ---------------------------------------------------------------------------------------------
+# model
+# ---------------------------------------------------------------------------------------------
+def big_m(problem: Problem) -> list[np.ndarray]:
+    """Per region, per facet: ``max (a p - b)`` over the bounding box of all regions (>= 0)."""
+    pts = np.vstack([r.vertices() for r in problem.regions])
+    lo, hi = pts.min(0), pts.max(0)
+    corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+    return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
+
+
+def build_model(problem: Problem, options: MIQPOptions):
+    """The cvxpy problem and its variables ``(prob, x, u, z)``."""
+    import cvxpy as cp
+
+    from jaxlns.graph import overlap_matrix
+
+    T, nx, nu, N = problem.T, problem.nx, problem.nu, problem.n_regions
+    K = problem.n_assign
+    x = cp.Variable((T, nx), name="x")
+    u = cp.Variable((T, nu), name="u")
+    z = cp.Variable((K, N), boolean=True, name="z")
+    h = 0.5 * problem.dt
+    A, B = problem.A, problem.B
+    cons = [
+        x[1:] - x[:-1] == h * (x[1:] @ A.T + u[1:] @ B.T + x[:-1] @ A.T + u[:-1] @ B.T),
+        x[0] == problem.x0,
+        x[T - 1] == problem.xf,
+        cp.sum(z, axis=1) == 1,
+    ]
+    if problem.u_max is not None:
+        cons.append(cp.abs(u) <= problem.u_max)
+    if problem.v_max is not None and nx > 2:
+        cons.append(cp.abs(x[:, 2:]) <= problem.v_max)
+    if options.allowed is not None:
+        allowed = np.asarray(options.allowed, bool)
+        if allowed.shape != (K, N):
+            raise ValueError(f"allowed must have shape ({K}, {N}), got {allowed.shape}")
+        if not allowed.any(1).all():
+            raise ValueError("allowed leaves some assignment entry with no region")
+        if (~allowed).any():
+            cons.append(cp.multiply((~allowed).astype(float), z) == 0)
+    # the points each assignment entry constrains
+    p = x[:, :2]
+    groups = [p[: T - 1], p[1:]] if problem.safety == "segment" else [p]
+    if options.formulation == "hull":
+        for pts in groups:
+            copies = []
+            for i, reg in enumerate(problem.regions):
+                q = cp.Variable((K, 2), name=f"q{i}")
+                copies.append(q)
+                # A_i q_k <= b_i z_ki, for every k at once: (K, m_i)
+                cons.append(q @ reg.A.T <= cp.reshape(z[:, i], (K, 1), order="F") @ reg.b[None, :])
+            cons.append(pts == sum(copies))
+    elif options.formulation == "bigm":
+        M = big_m(problem)
+        for pts in groups:
+            for i, reg in enumerate(problem.regions):
+                slack = cp.reshape(1 - z[:, i], (K, 1), order="F") @ M[i][None, :]
+                cons.append(pts @ reg.A.T <= reg.b[None, :] + slack)
+    else:
+        raise ValueError(f"formulation must be one of {FORMULATIONS}, got {options.formulation!r}")
+    transitions = options.transitions
+    if transitions is None:
+        transitions = problem.safety == "segment"
+    if transitions and K > 1:
+        adj = overlap_matrix(problem).astype(float)  # includes the diagonal
+        cons.append(z[1:] <= z[:-1] @ adj)
+    L = np.linalg.cholesky(problem.R)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u @ L)), cons)
+    return prob, x, u, z
+
+
+def _warm_scip_class():
+    """cvxpy's SCIP interface with a warm start: the binaries of a given assignment are handed
+    to SCIP as a partial solution, which its completion heuristic extends to a full one."""
+    from cvxpy.reductions.solvers.conic_solvers.scip_conif import SCIP
+
+    class WarmSCIP(SCIP):
+        def __init__(self, warm_binary: np.ndarray | None):
+            super().__init__()
+            self._warm = warm_binary
+
+        def name(self):
+            return "JAXLNS_SCIP"
+
+        def _set_params(self, model, verbose, solver_opts, data, dims):
+            super()._set_params(model, verbose, solver_opts, data, dims)
+            if self._warm is None:
+                return
+            cols = sorted(data["bool_vars_idx"] if "bool_vars_idx" in data else data[_bool_key()])
+            if len(cols) != len(self._warm):
+                return
+            variables = model.getVars()
+            by_name = {v.name: v for v in variables}
+            sol = model.createPartialSol()
+            for c, val in zip(cols, self._warm):
+                model.setSolVal(sol, by_name[f"x_{c}"], float(val))
+            model.addSol(sol)
+
+    return WarmSCIP
+
+
+def _bool_key():
+    import cvxpy.settings as s
+
+    return s.BOOL_IDX
+
+
+def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
+    """Solve in this process; returns plain data (picklable)."""
+    import cvxpy as cp
+
+    t0 = time.perf_counter()
+    solver = resolve_solver(options.solver)
+    prob, x, u, z = build_model(problem, options)
+    build_s = time.perf_counter() - t0
+    K, N = problem.n_assign, problem.n_regions
+    warm = None
+    if options.warm_start is not None:
+        w = np.asarray(options.warm_start, int)
+        if w.shape != (K,):
+            raise ValueError(f"warm_start must have {K} entries, got shape {w.shape}")
+        warm = np.zeros((K, N))
+        warm[np.arange(K), w] = 1.0
+    stats: dict[str, Any] = {"solver": solver, "formulation": options.formulation,
+                             "build_s": build_s, "mip_gap_target": options.mip_gap}
+    if solver == "SCIP":
+        params = {
+            "limits/time": max(1.0, float(options.time_limit) - build_s),
+            "limits/gap": float(options.mip_gap),
+            "parallel/maxnthreads": int(options.threads),
+            **SCIP_SAFE_PARAMS,
+            **options.solver_params,
+        }
+        inst = _warm_scip_class()(None if warm is None else warm.flatten(order="F"))
+        prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
+        model = prob.solver_stats.extra_stats["model"]
+        scip_status = model.getStatus()
+        stats["solver_status"] = scip_status
+        stats["nodes"] = int(model.getNNodes())
+        has_sol = model.getNSols() > 0
+        lb = float(model.getDualbound()) if scip_status != "infeasible" else None
+        proven = scip_status in ("optimal", "gaplimit")
+        infeasible = scip_status == "infeasible"
+    elif solver == "GUROBI":
+        kw = {"TimeLimit": max(1.0, float(options.time_limit) - build_s),
+              "MIPGap": float(options.mip_gap), "Threads": int(options.threads),
+              **options.solver_params}
+        if warm is not None:
+            z.value = warm
+        prob.solve(solver="GUROBI", verbose=options.verbose, warm_start=warm is not None, **kw)
+        model = prob.solver_stats.extra_stats
+        stats["solver_status"] = prob.status
+        has_sol = x.value is not None
+        try:
+            lb = float(model.ObjBound)
+        except Exception:
+            lb = None
+        proven = prob.status == cp.OPTIMAL
+        infeasible = prob.status == cp.INFEASIBLE
+    else:
+        if warm is not None:
+            z.value = warm
+        prob.solve(solver=solver, verbose=options.verbose, warm_start=warm is not None,
+                   **options.solver_params)
+        stats["solver_status"] = prob.status
+        has_sol = x.value is not None
+        lb = None
+        proven = prob.status == cp.OPTIMAL
+        infeasible = prob.status == cp.INFEASIBLE
+    out = {"lower_bound": lb, "proven": proven, "infeasible": infeasible, "stats": stats,
+           "x": None, "u": None, "z": None}
+    if has_sol and x.value is not None:
+        out.update(x=np.asarray(x.value), u=np.asarray(u.value), z=np.asarray(z.value))
+    stats["solve_s"] = time.perf_counter() - t0 - build_s
+    return out
+
+
+def _child(conn, problem_dict: dict, options: MIQPOptions) -> None:
+    try:
+        problem = problem_from_dict(problem_dict)
+        conn.send(("ok", _solve_here(problem, options)))
+    except BaseException as e:  # reported to the parent as a status, never raised across
+        conn.send(("error", f"{type(e).__name__}: {e}", traceback.format_exc(limit=3)))
+    finally:
+        conn.close()
+
+
+def _solve_isolated(problem: Problem, options: MIQPOptions) -> dict:
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(send, problem.to_dict(), options), daemon=True)
+    proc.start()
+    send.close()
+    # the child honours the time limit itself; the margin covers start-up and model building
+    deadline = time.monotonic() + float(options.time_limit) * 1.5 + 30.0
+    msg = None
+    try:
+        while time.monotonic() < deadline:
+            if recv.poll(0.2):
+                try:
+                    msg = recv.recv()
+                except EOFError:
+                    msg = None
+                break
+            if not proc.is_alive() and not recv.poll(0):
+                break
+    finally:
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+    if msg is None:
+        code = proc.exitcode
+        why = (
+            "the solver process hung past its time limit and was killed"
+            if code is None or code == -9 and time.monotonic() >= deadline
+            else f"the solver process died (exit code {code})"
+        )
+        return {"crash": why}
+    if msg[0] == "error":
+        return {"crash": msg[1]}
+    return msg[1]
+
+
+def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) -> MIQPResult:
+    """Solve the MIQP of ``problem``. Keyword arguments override fields of ``options``."""
+    from jaxlns.plan import Plan, check_plan
+    from jaxlns.qp.reference import solve_fixed
+
+    options = dataclasses.replace(options or MIQPOptions(), **kw)
+    if options.formulation not in FORMULATIONS:
+        raise ValueError(f"formulation must be one of {FORMULATIONS}, got {options.formulation!r}")
+    t0 = time.perf_counter()
+    raw = _solve_isolated(problem, options) if options.isolate else _solve_here(problem, options)
+    if "crash" in raw:
+        return MIQPResult("error", None, None, None, None, None, time.perf_counter() - t0,
+                          {"error": raw["crash"], "solver": options.solver})
+    stats = raw["stats"]
+    lb = raw["lower_bound"]
+    if raw["infeasible"]:
+        return MIQPResult("infeasible", None, None, None, None, None,
+                          time.perf_counter() - t0, stats)
+    if raw["z"] is None:
+        return MIQPResult("no_solution", None, lb, None, None, None,
+                          time.perf_counter() - t0, stats)
+    regions = np.argmax(raw["z"], axis=1).astype(int)
+    x, u = raw["x"], raw["u"]
+    # polish: the exact QP of the solver's assignment, by Clarabel
+    qp = solve_fixed(problem, regions)
+    candidates = []
+    if qp.status == "optimal":
+        candidates.append((qp.objective, qp.x, qp.u, "clarabel"))
+    candidates.append((float(np.einsum("ti,ij,tj->", u, problem.R, u)), x, u, "solver"))
+    for obj, xc, uc, src in sorted(candidates, key=lambda c: c[0]):
+        plan = Plan("", "miqp", "feasible", obj, lb, regions, xc, uc)
+        if check_plan(problem, plan).valid:
+            stats["trajectory_from"] = src
+            status = "optimal" if raw["proven"] else "feasible"
+            if lb is not None and np.isfinite(lb):
+                lb = min(lb, obj)  # the bound is proven to the solver's tolerance
+                stats["gap"] = max(0.0, obj - lb) / max(abs(obj), 1e-12)
+            else:
+                lb = None
+            return MIQPResult(status, obj, lb, regions, xc, uc, time.perf_counter() - t0, stats)
+    stats["error"] = "the solver's solution failed the plan check"
+    return MIQPResult("error", None, lb, None, None, None, time.perf_counter() - t0, stats)

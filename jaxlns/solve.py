@@ -1,0 +1,141 @@
+"""``jaxlns.solve``: one entry point for every planning method, each returning a checked Plan.
+
+A method is a function ``(problem, SolveRequest) -> Plan`` registered in :data:`METHODS`. The
+dispatcher times the whole call (start-up included), stamps the problem label, and re-checks
+every plan that claims a trajectory: a plan that fails the SPEC §1 rule is never returned as
+"feasible" or "optimal".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from jaxlns.plan import Plan, check_plan
+from jaxlns.problem import Problem
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveRequest:
+    """What every method may read. ``options`` holds method-specific keyword arguments."""
+
+    time_limit: float = 60.0
+    seed: int = 0
+    regions: np.ndarray | None = None
+    policy: str | None = None
+    progress: bool = False
+    options: dict = dataclasses.field(default_factory=dict)
+
+
+Method = Callable[[Problem, SolveRequest], Plan]
+METHODS: dict[str, Method] = {}
+
+
+def register(name: str) -> Callable[[Method], Method]:
+    def deco(fn: Method) -> Method:
+        METHODS[name] = fn
+        return fn
+
+    return deco
+
+
+def default_method() -> str:
+    return "batched-lns" if "batched-lns" in METHODS else "miqp"
+
+
+def _default_assignment(problem: Problem) -> np.ndarray:
+    """The shortest region-graph path, switch times spread by distance."""
+    from jaxlns.graph import path_to_assignment, simple_paths
+
+    paths = simple_paths(problem, max_paths=1)
+    if not paths:
+        raise ValueError("no path of overlapping regions joins the start to the goal")
+    return path_to_assignment(problem, paths[0])
+
+
+def check_regions(problem: Problem, regions: Any) -> np.ndarray:
+    """Validate a user-given assignment; raises ValueError naming what is wrong."""
+    r = np.asarray(regions)
+    if r.ndim != 1 or r.size != problem.n_assign:
+        raise ValueError(
+            f"regions: needs {problem.n_assign} entries ({problem.safety} mode, T={problem.T}), "
+            f"got {r.size}"
+        )
+    if not np.issubdtype(r.dtype, np.integer):
+        if not np.all(np.isfinite(r.astype(float))) or np.any(r != np.round(r)):
+            raise ValueError("regions: entries must be integers")
+        r = r.astype(int)
+    if np.any((r < 0) | (r >= problem.n_regions)):
+        raise ValueError(f"regions: entries must lie in 0..{problem.n_regions - 1}")
+    return r.astype(int)
+
+
+@register("qp")
+def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
+    from jaxlns.qp.reference import solve_fixed
+
+    regions = _default_assignment(problem) if req.regions is None else req.regions
+    res = solve_fixed(problem, regions)
+    stats = {"solver": "CLARABEL", "solver_status": res.solver_status,
+             "solve_s": res.solve_time, "assignment": "given" if req.regions is not None
+             else "shortest graph path"}
+    if res.status == "optimal":
+        return Plan("", "qp", "feasible", res.objective, None, regions, res.x, res.u, 0.0, stats)
+    status = "infeasible" if res.status == "infeasible" else "error"
+    return Plan("", "qp", status, None, None, regions, None, None, 0.0, stats)
+
+
+@register("miqp")
+def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
+    from jaxlns.miqp import MIQPOptions, solve_miqp
+
+    opts = dict(req.options)
+    if req.regions is not None:
+        opts.setdefault("warm_start", req.regions)
+    res = solve_miqp(problem, MIQPOptions(time_limit=req.time_limit, **opts))
+    return Plan("", "miqp", res.status, res.objective, res.lower_bound, res.regions, res.x,
+                res.u, 0.0, res.stats)
+
+
+def solve(
+    problem: Problem,
+    method: str | None = None,
+    time_limit: float = 60.0,
+    seed: int = 0,
+    regions: Any = None,
+    policy: str | None = None,
+    progress: bool = False,
+    **options: Any,
+) -> Plan:
+    """Plan with ``method`` (``jaxlns.METHODS`` lists them; default "batched-lns").
+
+    ``time_limit`` (s) bounds the run, ``seed`` fixes every random choice, ``regions`` gives an
+    assignment (the QP's, or a warm start), further keyword arguments go to the method.
+    """
+    method = method or default_method()
+    if method not in METHODS:
+        raise ValueError(
+            f"method {method!r} is not available in this build (have: {', '.join(sorted(METHODS))})"
+        )
+    if not (time_limit > 0):
+        raise ValueError(f"time_limit must be > 0, got {time_limit}")
+    if regions is not None:
+        regions = check_regions(problem, regions)
+    t0 = time.perf_counter()
+    req = SolveRequest(float(time_limit), int(seed), regions, policy, progress, dict(options))
+    plan = METHODS[method](problem, req)
+    plan = plan.replace(problem=problem.label(), method=method,
+                        runtime_s=time.perf_counter() - t0)
+    if plan.status in ("optimal", "feasible"):
+        report = check_plan(problem, plan)
+        if not report.valid:
+            stats = dict(plan.stats, error="plan failed the check: " + "; ".join(report.failures))
+            plan = plan.replace(status="error", stats=stats)
+    if plan.status not in ("optimal", "feasible"):
+        keep_regions = plan.regions if plan.status == "infeasible" else None
+        plan = plan.replace(objective=None, x=None, u=None, regions=keep_regions)
+    return plan
