@@ -91,8 +91,11 @@ def chebyshev_centre(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     A, b, norms = A[keep] / norms[keep, None], b[keep] / norms[keep], norms[keep]
     # min s  s.t.  A p - b <= s   (s = -radius)
     res = linprog(
-        c=[0.0, 0.0, 1.0], A_ub=np.c_[A, -np.ones(len(b))], b_ub=b,
-        bounds=[(None, None), (None, None), (-1e6, None)], method="highs",
+        c=[0.0, 0.0, 1.0],
+        A_ub=np.c_[A, -np.ones(len(b))],
+        b_ub=b,
+        bounds=[(None, None), (None, None), (-1e6, None)],
+        method="highs",
     )
     if res.status != 0:  # pragma: no cover - bounded regions always solve
         raise RuntimeError(f"Chebyshev LP failed: {res.message}")
@@ -123,8 +126,8 @@ def _geometry(problem: Problem) -> _Geometry:
     centres = np.array([c for c, _ in cr]).reshape(n, 2)
     radii = np.array([r for _, r in cr])
     areas = np.array([polygon_area(v) for v in verts])
-    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(verts, centres)])
-    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres)])
+    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
+    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     ov = np.eye(n, dtype=bool)
     for i, j in itertools.combinations(range(n), 2):
         slack = 1e-7 * (1.0 + max(np.abs(hi[i]).max(), np.abs(hi[j]).max()))
@@ -156,11 +159,9 @@ def region_graph(problem: Problem) -> nx.Graph:
     g = _geometry(problem)
     G = nx.Graph()
     for i in range(problem.n_regions):
-        G.add_node(
-            i, centre=g.centres[i].copy(), radius=float(g.radii[i]), area=float(g.areas[i])
-        )
+        G.add_node(i, centre=g.centres[i].copy(), radius=float(g.radii[i]), area=float(g.areas[i]))
     ii, jj = np.nonzero(np.triu(g.overlap, k=1))
-    for i, j in zip(ii.tolist(), jj.tolist()):
+    for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
         G.add_edge(i, j, length=float(np.linalg.norm(g.centres[i] - g.centres[j])))
     return G
 
@@ -219,7 +220,7 @@ def random_path(
         return None
     edges = sorted(G.edges(), key=lambda e: (str(e[0]), str(e[1])))
     w = rng.exponential(1.0, size=len(edges)) + 1e-3
-    for (a, b_), wi in zip(edges, w):
+    for (a, b_), wi in zip(edges, w, strict=True):
         G.edges[a, b_]["w"] = float(wi)
     p = nx.shortest_path(G, _SOURCE, _SINK, weight="w")
     return [int(v) for v in p[1:-1]]
@@ -230,7 +231,7 @@ def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
     overlap, ``xf[:2]``; (len(path)+1, 2)."""
     regs = problem.regions
     pts = [np.asarray(problem.x0[:2], float)]
-    for a, b_ in zip(path[:-1], path[1:]):
+    for a, b_ in zip(path[:-1], path[1:], strict=True):
         A = np.vstack([regs[a].A, regs[b_].A])
         b = np.concatenate([regs[a].b, regs[b_].b])
         c, _ = chebyshev_centre(A, b)
