@@ -1,0 +1,98 @@
+"""Host -> device conversion of a :class:`~jaxlns.problem.Problem` (STYLE habit 1).
+
+:func:`to_arrays` is the one place where the numpy problem becomes fixed-shape arrays: region
+facets padded to a common count ``m_max`` with always-true rows ``0·p <= 1``, the vertices of
+each region in counter-clockwise order (padded by repeating the last vertex, so padded edges
+have zero length), the trapezoid step ``x_{t+1} = M x_t + N (u_t + u_{t+1})`` and the bounds
+(``inf`` when the problem has none). Everything downstream is pure and jit-friendly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxlns.problem import Problem, discrete_step
+
+
+class ProblemArrays(NamedTuple):
+    """Fixed-shape numpy arrays of one problem (a pytree of leaves; ``T``, sizes are shapes).
+
+    facets_A: (N, m_max, 2)   region facets, padded with zero rows
+    facets_b: (N, m_max)      right-hand sides, padded with ones (0·p <= 1 always holds)
+    verts:    (N, m_max, 2)   polygon vertices, counter-clockwise, padded by repetition
+    M, N:     (nx, nx), (nx, nu)  trapezoid step ``x_{t+1} = M x_t + N (u_t + u_{t+1})``
+    A, B:     continuous dynamics, for the residual of SPEC §1
+    R:        (nu, nu)
+    x0, xf:   (nx,)
+    u_max, v_max, dt: () scalars; ``inf`` where the problem has no bound
+    """
+
+    facets_A: np.ndarray
+    facets_b: np.ndarray
+    verts: np.ndarray
+    M: np.ndarray
+    N: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    R: np.ndarray
+    x0: np.ndarray
+    xf: np.ndarray
+    u_max: np.ndarray
+    v_max: np.ndarray
+    dt: np.ndarray
+
+
+def polygon_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Vertices of the bounded 2-D polytope ``{p : A p <= b}``, counter-clockwise, (k, 2).
+
+    Every pair of facet lines is intersected and the points inside (to a relative 1e-9) are
+    kept; near-duplicates are merged and the rest ordered by angle about their centroid."""
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    scale = 1.0 + np.abs(b).max()
+    pts = []
+    for i in range(len(b)):
+        for j in range(i + 1, len(b)):
+            Mij = A[[i, j]]
+            if abs(np.linalg.det(Mij)) < 1e-12 * np.abs(Mij).max() ** 2:
+                continue
+            p = np.linalg.solve(Mij, b[[i, j]])
+            if np.all(A @ p - b <= 1e-9 * scale):
+                pts.append(p)
+    pts = np.array(pts)
+    keep = []
+    for p in pts:
+        if all(np.linalg.norm(p - q) > 1e-9 * scale for q in keep):
+            keep.append(p)
+    pts = np.array(keep)
+    c = pts.mean(axis=0)
+    ang = np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0])
+    return pts[np.argsort(ang)]
+
+
+def to_arrays(problem: Problem) -> ProblemArrays:
+    """Pad and stack the problem's regions and dynamics; see :class:`ProblemArrays`."""
+    m_max = max(len(r.b) for r in problem.regions)
+    n = problem.n_regions
+    fa = np.zeros((n, m_max, 2))
+    fb = np.ones((n, m_max))
+    verts = np.zeros((n, m_max, 2))
+    for i, r in enumerate(problem.regions):
+        m = len(r.b)
+        fa[i, :m] = r.A
+        fb[i, :m] = r.b
+        v = polygon_vertices(r.A, r.b)
+        verts[i, : len(v)] = v
+        verts[i, len(v) :] = v[-1]
+    M, N = discrete_step(problem)
+    inf = np.inf
+    return ProblemArrays(
+        facets_A=fa, facets_b=fb, verts=verts, M=M, N=N,
+        A=np.array(problem.A, float), B=np.array(problem.B, float), R=np.array(problem.R, float),
+        x0=np.array(problem.x0, float), xf=np.array(problem.xf, float),
+        u_max=np.array(inf if problem.u_max is None else problem.u_max),
+        v_max=np.array(inf if problem.v_max is None else problem.v_max),
+        dt=np.array(problem.dt),
+    )
