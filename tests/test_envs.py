@@ -1,0 +1,140 @@
+"""Generated problems: deterministic, well formed, within each family's shape, feasible."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxlns import envs, graph
+from jaxlns.problem import problem_from_dict
+from jaxlns.qp.reference import solve_fixed
+
+COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30)}
+
+
+@pytest.mark.parametrize("family", envs.FAMILIES)
+def test_deterministic_and_seed_dependent(family):
+    a = envs.generate(family, 3, T=30).to_json()
+    b = envs.generate(family, 3, T=30).to_json()
+    c = envs.generate(family, 4, T=30).to_json()
+    assert a == b
+    assert a != c
+
+
+def test_deterministic_across_processes():
+    code = (
+        "from jaxlns import envs; import hashlib;"
+        "print(hashlib.sha256(''.join(envs.generate(f, 7, T=20).to_json() "
+        "for f in envs.FAMILIES).encode()).hexdigest())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    import hashlib
+
+    here = hashlib.sha256(
+        "".join(envs.generate(f, 7, T=20).to_json() for f in envs.FAMILIES).encode()
+    ).hexdigest()
+    assert out.stdout.strip() == here
+
+
+@pytest.mark.parametrize("family", envs.FAMILIES)
+def test_shape_of_family(family):
+    lo, hi = COUNTS[family]
+    for seed in range(6):
+        p = envs.generate(family, seed, T=20)
+        assert lo <= p.n_regions <= hi, (seed, p.n_regions)
+        assert p.name == f"{family}-s{seed}" and p.family == family and p.seed == seed
+        assert p.T == 20 and p.dt == pytest.approx(20 / 19)
+        assert p.u_max == 20.0 and p.v_max == 10.0
+        np.testing.assert_array_equal(p.R, np.eye(2))
+        assert p.A[2, 2] == pytest.approx(-0.1) and p.A[0, 2] == 1.0
+        np.testing.assert_array_equal(p.x0[2:], 0.0)
+        np.testing.assert_array_equal(p.xf[2:], 0.0)
+        assert np.linalg.norm(p.xf[:2] - p.x0[:2]) >= 8.0
+        assert len(p.obstacles) >= 1
+        # round trip through the validating reader: every region bounded, non-empty
+        q = problem_from_dict(json.loads(p.to_json()))
+        assert q.to_json() == p.to_json()
+        starts, goals = graph.start_regions(p), graph.goal_regions(p)
+        assert starts and goals and not set(starts) & set(goals)
+
+
+def test_simple_has_one_route_average_several():
+    for seed in range(5):
+        assert len(graph.simple_paths(envs.generate("simple", seed, T=20))) == 1
+        assert len(graph.simple_paths(envs.generate("average", seed, T=20), max_paths=5)) >= 2
+        assert len(graph.simple_paths(envs.generate("hard", seed, T=20), max_paths=5)) >= 2
+
+
+def test_hard_has_general_polygons():
+    for seed in range(3):
+        p = envs.generate("hard", seed, T=20)
+        tilted = [
+            r for r in p.regions if np.any(np.min(np.abs(r.A), axis=1) > 1e-3)
+        ]  # a facet normal with both components non-zero
+        assert tilted, seed
+        # regions stay clear of the obstacles' interiors: the centroid of each obstacle
+        # lies in no region
+        for o in p.obstacles:
+            c = np.asarray(o).mean(axis=0)
+            assert not any(r.contains(c, tol=-1e-9) for r in p.regions)
+
+
+def test_world_does_not_depend_on_T_or_safety():
+    a = envs.generate("average", 5, T=15).to_dict()
+    b = envs.generate("average", 5, T=60, safety="waypoint").to_dict()
+    assert a["regions"] == b["regions"] and a["obstacles"] == b["obstacles"]
+    assert b["safety"] == "waypoint"
+
+
+@pytest.mark.parametrize("family", envs.FAMILIES)
+@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+def test_feasible_at_small_T(family, safety):
+    for seed in range(4):
+        p = envs.generate(family, seed, T=15, safety=safety)
+        ok = False
+        for path in graph.simple_paths(p, max_paths=6):
+            if len(path) > p.n_assign:
+                continue
+            res = solve_fixed(p, graph.path_to_assignment(p, path))
+            if res.status == "optimal":
+                ok = True
+                break
+        if not ok:  # generate verified a path; it may have been a random one
+            rng = np.random.default_rng(0)
+            for _ in range(20):
+                path = graph.random_path(p, rng)
+                if len(path) <= p.n_assign and (
+                    solve_fixed(p, graph.path_to_assignment(p, path)).status == "optimal"
+                ):
+                    ok = True
+                    break
+        assert ok, (family, seed, safety)
+
+
+def test_fast_at_T100():
+    import time
+
+    t0 = time.perf_counter()
+    for family in envs.FAMILIES:
+        envs.generate(family, 11, T=100)
+    assert time.perf_counter() - t0 < 6.0  # ~0.5 s in all on one core
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"family": "medium", "seed": 0},
+        {"family": "simple", "seed": -1},
+        {"family": "simple", "seed": 1.5},
+        {"family": "simple", "seed": 0, "T": 3},
+        {"family": "simple", "seed": 0, "T": 20.0},
+        {"family": "simple", "seed": 0, "safety": "corners"},
+    ],
+)
+def test_bad_arguments(kwargs):
+    with pytest.raises(ValueError, match=r"family|seed|T|safety"):
+        envs.generate(**kwargs)
