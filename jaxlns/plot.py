@@ -110,7 +110,7 @@ def plot_problem(
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
     ax.set_title(problem.name or "problem")
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
+    ax.legend(loc="best", fontsize=7, framealpha=0.85)
     return fig
 
 
