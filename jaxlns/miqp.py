@@ -101,10 +101,9 @@ def resolve_solver(name: str) -> str:
         return "GUROBI" if gurobi_available() else "SCIP"
     import cvxpy as cp
 
-    if name not in cp.installed_solvers():
-        raise ValueError(
-            f"MIQP solver {name!r} is not installed (installed: {', '.join(cp.installed_solvers())})"
-        )
+    have = cp.installed_solvers()
+    if name not in have:
+        raise ValueError(f"MIQP solver {name!r} is not installed (installed: {', '.join(have)})")
     return name
 
 
@@ -113,14 +112,41 @@ def resolve_solver(name: str) -> str:
 # ---------------------------------------------------------------------------------------------
 def big_m(problem: Problem) -> list[np.ndarray]:
     """Per region, per facet: ``max (a p - b)`` over the bounding box of all regions (>= 0)."""
-    pts = np.vstack([r.vertices() for r in problem.regions])
+    from jaxlns.graph import region_vertices
+
+    pts = np.vstack([region_vertices(r) for r in problem.regions])
     lo, hi = pts.min(0), pts.max(0)
     corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
 
 
-def build_model(problem: Problem, options: MIQPOptions):
-    """The cvxpy problem and its variables ``(prob, x, u, z)``."""
+@dataclasses.dataclass
+class Model:
+    """The cvxpy problem and its variables; ``hull[g][i]`` is the copy of point group ``g``
+    (segment starts, segment ends; or waypoints) for region ``i`` in the hull formulation."""
+
+    prob: Any
+    x: Any
+    u: Any
+    z: Any
+    hull: list
+
+    def values_for(self, problem: Problem, regions: np.ndarray, x: np.ndarray, u: np.ndarray):
+        """Values of every variable at the trajectory ``(x, u)`` of assignment ``regions``."""
+        K, N = problem.n_assign, problem.n_regions
+        zv = np.zeros((K, N))
+        zv[np.arange(K), regions] = 1.0
+        vals = [(self.x, x), (self.u, u), (self.z, zv)]
+        p = x[:, :2]
+        groups = [p[: problem.T - 1], p[1:]] if problem.safety == "segment" else [p]
+        for pts, copies in zip(groups, self.hull):
+            for i, q in enumerate(copies):
+                vals.append((q, pts * (regions == i)[:, None]))
+        return vals
+
+
+def build_model(problem: Problem, options: MIQPOptions) -> Model:
+    """The cvxpy model of the MIQP with ``options``' formulation."""
     import cvxpy as cp
 
     from jaxlns.graph import overlap_matrix
@@ -153,9 +179,11 @@ def build_model(problem: Problem, options: MIQPOptions):
     # the points each assignment entry constrains
     p = x[:, :2]
     groups = [p[: T - 1], p[1:]] if problem.safety == "segment" else [p]
+    hull = []
     if options.formulation == "hull":
         for pts in groups:
             copies = []
+            hull.append(copies)
             for i, reg in enumerate(problem.regions):
                 q = cp.Variable((K, 2), name=f"q{i}")
                 copies.append(q)
@@ -178,61 +206,71 @@ def build_model(problem: Problem, options: MIQPOptions):
         cons.append(z[1:] <= z[:-1] @ adj)
     L = np.linalg.cholesky(problem.R)
     prob = cp.Problem(cp.Minimize(cp.sum_squares(u @ L)), cons)
-    return prob, x, u, z
+    return Model(prob, x, u, z, hull)
 
 
 def _warm_scip_class():
-    """cvxpy's SCIP interface with a warm start: the binaries of a given assignment are handed
-    to SCIP as a partial solution, which its completion heuristic extends to a full one."""
+    """cvxpy's SCIP interface with a warm start. cvxpy hands SCIP no starting point, so this
+    subclass sets the given values of the model's own variables (columns found through
+    ``var_id_to_col``) as a partial solution; SCIP's completion heuristic fills in the
+    auxiliary columns of the cone reformulation and keeps it as the first incumbent."""
     from cvxpy.reductions.solvers.conic_solvers.scip_conif import SCIP
 
     class WarmSCIP(SCIP):
-        def __init__(self, warm_binary: np.ndarray | None):
+        def __init__(self, warm: dict[int, np.ndarray] | None):
             super().__init__()
-            self._warm = warm_binary
+            self._warm = warm
 
         def name(self):
             return "JAXLNS_SCIP"
 
         def _set_params(self, model, verbose, solver_opts, data, dims):
             super()._set_params(model, verbose, solver_opts, data, dims)
-            if self._warm is None:
+            if not self._warm:
                 return
-            cols = sorted(data["bool_vars_idx"] if "bool_vars_idx" in data else data[_bool_key()])
-            if len(cols) != len(self._warm):
-                return
-            variables = model.getVars()
-            by_name = {v.name: v for v in variables}
+            col_of = data["param_prob"].var_id_to_col
+            by_name = {v.name: v for v in model.getVars()}
             sol = model.createPartialSol()
-            for c, val in zip(cols, self._warm):
-                model.setSolVal(sol, by_name[f"x_{c}"], float(val))
+            for vid, vals in self._warm.items():
+                c0 = col_of.get(vid)
+                if c0 is None:
+                    continue
+                for k, val in enumerate(vals):
+                    var = by_name.get(f"x_{c0 + k}")
+                    if var is not None:
+                        model.setSolVal(sol, var, float(val))
             model.addSol(sol)
 
     return WarmSCIP
 
 
-def _bool_key():
-    import cvxpy.settings as s
-
-    return s.BOOL_IDX
-
-
 def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
     """Solve in this process; returns plain data (picklable)."""
+    import warnings
+
     import cvxpy as cp
 
     t0 = time.perf_counter()
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     solver = resolve_solver(options.solver)
-    prob, x, u, z = build_model(problem, options)
+    model = build_model(problem, options)
+    prob, x, u, z = model.prob, model.x, model.u, model.z
     build_s = time.perf_counter() - t0
-    K, N = problem.n_assign, problem.n_regions
-    warm = None
+    K = problem.n_assign
+    warm_vals = None  # [(variable, value)] of a warm start
     if options.warm_start is not None:
+        from jaxlns.qp.reference import solve_fixed
+
         w = np.asarray(options.warm_start, int)
         if w.shape != (K,):
             raise ValueError(f"warm_start must have {K} entries, got shape {w.shape}")
-        warm = np.zeros((K, N))
-        warm[np.arange(K), w] = 1.0
+        qp = solve_fixed(problem, w)
+        if qp.status == "optimal":
+            warm_vals = model.values_for(problem, w, qp.x, qp.u)
+        else:  # only the assignment: the solver may still repair it
+            warm_vals = model.values_for(problem, w, np.zeros((problem.T, problem.nx)),
+                                         np.zeros((problem.T, problem.nu)))[2:3]
+    warm = warm_vals is not None
     stats: dict[str, Any] = {"solver": solver, "formulation": options.formulation,
                              "build_s": build_s, "mip_gap_target": options.mip_gap}
     if solver == "SCIP":
@@ -243,7 +281,10 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
             **SCIP_SAFE_PARAMS,
             **options.solver_params,
         }
-        inst = _warm_scip_class()(None if warm is None else warm.flatten(order="F"))
+        inst = _warm_scip_class()(
+            None if not warm
+            else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals}
+        )
         prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
         model = prob.solver_stats.extra_stats["model"]
         scip_status = model.getStatus()
@@ -257,9 +298,9 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
         kw = {"TimeLimit": max(1.0, float(options.time_limit) - build_s),
               "MIPGap": float(options.mip_gap), "Threads": int(options.threads),
               **options.solver_params}
-        if warm is not None:
-            z.value = warm
-        prob.solve(solver="GUROBI", verbose=options.verbose, warm_start=warm is not None, **kw)
+        for v, val in warm_vals or ():
+            v.value = val
+        prob.solve(solver="GUROBI", verbose=options.verbose, warm_start=warm, **kw)
         model = prob.solver_stats.extra_stats
         stats["solver_status"] = prob.status
         has_sol = x.value is not None
@@ -270,9 +311,9 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
         proven = prob.status == cp.OPTIMAL
         infeasible = prob.status == cp.INFEASIBLE
     else:
-        if warm is not None:
-            z.value = warm
-        prob.solve(solver=solver, verbose=options.verbose, warm_start=warm is not None,
+        for v, val in warm_vals or ():
+            v.value = val
+        prob.solve(solver=solver, verbose=options.verbose, warm_start=warm,
                    **options.solver_params)
         stats["solver_status"] = prob.status
         has_sol = x.value is not None
@@ -288,6 +329,12 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
 
 
 def _child(conn, problem_dict: dict, options: MIQPOptions) -> None:
+    import os
+    import warnings
+
+    warnings.filterwarnings("ignore", module="cvxpy")
+    if os.environ.get("JAXLNS_TEST_SOLVER_CRASH"):  # lets the tests play a solver crash
+        os.abort()
     try:
         problem = problem_from_dict(problem_dict)
         conn.send(("ok", _solve_here(problem, options)))

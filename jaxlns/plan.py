@@ -226,7 +226,9 @@ def check_plan(problem: Problem, plan: Plan) -> CheckReport:
     m["dynamics"] = float(np.max(np.abs(trapezoid_residual(problem, x, u)), initial=0.0)) / scale
     if m["dynamics"] > TOL_DYN:
         fails.append(f"trapezoid dynamics residual {m['dynamics']:.3g} (scaled) > {TOL_DYN:g}")
-    m["boundary"] = float(max(np.max(np.abs(x[0] - problem.x0)), np.max(np.abs(x[-1] - problem.xf))))
+    m["boundary"] = float(
+        max(np.max(np.abs(x[0] - problem.x0)), np.max(np.abs(x[-1] - problem.xf)))
+    )
     if m["boundary"] > TOL_BOUNDARY:
         fails.append(f"boundary state error {m['boundary']:.3g} > {TOL_BOUNDARY:g}")
     if problem.u_max is not None:

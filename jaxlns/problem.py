@@ -56,16 +56,6 @@ class Region:
     def contains(self, p: np.ndarray, tol: float = INSIDE_TOL) -> bool:
         return bool(np.all(self.A @ np.asarray(p, float) - self.b <= tol))
 
-    def vertices(self) -> np.ndarray:
-        """The polygon's vertices in counter-clockwise order, (n, 2)."""
-        from scipy.spatial import ConvexHull, HalfspaceIntersection
-
-        _, centre, _ = region_interior(self.A, self.b)
-        keep = np.linalg.norm(self.A, axis=1) > 0  # padding rows 0·p <= b constrain nothing
-        hs = HalfspaceIntersection(np.c_[self.A[keep], -self.b[keep]], centre)
-        pts = hs.intersections
-        return pts[ConvexHull(pts).vertices]
-
     def violation(self, p: np.ndarray) -> np.ndarray:
         """``max_i (A_i p - b_i)`` for points ``p``: (..., 2) -> (...)."""
         return np.max(np.asarray(p, float) @ self.A.T - self.b, axis=-1)
