@@ -217,15 +217,18 @@ def _warm_scip_class():
     from cvxpy.reductions.solvers.conic_solvers.scip_conif import SCIP
 
     class WarmSCIP(SCIP):
-        def __init__(self, warm: dict[int, np.ndarray] | None):
+        def __init__(self, warm: dict[int, np.ndarray] | None, deadline: float | None):
             super().__init__()
             self._warm = warm
+            self._deadline = deadline
 
         def name(self):
             return "JAXLNS_SCIP"
 
         def _set_params(self, model, verbose, solver_opts, data, dims):
             super()._set_params(model, verbose, solver_opts, data, dims)
+            if self._deadline is not None:  # cvxpy's compilation has used part of the time
+                model.setParam("limits/time", max(0.2, self._deadline - time.time()))
             if not self._warm:
                 return
             col_of = data["param_prob"].var_id_to_col
@@ -244,8 +247,9 @@ def _warm_scip_class():
     return WarmSCIP
 
 
-def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
-    """Solve in this process; returns plain data (picklable)."""
+def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None = None) -> dict:
+    """Solve in this process; returns plain data (picklable). ``deadline``: wall-clock time
+    (``time.time()``) by which the solver must stop."""
     import warnings
 
     import cvxpy as cp
@@ -283,7 +287,8 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
         }
         inst = _warm_scip_class()(
             None if not warm
-            else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals}
+            else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals},
+            deadline,
         )
         prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
         model = prob.solver_stats.extra_stats["model"]
@@ -295,7 +300,8 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
         proven = scip_status in ("optimal", "gaplimit")
         infeasible = scip_status == "infeasible"
     elif solver == "GUROBI":
-        kw = {"TimeLimit": max(1.0, float(options.time_limit) - build_s),
+        left = float(options.time_limit) - build_s if deadline is None else deadline - time.time()
+        kw = {"TimeLimit": max(0.2, left),
               "MIPGap": float(options.mip_gap), "Threads": int(options.threads),
               **options.solver_params}
         for v, val in warm_vals or ():
@@ -328,7 +334,7 @@ def _solve_here(problem: Problem, options: MIQPOptions) -> dict:
     return out
 
 
-def _child(conn, problem_dict: dict, options: MIQPOptions) -> None:
+def _child(conn, problem_dict: dict, options: MIQPOptions, deadline: float) -> None:
     import os
     import warnings
 
@@ -337,17 +343,18 @@ def _child(conn, problem_dict: dict, options: MIQPOptions) -> None:
         os.abort()
     try:
         problem = problem_from_dict(problem_dict)
-        conn.send(("ok", _solve_here(problem, options)))
+        conn.send(("ok", _solve_here(problem, options, deadline)))
     except BaseException as e:  # reported to the parent as a status, never raised across
         conn.send(("error", f"{type(e).__name__}: {e}", traceback.format_exc(limit=3)))
     finally:
         conn.close()
 
 
-def _solve_isolated(problem: Problem, options: MIQPOptions) -> dict:
+def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> dict:
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, problem.to_dict(), options), daemon=True)
+    proc = ctx.Process(target=_child, args=(send, problem.to_dict(), options, deadline),
+                       daemon=True)
     proc.start()
     send.close()
     # the child honours the time limit itself; the margin covers start-up and model building
@@ -390,7 +397,10 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
     if options.formulation not in FORMULATIONS:
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {options.formulation!r}")
     t0 = time.perf_counter()
-    raw = _solve_isolated(problem, options) if options.isolate else _solve_here(problem, options)
+    # the solver stops early enough to leave time for polishing and the hand-back
+    deadline = time.time() + float(options.time_limit) * 0.97 - 0.2
+    raw = (_solve_isolated(problem, options, deadline) if options.isolate
+           else _solve_here(problem, options, deadline))
     if "crash" in raw:
         return MIQPResult("error", None, None, None, None, None, time.perf_counter() - t0,
                           {"error": raw["crash"], "solver": options.solver})
