@@ -56,7 +56,8 @@ def test_qp_with_regions_and_infeasible_assignment(tmp_path, capsys):
 
 def test_check_rejects_broken_plan(tmp_path, capsys):
     r = tmp_path / "R.json"
-    assert run(capsys, "solve", SIMPLE4, "--method", "qp", "--regions", OPT, "--out", str(r))[0] == 0
+    code, _, _ = run(capsys, "solve", SIMPLE4, "--method", "qp", "--regions", OPT, "--out", str(r))
+    assert code == 0
     d = json.loads(r.read_text())
     d["u"][4][0] += 0.5  # dynamics and objective now wrong
     r.write_text(json.dumps(d))
