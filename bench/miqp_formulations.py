@@ -40,9 +40,16 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--time-limit", type=float, default=120.0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--only", nargs="*", default=None,
+                    help="rerun just these problems; other rows of the JSON are kept")
     args = ap.parse_args()
+    out = HERE / "results" / "miqp_formulations.json"
     rows = []
+    if args.only and out.exists():
+        rows = [r for r in json.loads(out.read_text())["rows"] if r["problem"] not in args.only]
     for name, p in problems(args.quick):
+        if args.only and name not in args.only:
+            continue
         for form, trans in VARIANTS:
             if p.safety == "waypoint" and trans:
                 continue  # a restriction of the problem there, not a cut
@@ -54,7 +61,6 @@ def main():
                        wall_s=time.perf_counter() - t0, nodes=r.stats.get("nodes"))
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = HERE / "results" / "miqp_formulations.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"machine": f"{platform.machine()} {platform.processor()} "
                                "2 cores", "time_limit_s": args.time_limit, "rows": rows},
