@@ -55,6 +55,7 @@ from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
 
 #: internal safety factor on the SPEC §1 tolerances: a "feasible" here is feasible there
 CHECK_MARGIN = 0.9
+_DEBUG = False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -67,8 +68,9 @@ class BatchOptions:
     rho:     ADMM penalty, relative to the problem's own scale (1/median Green's diagonal)
     alpha:   over-relaxation in (0, 2)
     iters:   ADMM iterations (fixed cap)
-    k_active: active constraints the polish can impose per sequence
-    rounds:  primal-dual active-set rounds of the polish
+    k_active: active constraints the polish can impose per sequence (slots)
+    k_warm:  slots filled from the ADMM guess before the dual active-set iterations
+    rounds:  dual active-set iterations of the polish (fixed cap)
     chunk:   largest batch solved in one call; larger batches are split
     shard:   spread the batch over all local devices (jax.sharding) when there are several
     """
@@ -76,8 +78,9 @@ class BatchOptions:
     rho: float = 1.0
     alpha: float = 1.6
     iters: int = 60
-    k_active: int = 24
-    rounds: int = 4
+    k_active: int = 48
+    k_warm: int = 32
+    rounds: int = 40
     chunk: int = 1024
     shard: bool = True
 
@@ -485,16 +488,14 @@ def _con_values(cons: _Cons, y: jnp.ndarray) -> jnp.ndarray:
     return cons.c0 * y[:, cons.i0] + cons.c1 * y[:, cons.i1] - cons.d
 
 
-def _polish_solve(data: SolverData, st: _Static, cons: _Cons, sel: jnp.ndarray,
-                  on: jnp.ndarray):
-    """Impose constraints ``sel`` (B, k) (those with ``on``) as equalities; returns
-    (lam (B, k), x, u)."""
+def _schur(data: SolverData, cons: _Cons, sel: jnp.ndarray):
+    """Gathered Schur complement of the constraints in slots ``sel`` (B, k):
+    ``S = C_J Gpos C_J'`` (B, k, k) and ``r = C_J y* - d_J`` (B, k)."""
     take = functools.partial(jnp.take_along_axis, axis=1)
     i0 = cons.i0[sel]
     i1 = cons.i1[sel]
-    c0 = take(cons.c0, sel) * on
-    c1 = take(cons.c1, sel) * on
-    d = take(cons.d, sel)
+    c0 = take(cons.c0, sel)
+    c1 = take(cons.c1, sel)
     G = data.Gpos
 
     def gg(ia, ib):
@@ -502,21 +503,125 @@ def _polish_solve(data: SolverData, st: _Static, cons: _Cons, sel: jnp.ndarray,
 
     S = (c0[:, :, None] * c0[:, None, :] * gg(i0, i0) + c0[:, :, None] * c1[:, None, :] * gg(i0, i1)
          + c1[:, :, None] * c0[:, None, :] * gg(i1, i0) + c1[:, :, None] * c1[:, None, :] * gg(i1, i1))
-    k = sel.shape[1]
+    r = c0 * data.vstar[i0] + c1 * data.vstar[i1] - take(cons.d, sel)
+    return S, r
+
+
+def _masked_solve(S: jnp.ndarray, b: jnp.ndarray, on: jnp.ndarray) -> jnp.ndarray:
+    """Solve ``S_JJ x_J = b_J`` for the slots ``on`` (B, k); 0 elsewhere. A relative 1e-11
+    ridge keeps the solve defined when active constraints are linearly dependent."""
+    k = S.shape[-1]
+    both = on[:, :, None] & on[:, None, :]
     diag = jnp.diagonal(S, axis1=1, axis2=2)
-    reg = 1e-11 * jnp.max(diag, axis=1, keepdims=True) + 1e-300
-    S = S + jnp.eye(k)[None] * jnp.where(on, reg, 1.0)[:, :, None]
-    rhs = (c0 * data.vstar[i0] + c1 * data.vstar[i1] - d) * on
-    L = jnp.linalg.cholesky(S)
-    lam = jax.scipy.linalg.cho_solve((L, True), rhs[..., None])[..., 0]
-    lam = jnp.where(on, lam, 0.0)
+    ridge = 1e-11 * jnp.max(jnp.where(on, diag, 0.0), axis=1, keepdims=True) + 1e-300
+    Sm = jnp.where(both, S, 0.0) + jnp.eye(k)[None] * jnp.where(on, ridge, 1.0)[:, :, None]
+    L = jnp.linalg.cholesky(Sm)
+    x = jax.scipy.linalg.cho_solve((L, True), jnp.where(on, b, 0.0)[..., None])[..., 0]
+    return jnp.where(on, x, 0.0)
+
+
+def _primal(data: SolverData, st: _Static, cons: _Cons, sel, lam):
+    """Trajectory of multipliers ``lam`` (B, k) on constraints ``sel``: one exact linear pass
+    with forces ``C_J' lam``; returns x (T, nx, B), u (T, nu, B)."""
+    take = functools.partial(jnp.take_along_axis, axis=1)
     T, ny = st.T, _ny(st)
     nb = sel.shape[0]
     rows = jnp.arange(nb)[:, None]
-    f = jnp.zeros((nb, T * ny), lam.dtype).at[rows, i0].add(c0 * lam).at[rows, i1].add(c1 * lam)
-    hy = jnp.transpose(f.reshape(nb, T, ny), (1, 2, 0))
-    x, u = lq_pass(data.base, hy)
-    return lam, x, u
+    f = jnp.zeros((nb, T * ny), lam.dtype)
+    f = f.at[rows, cons.i0[sel]].add(take(cons.c0, sel) * lam)
+    f = f.at[rows, cons.i1[sel]].add(take(cons.c1, sel) * lam)
+    return lq_pass(data.base, jnp.transpose(f.reshape(nb, T, ny), (1, 2, 0)))
+
+
+class _Dual(NamedTuple):
+    """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence."""
+
+    sel: jnp.ndarray  # (B, k) constraint of each slot
+    on: jnp.ndarray  # (B, k) slot in use (tight, or the pending one)
+    pend: jnp.ndarray  # (B, k) the constraint being added (at most one)
+    lam: jnp.ndarray  # (B, k) multipliers, >= 0
+    done: jnp.ndarray  # (B,) no violated constraint left (optimal)
+    full: jnp.ndarray  # (B,) ran out of slots
+    steps: jnp.ndarray  # (B,) iterations used
+
+
+def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Dual:
+    """Goldfarb-Idnani dual active-set iterations from the tight set ``on`` (B, k).
+
+    First the warm start is made dual feasible (constraints with negative multipliers are
+    dropped, a few times). Each iteration then takes the most violated constraint ``q`` and
+    raises its multiplier while the tight set stays tight; a multiplier reaching 0 first drops
+    its constraint (partial step), otherwise ``q`` becomes tight (full step). Multipliers stay
+    >= 0 throughout, so when nothing is violated the point satisfies KKT: it is the QP optimum.
+    """
+    o = st.opts
+    nb, k = sel.shape
+    S, r = _schur(data, cons, sel)
+    for _ in range(3):
+        lam = _masked_solve(S, r, on)
+        on = on & (lam > 0)
+    lam = _masked_solve(S, r, on)
+    cold = jnp.any(on & (lam <= 0), axis=1, keepdims=True)
+    on = on & ~cold
+    lam = jnp.where(on, lam, 0.0)
+    rows = jnp.arange(nb)[:, None]
+    n_c = cons.d.shape[1]
+
+    def step(s: _Dual, _):
+        x, u = _primal(data, st, cons, s.sel, s.lam)
+        g = _con_values(cons, _flat_y(x, u))
+        in_set = jnp.zeros((nb, n_c), bool).at[rows, s.sel].set(s.on)
+        g = jnp.where(cons.ok & ~in_set, g, -jnp.inf)
+        tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
+        q = jnp.argmax(g, axis=1)
+        gq = jnp.max(g, axis=1)
+        has_pend = jnp.any(s.pend, axis=1)
+        free = ~s.on
+        slot = jnp.argmax(free, axis=1)
+        new = ~has_pend & (gq > tol) & ~s.done
+        full = s.full | (new & ~jnp.any(free, axis=1))
+        new = new & ~full
+        done = s.done | (~has_pend & (gq <= tol))
+        onehot = jax.nn.one_hot(slot, k, dtype=bool) & new[:, None]
+        sel_ = jnp.where(onehot, q[:, None].astype(s.sel.dtype), s.sel)
+        on_ = s.on | onehot
+        pend = s.pend | onehot
+        lam = jnp.where(onehot, 0.0, s.lam)
+        active = (has_pend | new) & ~done & ~full
+        # direction: d lam_J per unit increase of the pending multiplier
+        S, _ = _schur(data, cons, sel_)
+        J = on_ & ~pend
+        pf = pend.astype(S.dtype)
+        S_jp = jnp.einsum("bij,bj->bi", S, pf)
+        dl = _masked_solve(S, -S_jp, J)
+        s_pp = jnp.einsum("bi,bi->b", pf, S_jp) + jnp.einsum("bi,bi->b", S_jp, dl)
+        s_pp = jnp.maximum(s_pp, 1e-300)
+        # the pending constraint's violation now (x was computed with its current lam)
+        g_all = _con_values(cons, _flat_y(x, u))
+        g_p = jnp.sum(jnp.where(pend, jnp.take_along_axis(g_all, sel_, axis=1), 0.0), axis=1)
+        t_f = jnp.maximum(g_p, 0.0) / s_pp
+        ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
+        t_p = jnp.min(ratio, axis=1)
+        j_blk = jnp.argmin(ratio, axis=1)
+        t = jnp.minimum(t_f, t_p)
+        lam_n = jnp.maximum(lam + t[:, None] * jnp.where(J, dl, 0.0) + t[:, None] * pf, 0.0)
+        full_step = t_f <= t_p
+        drop = jax.nn.one_hot(j_blk, k, dtype=bool) & ~full_step[:, None]
+        on_n = on_ & ~drop
+        lam_n = jnp.where(drop, 0.0, lam_n)
+        pend_n = jnp.where(full_step[:, None], False, pend)
+        a = active[:, None]
+        return _Dual(
+            sel=jnp.where(a, sel_, s.sel), on=jnp.where(a, on_n, s.on),
+            pend=jnp.where(a, pend_n, s.pend), lam=jnp.where(a, lam_n, s.lam),
+            done=done, full=full, steps=s.steps + active,
+        ), None
+
+    s0 = _Dual(sel=sel, on=on, pend=jnp.zeros_like(on), lam=lam,
+               done=jnp.zeros((nb,), bool), full=jnp.zeros((nb,), bool),
+               steps=jnp.zeros((nb,), jnp.int32))
+    s, _ = lax.scan(step, s0, None, length=o.rounds)
+    return s
 
 
 def _flat_y(x, u):
@@ -581,26 +686,15 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     k = min(o.k_active, score.shape[1])
     score = jnp.where(cons.ok, score, 0.0)
     top, sel = lax.top_k(score, k)
-    on = top > 0
-    for r in range(o.rounds):
-        lam, x, u = _polish_solve(data, st, cons, sel, on)
-        chk = check_batch(data, st, reg, x, u)
-        viol = _con_values(cons, _flat_y(x, u))
-        viol = jnp.where(cons.ok, viol, -jnp.inf)
-        ytol = 1e-9 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))[:, None]
-        lam_tol = 1e-9 * (1.0 + jnp.max(jnp.abs(lam), axis=1, keepdims=True))
-        kkt = (jnp.all(viol <= ytol, axis=1) & jnp.all(lam >= -lam_tol, axis=1))
-        conv = kkt & chk.valid
-        best = _keep_better(best, x, u, chk, conv, o.iters + r + 1)
-        # next active set: current ones with lam > 0 first, then the most violated
-        lam_full = jnp.zeros_like(score).at[jnp.arange(nb)[:, None], sel].set(jnp.where(on, lam, 0.0))
-        lam_scale = jnp.max(jnp.abs(lam), axis=1, keepdims=True) + 1e-300
-        vscale = jnp.maximum(jnp.max(viol, axis=1, keepdims=True), 1e-300)
-        nscore = jnp.where(lam_full > 0, 2.0 + lam_full / lam_scale,
-                           jnp.where(viol > ytol, viol / vscale, 0.0))
-        nscore = jnp.where(cons.ok, nscore, 0.0)
-        top, sel = lax.top_k(nscore, k)
-        on = top > 0
+    on = (top > 0) & (jnp.arange(k) < o.k_warm)[None]
+    dual = _dual_active_set(data, st, cons, sel, on)
+    x, u = _primal(data, st, cons, dual.sel, dual.lam)
+    chk = check_batch(data, st, reg, x, u)
+    if _DEBUG:
+        jax.debug.print("dual: steps {s} done {d} full {f} n_on {n}", s=dual.steps, d=dual.done,
+                        f=dual.full, n=jnp.sum(dual.on, axis=1))
+    conv = dual.done & ~dual.full & chk.valid
+    best = _keep_better(best, x, u, chk, conv, o.iters + dual.steps)
     return best
 
 
