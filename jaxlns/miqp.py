@@ -52,7 +52,7 @@ class MIQPOptions:
     """
 
     solver: str = "auto"
-    formulation: str = "hull"
+    formulation: str = "bigm"
     transitions: bool | None = None
     time_limit: float = 60.0
     mip_gap: float = 1e-4

@@ -32,7 +32,21 @@ class SolveRequest:
 
 
 Method = Callable[[Problem, SolveRequest], Plan]
-METHODS: dict[str, Method] = {}
+#: name -> method, or "module:function" imported on first use (keeps `import jaxlns` light)
+METHODS: dict[str, Method | str] = {
+    "random-lns": "jaxlns.lns.random_lns:solve",
+    "gar-lns": "jaxlns.lns.gar_lns:solve",
+}
+
+
+def _resolve(name: str) -> Method:
+    fn = METHODS[name]
+    if isinstance(fn, str):
+        import importlib
+
+        module, attr = fn.split(":")
+        fn = METHODS[name] = getattr(importlib.import_module(module), attr)
+    return fn
 
 
 def register(name: str) -> Callable[[Method], Method]:
@@ -127,7 +141,7 @@ def solve(
         regions = check_regions(problem, regions)
     t0 = time.perf_counter()
     req = SolveRequest(float(time_limit), int(seed), regions, policy, progress, dict(options))
-    plan = METHODS[method](problem, req)
+    plan = _resolve(method)(problem, req)
     plan = plan.replace(problem=problem.label(), method=method,
                         runtime_s=time.perf_counter() - t0)
     if plan.status in ("optimal", "feasible"):

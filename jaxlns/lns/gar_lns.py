@@ -1,0 +1,67 @@
+"""``gar-lns``: Graph-Augmented Randomized LNS, the report's Algorithm 2 (§3.4).
+
+Each restart draws a random start→goal path in the region graph, expands it into an initial
+assignment (switch times spread by distance), then slides a window of ``window`` (Δt)
+consecutive entries from the start of the horizon to its end, re-optimizing each window by
+FIX_AND_OPTIMIZE (the MIQP over the window, everything else fixed). New random paths follow
+until the time limit. When no window ever yields a feasible plan — the report saw this on hard
+environments — the result is ``no_solution``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxlns.graph import path_to_assignment, random_path, region_graph
+from jaxlns.lns.common import Clock, Incumbent, Progress, fix_and_optimize
+from jaxlns.plan import Plan
+from jaxlns.problem import Problem
+from jaxlns.qp.reference import solve_fixed
+
+
+def solve(problem: Problem, req) -> Plan:
+    """``req.options``: ``window`` (Δt, entries per window; default n_assign/5),
+    ``sub_time_limit`` (s per window MIQP, default 10)."""
+    clock = Clock(req.time_limit)
+    rng = np.random.default_rng(req.seed)
+    K = problem.n_assign
+    window = int(req.options.get("window", max(2, int(np.ceil(K / 5)))))
+    sub_limit = float(req.options.get("sub_time_limit", 10.0))
+    G = region_graph(problem)
+    inc = Incumbent(t0=clock.t0)
+    bar = Progress(req.progress, "gar-lns", req.time_limit)
+    restarts = subs = failed_paths = 0
+    try:
+        while clock.left() > 0.3:
+            if restarts == 0 and req.regions is not None:
+                S = np.asarray(req.regions, int)
+            else:
+                path = random_path(problem, rng, graph=G)
+                if path is None or len(path) > K:
+                    break
+                S = path_to_assignment(problem, path)
+            restarts += 1
+            qp = solve_fixed(problem, S)
+            feasible = qp.status == "optimal"
+            if feasible:
+                inc.offer(S, qp.objective, qp.x, qp.u)
+            for w in range(0, K, window):
+                left = clock.left()
+                if left <= 0.3:
+                    break
+                free = np.arange(w, min(K, w + window))
+                r = fix_and_optimize(problem, S, free, min(sub_limit, left - 0.1), warm=feasible)
+                subs += 1
+                if r.regions is not None:
+                    S, feasible = r.regions, True
+                    inc.offer(r.regions, r.objective, r.x, r.u)
+                bar.update(clock.elapsed(), best=inc.objective, restarts=restarts)
+            failed_paths += not feasible
+    finally:
+        bar.close()
+    stats = {"restarts": restarts, "sub_miqps": subs, "window": window,
+             "paths_without_plan": failed_paths, "history": inc.history}
+    if not inc.found:
+        return Plan("", "gar-lns", "no_solution", stats=stats)
+    return Plan("", "gar-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
+                stats=stats)
