@@ -717,31 +717,61 @@ def _check_regions(problem: Problem, regions) -> np.ndarray:
     return r.astype(np.int32)
 
 
+def _batch_sharding(nb: int, shard: bool):
+    """NamedSharding of the batch (last) axis over all local devices, or None."""
+    devs = jax.local_devices()
+    if not shard or len(devs) < 2 or nb % len(devs):
+        return None
+    mesh = jax.sharding.Mesh(np.array(devs), ("batch",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, "batch"))
+
+
 def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
     """Solve the fixed-assignment QP of every row of ``regions``: int (B, n_assign).
 
     ``options`` are the fields of :class:`BatchOptions`. Batches larger than ``chunk`` are
-    split (each chunk padded to the same shape, so one compilation serves all)."""
+    split, each chunk padded to the same shape (and to a multiple of the device count), so
+    one compilation serves all; the batch axis is sharded over all local devices."""
     opts = BatchOptions(**options)
     r = _check_regions(problem, regions)
     data, st = _prepared(problem, opts)
     nb = r.shape[0]
+    ndev = jax.local_device_count() if opts.shard else 1
     chunk = max(1, min(opts.chunk, nb))
+    chunk = -(-chunk // ndev) * ndev
+    sharding = _batch_sharding(chunk, opts.shard)
     outs = []
     for i in range(0, nb, chunk):
         part = r[i : i + chunk]
-        pad = chunk - len(part)
-        if pad:
-            part = np.concatenate([part, np.repeat(part[-1:], pad, axis=0)])
-        best = _solve_jit(data, st, jnp.asarray(part.T))
-        outs.append(jax.tree_util.tree_map(lambda a, n=len(part) - pad: np.asarray(a)[..., :n], best))
-    cat = lambda *a: np.concatenate(a, axis=-1)  # noqa: E731
-    best = jax.tree_util.tree_map(cat, *outs)
+        n = len(part)
+        if n < chunk:
+            part = np.concatenate([part, np.repeat(part[-1:], chunk - n, axis=0)])
+        s = jnp.asarray(part.T)
+        if sharding is not None:
+            s = jax.device_put(s, sharding)
+        best = _solve_jit(data, st, s)
+        outs.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[..., :n], best))
+    best = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=-1), *outs)
     return BatchResult(
         objective=best.objective, feasible=best.valid, violation=best.violation,
         x=np.transpose(best.x, (2, 0, 1)), u=np.transpose(best.u, (2, 0, 1)),
         converged=best.converged, iterations=best.rounds,
     )
+
+
+def make_batch_evaluator(problem: Problem, **options):
+    """A jitted device-side ``fn(regions) -> (objective (B,), feasible (B,))`` for LNS / RL
+    inner loops: ``regions`` is an int device array (B, n_assign); nothing goes to the host.
+    Compiles once per B. ``options`` as for :func:`solve_fixed_batch` (``chunk`` unused)."""
+    opts = BatchOptions(**options)
+    data, st = prepare(problem, opts)
+
+    @jax.jit
+    def evaluate(regions: jnp.ndarray):
+        best = _solve(data, st, jnp.asarray(regions).T)
+        return best.objective, best.valid
+
+    return evaluate
 
 
 _CACHE: dict = {}

@@ -1,0 +1,252 @@
+"""Batched fixed-assignment QPs (jaxlns.qp.batched) against the Clarabel reference.
+
+Every comparison asserts: objective within 1e-4 relative where Clarabel is optimal,
+``feasible=False`` / ``inf`` where Clarabel proves infeasibility, and every ``feasible=True``
+trajectory passes :func:`jaxlns.plan.check_plan` (never a false "feasible")."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from jaxlns.plan import Plan, check_plan
+from jaxlns.problem import box, make_problem
+from jaxlns.qp.arrays import polygon_vertices, to_arrays
+from jaxlns.qp.batched import solve_fixed_batch
+from jaxlns.qp.reference import solve_fixed
+
+REL = 1e-4
+
+
+def _compare(problem, S, **options):
+    """Solve ``S`` (B, n_assign) both ways; returns (n_optimal, n_infeasible)."""
+    S = np.asarray(S)
+    res = solve_fixed_batch(problem, S, **options)
+    assert res.objective.shape == (len(S),)
+    assert res.x.shape == (len(S), problem.T, problem.nx)
+    assert res.u.shape == (len(S), problem.T, problem.nu)
+    n_opt = n_inf = 0
+    for i, s in enumerate(S):
+        ref = solve_fixed(problem, s)
+        if res.feasible[i]:
+            plan = Plan("p", "qp", "feasible", float(res.objective[i]), None, s, res.x[i], res.u[i])
+            report = check_plan(problem, plan)
+            assert report.valid, (i, report.failures)
+        else:
+            assert res.objective[i] == np.inf
+        if ref.status == "optimal":
+            n_opt += 1
+            assert res.feasible[i], (i, ref.objective, res.violation[i])
+            assert abs(res.objective[i] - ref.objective) <= REL * abs(ref.objective), (
+                i, res.objective[i], ref.objective)
+        elif ref.status == "infeasible":
+            n_inf += 1
+            assert not res.feasible[i], i
+    return n_opt, n_inf
+
+
+def _random_assignments(problem, rng, n):
+    """Region paths from the overlap graph with default and random switch times, plus random
+    region jumps (mostly infeasible)."""
+    from jaxlns import graph
+
+    paths = graph.simple_paths(problem, max_paths=20)
+    out = []
+    for i in range(n):
+        kind = i % 4
+        if kind == 0 and paths:
+            out.append(graph.path_to_assignment(problem, paths[i % len(paths)]))
+            continue
+        if kind == 1 and paths:
+            path = paths[rng.integers(len(paths))]
+        elif kind == 2:
+            path = graph.random_path(problem, rng)
+        else:
+            path = list(rng.integers(0, problem.n_regions, rng.integers(2, 5)))
+        k = len(path)
+        sw = np.sort(rng.choice(np.arange(1, problem.n_assign), k - 1, replace=False))
+        out.append(graph.path_to_assignment(problem, path, sw if k > 1 else None))
+    return np.array(out)
+
+
+# -- host conversion ---------------------------------------------------------------------------
+def test_polygon_vertices_box_and_triangle():
+    A, b = box(0, 0, 2, 1)
+    v = polygon_vertices(A, b)
+    assert v.shape == (4, 2)
+    assert np.allclose(sorted(map(tuple, v)), [(0, 0), (0, 1), (2, 0), (2, 1)])
+    # a triangle with one redundant facet
+    A = np.array([[-1, 0], [0, -1], [1, 1], [1, 0]], float)
+    b = np.array([0, 0, 1, 5], float)
+    v = polygon_vertices(A, b)
+    assert len(v) == 3
+    e0, e1 = v[1] - v[0], v[2] - v[1]
+    cross = e0[0] * e1[1] - e0[1] * e1[0]
+    assert cross > 0  # counter-clockwise
+
+
+def test_to_arrays_padding(instance):
+    p = instance("cross6-T30")
+    pa = to_arrays(p)
+    assert pa.facets_A.shape == (6, 4, 2) and pa.facets_b.shape == (6, 4)
+    mixed = make_problem([box(0, 0, 2, 2), (np.array([[-1, 0], [0, -1], [1, 1.0]]), [0, 0, 3.0])],
+                         [0.5, 0.5, 0, 0], [1, 1, 0, 0], T=10, dt=0.1)
+    pa = to_arrays(mixed)
+    assert pa.facets_A.shape == (2, 4, 2)
+    assert np.all(pa.facets_A[1, 3] == 0) and pa.facets_b[1, 3] == 1.0
+    assert np.isinf(pa.u_max) and np.isinf(pa.v_max)
+
+
+# -- public instances --------------------------------------------------------------------------
+def test_known_optimum(instance):
+    p = instance("simple4-T30")
+    s = np.array([[0] * 9 + [1] * 11 + [2] * 9])
+    res = solve_fixed_batch(p, s)
+    assert res.feasible[0] and res.converged[0]
+    assert abs(res.objective[0] - 1.107381) <= 1e-6 * 1.107381 + 1e-6
+
+
+@pytest.mark.parametrize("name", ["simple4-T30", "cross6-T30", "cross6-T30-waypoint"])
+def test_public_instances(instance, name):
+    p = instance(name)
+    rng = np.random.default_rng(1)
+    S = _random_assignments(p, rng, 16)
+    n_opt, n_inf = _compare(p, S)
+    assert n_opt >= 4
+
+
+def test_infeasible_assignments(instance):
+    p = instance("simple4-T30")
+    S = np.array([
+        [0] * 9 + [2] * 20,  # regions 0 and 2 do not overlap
+        [0] * 9 + [1] * 11 + [3] * 9,  # 1 and 3 do not overlap
+        [0] * 29,  # the goal lies outside region 0
+    ])
+    res = solve_fixed_batch(p, S)
+    assert not res.feasible.any()
+    assert np.all(res.objective == np.inf)
+    for s in S:
+        assert solve_fixed(p, s).status == "infeasible"
+
+
+def test_bad_regions_shape(instance):
+    p = instance("simple4-T30")
+    with pytest.raises(ValueError):
+        solve_fixed_batch(p, np.zeros((2, 5), int))
+    with pytest.raises(ValueError):
+        solve_fixed_batch(p, np.full((1, p.n_assign), 9))
+
+
+# -- hand-made problems ------------------------------------------------------------------------
+def _rotated_corridor(safety="segment", T=30, dt=0.2, R=None, thin=1.0):
+    """An L-shaped route through two rotated rectangles and a triangle-ish polygon."""
+    c, s = np.cos(0.4), np.sin(0.4)
+    rot = np.array([[c, -s], [s, c]])
+
+    def rect(x0, y0, x1, y1):
+        A, b = box(x0, y0, x1, y1)
+        # rotate the box about the origin: {p : A rot' p <= b}
+        return A @ rot.T, b
+
+    r0 = rect(0, -0.5 * thin, 4, 0.5 * thin)
+    r1 = rect(3, -0.5 * thin, 4, 4)
+    r2 = (np.array([[1.0, 0.3], [-1, 0.2], [0.1, -1], [0, 1]]) @ rot.T, np.array([6, -2.5, 1, 5]))
+    x0 = np.r_[rot @ [0.5, 0.0], 0, 0]
+    xf = np.r_[rot @ [3.5, 3.5], 0, 0]
+    return make_problem([r0, r1, r2], x0, xf, T=T, dt=dt, R=R, safety=safety, u_max=30.0,
+                        v_max=8.0)
+
+
+@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+def test_rotated_regions(safety):
+    p = _rotated_corridor(safety)
+    n = p.n_assign
+    S = [[0] * (n // 2) + [1] * (n - n // 2), [0] * (n // 3) + [1] * (n - n // 3),
+         [0] * 3 + [1] * (n - 3), [0] * (n - 2) + [1] * 2, [0] * n, [1] * n,
+         [0] * 10 + [2] * (n - 10)]
+    n_opt, n_inf = _compare(p, S)
+    assert n_opt >= 3 and n_inf >= 2
+
+
+def test_ill_conditioned():
+    """Tiny dt, large R, thin regions: converge to Clarabel's answer or say not feasible."""
+    for kw in (dict(dt=0.005, T=40), dict(R=np.diag([1e4, 1e-2])), dict(thin=0.02)):
+        p = _rotated_corridor(**kw)
+        n = p.n_assign
+        S = [[0] * (n // 2) + [1] * (n - n // 2), [0] * 5 + [1] * (n - 5)]
+        res = solve_fixed_batch(p, np.array(S))
+        for i, s in enumerate(S):
+            ref = solve_fixed(p, s)
+            if res.feasible[i]:
+                plan = Plan("p", "qp", "feasible", float(res.objective[i]), None, np.array(s),
+                            res.x[i], res.u[i])
+                assert check_plan(p, plan).valid
+                if ref.status == "optimal" and res.converged[i]:
+                    assert abs(res.objective[i] - ref.objective) <= REL * ref.objective
+            if ref.status == "infeasible":
+                assert not res.feasible[i]
+
+
+def test_chunking_matches_one_call(instance):
+    p = instance("cross6-T30")
+    S = _random_assignments(p, np.random.default_rng(3), 10)
+    a = solve_fixed_batch(p, S)
+    b = solve_fixed_batch(p, S, chunk=4)
+    assert np.array_equal(a.feasible, b.feasible)
+    ok = a.feasible
+    assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-9)
+
+
+def test_batch_evaluator(instance):
+    import jax.numpy as jnp
+
+    from jaxlns.qp.batched import make_batch_evaluator
+
+    p = instance("simple4-T30")
+    S = np.array([[0] * 9 + [1] * 11 + [2] * 9, [0] * 9 + [2] * 20])
+    f = make_batch_evaluator(p)
+    obj, feas = f(jnp.asarray(S))
+    assert bool(feas[0]) and not bool(feas[1])
+    assert abs(float(obj[0]) - 1.107381) < 1e-5 and np.isinf(float(obj[1]))
+
+
+# -- generated families (>= 200 pairs with the public instances and hand-made ones) ------------
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["simple", "average", "hard"])
+@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+def test_generated_families(family, safety):
+    envs = pytest.importorskip("jaxlns.envs")
+    n_opt_total = 0
+    for seed in range(3):
+        p = envs.generate(family, seed, T=30, safety=safety)
+        S = _random_assignments(p, np.random.default_rng(seed), 12)
+        n_opt, _ = _compare(p, S)
+        n_opt_total += n_opt
+    assert n_opt_total >= 10
+
+
+# -- sharding over several host devices ----------------------------------------------------------
+def test_sharded_two_devices(tmp_path):
+    code = textwrap.dedent("""
+        import numpy as np, jax
+        assert jax.local_device_count() == 2, jax.devices()
+        from jaxlns.problem import load_problem
+        from jaxlns.qp.batched import solve_fixed_batch
+        p = load_problem(%r)
+        S = np.array([[0] * 9 + [1] * 11 + [2] * 9] * 3 + [[0] * 9 + [2] * 20])
+        r = solve_fixed_batch(p, S)
+        assert r.feasible.tolist() == [True, True, True, False], r.feasible
+        assert abs(r.objective[0] - 1.107381) < 1e-5
+        print("OK", jax.local_device_count())
+    """) % str(os.path.join(os.path.dirname(__file__), "data", "simple4-T30.json"))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "OK 2" in out.stdout
