@@ -36,6 +36,7 @@ Method = Callable[[Problem, SolveRequest], Plan]
 METHODS: dict[str, Method | str] = {
     "random-lns": "jaxlns.lns.random_lns:solve",
     "gar-lns": "jaxlns.lns.gar_lns:solve",
+    "batched-lns": "jaxlns.lns.batched:solve",
 }
 
 

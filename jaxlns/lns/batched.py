@@ -1,0 +1,286 @@
+"""``batched-lns``: jaxlns's own planner. Candidate assignments are evaluated thousands at a time
+by :func:`jaxlns.solve_fixed_batch`; the best is then certified by Clarabel and the MIQP.
+
+A candidate is a region path of the region graph and its switch times (the first assignment
+entry of each region after the first). The search:
+
+1. **Global sample.** The shortest start→goal paths (by region count) and random ones, each
+   with its distance-proportional switch times and random jitters of them.
+2. **Neighbourhood moves** of the best few candidates, evaluated together in one batch:
+   shift one switch time, shift two neighbouring ones together, stretch or squeeze all
+   switch times, drop a region whose neighbours overlap, re-route a window of the path through
+   another short sub-path, splice the head of one candidate onto the tail of another at a shared
+   region. Repeats until a round brings no improvement with every move size tried.
+3. **Certification.** The best assignment is re-solved exactly by Clarabel; then the MIQP
+   (SCIP, in a child process), warm-started from it, runs in the time left and reports its dual
+   bound as ``lower_bound``. A better MIQP incumbent replaces the plan; a proven optimum makes
+   the status "optimal".
+
+Every batch has the same size (padded), so the batched solver compiles once per problem shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import networkx as nx
+import numpy as np
+
+from jaxlns.graph import path_to_assignment, random_path, region_graph, simple_paths
+from jaxlns.lns.common import Clock, Incumbent, Progress
+from jaxlns.plan import Plan
+from jaxlns.problem import Problem
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    path: tuple[int, ...]
+    sw: tuple[int, ...]  # len(path) - 1 switch times, strictly increasing in 1..K-1
+
+
+def assignment(problem: Problem, c: Candidate) -> np.ndarray:
+    return path_to_assignment(problem, list(c.path), np.array(c.sw, int) if c.sw else None)
+
+
+def _valid_sw(sw, K: int) -> bool:
+    return all(1 <= s <= K - 1 for s in sw) and all(a < b for a, b in zip(sw, sw[1:]))
+
+
+def _default_sw(problem: Problem, path) -> tuple[int, ...]:
+    a = path_to_assignment(problem, list(path))
+    return tuple(int(k) for k in np.flatnonzero(np.diff(a)) + 1)
+
+
+def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] | None:
+    """Random switch times near ``sw``: Dirichlet-perturbed interval lengths."""
+    if not sw:
+        return sw
+    lengths = np.diff(np.r_[0, sw, K]).astype(float)
+    new = rng.dirichlet(lengths / lengths.sum() * (1.0 / max(scale, 1e-3)) * len(lengths))
+    cut = np.rint(np.cumsum(new)[:-1] * K).astype(int)
+    out = tuple(int(c) for c in cut)
+    return out if _valid_sw(out, K) else None
+
+
+class _Search:
+    """The host side of the search: candidate bookkeeping around a batched evaluator."""
+
+    def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict):
+        from jaxlns.qp.batched import solve_fixed_batch
+
+        self.p = problem
+        self.K = problem.n_assign
+        self.batch = batch
+        self.rng = rng
+        self.seen: dict[bytes, float] = {}
+        self.qps = 0
+        self.G = region_graph(problem)
+        self._solve = solve_fixed_batch
+        self._opts = {k: v for k, v in options.items() if k in _BATCH_OPTION_NAMES}
+
+    def evaluate(self, cands: list[Candidate]):
+        """Objectives of new candidates (inf where infeasible); already seen ones are skipped.
+        Returns ``[(objective, candidate, x, u)]`` for the feasible ones."""
+        fresh, arrays = [], []
+        for c in cands:
+            a = assignment(self.p, c)
+            key = a.astype(np.int16).tobytes()
+            if key in self.seen:
+                continue
+            self.seen[key] = np.inf
+            fresh.append(c)
+            arrays.append(a)
+        out = []
+        for i in range(0, len(fresh), self.batch):
+            part = np.array(arrays[i : i + self.batch])
+            n = len(part)
+            if n < self.batch:  # pad: one shape, one compilation
+                part = np.concatenate([part, np.repeat(part[-1:], self.batch - n, axis=0)])
+            res = self._solve(self.p, part, chunk=self.batch, **self._opts)
+            self.qps += n
+            for j in range(n):
+                obj = float(res.objective[j]) if res.feasible[j] else np.inf
+                self.seen[arrays[i + j].astype(np.int16).tobytes()] = obj
+                if np.isfinite(obj):
+                    out.append((obj, fresh[i + j], res.x[j], res.u[j]))
+        return out
+
+    # -- candidate generators ----------------------------------------------------------------
+    def initial(self, n_paths: int, per_path: int) -> list[Candidate]:
+        paths = [tuple(p) for p in simple_paths(self.p, max_paths=n_paths)]
+        for _ in range(n_paths):
+            rp = random_path(self.p, self.rng, graph=self.G)
+            if rp is not None and tuple(rp) not in paths:
+                paths.append(tuple(rp))
+        paths = [p for p in paths if len(p) <= self.K]
+        out = []
+        for path in paths:
+            sw = _default_sw(self.p, path)
+            out.append(Candidate(path, sw))
+            for _ in range(per_path - 1):
+                j = _jitter(self.rng, sw, self.K, scale=0.3)
+                if j is not None:
+                    out.append(Candidate(path, j))
+        return out
+
+    def neighbours(self, c: Candidate, others: list[Candidate], step: int) -> list[Candidate]:
+        K, out = self.K, []
+        sw = list(c.sw)
+        for j in range(len(sw)):
+            for d in (-step, step):
+                s = sw.copy()
+                s[j] += d
+                out.append(Candidate(c.path, tuple(s)))
+                if j + 1 < len(sw):  # move a region's whole interval
+                    s2 = sw.copy()
+                    s2[j] += d
+                    s2[j + 1] += d
+                    out.append(Candidate(c.path, tuple(s2)))
+        if sw:
+            for f in (1 - step / K, 1 + step / K):  # stretch / squeeze around the middle
+                mid = K / 2
+                out.append(Candidate(c.path, tuple(int(round(mid + (s - mid) * f)) for s in sw)))
+        # drop a region whose neighbours overlap
+        for i in range(1, len(c.path) - 1):
+            if self.G.has_edge(c.path[i - 1], c.path[i + 1]):
+                s = sw[: i - 1] + [int(round((sw[i - 1] + sw[i]) / 2))] + sw[i + 1 :]
+                out.append(Candidate(c.path[:i] + c.path[i + 1 :], tuple(s)))
+        out += self._reroutes(c)
+        for o in others:
+            out += self._splices(c, o)
+        return [n for n in out if _valid_sw(n.sw, K) and len(set(n.path)) == len(n.path)]
+
+    def _reroutes(self, c: Candidate, span: int = 3, alts: int = 3) -> list[Candidate]:
+        out = []
+        path, sw = c.path, list(c.sw)
+        for i, j in itertools.combinations(range(len(path)), 2):
+            if j - i > span:
+                continue
+            a, b = path[i], path[j]
+            try:
+                gen = nx.shortest_simple_paths(self.G, a, b)
+                subs = [tuple(s) for s in itertools.islice(gen, alts + 1)]
+            except nx.NetworkXNoPath:
+                continue
+            for sub in subs:
+                if sub == path[i : j + 1]:
+                    continue
+                new = path[:i] + sub + path[j + 1 :]
+                if len(new) > self.K or len(set(new)) != len(new):
+                    continue
+                lo = sw[i - 1] if i > 0 else 0
+                hi = sw[j] if j < len(sw) else self.K
+                inner = np.linspace(lo, hi, len(sub) + 1)[1:-1]
+                left = sw[:i] if i > 0 else []
+                mid = [int(round(v)) for v in inner]  # switches into sub[1:]
+                right = sw[j:] if j < len(sw) else []
+                out.append(Candidate(new, tuple(left + mid + right)))
+        return out
+
+    def _splices(self, c: Candidate, o: Candidate) -> list[Candidate]:
+        out = []
+        for a, r in enumerate(c.path):
+            if r not in o.path:
+                continue
+            b = o.path.index(r)
+            new = c.path[: a + 1] + o.path[b + 1 :]
+            if new == c.path or len(set(new)) != len(new):
+                continue
+            sw = tuple(c.sw[:a]) + tuple(o.sw[b:])
+            out.append(Candidate(new, sw))
+        return out
+
+
+_BATCH_OPTION_NAMES = ("rho", "alpha", "iters", "k_active", "k_warm", "rounds", "shard")
+
+
+def solve(problem: Problem, req) -> Plan:
+    """``req.options``: ``batch`` (candidates per batched call, default 256), ``paths``
+    (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
+    samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
+    default 4), ``certify`` (run Clarabel + the warm-started MIQP in the time left, default
+    True), and options of the batched solver."""
+    from jaxlns.qp.reference import solve_fixed
+
+    clock = Clock(req.time_limit)
+    opts = req.options
+    rng = np.random.default_rng(req.seed)
+    batch = int(opts.get("batch", 256))
+    pool_n = int(opts.get("pool", 4))
+    certify = bool(opts.get("certify", True))
+    search = _Search(problem, batch, rng, opts)
+    inc = Incumbent(t0=clock.t0)
+    best: list[tuple[float, Candidate]] = []
+    bar = Progress(req.progress, "batched-lns", req.time_limit)
+
+    def take(results):
+        nonlocal best
+        for obj, c, x, u in results:
+            inc.offer(assignment(problem, c), obj, x, u)
+            best.append((obj, c))
+        best = sorted(set(best), key=lambda t: t[0])[: max(pool_n, 8)]
+        bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
+
+    cands = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
+    if req.regions is not None:
+        r = np.asarray(req.regions)
+        cut = np.flatnonzero(np.diff(r)) + 1
+        path = tuple(int(v) for v in np.r_[r[0], r[cut]])
+        if len(set(path)) == len(path):
+            cands.insert(0, Candidate(path, tuple(int(k) for k in cut)))
+    # reserve time for certification: the search may use the first 40% (it usually converges
+    # far sooner), leaving the rest to the MIQP
+    search_budget = req.time_limit * (0.4 if certify else 0.95)
+    rounds, converged = 0, False
+    try:
+        take(search.evaluate(cands))
+        steps = [8, 4, 2, 1]
+        si = 0
+        while clock.elapsed() < search_budget and best:
+            before = inc.objective
+            pool = [c for _, c in best[:pool_n]]
+            neigh = []
+            for c in pool:
+                neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
+            take(search.evaluate(neigh))
+            rounds += 1
+            if inc.objective < before * (1 - 1e-9):
+                continue
+            if si + 1 < len(steps):
+                si += 1
+            else:
+                converged = True
+                break
+        stats = {"qps_evaluated": search.qps, "rounds": rounds, "search_converged": converged,
+                 "search_s": clock.elapsed(), "history": list(inc.history)}
+        if not inc.found:
+            return Plan("", "batched-lns", "no_solution", stats=stats)
+        exact = solve_fixed(problem, inc.regions)
+        if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
+            inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
+        stats["search_objective"] = inc.objective
+        status, lower = "feasible", None
+        left = clock.left() - 0.3
+        if certify and left >= 2.0:
+            from jaxlns.miqp import solve_miqp
+
+            bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps, phase="MIQP")
+            m = solve_miqp(problem, time_limit=left, warm_start=inc.regions)
+            stats["miqp"] = {"status": m.status, "objective": m.objective,
+                             "lower_bound": m.lower_bound, "gap": m.gap,
+                             "nodes": m.stats.get("nodes"), "error": m.stats.get("error")}
+            if m.objective is not None and m.x is not None:
+                inc.offer(m.regions, m.objective, m.x, m.u)
+            if m.lower_bound is not None:
+                lower = min(m.lower_bound, inc.objective)
+            if m.status == "optimal" and m.objective is not None \
+                    and m.objective <= inc.objective * (1 + 1e-6):
+                status = "optimal"
+        stats["history"] = list(inc.history)
+        if lower is not None:
+            stats["gap"] = max(0.0, inc.objective - lower) / max(inc.objective, 1e-12)
+        return Plan("", "batched-lns", status, inc.objective, lower, inc.regions, inc.x, inc.u,
+                    stats=stats)
+    finally:
+        bar.close()
