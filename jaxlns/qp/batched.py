@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import jax
@@ -240,6 +239,7 @@ class SolverData(NamedTuple):
     w_box: jnp.ndarray  # (ny,) rho on the boxed components (0 where unbounded)
     lo: jnp.ndarray  # (ny,) box bounds of y_t
     hi: jnp.ndarray
+    overlap: jnp.ndarray  # (N, N) bool, regions i and j intersect
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +253,22 @@ class _Static:
 
 def _ny(st: _Static) -> int:
     return st.nx + st.nu
+
+
+def _overlap(problem: Problem) -> np.ndarray:
+    """Region intersection matrix by LPs (a common point with a 1e-9 slack)."""
+    from scipy.optimize import linprog
+
+    n = problem.n_regions
+    out = np.eye(n, dtype=bool)
+    for i in range(n):
+        for j in range(i + 1, n):
+            A = np.vstack([problem.regions[i].A, problem.regions[j].A])
+            b = np.concatenate([problem.regions[i].b, problem.regions[j].b]) + 1e-9
+            res = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(None, None)] * 2,
+                          method="highs")
+            out[i, j] = out[j, i] = res.status == 0
+    return out
 
 
 def prepare(problem: Problem, options: BatchOptions | None = None):
@@ -295,7 +311,7 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     admm = _riccati(pa, W)
     data = SolverData(
         pa=pa, admm=admm, base=base, Gpos=Gpos, vstar=vstar, w_pos=np.array(w_pos),
-        w_box=w_box, lo=lo, hi=hi,
+        w_box=w_box, lo=lo, hi=hi, overlap=_overlap(problem),
     )
     data = jax.tree_util.tree_map(jnp.asarray, data)
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, opts=opts)
@@ -483,9 +499,17 @@ def _constraints(data: SolverData, st: _Static, reg: _Regions, s: jnp.ndarray) -
     )
 
 
-def _con_values(cons: _Cons, y: jnp.ndarray) -> jnp.ndarray:
-    """``c0 y[i0] + c1 y[i1] - d``; y: (B, T*ny) -> (B, n_c)."""
-    return cons.c0 * y[:, cons.i0] + cons.c1 * y[:, cons.i1] - cons.d
+def _con_values(st: _Static, data: SolverData, reg: _Regions, x, u) -> jnp.ndarray:
+    """``c0 y[i0] + c1 y[i1] - d`` of every constraint of :func:`_constraints`, computed from
+    the structure (facets on the copies, then the boxes) rather than by gathers: (B, n_c)."""
+    nb = x.shape[-1]
+    val = jnp.einsum("nmkb,npkb->npmb", reg.A, _copies(st, x)) - reg.b[:, None]
+    y = jnp.concatenate([x, u], axis=1)
+    hi = jnp.where(jnp.isfinite(data.hi), data.hi, -1.0 + 0 * data.hi)[None, :, None]
+    lo = jnp.where(jnp.isfinite(data.lo), data.lo, 1.0 + 0 * data.lo)[None, :, None]
+    allv = jnp.concatenate([val.reshape(-1, nb), (y - hi).reshape(-1, nb),
+                            (lo - y).reshape(-1, nb)], axis=0)
+    return allv.T
 
 
 def _schur(data: SolverData, cons: _Cons, sel: jnp.ndarray):
@@ -501,8 +525,10 @@ def _schur(data: SolverData, cons: _Cons, sel: jnp.ndarray):
     def gg(ia, ib):
         return G[ia[:, :, None], ib[:, None, :]]
 
-    S = (c0[:, :, None] * c0[:, None, :] * gg(i0, i0) + c0[:, :, None] * c1[:, None, :] * gg(i0, i1)
-         + c1[:, :, None] * c0[:, None, :] * gg(i1, i0) + c1[:, :, None] * c1[:, None, :] * gg(i1, i1))
+    a0, a1 = c0[:, :, None], c1[:, :, None]
+    b0, b1 = c0[:, None, :], c1[:, None, :]
+    S = (a0 * b0 * gg(i0, i0) + a0 * b1 * gg(i0, i1)
+         + a1 * b0 * gg(i1, i0) + a1 * b1 * gg(i1, i1))
     r = c0 * data.vstar[i0] + c1 * data.vstar[i1] - take(cons.d, sel)
     return S, r
 
@@ -541,11 +567,13 @@ class _Dual(NamedTuple):
     pend: jnp.ndarray  # (B, k) the constraint being added (at most one)
     lam: jnp.ndarray  # (B, k) multipliers, >= 0
     done: jnp.ndarray  # (B,) no violated constraint left (optimal)
-    full: jnp.ndarray  # (B,) ran out of slots
+    full: jnp.ndarray  # (B,) stopped without an optimum (out of slots, or infeasible)
+    done_bad: jnp.ndarray  # (B,) proved infeasible (or pre-screened as such)
     steps: jnp.ndarray  # (B,) iterations used
 
 
-def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Dual:
+def _dual_active_set(data: SolverData, st: _Static, reg: _Regions, cons: _Cons, sel,
+                     on, bad) -> _Dual:
     """Goldfarb-Idnani dual active-set iterations from the tight set ``on`` (B, k).
 
     First the warm start is made dual feasible (constraints with negative multipliers are
@@ -569,9 +597,9 @@ def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Du
 
     def step(s: _Dual, _):
         x, u = _primal(data, st, cons, s.sel, s.lam)
-        g = _con_values(cons, _flat_y(x, u))
+        g_raw = _con_values(st, data, reg, x, u)
         in_set = jnp.zeros((nb, n_c), bool).at[rows, s.sel].set(s.on)
-        g = jnp.where(cons.ok & ~in_set, g, -jnp.inf)
+        g = jnp.where(cons.ok & ~in_set, g_raw, -jnp.inf)
         tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
         q = jnp.argmax(g, axis=1)
         gq = jnp.max(g, axis=1)
@@ -597,8 +625,7 @@ def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Du
         s_pp = jnp.einsum("bi,bi->b", pf, S_jp) + jnp.einsum("bi,bi->b", S_jp, dl)
         s_pp = jnp.maximum(s_pp, 1e-300)
         # the pending constraint's violation now (x was computed with its current lam)
-        g_all = _con_values(cons, _flat_y(x, u))
-        g_p = jnp.sum(jnp.where(pend, jnp.take_along_axis(g_all, sel_, axis=1), 0.0), axis=1)
+        g_p = jnp.sum(jnp.where(pend, jnp.take_along_axis(g_raw, sel_, axis=1), 0.0), axis=1)
         t_f = jnp.maximum(g_p, 0.0) / s_pp
         ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
         t_p = jnp.min(ratio, axis=1)
@@ -606,6 +633,12 @@ def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Du
         t = jnp.minimum(t_f, t_p)
         lam_n = jnp.maximum(lam + t[:, None] * jnp.where(J, dl, 0.0) + t[:, None] * pf, 0.0)
         full_step = t_f <= t_p
+        # q is (numerically) a combination of the tight set and nothing can be dropped: the
+        # constraints are inconsistent, the QP is infeasible (Goldfarb-Idnani's exit)
+        s_diag = jnp.einsum("bi,bi->b", pf, S_jp)
+        infeas = active & (s_pp <= 1e-9 * s_diag) & ~jnp.isfinite(t_p) & (g_p > tol)
+        done_bad = s.done_bad | infeas
+        active = active & ~infeas
         drop = jax.nn.one_hot(j_blk, k, dtype=bool) & ~full_step[:, None]
         on_n = on_ & ~drop
         lam_n = jnp.where(drop, 0.0, lam_n)
@@ -614,13 +647,21 @@ def _dual_active_set(data: SolverData, st: _Static, cons: _Cons, sel, on) -> _Du
         return _Dual(
             sel=jnp.where(a, sel_, s.sel), on=jnp.where(a, on_n, s.on),
             pend=jnp.where(a, pend_n, s.pend), lam=jnp.where(a, lam_n, s.lam),
-            done=done, full=full, steps=s.steps + active,
+            done=done, full=full | done_bad, done_bad=done_bad, steps=s.steps + active,
         ), None
 
     s0 = _Dual(sel=sel, on=on, pend=jnp.zeros_like(on), lam=lam,
-               done=jnp.zeros((nb,), bool), full=jnp.zeros((nb,), bool),
+               done=jnp.zeros((nb,), bool), full=bad, done_bad=bad,
                steps=jnp.zeros((nb,), jnp.int32))
-    s, _ = lax.scan(step, s0, None, length=o.rounds)
+    def body(c):
+        it, s = c
+        return it + 1, step(s, None)[0]
+
+    def cond(c):
+        it, s = c
+        return (it < o.rounds) & jnp.any(~s.done & ~s.full)
+
+    _, s = lax.while_loop(cond, body, (jnp.array(0), s0))
     return s
 
 
@@ -660,6 +701,18 @@ def _keep_better(best: _Best, x, u, chk: _Check, conv, rnd) -> _Best:
     )
 
 
+def _screen(data: SolverData, st: _Static, reg: _Regions, s: jnp.ndarray) -> jnp.ndarray:
+    """(B,) True where the assignment is certainly infeasible."""
+    pa = data.pa
+    tol = 1e-7 * (1.0 + jnp.max(jnp.abs(pa.x0)) + jnp.max(jnp.abs(pa.xf)))
+    v0 = jnp.max(jnp.einsum("mkb,k->mb", reg.A[0], pa.x0[:2]) - reg.b[0], axis=0)
+    vf = jnp.max(jnp.einsum("mkb,k->mb", reg.A[-1], pa.xf[:2]) - reg.b[-1], axis=0)
+    bad = (v0 > tol) | (vf > tol)
+    if st.n_pts == 2:
+        bad = bad | jnp.any(~data.overlap[s[:-1], s[1:]], axis=0)
+    return bad
+
+
 def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
     o = st.opts
@@ -668,7 +721,8 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     adm = _admm(data, st, reg, nb)
     chk = check_batch(data, st, reg, adm.x, adm.u)
     inf = jnp.full((nb,), jnp.inf)
-    best = _Best(x=adm.x, u=adm.u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, inf),
+    best = _Best(x=adm.x, u=adm.u, valid=chk.valid,
+                 objective=jnp.where(chk.valid, chk.objective, inf),
                  violation=chk.violation, converged=jnp.zeros((nb,), bool),
                  rounds=jnp.full((nb,), o.iters))
     cons = _constraints(data, st, reg, s)
@@ -687,7 +741,10 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     score = jnp.where(cons.ok, score, 0.0)
     top, sel = lax.top_k(score, k)
     on = (top > 0) & (jnp.arange(k) < o.k_warm)[None]
-    dual = _dual_active_set(data, st, cons, sel, on)
+    # cheap screen: fixed end points outside their region, or (segment mode) consecutive regions
+    # that do not overlap, are infeasible; those sequences skip the polish
+    bad = _screen(data, st, reg, s)
+    dual = _dual_active_set(data, st, reg, cons, sel, on, bad)
     x, u = _primal(data, st, cons, dual.sel, dual.lam)
     chk = check_batch(data, st, reg, x, u)
     if _DEBUG:
