@@ -27,7 +27,11 @@ def main():
     ap.add_argument("--T", type=int, default=60)
     ap.add_argument("--time-limit", type=float, default=60.0)
     args = ap.parse_args()
+    out = HERE / "results" / "scip_nlp.json"
+    names = {f"hard-s{s}" for s in args.seeds}
     rows = []
+    if out.exists():  # keep the rows of other seeds
+        rows = [r for r in json.loads(out.read_text())["rows"] if r["problem"] not in names]
     for seed in args.seeds:
         p = generate("hard", seed, T=args.T)
         for disable in (False, True):
@@ -39,7 +43,6 @@ def main():
                        error=r.stats.get("error"), wall_s=time.perf_counter() - t0)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    out = HERE / "results" / "scip_nlp.json"
     out.write_text(json.dumps({"machine": f"{platform.machine()} 2 cores", "rows": rows},
                               indent=1))
     print(f"wrote {out}")

@@ -149,6 +149,10 @@ def cmd_solve(args) -> int:
     )
     plan.save(out)
     print(_summary(plan) + f" -> {out}")
+    if plan.stats.get("interrupted"):
+        print("jaxlns: interrupted: the plan written is the incumbent at that moment",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     return EXIT_OK if plan.status in ("optimal", "feasible") else EXIT_NO_PLAN
 
 
@@ -294,9 +298,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _on_sigterm(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _compilation_cache() -> None:
+    """JAX's persistent compilation cache: a second run of the same shape does not compile."""
+    cache = os.environ.get("JAXLNS_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "jaxlns", "jax")
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     from jaxlns.problem import ProblemError
 
+    _compilation_cache()
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)  # SIGTERM ends a run like Ctrl-C
+    except ValueError:  # not the main thread (e.g. called from a worker)
+        pass
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

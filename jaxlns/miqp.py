@@ -25,9 +25,9 @@ Clarabel (which can only lower the objective) and passed through :func:`jaxlns.p
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
+import os
+import signal
 import time
-import traceback
 from typing import Any
 
 import numpy as np
@@ -225,6 +225,15 @@ def _warm_scip_class():
         def name(self):
             return "JAXLNS_SCIP"
 
+        def _solve(self, model, variables, constraints, data, dims):
+            import cvxpy.settings as cs
+
+            sol = super()._solve(model, variables, constraints, data, dims)
+            # stopped by Ctrl-C with an incumbent: cvxpy calls that an error; it is a solution
+            if model.getStatus() == "userinterrupt" and model.getNSols() > 0 and "primal" in sol:
+                sol["status"] = cs.OPTIMAL_INACCURATE
+            return sol
+
         def _set_params(self, model, verbose, solver_opts, data, dims):
             super()._set_params(model, verbose, solver_opts, data, dims)
             if self._deadline is not None:  # cvxpy's compilation has used part of the time
@@ -334,58 +343,83 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
     return out
 
 
-def _child(conn, problem_dict: dict, options: MIQPOptions, deadline: float) -> None:
-    import os
+def _worker_main(in_path: str, out_path: str) -> None:
+    """The child process: ``python -m jaxlns.miqp IN OUT`` reads the pickled request, solves,
+    writes the pickled answer. A plain interpreter, not multiprocessing, so the caller's
+    ``__main__`` is never re-imported (scripts without a main guard work)."""
+    import pickle
     import warnings
 
     warnings.filterwarnings("ignore", module="cvxpy")
+    # Ctrl-C reaches the child too; only SCIP should act on it (it installs its own handler
+    # while it solves, stops and returns its incumbent), so Python here ignores it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if os.environ.get("JAXLNS_TEST_SOLVER_CRASH"):  # lets the tests play a solver crash
         os.abort()
+    with open(in_path, "rb") as f:
+        problem_dict, options, deadline = pickle.load(f)
     try:
-        problem = problem_from_dict(problem_dict)
-        conn.send(("ok", _solve_here(problem, options, deadline)))
+        answer = ("ok", _solve_here(problem_from_dict(problem_dict), options, deadline))
     except BaseException as e:  # reported to the parent as a status, never raised across
-        conn.send(("error", f"{type(e).__name__}: {e}", traceback.format_exc(limit=3)))
-    finally:
-        conn.close()
+        answer = ("error", f"{type(e).__name__}: {e}")
+    tmp = out_path + ".tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(answer, f)
+    os.replace(tmp, out_path)
 
 
 def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> dict:
-    ctx = mp.get_context("spawn")
-    recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(send, problem.to_dict(), options, deadline),
-                       daemon=True)
-    proc.start()
-    send.close()
-    # the child honours the time limit itself; the margin covers start-up and model building
-    deadline = time.monotonic() + float(options.time_limit) * 1.5 + 30.0
-    msg = None
-    try:
-        while time.monotonic() < deadline:
-            if recv.poll(0.2):
+    import pickle
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory(prefix="jaxlns-miqp-") as d:
+        inp, out, err = Path(d) / "in.pkl", Path(d) / "out.pkl", Path(d) / "stderr.txt"
+        inp.write_bytes(pickle.dumps((problem.to_dict(), options, deadline)))
+        with open(err, "wb") as ferr:
+            proc = subprocess.Popen([sys.executable, "-m", "jaxlns.miqp", str(inp), str(out)],
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    stderr=ferr)
+        # the child honours the time limit itself; the margin covers start-up and building
+        hard_stop = time.monotonic() + float(options.time_limit) * 1.5 + 30.0
+        interrupted = hung = False
+        try:
+            while proc.poll() is None:
+                if time.monotonic() > hard_stop:
+                    hung = True
+                    break
                 try:
-                    msg = recv.recv()
-                except EOFError:
-                    msg = None
-                break
-            if not proc.is_alive() and not recv.poll(0):
-                break
-    finally:
-        proc.join(timeout=5)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(timeout=5)
-    if msg is None:
-        code = proc.exitcode
-        why = (
-            "the solver process hung past its time limit and was killed"
-            if code is None or code == -9 and time.monotonic() >= deadline
-            else f"the solver process died (exit code {code})"
-        )
-        return {"crash": why}
-    if msg[0] == "error":
-        return {"crash": msg[1]}
-    return msg[1]
+                    time.sleep(0.05)
+                except KeyboardInterrupt:
+                    # SIGINT/SIGTERM here: ask SCIP to stop (it returns its incumbent), then
+                    # wait a little for that answer
+                    interrupted = True
+                    proc.send_signal(signal.SIGINT)
+                    hard_stop = min(hard_stop, time.monotonic() + 10.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+        msg = pickle.loads(out.read_bytes()) if out.exists() else None
+        if interrupted:
+            if msg is None or msg[0] != "ok":
+                raise KeyboardInterrupt
+            msg[1]["stats"]["interrupted"] = True
+        if msg is None:
+            code = proc.returncode
+            if hung:
+                why = "the solver process hung past its time limit and was killed"
+            elif code is not None and code < 0:
+                why = f"the solver process died ({signal.Signals(-code).name})"
+            else:
+                why = f"the solver process died (exit code {code})"
+            tail = err.read_text(errors="replace").strip().splitlines()[-1:] if err.exists() else []
+            return {"crash": why + (f": {tail[0][:200]}" if tail else "")}
+        if msg[0] == "error":
+            return {"crash": msg[1]}
+        return msg[1]
 
 
 def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) -> MIQPResult:
@@ -433,3 +467,9 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
             return MIQPResult(status, obj, lb, regions, xc, uc, time.perf_counter() - t0, stats)
     stats["error"] = "the solver's solution failed the plan check"
     return MIQPResult("error", None, lb, None, None, None, time.perf_counter() - t0, stats)
+
+
+if __name__ == "__main__":
+    import sys
+
+    _worker_main(sys.argv[1], sys.argv[2])

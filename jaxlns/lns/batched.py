@@ -232,41 +232,51 @@ def solve(problem: Problem, req) -> Plan:
     # reserve time for certification: the search may use the first 40% (it usually converges
     # far sooner), leaving the rest to the MIQP
     search_budget = req.time_limit * (0.4 if certify else 0.95)
-    rounds, converged = 0, False
+    rounds, converged, interrupted = 0, False, False
     try:
-        take(search.evaluate(cands))
-        steps = [8, 4, 2, 1]
-        si = 0
-        while clock.elapsed() < search_budget and best:
-            before = inc.objective
-            pool = [c for _, c in best[:pool_n]]
-            neigh = []
-            for c in pool:
-                neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
-            take(search.evaluate(neigh))
-            rounds += 1
-            if inc.objective < before * (1 - 1e-9):
-                continue
-            if si + 1 < len(steps):
-                si += 1
-            else:
-                converged = True
-                break
-        stats = {"qps_evaluated": search.qps, "rounds": rounds, "search_converged": converged,
-                 "search_s": clock.elapsed(), "history": list(inc.history)}
+        try:
+            take(search.evaluate(cands))
+            steps = [8, 4, 2, 1]
+            si = 0
+            while clock.elapsed() < search_budget and best:
+                before = inc.objective
+                pool = [c for _, c in best[:pool_n]]
+                neigh = []
+                for c in pool:
+                    neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
+                take(search.evaluate(neigh))
+                rounds += 1
+                if inc.objective < before * (1 - 1e-9):
+                    continue
+                if si + 1 < len(steps):
+                    si += 1
+                else:
+                    converged = True
+                    break
+        except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
+            interrupted = True
+        stats = {"interrupted": interrupted, "qps_evaluated": search.qps, "rounds": rounds,
+                 "search_converged": converged, "search_s": clock.elapsed(),
+                 "history": list(inc.history)}
         if not inc.found:
             return Plan("", "batched-lns", "no_solution", stats=stats)
         exact = solve_fixed(problem, inc.regions)
         if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
             inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
         stats["search_objective"] = inc.objective
-        status, lower = "feasible", None
+        status, lower, m = "feasible", None, None
         left = clock.left() - 0.3
-        if certify and left >= 2.0:
+        if certify and left >= 2.0 and not interrupted:
             from jaxlns.miqp import solve_miqp
 
             bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps, phase="MIQP")
-            m = solve_miqp(problem, time_limit=left, warm_start=inc.regions)
+            try:
+                m = solve_miqp(problem, time_limit=left, warm_start=inc.regions)
+            except KeyboardInterrupt:
+                m = None
+                stats["interrupted"] = True
+        if m is not None:
+            stats["interrupted"] |= bool(m.stats.get("interrupted"))
             stats["miqp"] = {"status": m.status, "objective": m.objective,
                              "lower_bound": m.lower_bound, "gap": m.gap,
                              "nodes": m.stats.get("nodes"), "error": m.stats.get("error")}

@@ -31,6 +31,7 @@ def solve(problem: Problem, req) -> Plan:
     inc = Incumbent(t0=clock.t0)
     bar = Progress(req.progress, "gar-lns", req.time_limit)
     restarts = subs = failed_paths = 0
+    interrupted = False
     try:
         while clock.left() > 0.3:
             if restarts == 0 and req.regions is not None:
@@ -57,9 +58,11 @@ def solve(problem: Problem, req) -> Plan:
                     inc.offer(r.regions, r.objective, r.x, r.u)
                 bar.update(clock.elapsed(), best=inc.objective, restarts=restarts)
             failed_paths += not feasible
+    except KeyboardInterrupt:  # SIGINT/SIGTERM: hand back the incumbent
+        interrupted = True
     finally:
         bar.close()
-    stats = {"restarts": restarts, "sub_miqps": subs, "window": window,
+    stats = {"interrupted": interrupted, "restarts": restarts, "sub_miqps": subs, "window": window,
              "paths_without_plan": failed_paths, "history": inc.history}
     if not inc.found:
         return Plan("", "gar-lns", "no_solution", stats=stats)

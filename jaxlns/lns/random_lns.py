@@ -38,6 +38,7 @@ def solve(problem: Problem, req) -> Plan:
     bar = Progress(req.progress, "random-lns", req.time_limit)
     size = max(1, int(round(frac * K)))
     rounds = subs = improved = 0
+    interrupted = False
     try:
         while clock.left() > 0.3:
             perm = rng.permutation(K)
@@ -53,10 +54,12 @@ def solve(problem: Problem, req) -> Plan:
                     improved += 1
                 bar.update(clock.elapsed(), best=inc.objective, subMIQPs=subs)
             rounds += 1
+    except KeyboardInterrupt:  # SIGINT/SIGTERM: hand back the incumbent
+        interrupted = True
     finally:
         bar.close()
-    stats = {"rounds": rounds, "sub_miqps": subs, "improvements": improved,
-             "subset_size": size, "history": inc.history}
+    stats = {"interrupted": interrupted, "rounds": rounds, "sub_miqps": subs,
+             "improvements": improved, "subset_size": size, "history": inc.history}
     if not inc.found:
         return Plan("", "random-lns", "no_solution", stats=stats)
     return Plan("", "random-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
