@@ -304,6 +304,12 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
         scip_status = model.getStatus()
         stats["solver_status"] = scip_status
         stats["nodes"] = int(model.getNNodes())
+        # when each incumbent was found (SCIP's clock, from the start of its solve)
+        try:
+            sols = sorted((model.getSolTime(q), model.getSolObjVal(q)) for q in model.getSols())
+            stats["incumbents"] = [(build_s + t, v) for t, v in sols]
+        except Exception:  # not every SCIP build keeps them
+            pass
         has_sol = model.getNSols() > 0
         lb = float(model.getDualbound()) if scip_status != "infeasible" else None
         proven = scip_status in ("optimal", "gaplimit")
