@@ -221,6 +221,7 @@ def _warm_scip_class():
             super().__init__()
             self._warm = warm
             self._deadline = deadline
+            self.last_model = None
 
         def name(self):
             return "JAXLNS_SCIP"
@@ -228,6 +229,7 @@ def _warm_scip_class():
         def _solve(self, model, variables, constraints, data, dims):
             import cvxpy.settings as cs
 
+            self.last_model = model
             sol = super()._solve(model, variables, constraints, data, dims)
             # stopped by Ctrl-C with an incumbent: cvxpy calls that an error; it is a solution
             if model.getStatus() == "userinterrupt" and model.getNSols() > 0 and "primal" in sol:
@@ -299,8 +301,15 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
             else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals},
             deadline,
         )
-        prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
-        model = prob.solver_stats.extra_stats["model"]
+        try:
+            prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
+            model = prob.solver_stats.extra_stats["model"]
+        except cp.error.SolverError:
+            # cvxpy raises when SCIP stops without a solution (time limit, interrupt); the
+            # SCIP model still says what happened
+            model = inst.last_model
+            if model is None:
+                raise
         scip_status = model.getStatus()
         stats["solver_status"] = scip_status
         stats["nodes"] = int(model.getNNodes())
@@ -310,8 +319,10 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
             stats["incumbents"] = [(build_s + t, v) for t, v in sols]
         except Exception:  # not every SCIP build keeps them
             pass
-        has_sol = model.getNSols() > 0
+        has_sol = model.getNSols() > 0 and x.value is not None
         lb = float(model.getDualbound()) if scip_status != "infeasible" else None
+        if lb is not None:  # SCIP's infinity means no bound; u'Ru >= 0 bounds it below
+            lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 else max(lb, 0.0)
         proven = scip_status in ("optimal", "gaplimit")
         infeasible = scip_status == "infeasible"
     elif solver == "GUROBI":
