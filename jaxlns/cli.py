@@ -55,11 +55,15 @@ def _int(name: str, minimum: int | None = None):
 
 def _regions(s: str) -> list[int]:
     try:
-        return [int(t) for t in s.replace(" ", "").split(",") if t != ""]
+        out = [int(t) for t in s.replace(" ", "").split(",") if t != ""]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"--regions must be comma-separated integers like 0,0,1,2, got {s[:40]!r}"
         ) from None
+    big = [v for v in out if abs(v) >= 2**31]  # numpy would make an object array of them
+    if big:
+        raise argparse.ArgumentTypeError(f"{str(big[0])[:20]} is not a region index")
+    return out
 
 
 def _out_path(path: str, flag: str = "--out") -> Path:
@@ -310,6 +314,11 @@ def _compilation_cache() -> None:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+def _one_line(msg: str) -> str:
+    """A message as exactly one line: a file name or argument may hold a line break."""
+    return msg.replace("\r", "\\r").replace("\n", "\\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
@@ -325,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         return args.func(args)
     except (BadInput, ProblemError) as e:
-        print(f"jaxlns: error: {e}", file=sys.stderr)
+        print(f"jaxlns: error: {_one_line(str(e))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("jaxlns: interrupted", file=sys.stderr)
@@ -335,8 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         if os.environ.get("JAXLNS_DEBUG"):
             raise
-        msg = str(e).splitlines()[0] if str(e) else ""
-        print(f"jaxlns: internal error: {type(e).__name__}: {msg}", file=sys.stderr)
+        print(f"jaxlns: internal error: {type(e).__name__}: {_one_line(str(e))[:300]}",
+              file=sys.stderr)
         return EXIT_INTERNAL
 
 

@@ -128,7 +128,10 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         v = d.get(k)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
             fail(k, "must be a number or null")
-        nums[k] = None if v is None else float(v)
+        try:
+            nums[k] = None if v is None else float(v)
+        except OverflowError:  # a JSON integer beyond float range
+            fail(k, "magnitude exceeds the float range")
     arrays = {}
     for k in ("regions", "x", "u"):
         v = d.get(k)
@@ -137,10 +140,11 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
             continue
         try:
             a = np.array(v, dtype=float)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OverflowError):
             fail(k, "must be a (nested) list of numbers")
         if k == "regions":
-            if a.ndim != 1 or not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            if a.ndim != 1 or not np.all(np.isfinite(a)) or np.any(a != np.round(a)) \
+                    or np.any(np.abs(a) > 2**31):
                 fail(k, "must be a list of integers")
             a = a.astype(int)
         elif a.ndim != 2:
@@ -222,39 +226,47 @@ def check_plan(problem: Problem, plan: Plan) -> CheckReport:
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
         return CheckReport(False, ("x or u holds a NaN or infinite value",), m)
 
+    # every test below is written "not (measure <= tol)": a NaN from overflow (inf - inf)
+    # must fail, never pass
     scale = 1.0 + float(np.max(np.abs(x)))
-    m["dynamics"] = float(np.max(np.abs(trapezoid_residual(problem, x, u)), initial=0.0)) / scale
-    if m["dynamics"] > TOL_DYN:
+    with np.errstate(over="ignore", invalid="ignore"):
+        res = trapezoid_residual(problem, x, u)
+    m["dynamics"] = float(np.max(np.abs(res), initial=0.0)) / scale
+    if not m["dynamics"] <= TOL_DYN:
         fails.append(f"trapezoid dynamics residual {m['dynamics']:.3g} (scaled) > {TOL_DYN:g}")
     m["boundary"] = float(
         max(np.max(np.abs(x[0] - problem.x0)), np.max(np.abs(x[-1] - problem.xf)))
     )
-    if m["boundary"] > TOL_BOUNDARY:
+    if not m["boundary"] <= TOL_BOUNDARY:
         fails.append(f"boundary state error {m['boundary']:.3g} > {TOL_BOUNDARY:g}")
     if problem.u_max is not None:
         m["u_bound"] = float(np.max(np.abs(u)) - problem.u_max)
-        if m["u_bound"] > TOL_BOUND:
+        if not m["u_bound"] <= TOL_BOUND:
             fails.append(f"|u| exceeds u_max = {problem.u_max:g} by {m['u_bound']:.3g}")
     if problem.v_max is not None and nx > 2:
         m["v_bound"] = float(np.max(np.abs(x[:, 2:])) - problem.v_max)
-        if m["v_bound"] > TOL_BOUND:
+        if not m["v_bound"] <= TOL_BOUND:
             fails.append(f"|x[k>=2]| exceeds v_max = {problem.v_max:g} by {m['v_bound']:.3g}")
-    viol = region_violation(problem, s, x)
+    with np.errstate(over="ignore", invalid="ignore"):
+        viol = region_violation(problem, s, x)
     m["region"] = float(viol.max())
-    if m["region"] > TOL_REGION:
-        k = int(np.argmax(viol))
+    if not m["region"] <= TOL_REGION:
+        k = int(np.argmax(np.where(np.isnan(viol), np.inf, viol)))
         fails.append(
             f"assignment entry {k} (region {int(s[k])}) is violated by {m['region']:.3g} "
             f"> {TOL_REGION:g}"
         )
-    true_obj = objective(problem, u)
+    with np.errstate(over="ignore", invalid="ignore"):
+        true_obj = objective(problem, u)
     m["objective_true"] = true_obj
-    if plan.objective is None or not math.isfinite(plan.objective):
+    if not math.isfinite(true_obj):
+        fails.append(f"sum u'Ru = {true_obj} is not finite (u is out of range)")
+    elif plan.objective is None or not math.isfinite(plan.objective):
         fails.append("the stated objective is missing")
     else:
         err = abs(plan.objective - true_obj)
         m["objective_rel_err"] = err / max(abs(true_obj), 1e-300)
-        if err > TOL_OBJECTIVE * max(abs(true_obj), abs(plan.objective)) + 1e-300:
+        if not err <= TOL_OBJECTIVE * max(abs(true_obj), abs(plan.objective)) + 1e-300:
             fails.append(
                 f"stated objective {plan.objective:.9g} differs from sum u'Ru = {true_obj:.9g}"
             )

@@ -201,7 +201,10 @@ class _Checker:
     def number(self, v: Any, field: str, *, positive: bool = False) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             self.fail(field, f"must be a number, got {_kind(v)}")
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # a JSON integer beyond float range, e.g. 10**400
+            self.fail(field, "magnitude exceeds the float range")
         if not math.isfinite(v):
             self.fail(field, f"must be finite, got {v}")
         if abs(v) > MAX_ABS:
@@ -304,9 +307,10 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
         ck.fail("R", "must be positive definite")
 
     T = d.get("T")
-    if isinstance(T, bool) or not isinstance(T, (int, float)) or T != int(T):
+    if isinstance(T, float) and math.isfinite(T) and T.is_integer():
+        T = int(T)
+    if isinstance(T, bool) or not isinstance(T, int):
         ck.fail("T", f"must be an integer, got {_kind(T)}")
-    T = int(T)
     if T < 2:
         ck.fail("T", f"must be >= 2, got {T}")
     if T > 100_000:
@@ -372,11 +376,18 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         ck.fail("seed", f"must be an integer, got {_kind(seed)}")
 
+    extra = {k: v for k, v in d.items() if k not in _KNOWN}
+    for k, v in extra.items():  # kept and written back: must stay plain, finite JSON
+        try:
+            json.dumps(v, allow_nan=False)
+        except (ValueError, TypeError, RecursionError) as e:
+            ck.fail(str(k), f"unknown field kept as read must be finite JSON ({e})")
+
     return Problem(
         regions=tuple(regions), A=_readonly(A), B=_readonly(B), R=_readonly(R), T=T, dt=dt,
         x0=_readonly(x0), xf=_readonly(xf), u_max=u_max, v_max=v_max, safety=safety,
         obstacles=tuple(obstacles), name=name, family=family, seed=seed,
-        extra={k: v for k, v in d.items() if k not in _KNOWN},
+        extra=extra,
     )
 
 
@@ -449,6 +460,8 @@ def read_json(path: str | Path, what: str = "file") -> Any:
         raise ProblemError(path, "", "is not UTF-8 text") from None
     except OSError as e:
         raise ProblemError(path, "", f"cannot be read ({e.strerror})") from None
+    except ValueError as e:  # e.g. an embedded NUL byte in the path
+        raise ProblemError(path.replace("\0", "\\0"), "", f"cannot be read ({e})") from None
     try:
         return json.loads(text, parse_constant=_reject_constant)
     except (ValueError, RecursionError) as e:
