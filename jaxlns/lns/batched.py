@@ -84,6 +84,9 @@ class _Search:
         Returns ``[(objective, candidate, x, u)]`` for the feasible ones."""
         fresh, arrays = [], []
         for c in cands:
+            if not _valid_sw(c.sw, self.K) or len(set(c.path)) != len(c.path) \
+                    or len(c.sw) != len(c.path) - 1:
+                continue
             a = assignment(self.p, c)
             key = a.astype(np.int16).tobytes()
             if key in self.seen:
@@ -151,6 +154,53 @@ class _Search:
             out += self._splices(c, o)
         return [n for n in out if _valid_sw(n.sw, K) and len(set(n.path)) == len(n.path)]
 
+    def slack_moves(self, c: Candidate, x: np.ndarray) -> list[Candidate]:
+        """Switch times the trajectory ``x`` of ``c`` already allows: for each switch between
+        regions ``a`` and ``b``, the earliest and latest positions at which every entry between
+        them lies in the region it would get. ``x`` stays feasible for each such assignment, so
+        each candidate's QP optimum is at most ``c``'s: moves that never go uphill."""
+        p = x[:, :2]
+        K, path, sw = self.K, c.path, list(c.sw)
+        if not sw:
+            return []
+        inside = {r: np.all(p @ self.p.regions[r].A.T - self.p.regions[r].b <= 1e-9, axis=1)
+                  for r in set(path)}
+        if self.p.safety == "segment":
+            ok = {r: v[:-1] & v[1:] for r, v in inside.items()}
+        else:
+            ok = inside
+        early, late = [], []
+        for j in range(len(sw)):
+            a, b = path[j], path[j + 1]
+            lo = (sw[j - 1] if j > 0 else 0) + 1
+            hi = (sw[j + 1] if j + 1 < len(sw) else K) - 1
+            e = sw[j]
+            while e - 1 >= lo and ok[b][e - 1]:
+                e -= 1
+            late_j = sw[j]
+            while late_j + 1 <= hi and ok[a][late_j]:
+                late_j += 1
+            early.append(e)
+            late.append(late_j)
+        out = []
+        for j in range(len(sw)):
+            for v in {early[j], late[j], (early[j] + late[j]) // 2}:
+                if v != sw[j]:
+                    s2 = sw.copy()
+                    s2[j] = v
+                    out.append(Candidate(path, tuple(s2)))
+        for combo in (early, late, [(e + lt) // 2 for e, lt in zip(early, late)]):
+            out.append(Candidate(path, tuple(combo)))
+        return out
+
+    def perturb(self, c: Candidate, step: int, n: int) -> list[Candidate]:
+        """``n`` random moves of all switch times at once, each by up to ``step``."""
+        if not c.sw:
+            return []
+        sw = np.array(c.sw)
+        d = self.rng.integers(-step, step + 1, size=(n, len(sw)))
+        return [Candidate(c.path, tuple(int(v) for v in np.sort(sw + di))) for di in d]
+
     def _reroutes(self, c: Candidate, span: int = 3, alts: int = 3) -> list[Candidate]:
         out = []
         path, sw = c.path, list(c.sw)
@@ -214,12 +264,18 @@ def solve(problem: Problem, req) -> Plan:
     best: list[tuple[float, Candidate]] = []
     bar = Progress(req.progress, "batched-lns", req.time_limit)
 
+    traj: dict[Candidate, np.ndarray] = {}
+
     def take(results):
         nonlocal best
         for obj, c, x, u in results:
             inc.offer(assignment(problem, c), obj, x, u)
             best.append((obj, c))
+            traj[c] = x
         best = sorted(set(best), key=lambda t: t[0])[: max(pool_n, 8)]
+        for c in list(traj):
+            if all(c != b for _, b in best):
+                del traj[c]
         bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
 
     cands = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
@@ -243,7 +299,9 @@ def solve(problem: Problem, req) -> Plan:
                 pool = [c for _, c in best[:pool_n]]
                 neigh = []
                 for c in pool:
+                    neigh += search.slack_moves(c, traj[c])
                     neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
+                    neigh += search.perturb(c, steps[si], n=16)
                 take(search.evaluate(neigh))
                 rounds += 1
                 if inc.objective < before * (1 - 1e-9):
