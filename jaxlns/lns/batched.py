@@ -79,53 +79,62 @@ class _Search:
         self._solve = solve_fixed_batch
         self._opts = {k: v for k, v in options.items() if k in _BATCH_OPTION_NAMES}
 
-    def evaluate(self, cands: list[Candidate]):
+    def evaluate(self, cands: list[Candidate], stop=lambda: False, on_batch=None):
         """Objectives of new candidates (inf where infeasible); already seen ones are skipped.
-        Returns ``[(objective, candidate, x, u)]`` for the feasible ones."""
-        fresh, arrays = [], []
+        Batches are launched until ``stop()`` says the time is up; ``on_batch(results)`` sees
+        each batch's results as they come. Returns ``[(objective, candidate, x, u)]`` for the
+        feasible ones."""
+        fresh, arrays, keys = [], [], set()
         for c in cands:
             if not _valid_sw(c.sw, self.K) or len(set(c.path)) != len(c.path) \
                     or len(c.sw) != len(c.path) - 1:
                 continue
             a = assignment(self.p, c)
             key = a.astype(np.int16).tobytes()
-            if key in self.seen:
+            if key in self.seen or key in keys:
                 continue
-            self.seen[key] = np.inf
+            keys.add(key)
             fresh.append(c)
             arrays.append(a)
         out = []
         for i in range(0, len(fresh), self.batch):
+            if i > 0 and stop():
+                break
             part = np.array(arrays[i : i + self.batch])
             n = len(part)
             if n < self.batch:  # pad: one shape, one compilation
                 part = np.concatenate([part, np.repeat(part[-1:], self.batch - n, axis=0)])
             res = self._solve(self.p, part, chunk=self.batch, **self._opts)
             self.qps += n
+            got = []
             for j in range(n):
                 obj = float(res.objective[j]) if res.feasible[j] else np.inf
                 self.seen[arrays[i + j].astype(np.int16).tobytes()] = obj
                 if np.isfinite(obj):
-                    out.append((obj, fresh[i + j], res.x[j], res.u[j]))
+                    got.append((obj, fresh[i + j], res.x[j], res.u[j]))
+            if on_batch is not None:
+                on_batch(got)
+            out += got
         return out
 
     # -- candidate generators ----------------------------------------------------------------
-    def initial(self, n_paths: int, per_path: int) -> list[Candidate]:
+    def initial(self, n_paths: int, per_path: int):
+        """``(defaults, jitters)``: each path with its distance-proportional switch times, and
+        ``per_path - 1`` random jitters of each."""
         paths = [tuple(p) for p in simple_paths(self.p, max_paths=n_paths)]
         for _ in range(n_paths):
             rp = random_path(self.p, self.rng, graph=self.G)
             if rp is not None and tuple(rp) not in paths:
                 paths.append(tuple(rp))
         paths = [p for p in paths if len(p) <= self.K]
-        out = []
-        for path in paths:
-            sw = _default_sw(self.p, path)
-            out.append(Candidate(path, sw))
-            for _ in range(per_path - 1):
-                j = _jitter(self.rng, sw, self.K, scale=0.3)
+        defaults = [Candidate(path, _default_sw(self.p, path)) for path in paths]
+        jitters = []
+        for _ in range(per_path - 1):
+            for c in defaults:
+                j = _jitter(self.rng, c.sw, self.K, scale=0.3)
                 if j is not None:
-                    out.append(Candidate(path, j))
-        return out
+                    jitters.append(Candidate(c.path, j))
+        return defaults, jitters
 
     def neighbours(self, c: Candidate, others: list[Candidate], step: int) -> list[Candidate]:
         K, out = self.K, []
@@ -246,7 +255,7 @@ _BATCH_OPTION_NAMES = ("rho", "alpha", "iters", "k_active", "k_warm", "rounds", 
 
 
 def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``batch`` (candidates per batched call, default 256), ``paths``
+    """``req.options``: ``batch`` (candidates per batched call, default 64), ``paths``
     (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
     samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
     default 4), ``certify`` (run Clarabel + the warm-started MIQP in the time left, default
@@ -256,7 +265,7 @@ def solve(problem: Problem, req) -> Plan:
     clock = Clock(req.time_limit)
     opts = req.options
     rng = np.random.default_rng(req.seed)
-    batch = int(opts.get("batch", 256))
+    batch = int(opts.get("batch", 64))
     pool_n = int(opts.get("pool", 4))
     certify = bool(opts.get("certify", True))
     search = _Search(problem, batch, rng, opts)
@@ -278,39 +287,52 @@ def solve(problem: Problem, req) -> Plan:
                 del traj[c]
         bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
 
-    cands = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
+    defaults, jitters = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
     if req.regions is not None:
         r = np.asarray(req.regions)
         cut = np.flatnonzero(np.diff(r)) + 1
         path = tuple(int(v) for v in np.r_[r[0], r[cut]])
         if len(set(path)) == len(path):
-            cands.insert(0, Candidate(path, tuple(int(k) for k in cut)))
+            defaults.insert(0, Candidate(path, tuple(int(k) for k in cut)))
     # reserve time for certification: the search may use the first 40% (it usually converges
     # far sooner), leaving the rest to the MIQP
     search_budget = req.time_limit * (0.4 if certify else 0.95)
     rounds, converged, interrupted = 0, False, False
+
+    def local_search() -> bool:
+        """Neighbourhood rounds from the pool until no move size improves; True when it
+        converged (rather than ran out of time)."""
+        nonlocal rounds
+        steps, si = [8, 4, 2, 1], 0
+        while clock.elapsed() < search_budget and best:
+            before = inc.objective
+            pool = [c for _, c in best[:pool_n]]
+            neigh = []
+            for c in pool:
+                neigh += search.slack_moves(c, traj[c])
+                neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
+                neigh += search.perturb(c, steps[si], n=16)
+            search.evaluate(neigh, out_of_time, take)
+            rounds += 1
+            if inc.objective < before * (1 - 1e-9):
+                continue
+            if si + 1 == len(steps):
+                return True
+            si += 1
+        return False
+
     try:
         try:
-            take(search.evaluate(cands))
-            steps = [8, 4, 2, 1]
-            si = 0
-            while clock.elapsed() < search_budget and best:
+            out_of_time = lambda: clock.elapsed() >= search_budget  # noqa: E731
+            # every path's default switch times, then local search from the best: a good
+            # plan early; then random switch-time jitters of every path, to diversify
+            search.evaluate(defaults, out_of_time, take)
+            converged = local_search()
+            if converged and clock.elapsed() < search_budget:
                 before = inc.objective
-                pool = [c for _, c in best[:pool_n]]
-                neigh = []
-                for c in pool:
-                    neigh += search.slack_moves(c, traj[c])
-                    neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
-                    neigh += search.perturb(c, steps[si], n=16)
-                take(search.evaluate(neigh))
-                rounds += 1
+                search.evaluate(jitters, out_of_time, take)
                 if inc.objective < before * (1 - 1e-9):
-                    continue
-                if si + 1 < len(steps):
-                    si += 1
-                else:
-                    converged = True
-                    break
+                    converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True
         stats = {"interrupted": interrupted, "qps_evaluated": search.qps, "rounds": rounds,
