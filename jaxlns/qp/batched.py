@@ -7,29 +7,26 @@ For every row ``s`` of ``regions`` (B, n_assign) the fixed-assignment subproblem
     x_0 = x0,\\ x_{T-1} = xf,\\ |u| \\le u_{max},\\ |x_{k\\ge2}| \\le v_{max},\\
     p \\in R_{s_t}\\ \\text{for the points of every assignment entry}
 
-is solved in two stages, both with the batch as the wide (last) array axis:
+is solved by a **dual active-set method** (Goldfarb-Idnani) on the Green's function of the
+*unconstrained* equality QP. That QP (dynamics and boundary states only) is the same for every
+sequence: its Riccati gains, its optimum ``y*`` and its (T·ny)² Green's function ``Gpos``
+(``y = y* - Gpos f`` for a force ``f`` on ``y``) are computed once per problem on the host.
+Every sequence starts from ``y*`` with an empty active set; each iteration takes the most violated
+constraint and raises its multiplier while the active set stays tight, dropping a multiplier that
+reaches zero. The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
+rank-one updates (O(k²) per step, one ``k``-row gather of ``Gpos``), and the trajectory of the
+multipliers is one exact linear pass (``lax.scan`` over time) with forces ``C_J' λ``. Multipliers
+stay ``>= 0``, so when nothing is violated the point satisfies KKT: it is the QP optimum
+(``converged``). All arrays have the batch as the last (wide) axis; when few sequences remain
+live they are moved to a batch a quarter the size (down to 16), so a handful of hard or
+infeasible sequences never make the whole batch iterate.
 
-1. **ADMM** (OSQP-style splitting, fixed ``rho``, over-relaxation ``alpha``). The split
-   variable holds one copy of the position for every (assignment entry, point) and the boxed
-   states/controls; its projection is the exact Euclidean projection onto a convex polygon
-   (inside test, else nearest point on the edges) or a clip. The other update is an
-   equality-constrained LQ tracking problem whose Hessian is *the same for every sequence*:
-   its Riccati gains are factored once on the host, and each iteration runs one backward and
-   one forward linear pass (``lax.scan`` over time) on ``(dim, B)`` slices, with the terminal
-   state ``x_{T-1} = xf`` enforced by a multiplier whose response is precomputed.
-2. **Active-set polish** (primal-dual active set, fixed rounds). The active constraints guessed
-   from the ADMM duals are imposed as equalities: with ``Gpos`` the (T·ny)² Green's function of
-   the *unconstrained* equality QP (host, once per problem), the multipliers solve the small
-   Schur system ``(C_J Gpos C_J') λ = C_J v* - d_J`` (k×k per sequence, gathered from
-   ``Gpos``), and the trajectory is one exact linear pass with forces ``C_J'λ``. Rounds add
-   violated constraints and drop negative multipliers; ``converged`` means KKT holds
-   (primal feasible, ``λ >= 0``), so the objective is the QP optimum.
-
-Every candidate trajectory (each polish round and the ADMM iterate) is re-checked with the exact
-rule of SPEC §1 (trapezoid residual / (1+max|x|), boundary, bounds, ``A_i p - b_i``, all at
-0.9·1e-5 so rounding never disagrees with :func:`jaxlns.plan.check_plan`); the cheapest valid
-one is returned, and a sequence with none is ``feasible=False``, ``objective=inf``. Infeasible
-assignments (jumps between disjoint regions, goal out of reach) therefore never pass.
+The returned trajectory is re-checked with the exact rule of SPEC §1 (trapezoid residual /
+(1+max|x|), boundary, bounds, ``A_i p - b_i``, all at 0.9·1e-5 so rounding never disagrees with
+:func:`jaxlns.plan.check_plan`); a sequence that fails it is ``feasible=False``,
+``objective=inf``. Infeasible assignments (jumps between disjoint regions, goal out of reach)
+therefore never pass: they are screened (end points, region overlaps), found by the dual method
+(no dual step possible), or fail the check.
 
 Importing this module turns on ``jax_enable_x64``: the solver runs in float64 by default.
 """
@@ -64,22 +61,14 @@ _DEBUG = False
 class BatchOptions:
     """Solver settings (hashable: they are static arguments of the jitted solver).
 
-    rho:     ADMM penalty, relative to the problem's own scale (1/median Green's diagonal)
-    alpha:   over-relaxation in (0, 2)
-    iters:   ADMM iterations (fixed cap)
-    k_active: active constraints the polish can impose per sequence (slots)
-    k_warm:  slots filled from the ADMM guess before the dual active-set iterations
-    rounds:  dual active-set iterations of the polish (fixed cap)
+    k_active: active constraints the dual active-set method can hold per sequence (slots)
+    rounds:  dual active-set iterations (cap for the whole batch)
     chunk:   largest batch solved in one call; larger batches are split
     shard:   spread the batch over all local devices (jax.sharding) when there are several
     """
 
-    rho: float = 1.0
-    alpha: float = 1.6
-    iters: int = 60
     k_active: int = 48
-    k_warm: int = 32
-    rounds: int = 40
+    rounds: int = 100
     chunk: int = 1024
     shard: bool = True
 
@@ -92,7 +81,7 @@ class BatchResult(NamedTuple):
     violation: (B,) largest violation of the returned trajectory (dynamics scaled as in §1)
     x, u:      (B, T, nx), (B, T, nu)
     converged: (B,) bool, the polish proved optimality (KKT, multipliers >= 0)
-    iterations: (B,) ADMM iterations + polish rounds used
+    iterations: (B,) dual active-set iterations used
     """
 
     objective: np.ndarray
@@ -231,12 +220,9 @@ class SolverData(NamedTuple):
     """Everything the jitted solver needs about one problem (device arrays)."""
 
     pa: ProblemArrays
-    admm: Gains  # Riccati of the ADMM x-update (weights rho)
-    base: Gains  # Riccati of the unconstrained equality QP (weights 0), for the polish
+    base: Gains  # Riccati of the unconstrained equality QP (weights 0)
     Gpos: jnp.ndarray  # (T*ny, T*ny) response of y to a unit force on y (PSD)
     vstar: jnp.ndarray  # (T*ny,) unconstrained optimum, y flattened t-major
-    w_pos: jnp.ndarray  # () rho on each position copy
-    w_box: jnp.ndarray  # (ny,) rho on the boxed components (0 where unbounded)
     lo: jnp.ndarray  # (ny,) box bounds of y_t
     hi: jnp.ndarray
     overlap: jnp.ndarray  # (N, N) bool, regions i and j intersect
@@ -287,133 +273,56 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     Gpos = 0.5 * (Gpos + Gpos.T)
     vx, vu = _np_pass(base, np.zeros((T, ny, 1)))
     vstar = np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1)
-    # the problem's own scale: typical response of a position to a unit force
-    d = np.diag(Gpos).reshape(T, ny)
-    scale_pos = 1.0 / max(np.median(d[1:-1, :2]), 1e-300)
     lo = np.full(ny, -np.inf)
     hi = np.full(ny, np.inf)
-    w_box = np.zeros(ny)
     if np.isfinite(pa.v_max) and nx > 2:
         lo[2:nx], hi[2:nx] = -pa.v_max, pa.v_max
-        w_box[2:nx] = opts.rho / max(np.median(d[1:-1, 2:nx]), 1e-300)
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
-        w_box[nx:] = opts.rho / max(np.median(d[:, nx:]), 1e-300)
-    w_pos = opts.rho * scale_pos
-    W = np.tile(w_box, (T, 1))
-    cnt = np.zeros(T)
-    if n_pts == 2:
-        cnt[:-1] += 1
-        cnt[1:] += 1
-    else:
-        cnt += 1
-    W[:, :2] = w_pos * cnt[:, None]
-    admm = _riccati(pa, W)
-    data = SolverData(
-        pa=pa, admm=admm, base=base, Gpos=Gpos, vstar=vstar, w_pos=np.array(w_pos),
-        w_box=w_box, lo=lo, hi=hi, overlap=_overlap(problem),
-    )
+    data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
+                      overlap=_overlap(problem))
     data = jax.tree_util.tree_map(jnp.asarray, data)
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, opts=opts)
 
 
 # ---------------------------------------------------------------------------------------------
-# device side
+# device side (batch = last axis everywhere)
 # ---------------------------------------------------------------------------------------------
-class _Regions(NamedTuple):
-    """The assigned regions gathered per (entry, facet, batch)."""
+class _Reg(NamedTuple):
+    """Facets of the assigned region of every entry: ``A0 p_x + A1 p_y <= b``, (n, m, B)."""
 
-    A: jnp.ndarray  # (n_assign, m, 2, B)
-    b: jnp.ndarray  # (n_assign, m, B)
-    v: jnp.ndarray  # (n_assign, m, 2, B) vertices
-    e: jnp.ndarray  # (n_assign, m, 2, B) edges v_{j+1} - v_j
-    ie2: jnp.ndarray  # (n_assign, m, B) 1 / |e|^2 (0 for padded edges)
+    A0: jnp.ndarray
+    A1: jnp.ndarray
+    b: jnp.ndarray
 
 
-def _gather_regions(pa: ProblemArrays, s: jnp.ndarray) -> _Regions:
-    """``s``: (n_assign, B) int."""
-    verts = pa.verts
-    edges = jnp.roll(verts, -1, axis=1) - verts
-    e2 = jnp.sum(edges**2, axis=-1)
-    ie2 = jnp.where(e2 > 0, 1.0 / jnp.where(e2 > 0, e2, 1.0), 0.0)
+def _gather_regions(pa: ProblemArrays, s: jnp.ndarray) -> _Reg:
+    """``s``: (n_assign, B) int (one gather per call, outside the iterations)."""
 
-    def g3(a):  # (N, m, 2) -> (n, m, 2, B)
-        return jnp.transpose(a[s], (0, 2, 3, 1))
-
-    def g2(a):  # (N, m) -> (n, m, B)
+    def g(a):  # (N, m) -> (n, m, B)
         return jnp.transpose(a[s], (0, 2, 1))
 
-    return _Regions(A=g3(pa.facets_A), b=g2(pa.facets_b), v=g3(verts), e=g3(edges), ie2=g2(ie2))
+    return _Reg(A0=g(pa.facets_A[:, :, 0]), A1=g(pa.facets_A[:, :, 1]), b=g(pa.facets_b))
 
 
-def _project_polygon(reg: _Regions, q: jnp.ndarray) -> jnp.ndarray:
-    """Euclidean projection of points ``q``: (n, P, 2, B) onto their entry's polygon."""
-    val = jnp.einsum("nmkb,npkb->npmb", reg.A, q) - reg.b[:, None]
-    inside = jnp.max(val, axis=2) <= 0.0  # (n, P, B)
-    v = reg.v[:, None]
-    e = reg.e[:, None]
-    d = q[:, :, None] - v  # (n, P, m, 2, B)
-    tt = jnp.clip(jnp.sum(d * e, axis=3) * reg.ie2[:, None], 0.0, 1.0)  # (n, P, m, B)
-    c = v + tt[:, :, :, None] * e
-    dist = jnp.sum((q[:, :, None] - c) ** 2, axis=3)
-    j = jnp.argmin(dist, axis=2)  # (n, P, B)
-    best = jnp.take_along_axis(c, j[:, :, None, None], axis=2)[:, :, 0]
-    return jnp.where(inside[:, :, None], q, best)
-
-
-def _copies(st: _Static, x: jnp.ndarray) -> jnp.ndarray:
-    """Positions of every (entry, point): (n_assign, P, 2, B)."""
-    p = x[:, :2]
+def _copies(st: _Static, p: jnp.ndarray) -> jnp.ndarray:
+    """Position component ``p`` (T, B) at every (entry, point): (n_assign, P, B)."""
     if st.n_pts == 2:
         return jnp.stack([p[:-1], p[1:]], axis=1)
     return p[:, None]
 
 
-def _uncopy(st: _Static, c: jnp.ndarray) -> jnp.ndarray:
-    """Adjoint of :func:`_copies`: sum of the copies of each point, (T, 2, B)."""
-    if st.n_pts == 2:
-        z = jnp.zeros((st.T,) + c.shape[2:], c.dtype)
-        return z.at[:-1].add(c[:, 0]).at[1:].add(c[:, 1])
-    return c[:, 0]
+def _facet_values(st: _Static, reg: _Reg, x: jnp.ndarray) -> jnp.ndarray:
+    """``A_i p - b_i`` at every (entry, point, facet): (n_assign, P, m, B)."""
+    px, py = _copies(st, x[:, 0]), _copies(st, x[:, 1])
+    return (reg.A0[:, None] * px[:, :, None] + reg.A1[:, None] * py[:, :, None]
+            - reg.b[:, None])
 
 
-class _Admm(NamedTuple):
-    zc: jnp.ndarray  # (n, P, 2, B) projected position copies
-    wc: jnp.ndarray  # scaled duals
-    zb: jnp.ndarray  # (T, ny, B) projected boxed y
-    wb: jnp.ndarray
-    x: jnp.ndarray  # (T, nx, B) last x-update
-    u: jnp.ndarray
-
-
-def _admm(data: SolverData, st: _Static, reg: _Regions, nb: int) -> _Admm:
-    o = st.opts
-    T, nx, ny = st.T, st.nx, _ny(st)
-    dt = data.vstar.dtype
-    lo = data.lo[None, :, None]
-    hi = data.hi[None, :, None]
-    wb_ = data.w_box[None, :, None]
-    ystar = data.vstar.reshape(T, ny)[:, :, None] * jnp.ones((1, 1, nb), dt)
-    xs, us = ystar[:, :nx], ystar[:, nx:]
-    zc0 = _project_polygon(reg, _copies(st, xs))
-    s0 = _Admm(zc=zc0, wc=jnp.zeros_like(zc0), zb=jnp.clip(ystar, lo, hi),
-               wb=jnp.zeros_like(ystar), x=xs, u=us)
-
-    def step(s: _Admm, _):
-        hpos = -data.w_pos * _uncopy(st, s.zc - s.wc)
-        hy = -wb_ * (s.zb - s.wb)
-        hy = hy.at[:, :2].add(hpos)
-        x, u = lq_pass(data.admm, hy)
-        yc = _copies(st, x)
-        yb = jnp.concatenate([x, u], axis=1)
-        yc = o.alpha * yc + (1 - o.alpha) * s.zc
-        yb = o.alpha * yb + (1 - o.alpha) * s.zb
-        zc = _project_polygon(reg, yc + s.wc)
-        zb = jnp.clip(yb + s.wb, lo, hi)
-        return _Admm(zc=zc, wc=s.wc + yc - zc, zb=zb, wb=s.wb + yb - zb, x=x, u=u), None
-
-    s, _ = lax.scan(step, s0, None, length=o.iters)
-    return s
+def _mat(M: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
+    """``M @ x_t`` for x (T, n, B) with a tiny constant M, as broadcast products (XLA's CPU
+    batched dots are slow for these shapes)."""
+    return jnp.sum(M[None, :, :, None] * x[:, None, :, :], axis=2)
 
 
 class _Check(NamedTuple):
@@ -422,11 +331,11 @@ class _Check(NamedTuple):
     objective: jnp.ndarray  # (B,)
 
 
-def check_batch(data: SolverData, st: _Static, reg: _Regions, x, u) -> _Check:
+def check_batch(data: SolverData, st: _Static, reg: _Reg, x, u) -> _Check:
     """The validity rule of SPEC §1 in JAX, per sequence; x: (T, nx, B), u: (T, nu, B)."""
     pa = data.pa
     h = 0.5 * pa.dt
-    f = jnp.einsum("ij,tjb->tib", pa.A, x) + jnp.einsum("ij,tjb->tib", pa.B, u)
+    f = _mat(pa.A, x) + _mat(pa.B, u)
     res = x[1:] - x[:-1] - h * (f[1:] + f[:-1])
     scale = 1.0 + jnp.max(jnp.abs(x), axis=(0, 1))
     dyn = jnp.max(jnp.abs(res), axis=(0, 1)) / scale
@@ -434,241 +343,222 @@ def check_batch(data: SolverData, st: _Static, reg: _Regions, x, u) -> _Check:
                       jnp.max(jnp.abs(x[-1] - pa.xf[:, None]), axis=0))
     ub = jnp.max(jnp.abs(u), axis=(0, 1)) - pa.u_max
     vb = jnp.max(jnp.abs(x[:, 2:]), axis=(0, 1)) - pa.v_max if st.nx > 2 else -jnp.inf + 0 * dyn
-    q = _copies(st, x)
-    val = jnp.einsum("nmkb,npkb->npmb", reg.A, q) - reg.b[:, None]
-    rg = jnp.max(val, axis=(0, 1, 2))
+    rg = jnp.max(_facet_values(st, reg, x), axis=(0, 1, 2))
     c = CHECK_MARGIN
     finite = jnp.all(jnp.isfinite(x), axis=(0, 1)) & jnp.all(jnp.isfinite(u), axis=(0, 1))
     valid = (finite & (dyn <= c * TOL_DYN) & (bnd <= c * TOL_BOUNDARY) & (ub <= c * TOL_BOUND)
              & (vb <= c * TOL_BOUND) & (rg <= c * TOL_REGION))
     viol = jnp.maximum(jnp.maximum(dyn, bnd), jnp.maximum(jnp.maximum(ub, vb), rg))
     viol = jnp.where(finite, jnp.maximum(viol, 0.0), jnp.inf)
-    obj = jnp.einsum("tib,ij,tjb->b", u, pa.R, u)
+    obj = jnp.sum(u * _mat(pa.R, u), axis=(0, 1))
     return _Check(valid=valid, violation=viol, objective=obj)
 
 
-class _Cons(NamedTuple):
-    """Every inequality constraint ``c0 y[i0] + c1 y[i1] <= d`` of each sequence, (B, n_c)."""
+class _Dual(NamedTuple):
+    """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
 
-    i0: jnp.ndarray  # (n_c,) int, index into y flattened t-major
+    A constraint is ``c0 y[i0] + c1 y[i1] <= d`` on ``y`` (T*ny) flattened t-major; its index
+    ``sel`` counts the facets (entry, point, facet) first, then the boxes (upper, lower)."""
+
+    reg: _Reg
+    sel: jnp.ndarray  # (k, B) constraint in each slot
+    i0: jnp.ndarray  # (k, B)
     i1: jnp.ndarray
-    c0: jnp.ndarray  # (B, n_c)
+    c0: jnp.ndarray
     c1: jnp.ndarray
     d: jnp.ndarray
-    ok: jnp.ndarray  # (B, n_c) bool: may be made active (free point, not a duplicate)
-
-
-def _constraints(data: SolverData, st: _Static, reg: _Regions, s: jnp.ndarray) -> _Cons:
-    T, ny = st.T, _ny(st)
-    n, m = reg.b.shape[:2]
-    P = st.n_pts
-    nb = reg.b.shape[-1]
-    t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)  # (n, P)
-    t_f = np.broadcast_to(t_pt[:, :, None], (n, P, m))
-    i0f = (t_f * ny).reshape(-1)
-    i1f = i0f + 1
-    free = (t_f > 0) & (t_f < T - 1)
-    c0f = jnp.broadcast_to(reg.A[:, None, :, 0], (n, P, m, nb)).reshape(-1, nb).T
-    c1f = jnp.broadcast_to(reg.A[:, None, :, 1], (n, P, m, nb)).reshape(-1, nb).T
-    df = jnp.broadcast_to(reg.b[:, None], (n, P, m, nb)).reshape(-1, nb).T
-    real = jnp.broadcast_to(jnp.any(reg.A != 0, axis=2)[:, None], (n, P, m, nb))
-    okf = real & free[..., None]
-    if P == 2:  # point t of entry t repeats point t of entry t-1 when the region is the same
-        dup = jnp.concatenate([jnp.zeros((1, nb), bool), s[1:] == s[:-1]], axis=0)  # (n, B)
-        okf = okf.at[:, 0].set(okf[:, 0] & ~dup[:, None])
-    okf = okf.reshape(-1, nb).T
-    # boxes: y_t[i] <= hi_i and -y_t[i] <= -lo_i for bounded components
-    tb = np.arange(T)[:, None] * ny + np.arange(ny)[None, :]
-    ib = np.concatenate([tb.reshape(-1), tb.reshape(-1)])
-    sg = np.concatenate([np.ones(T * ny), -np.ones(T * ny)])
-    lim = jnp.concatenate([jnp.tile(data.hi, T), -jnp.tile(data.lo, T)])
-    finite = jnp.isfinite(lim)
-    tt = np.concatenate([np.arange(T).repeat(ny)] * 2)
-    comp = np.concatenate([np.tile(np.arange(ny), T)] * 2)
-    fixed = ((tt == 0) | (tt == T - 1)) & (comp < st.nx)  # x_0 and x_{T-1} are not free
-    okb = finite & ~fixed
-    db = jnp.where(finite, lim, 1.0)
-    ones = jnp.ones((nb, 1))
-    return _Cons(
-        i0=jnp.asarray(np.concatenate([i0f, ib])),
-        i1=jnp.asarray(np.concatenate([i1f, ib])),
-        c0=jnp.concatenate([c0f, ones * sg[None]], axis=1),
-        c1=jnp.concatenate([c1f, ones * 0.0 * sg[None]], axis=1),
-        d=jnp.concatenate([df, ones * db[None]], axis=1),
-        ok=jnp.concatenate([okf, jnp.broadcast_to(okb[None], (nb, okb.shape[0]))], axis=1),
-    )
-
-
-def _con_values(st: _Static, data: SolverData, reg: _Regions, x, u) -> jnp.ndarray:
-    """``c0 y[i0] + c1 y[i1] - d`` of every constraint of :func:`_constraints`, computed from
-    the structure (facets on the copies, then the boxes) rather than by gathers: (B, n_c)."""
-    nb = x.shape[-1]
-    val = jnp.einsum("nmkb,npkb->npmb", reg.A, _copies(st, x)) - reg.b[:, None]
-    y = jnp.concatenate([x, u], axis=1)
-    hi = jnp.where(jnp.isfinite(data.hi), data.hi, -1.0 + 0 * data.hi)[None, :, None]
-    lo = jnp.where(jnp.isfinite(data.lo), data.lo, 1.0 + 0 * data.lo)[None, :, None]
-    allv = jnp.concatenate([val.reshape(-1, nb), (y - hi).reshape(-1, nb),
-                            (lo - y).reshape(-1, nb)], axis=0)
-    return allv.T
-
-
-def _schur(data: SolverData, cons: _Cons, sel: jnp.ndarray):
-    """Gathered Schur complement of the constraints in slots ``sel`` (B, k):
-    ``S = C_J Gpos C_J'`` (B, k, k) and ``r = C_J y* - d_J`` (B, k)."""
-    take = functools.partial(jnp.take_along_axis, axis=1)
-    i0 = cons.i0[sel]
-    i1 = cons.i1[sel]
-    c0 = take(cons.c0, sel)
-    c1 = take(cons.c1, sel)
-    G = data.Gpos
-
-    def gg(ia, ib):
-        return G[ia[:, :, None], ib[:, None, :]]
-
-    a0, a1 = c0[:, :, None], c1[:, :, None]
-    b0, b1 = c0[:, None, :], c1[:, None, :]
-    S = (a0 * b0 * gg(i0, i0) + a0 * b1 * gg(i0, i1)
-         + a1 * b0 * gg(i1, i0) + a1 * b1 * gg(i1, i1))
-    r = c0 * data.vstar[i0] + c1 * data.vstar[i1] - take(cons.d, sel)
-    return S, r
-
-
-def _masked_solve(S: jnp.ndarray, b: jnp.ndarray, on: jnp.ndarray) -> jnp.ndarray:
-    """Solve ``S_JJ x_J = b_J`` for the slots ``on`` (B, k); 0 elsewhere. A relative 1e-11
-    ridge keeps the solve defined when active constraints are linearly dependent."""
-    k = S.shape[-1]
-    both = on[:, :, None] & on[:, None, :]
-    diag = jnp.diagonal(S, axis1=1, axis2=2)
-    ridge = 1e-11 * jnp.max(jnp.where(on, diag, 0.0), axis=1, keepdims=True) + 1e-300
-    Sm = jnp.where(both, S, 0.0) + jnp.eye(k)[None] * jnp.where(on, ridge, 1.0)[:, :, None]
-    L = jnp.linalg.cholesky(Sm)
-    x = jax.scipy.linalg.cho_solve((L, True), jnp.where(on, b, 0.0)[..., None])[..., 0]
-    return jnp.where(on, x, 0.0)
-
-
-def _primal(data: SolverData, st: _Static, cons: _Cons, sel, lam):
-    """Trajectory of multipliers ``lam`` (B, k) on constraints ``sel``: one exact linear pass
-    with forces ``C_J' lam``; returns x (T, nx, B), u (T, nu, B)."""
-    take = functools.partial(jnp.take_along_axis, axis=1)
-    T, ny = st.T, _ny(st)
-    nb = sel.shape[0]
-    rows = jnp.arange(nb)[:, None]
-    f = jnp.zeros((nb, T * ny), lam.dtype)
-    f = f.at[rows, cons.i0[sel]].add(take(cons.c0, sel) * lam)
-    f = f.at[rows, cons.i1[sel]].add(take(cons.c1, sel) * lam)
-    return lq_pass(data.base, jnp.transpose(f.reshape(nb, T, ny), (1, 2, 0)))
-
-
-class _Dual(NamedTuple):
-    """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence."""
-
-    sel: jnp.ndarray  # (B, k) constraint of each slot
-    on: jnp.ndarray  # (B, k) slot in use (tight, or the pending one)
-    pend: jnp.ndarray  # (B, k) the constraint being added (at most one)
-    lam: jnp.ndarray  # (B, k) multipliers, >= 0
+    on: jnp.ndarray  # (k, B) slot in use (tight, or the pending one)
+    pend: jnp.ndarray  # (k, B) the constraint being added (at most one)
+    lam: jnp.ndarray  # (k, B) multipliers, >= 0
+    H: jnp.ndarray  # (k, k, B) inverse of S_JJ = C_J Gpos C_J' on the tight slots, else 0
     done: jnp.ndarray  # (B,) no violated constraint left (optimal)
     full: jnp.ndarray  # (B,) stopped without an optimum (out of slots, or infeasible)
-    done_bad: jnp.ndarray  # (B,) proved infeasible (or pre-screened as such)
+    bad: jnp.ndarray  # (B,) proved infeasible (pre-screen or the dual step)
     steps: jnp.ndarray  # (B,) iterations used
 
 
-def _dual_active_set(data: SolverData, st: _Static, reg: _Regions, cons: _Cons, sel,
-                     on, bad) -> _Dual:
-    """Goldfarb-Idnani dual active-set iterations from the tight set ``on`` (B, k).
+def _trajectory(data: SolverData, st: _Static, s: _Dual):
+    """x (T, nx, B), u (T, nu, B) of the multipliers: one exact linear pass with the forces
+    ``C_J' lam`` (so no error accumulates in the primal iterate)."""
+    T, ny = st.T, _ny(st)
+    nb = s.lam.shape[-1]
+    cols = jnp.arange(nb)[None, :]
+    f = jnp.zeros((T * ny, nb), s.lam.dtype)
+    f = f.at[s.i0, cols].add(s.c0 * s.lam).at[s.i1, cols].add(s.c1 * s.lam)
+    return lq_pass(data.base, f.reshape(T, ny, nb))
 
-    First the warm start is made dual feasible (constraints with negative multipliers are
-    dropped, a few times). Each iteration then takes the most violated constraint ``q`` and
-    raises its multiplier while the tight set stays tight; a multiplier reaching 0 first drops
-    its constraint (partial step), otherwise ``q`` becomes tight (full step). Multipliers stay
-    >= 0 throughout, so when nothing is violated the point satisfies KKT: it is the QP optimum.
-    """
-    o = st.opts
-    nb, k = sel.shape
-    S, r = _schur(data, cons, sel)
-    for _ in range(3):
-        lam = _masked_solve(S, r, on)
-        on = on & (lam > 0)
-    lam = _masked_solve(S, r, on)
-    cold = jnp.any(on & (lam <= 0), axis=1, keepdims=True)
-    on = on & ~cold
-    lam = jnp.where(on, lam, 0.0)
-    rows = jnp.arange(nb)[:, None]
-    n_c = cons.d.shape[1]
 
-    def step(s: _Dual, _):
-        x, u = _primal(data, st, cons, s.sel, s.lam)
-        g_raw = _con_values(st, data, reg, x, u)
-        in_set = jnp.zeros((nb, n_c), bool).at[rows, s.sel].set(s.on)
-        g = jnp.where(cons.ok & ~in_set, g_raw, -jnp.inf)
-        tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
-        q = jnp.argmax(g, axis=1)
-        gq = jnp.max(g, axis=1)
-        has_pend = jnp.any(s.pend, axis=1)
-        free = ~s.on
-        slot = jnp.argmax(free, axis=1)
-        new = ~has_pend & (gq > tol) & ~s.done
-        full = s.full | (new & ~jnp.any(free, axis=1))
-        new = new & ~full
-        done = s.done | (~has_pend & (gq <= tol))
-        onehot = jax.nn.one_hot(slot, k, dtype=bool) & new[:, None]
-        sel_ = jnp.where(onehot, q[:, None].astype(s.sel.dtype), s.sel)
-        on_ = s.on | onehot
-        pend = s.pend | onehot
-        lam = jnp.where(onehot, 0.0, s.lam)
-        active = (has_pend | new) & ~done & ~full
-        # direction: d lam_J per unit increase of the pending multiplier
-        S, _ = _schur(data, cons, sel_)
-        J = on_ & ~pend
-        pf = pend.astype(S.dtype)
-        S_jp = jnp.einsum("bij,bj->bi", S, pf)
-        dl = _masked_solve(S, -S_jp, J)
-        s_pp = jnp.einsum("bi,bi->b", pf, S_jp) + jnp.einsum("bi,bi->b", S_jp, dl)
-        s_pp = jnp.maximum(s_pp, 1e-300)
-        # the pending constraint's violation now (x was computed with its current lam)
-        g_p = jnp.sum(jnp.where(pend, jnp.take_along_axis(g_raw, sel_, axis=1), 0.0), axis=1)
-        t_f = jnp.maximum(g_p, 0.0) / s_pp
-        ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
-        t_p = jnp.min(ratio, axis=1)
-        j_blk = jnp.argmin(ratio, axis=1)
-        t = jnp.minimum(t_f, t_p)
-        lam_n = jnp.maximum(lam + t[:, None] * jnp.where(J, dl, 0.0) + t[:, None] * pf, 0.0)
-        full_step = t_f <= t_p
-        # q is (numerically) a combination of the tight set and nothing can be dropped: the
-        # constraints are inconsistent, the QP is infeasible (Goldfarb-Idnani's exit)
-        s_diag = jnp.einsum("bi,bi->b", pf, S_jp)
-        infeas = active & (s_pp <= 1e-9 * s_diag) & ~jnp.isfinite(t_p) & (g_p > tol)
-        done_bad = s.done_bad | infeas
-        active = active & ~infeas
-        drop = jax.nn.one_hot(j_blk, k, dtype=bool) & ~full_step[:, None]
-        on_n = on_ & ~drop
-        lam_n = jnp.where(drop, 0.0, lam_n)
-        pend_n = jnp.where(full_step[:, None], False, pend)
-        a = active[:, None]
-        return _Dual(
-            sel=jnp.where(a, sel_, s.sel), on=jnp.where(a, on_n, s.on),
-            pend=jnp.where(a, pend_n, s.pend), lam=jnp.where(a, lam_n, s.lam),
-            done=done, full=full | done_bad, done_bad=done_bad, steps=s.steps + active,
-        ), None
+def _values(data: SolverData, st: _Static, s: _Dual, x, y):
+    """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
+    (n_b, B); -inf at the fixed end points, for absent bounds and for the slots in use."""
+    T, ny, nx = st.T, _ny(st), st.nx
+    nb = x.shape[-1]
+    vf = _facet_values(st, s.reg, x)  # (n, P, m, B)
+    n, P = vf.shape[:2]
+    t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
+    free = (t_pt > 0) & (t_pt < T - 1)
+    vf = jnp.where(free[:, :, None, None], vf, -jnp.inf).reshape(-1, nb)
+    lim = jnp.stack([data.hi, -data.lo])  # (2, ny)
+    okb = jnp.isfinite(lim)[:, None, :] & ~(
+        ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (np.arange(ny) < nx)[None]
+    )[None]
+    vb = jnp.stack([y, -y]) - jnp.where(jnp.isfinite(lim), lim, 0.0)[:, None, :, None]
+    vb = jnp.where(okb[..., None], vb, -jnp.inf).reshape(-1, nb)
+    n_f = vf.shape[0]
+    cols = jnp.arange(nb)[None, :]
+    in_f = jnp.where(s.on & (s.sel < n_f), s.sel, n_f)
+    in_b = jnp.where(s.on & (s.sel >= n_f), s.sel - n_f, vb.shape[0])
+    vf = vf.at[in_f, cols].set(-jnp.inf, mode="drop")
+    vb = vb.at[in_b, cols].set(-jnp.inf, mode="drop")
+    return vf, vb
 
-    s0 = _Dual(sel=sel, on=on, pend=jnp.zeros_like(on), lam=lam,
-               done=jnp.zeros((nb,), bool), full=bad, done_bad=bad,
-               steps=jnp.zeros((nb,), jnp.int32))
-    def body(c):
-        it, s = c
-        return it + 1, step(s, None)[0]
+
+def _coefficients(data: SolverData, st: _Static, reg: _Reg, q: jnp.ndarray, n_f: int):
+    """``(i0, i1, c0, c1, d)`` of constraint ``q`` (B,) int, from the structure."""
+    T, ny = st.T, _ny(st)
+    n, m, nb = reg.b.shape
+    P = st.n_pts
+    cols = jnp.arange(nb)
+    qf = jnp.minimum(q, n_f - 1)
+    e, pt, f = qf // (P * m), (qf // m) % P, qf % m
+    t = e + pt if P == 2 else e
+    c0f = reg.A0.reshape(n * m, nb)[e * m + f, cols]
+    c1f = reg.A1.reshape(n * m, nb)[e * m + f, cols]
+    df = reg.b.reshape(n * m, nb)[e * m + f, cols]
+    qb = jnp.maximum(q - n_f, 0)
+    side, ib = qb // (T * ny), qb % (T * ny)
+    lim = jnp.concatenate([jnp.tile(data.hi, T), -jnp.tile(data.lo, T)])
+    db = jnp.where(jnp.isfinite(lim), lim, 0.0)[qb]
+    is_f = q < n_f
+    i0 = jnp.where(is_f, t * ny, ib).astype(jnp.int32)
+    i1 = jnp.where(is_f, t * ny + 1, ib).astype(jnp.int32)
+    c0 = jnp.where(is_f, c0f, 1.0 - 2.0 * side)
+    c1 = jnp.where(is_f, c1f, 0.0)
+    d = jnp.where(is_f, df, db)
+    return i0, i1, c0, c1, d
+
+
+def _schur_col(G: jnp.ndarray, i0, i1, c0, c1, p):
+    """``C_slots Gpos c_p'``: (k, B) for slot arrays (k, B) and constraint ``p`` (B,) arrays."""
+    n = G.shape[0]
+    Gf = G.reshape(-1)
+    a0, a1, b0, b1 = p
+    return (c0 * (b0 * Gf[i0 * n + a0] + b1 * Gf[i0 * n + a1])
+            + c1 * (b0 * Gf[i1 * n + a0] + b1 * Gf[i1 * n + a1]))
+
+
+def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """One Goldfarb-Idnani iteration of every live sequence.
+
+    Without a pending constraint, the most violated one ``p`` enters (multiplier 0). Its
+    multiplier then rises while the tight set stays tight (direction ``dl = -H S_Jp``); a tight
+    multiplier reaching 0 first is dropped (partial step, ``p`` stays pending), otherwise ``p``
+    becomes tight (full step). ``H = S_JJ^-1`` is kept by rank-one updates: the bordered
+    inverse when ``p`` is added, the principal-submatrix inverse when ``j`` is dropped."""
+    k, nb = s.lam.shape
+    x, u = _trajectory(data, st, s)
+    y = jnp.concatenate([x, u], axis=1)  # (T, ny, B)
+    yf = y.reshape(-1, nb)
+    cols = jnp.arange(nb)
+    vf, vb = _values(data, st, s, x, y)
+    n_f = vf.shape[0]
+    gf, gb = jnp.max(vf, axis=0), jnp.max(vb, axis=0)
+    q = jnp.where(gb > gf, n_f + jnp.argmax(vb, axis=0), jnp.argmax(vf, axis=0))
+    gq = jnp.maximum(gf, gb)
+    tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
+    live = ~s.done & ~s.full
+    has_pend = jnp.any(s.pend, axis=0)
+    done = s.done | (live & ~has_pend & (gq <= tol))
+    new = live & ~has_pend & (gq > tol)
+    free = ~s.on
+    full = s.full | (new & ~jnp.any(free, axis=0))
+    new = new & ~full
+    slot = jnp.argmax(free, axis=0)
+    onehot = (jnp.arange(k)[:, None] == slot[None]) & new[None]
+    cq = _coefficients(data, st, s.reg, q, n_f)
+    sel = jnp.where(onehot, q[None].astype(s.sel.dtype), s.sel)
+    i0, i1, c0, c1, d = (jnp.where(onehot, a[None], b)
+                         for a, b in zip(cq, (s.i0, s.i1, s.c0, s.c1, s.d)))
+    on = s.on | onehot
+    pend = s.pend | onehot
+    lam = jnp.where(onehot, 0.0, s.lam)
+    active = live & (has_pend | new) & ~full
+    # the pending constraint p
+    pi = jnp.argmax(pend, axis=0)
+
+    def at_p(a):
+        return a[pi, cols]
+
+    p = (at_p(i0), at_p(i1), at_p(c0), at_p(c1))
+    g_p = p[2] * yf[p[0], cols] + p[3] * yf[p[1], cols] - at_p(d)
+    S_p = _schur_col(data.Gpos, i0, i1, c0, c1, p)  # (k, B)
+    S_pp = at_p(S_p)
+    J = on & ~pend
+    S_Jp = jnp.where(J, S_p, 0.0)
+    dl = jnp.where(J, -jnp.sum(s.H * S_Jp[None], axis=1), 0.0)
+    s_pp = S_pp + jnp.sum(S_Jp * dl, axis=0)
+    t_f = jnp.maximum(g_p, 0.0) / jnp.maximum(s_pp, 1e-300)
+    ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
+    t_p = jnp.min(ratio, axis=0)
+    j_blk = jnp.argmin(ratio, axis=0)
+    # p is (numerically) a combination of the tight set and nothing can be dropped: the
+    # constraints are inconsistent, the QP is infeasible (Goldfarb-Idnani's exit)
+    infeas = active & (s_pp <= 1e-9 * S_pp) & ~jnp.isfinite(t_p) & (g_p > tol)
+    bad = s.bad | infeas
+    active = active & ~infeas
+    t = jnp.minimum(t_f, t_p)
+    full_step = t_f <= t_p
+    pf = pend.astype(lam.dtype)
+    lam_n = jnp.maximum(lam + t[None] * (dl + pf), 0.0)
+    drop = (jnp.arange(k)[:, None] == j_blk[None]) & (active & ~full_step)[None]
+    lam_n = jnp.where(drop, 0.0, lam_n)
+    # H update: + w w'/s_pp (p becomes tight) or - h_j h_j'/H_jj (j dropped), one rank-one form
+    h_j = jnp.take_along_axis(s.H, j_blk[None, None, :], axis=1)[:, 0]  # (k, B)
+    H_jj = h_j[j_blk, cols]
+    w = jnp.where(full_step[None], dl + pf, h_j)
+    coef = jnp.where(full_step, 1.0 / jnp.maximum(s_pp, 1e-300),
+                     -1.0 / jnp.where(H_jj != 0, H_jj, 1.0))
+    coef = jnp.where(active, coef, 0.0)
+    H = s.H + coef[None, None] * w[:, None] * w[None, :]
+    H = jnp.where(drop[:, None] | drop[None, :], 0.0, H)
+    pend_n = pend & ~(full_step & active)[None]
+    a = active[None]
+    return _Dual(
+        reg=s.reg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
+        on=jnp.where(a, on & ~drop, s.on), pend=jnp.where(a, pend_n, s.pend),
+        lam=jnp.where(a, lam_n, s.lam), H=H, done=done, full=full | bad, bad=bad,
+        steps=s.steps + active,
+    )
+
+
+def _stages(nb: int) -> list[int]:
+    """Batch sizes of the compaction stages: B, B/4, B/16, ... (>= 16)."""
+    out = [nb]
+    while out[-1] // 4 >= 16:
+        out.append(out[-1] // 4)
+    return out
+
+
+def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
+    """Iterate while more than ``sizes[1]`` sequences are live, then move the live ones to a
+    batch of that size and go on there (so a few hard or infeasible sequences run alone)."""
+    nxt = sizes[1] if len(sizes) > 1 else 0
 
     def cond(c):
-        it, s = c
-        return (it < o.rounds) & jnp.any(~s.done & ~s.full)
+        i, s = c
+        return (i < st.opts.rounds) & (jnp.sum(~s.done & ~s.full) > nxt)
 
-    _, s = lax.while_loop(cond, body, (jnp.array(0), s0))
-    return s
+    def body(c):
+        i, s = c
+        return i + 1, _gi_step(data, st, s)
 
-
-def _flat_y(x, u):
-    """(T, nx, B), (T, nu, B) -> (B, T*ny)."""
-    y = jnp.concatenate([x, u], axis=1)
-    return jnp.transpose(y, (2, 0, 1)).reshape(y.shape[2], -1)
+    it, s = lax.while_loop(cond, body, (it, s))
+    if nxt:
+        idx = jnp.argsort(s.done | s.full, stable=True)[:nxt]
+        sub = jax.tree_util.tree_map(lambda a: a[..., idx], s)
+        it, sub = _run(data, st, sub, it, sizes[1:])
+        s = jax.tree_util.tree_map(lambda a, b: a.at[..., idx].set(b), s, sub)
+    return it, s
 
 
 class _Best(NamedTuple):
@@ -681,32 +571,13 @@ class _Best(NamedTuple):
     rounds: jnp.ndarray
 
 
-def _keep_better(best: _Best, x, u, chk: _Check, conv, rnd) -> _Best:
-    """Prefer valid over invalid, then lower objective (valid) or lower violation (invalid)."""
-    cand_obj = jnp.where(chk.valid, chk.objective, jnp.inf)
-    better = jnp.where(
-        chk.valid,
-        ~best.valid | (cand_obj < best.objective) | (conv & ~best.converged),
-        ~best.valid & (chk.violation < best.violation),
-    )
-    better = better & ~(best.converged & ~conv)
-
-    def pick(a, b):
-        return jnp.where(better, a, b)
-
-    return _Best(
-        x=pick(x, best.x), u=pick(u, best.u), valid=pick(chk.valid, best.valid),
-        objective=pick(cand_obj, best.objective), violation=pick(chk.violation, best.violation),
-        converged=pick(conv, best.converged), rounds=pick(rnd, best.rounds),
-    )
-
-
-def _screen(data: SolverData, st: _Static, reg: _Regions, s: jnp.ndarray) -> jnp.ndarray:
-    """(B,) True where the assignment is certainly infeasible."""
+def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.ndarray:
+    """(B,) True where the assignment is certainly infeasible: a fixed end point outside its
+    region, or (segment mode) consecutive regions that do not overlap."""
     pa = data.pa
     tol = 1e-7 * (1.0 + jnp.max(jnp.abs(pa.x0)) + jnp.max(jnp.abs(pa.xf)))
-    v0 = jnp.max(jnp.einsum("mkb,k->mb", reg.A[0], pa.x0[:2]) - reg.b[0], axis=0)
-    vf = jnp.max(jnp.einsum("mkb,k->mb", reg.A[-1], pa.xf[:2]) - reg.b[-1], axis=0)
+    v0 = jnp.max(reg.A0[0] * pa.x0[0] + reg.A1[0] * pa.x0[1] - reg.b[0], axis=0)
+    vf = jnp.max(reg.A0[-1] * pa.xf[0] + reg.A1[-1] * pa.xf[1] - reg.b[-1], axis=0)
     bad = (v0 > tol) | (vf > tol)
     if st.n_pts == 2:
         bad = bad | jnp.any(~data.overlap[s[:-1], s[1:]], axis=0)
@@ -717,42 +588,29 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
     o = st.opts
     nb = s.shape[1]
+    k = o.k_active
     reg = _gather_regions(data.pa, s)
-    adm = _admm(data, st, reg, nb)
-    chk = check_batch(data, st, reg, adm.x, adm.u)
-    inf = jnp.full((nb,), jnp.inf)
-    best = _Best(x=adm.x, u=adm.u, valid=chk.valid,
-                 objective=jnp.where(chk.valid, chk.objective, inf),
-                 violation=chk.violation, converged=jnp.zeros((nb,), bool),
-                 rounds=jnp.full((nb,), o.iters))
-    cons = _constraints(data, st, reg, s)
-    # initial active set: facets the projected copies touch, boxes at their bound, weighted by
-    # the dual force on that copy
-    zc = adm.zc
-    tol_act = 1e-7 * (1.0 + jnp.max(jnp.abs(zc)))
-    val_f = jnp.einsum("nmkb,npkb->npmb", reg.A, zc) - reg.b[:, None]
-    force = jnp.sqrt(jnp.sum(adm.wc**2, axis=2))[:, :, None]  # (n, P, 1, B)
-    sc_f = jnp.where(val_f >= -tol_act, force, 0.0)
-    sc_f = jnp.moveaxis(sc_f.reshape(-1, nb), 0, 1)
-    wbf = _flat_y(adm.wb[:, : st.nx], adm.wb[:, st.nx :])
-    sc_b = jnp.concatenate([jnp.maximum(wbf, 0.0), jnp.maximum(-wbf, 0.0)], axis=1)
-    score = jnp.concatenate([sc_f, sc_b], axis=1)
-    k = min(o.k_active, score.shape[1])
-    score = jnp.where(cons.ok, score, 0.0)
-    top, sel = lax.top_k(score, k)
-    on = (top > 0) & (jnp.arange(k) < o.k_warm)[None]
-    # cheap screen: fixed end points outside their region, or (segment mode) consecutive regions
-    # that do not overlap, are infeasible; those sequences skip the polish
     bad = _screen(data, st, reg, s)
-    dual = _dual_active_set(data, st, reg, cons, sel, on, bad)
-    x, u = _primal(data, st, cons, dual.sel, dual.lam)
+    zi = jnp.zeros((k, nb), jnp.int32)
+    zf = jnp.zeros((k, nb), data.vstar.dtype)
+    zb = jnp.zeros((k, nb), bool)
+    s0 = _Dual(reg=reg, sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb, pend=zb, lam=zf,
+               H=jnp.zeros((k, k, nb), zf.dtype), done=jnp.zeros((nb,), bool), full=bad,
+               bad=bad, steps=jnp.zeros((nb,), jnp.int32))
+    _, dual = _run(data, st, s0, jnp.array(0), _stages(nb))
+    # one refinement of the tight multipliers (removes the rounding of the rank-one updates)
+    x, u = _trajectory(data, st, dual)
+    yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
+    cols = jnp.arange(nb)[None, :]
+    J = dual.on & ~dual.pend
+    g_J = jnp.where(J, dual.c0 * yf[dual.i0, cols] + dual.c1 * yf[dual.i1, cols] - dual.d, 0.0)
+    lam = jnp.where(J, jnp.maximum(dual.lam + jnp.sum(dual.H * g_J[None], axis=1), 0.0),
+                    dual.lam)
+    x, u = _trajectory(data, st, dual._replace(lam=lam))
     chk = check_batch(data, st, reg, x, u)
-    if _DEBUG:
-        jax.debug.print("dual: steps {s} done {d} full {f} n_on {n}", s=dual.steps, d=dual.done,
-                        f=dual.full, n=jnp.sum(dual.on, axis=1))
     conv = dual.done & ~dual.full & chk.valid
-    best = _keep_better(best, x, u, chk, conv, o.iters + dual.steps)
-    return best
+    return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
+                 violation=chk.violation, converged=conv, rounds=dual.steps)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
