@@ -350,7 +350,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    sys.exit(main())
+    code = main()
+    # leave at once: a background JAX compilation (batched-lns starts one) must not hold the
+    # process after the plan is written
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

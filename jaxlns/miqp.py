@@ -399,13 +399,21 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
             proc = subprocess.Popen([sys.executable, "-m", "jaxlns.miqp", str(inp), str(out)],
                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                     stderr=ferr)
-        # the child honours the time limit itself; the margin covers start-up and building
-        hard_stop = time.monotonic() + float(options.time_limit) * 1.5 + 30.0
-        interrupted = hung = False
+        # the child honours the time limit itself (SCIP's limit is set when it starts); if it is
+        # still busy half a second past the deadline (slow start-up on a loaded machine), it
+        # is asked to stop like Ctrl-C (SCIP hands back its incumbent), then killed
+        soft_stop = time.monotonic() + max(0.0, deadline - time.time()) + 0.5
+        hard_stop = soft_stop + 60.0
+        interrupted = hung = timed_out = False
         try:
             while proc.poll() is None:
-                if time.monotonic() > hard_stop:
-                    hung = True
+                now = time.monotonic()
+                if now > soft_stop and not timed_out:
+                    timed_out = True
+                    proc.send_signal(signal.SIGINT)
+                    hard_stop = min(hard_stop, now + 2.5)
+                if now > hard_stop:
+                    hung = not timed_out
                     break
                 try:
                     time.sleep(0.05)
@@ -426,6 +434,8 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
             msg[1]["stats"]["interrupted"] = True
         if msg is None:
             code = proc.returncode
+            if timed_out and not hung:
+                return {"timeout": True}
             if hung:
                 why = "the solver process hung past its time limit and was killed"
             elif code is not None and code < 0:
@@ -452,6 +462,10 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
     deadline = time.time() + float(options.time_limit) * 0.97 - 0.2
     raw = (_solve_isolated(problem, options, deadline) if options.isolate
            else _solve_here(problem, options, deadline))
+    if "timeout" in raw:
+        return MIQPResult("no_solution", None, None, None, None, None, time.perf_counter() - t0,
+                          {"solver": options.solver, "error": "the time limit passed before the "
+                           "solver returned (start-up and model building included)"})
     if "crash" in raw:
         return MIQPResult("error", None, None, None, None, None, time.perf_counter() - t0,
                           {"error": raw["crash"], "solver": options.solver})

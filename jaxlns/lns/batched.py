@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import threading
 
 import networkx as nx
 import numpy as np
@@ -78,6 +79,30 @@ class _Search:
         self.G = region_graph(problem)
         self._solve = solve_fixed_batch
         self._opts = {k: v for k, v in options.items() if k in _BATCH_OPTION_NAMES}
+        # JAX compiles the batched solver for this shape in the background (seconds, once per
+        # shape and process; the CLI's persistent cache makes it once per machine); until it
+        # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
+        self.ready = threading.Event()
+        self.clarabel_qps = 0
+        # not a daemon: a daemon thread inside XLA at interpreter exit aborts the process
+        threading.Thread(target=self._compile, daemon=False).start()
+
+    def _compile(self) -> None:
+        try:
+            a = path_to_assignment(self.p, simple_paths(self.p, max_paths=1)[0])
+            self._solve(self.p, np.repeat(a[None], self.batch, axis=0), chunk=self.batch,
+                        **self._opts)
+        except Exception:  # the batched path is then never used; Clarabel carries on
+            return
+        self.ready.set()
+
+    def _evaluate_one(self, a: np.ndarray):
+        from jaxlns.qp.reference import solve_fixed
+
+        r = solve_fixed(self.p, a)
+        self.qps += 1
+        self.clarabel_qps += 1
+        return (r.objective, r.x, r.u) if r.status == "optimal" else (np.inf, None, None)
 
     def evaluate(self, cands: list[Candidate], stop=lambda: False, on_batch=None):
         """Objectives of new candidates (inf where infeasible); already seen ones are skipped.
@@ -97,8 +122,20 @@ class _Search:
             fresh.append(c)
             arrays.append(a)
         out = []
-        for i in range(0, len(fresh), self.batch):
+        i = 0
+        while i < len(fresh) and not self.ready.is_set():  # Clarabel until JAX is compiled
             if i > 0 and stop():
+                return out
+            obj, x, u = self._evaluate_one(arrays[i])
+            self.seen[arrays[i].astype(np.int16).tobytes()] = obj
+            if np.isfinite(obj):
+                out.append((obj, fresh[i], x, u))
+                if on_batch is not None:
+                    on_batch(out[-1:])
+            i += 1
+        fresh, arrays = fresh[i:], arrays[i:]
+        for i in range(0, len(fresh), self.batch):
+            if (i > 0 or out) and stop():
                 break
             part = np.array(arrays[i : i + self.batch])
             n = len(part)
@@ -335,7 +372,8 @@ def solve(problem: Problem, req) -> Plan:
                     converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True
-        stats = {"interrupted": interrupted, "qps_evaluated": search.qps, "rounds": rounds,
+        stats = {"interrupted": interrupted, "qps_evaluated": search.qps,
+                 "qps_by_clarabel_while_compiling": search.clarabel_qps, "rounds": rounds,
                  "search_converged": converged, "search_s": clock.elapsed(),
                  "history": list(inc.history)}
         if not inc.found:
