@@ -240,6 +240,9 @@ def _warm_scip_class():
             super()._set_params(model, verbose, solver_opts, data, dims)
             if self._deadline is not None:  # cvxpy's compilation has used part of the time
                 model.setParam("limits/time", max(0.2, self._deadline - time.time()))
+            started = os.environ.get("JAXLNS_MIQP_STARTED")
+            if started:  # tells the parent that SCIP (which honours Ctrl-C) is running
+                open(started, "w").close()
             if not self._warm:
                 return
             col_of = data["param_prob"].var_id_to_col
@@ -394,15 +397,18 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
 
     with tempfile.TemporaryDirectory(prefix="jaxlns-miqp-") as d:
         inp, out, err = Path(d) / "in.pkl", Path(d) / "out.pkl", Path(d) / "stderr.txt"
+        started = Path(d) / "started"
         inp.write_bytes(pickle.dumps((problem.to_dict(), options, deadline)))
+        env = dict(os.environ, JAXLNS_MIQP_STARTED=str(started))
         with open(err, "wb") as ferr:
             proc = subprocess.Popen([sys.executable, "-m", "jaxlns.miqp", str(inp), str(out)],
                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                    stderr=ferr)
+                                    stderr=ferr, env=env)
         # the child honours the time limit itself (SCIP's limit is set when it starts); if it is
-        # still busy half a second past the deadline (slow start-up on a loaded machine), it
-        # is asked to stop like Ctrl-C (SCIP hands back its incumbent), then killed
-        soft_stop = time.monotonic() + max(0.0, deadline - time.time()) + 0.5
+        # still busy past the deadline (slow start-up on a loaded machine), SCIP is asked to
+        # stop like Ctrl-C (it hands back its incumbent) or, not started yet, the child is
+        # killed
+        soft_stop = time.monotonic() + max(0.0, deadline - time.time()) + 0.2
         hard_stop = soft_stop + 60.0
         interrupted = hung = timed_out = False
         try:
@@ -410,8 +416,11 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
                 now = time.monotonic()
                 if now > soft_stop and not timed_out:
                     timed_out = True
-                    proc.send_signal(signal.SIGINT)
-                    hard_stop = min(hard_stop, now + 2.5)
+                    if started.exists():
+                        proc.send_signal(signal.SIGINT)
+                        hard_stop = min(hard_stop, now + 1.0)
+                    else:
+                        hard_stop = now
                 if now > hard_stop:
                     hung = not timed_out
                     break

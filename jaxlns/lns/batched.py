@@ -318,7 +318,7 @@ def solve(problem: Problem, req) -> Plan:
             inc.offer(assignment(problem, c), obj, x, u)
             best.append((obj, c))
             traj[c] = x
-        best = sorted(set(best), key=lambda t: t[0])[: max(pool_n, 8)]
+        best = sorted(set(best), key=lambda t: t[0])[: max(8 * pool_n, 32)]
         for c in list(traj):
             if all(c != b for _, b in best):
                 del traj[c]
@@ -336,22 +336,40 @@ def solve(problem: Problem, req) -> Plan:
     search_budget = req.time_limit * (0.4 if certify else 0.95)
     rounds, converged, interrupted = 0, False, False
 
+    def pool_now():
+        """The best candidate of each of the best few routes: the pool stays diverse. Routes
+        whose best costs the same (to 1e-7) are one trajectory under other names (a region
+        entered and left at the same waypoint), and count once."""
+        pool, routes, costs = [], set(), []
+        for obj, c in best:
+            if len(pool) == pool_n:
+                break
+            if c.path in routes or any(abs(obj - o) <= 1e-7 * o for o in costs):
+                continue
+            pool.append((obj, c))
+            routes.add(c.path)
+            costs.append(obj)
+        return pool
+
     def local_search() -> bool:
-        """Neighbourhood rounds from the pool until no move size improves; True when it
-        converged (rather than ran out of time)."""
+        """Neighbourhood rounds from the pool until no move size improves any pool route;
+        True when it converged (rather than ran out of time)."""
         nonlocal rounds
         steps, si = [8, 4, 2, 1], 0
         while clock.elapsed() < search_budget and best:
-            before = inc.objective
-            pool = [c for _, c in best[:pool_n]]
+            pool = pool_now()
+            before = {c.path: obj for obj, c in pool}
             neigh = []
-            for c in pool:
+            for _, c in pool:
+                others = [o for _, o in pool if o != c]
                 neigh += search.slack_moves(c, traj[c])
-                neigh += search.neighbours(c, [o for o in pool if o != c], steps[si])
+                neigh += search.neighbours(c, others, steps[si])
                 neigh += search.perturb(c, steps[si], n=16)
             search.evaluate(neigh, out_of_time, take)
             rounds += 1
-            if inc.objective < before * (1 - 1e-9):
+            after = {c.path: obj for obj, c in pool_now()}
+            if any(after.get(r, np.inf) < v * (1 - 1e-9) for r, v in before.items()) \
+                    or set(after) != set(before):
                 continue
             if si + 1 == len(steps):
                 return True
@@ -366,10 +384,8 @@ def solve(problem: Problem, req) -> Plan:
             search.evaluate(defaults, out_of_time, take)
             converged = local_search()
             if converged and clock.elapsed() < search_budget:
-                before = inc.objective
                 search.evaluate(jitters, out_of_time, take)
-                if inc.objective < before * (1 - 1e-9):
-                    converged = local_search()
+                converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True
         stats = {"interrupted": interrupted, "qps_evaluated": search.qps,
