@@ -331,9 +331,9 @@ def solve(problem: Problem, req) -> Plan:
         path = tuple(int(v) for v in np.r_[r[0], r[cut]])
         if len(set(path)) == len(path):
             defaults.insert(0, Candidate(path, tuple(int(k) for k in cut)))
-    # reserve time for certification: the search may use the first 40% (it usually converges
-    # far sooner), leaving the rest to the MIQP
-    search_budget = req.time_limit * (0.4 if certify else 0.95)
+    # the search stops when it converges (usually within seconds) or at 70% of the limit,
+    # leaving the rest to the MIQP's certification
+    search_budget = req.time_limit * (0.7 if certify else 0.95)
     rounds, converged, interrupted = 0, False, False
 
     def pool_now():
