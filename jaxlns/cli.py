@@ -302,7 +302,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _on_sigterm(signum, frame):
+def _unraisable(frame) -> bool:
+    """True when ``frame`` runs where Python ignores exceptions ("Exception ignored in"): a gc
+    callback (JAX registers one) or a ``__del__``. A KeyboardInterrupt raised there is lost."""
+    import gc
+
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_interrupt(signum, frame):
+    """SIGINT/SIGTERM end a run like Ctrl-C: KeyboardInterrupt, which the solvers turn into
+    their incumbent. Never raised inside a gc callback or ``__del__`` (it would be swallowed
+    and the run would go on to its time limit): re-delivered 50 ms later instead."""
+    if _unraisable(frame):
+        import _thread
+        import threading
+
+        threading.Timer(0.05, _thread.interrupt_main, args=(signum,)).start()
+        return
     raise KeyboardInterrupt
 
 
@@ -326,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
 
     _compilation_cache()
     try:
-        signal.signal(signal.SIGTERM, _on_sigterm)  # SIGTERM ends a run like Ctrl-C
+        signal.signal(signal.SIGTERM, _on_interrupt)  # SIGTERM ends a run like Ctrl-C
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, _on_interrupt)
     except ValueError:  # not the main thread (e.g. called from a worker)
         pass
     parser = build_parser()

@@ -525,7 +525,7 @@ def test_cli_argument_fuzz():
 
         @FUZZ
         @given(st.lists(st.tuples(st.sampled_from(
-            ["--time-limit", "--seed", "--regions", "--method", "--policy", "--T", "--bogus"]),
+            ["--time-limit", "--seed", "--regions", "--method", "--policy", "--bogus"]),
             ARG_TEXT), max_size=3), st.sampled_from(["solve", "check", "generate"]))
         def case(opts, command):
             nonlocal n

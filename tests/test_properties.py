@@ -358,6 +358,8 @@ def test_same_seed_same_plan(method, kw, simple4):
     for d in (a, b):
         d.pop("runtime_s")
         d["stats"] = {k: v for k, v in d["stats"].items()
-                      if k not in ("history", "search_s", "solve_s")}
+                      if k not in ("history", "search_s", "solve_s",
+                                   # wall-clock dependent: Clarabel runs while JAX compiles
+                                   "qps_by_clarabel_while_compiling")}
     assert a == b
     report(f"properties: same input and seed -> same plan ({method})", 2)

@@ -1,0 +1,313 @@
+"""Faults (issue 5): a solver that raises, returns garbage, does not converge, runs out of time
+or crashes; SIGINT / SIGTERM in the middle of a solve; atomic writes. Whatever happens the
+answer is a status or a one-line exit, never a traceback, never a plan marked feasible that
+fails the check, never a NaN in a file, never a truncated output file."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import jaxlns
+import jaxlns.io
+import jaxlns.qp.reference as reference
+from jaxlns.plan import Plan, check_plan
+from jaxlns.problem import load_problem
+from tests._reliability import (
+    SIMPLE4,
+    cli,
+    plan_json_is_clean,
+    popen_cli,
+    report,
+    small_doc,
+    strict_json,
+)
+
+OPT = np.array([0] * 9 + [1] * 11 + [2] * 9)
+PRIOR = '{"prior": "a complete earlier file"}\n'
+
+
+@pytest.fixture(scope="module")
+def simple4():
+    return load_problem(SIMPLE4)
+
+
+# -- a solver that raises ---------------------------------------------------------------------
+@pytest.mark.parametrize("where", ["solve_fixed", "clarabel"])
+def test_solver_that_raises(where, simple4, tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("solver exploded\nsecond line of the message")
+
+    if where == "solve_fixed":
+        monkeypatch.setattr(reference, "solve_fixed", boom)
+    else:
+        monkeypatch.setattr(reference.clarabel, "DefaultSolver", boom)
+    with pytest.raises(RuntimeError):  # the API lets the caller see the exception ...
+        jaxlns.solve(simple4, method="qp")
+    out = tmp_path / "r.json"
+    out.write_text(PRIOR)
+    code, so, err = cli("solve", SIMPLE4, "--method", "qp", "--quiet", "--out", out)
+    # ... the CLI answers exit 3 with one line, and the earlier file is untouched
+    assert code == 3, (code, err)
+    assert err.count("\n") == 1 and "Traceback" not in err and "internal error" in err, err
+    assert out.read_text() == PRIOR
+    report(f"faults: {where} raises -> API exception, CLI exit 3 one line, prior file kept", 2)
+
+
+# -- a solver that returns garbage ---------------------------------------------------------------
+def _garbage(kind: str, good: reference.QPResult, p) -> reference.QPResult:
+    x, u = good.x.copy(), good.u.copy()
+    obj = good.objective
+    if kind == "nan x":
+        x[3, 1] = np.nan
+    elif kind == "inf u":
+        u[5, 0] = np.inf
+    elif kind == "noise":
+        x += np.random.default_rng(0).normal(size=x.shape)
+    elif kind == "low objective":
+        obj = 0.5 * obj
+    elif kind == "nan objective":
+        obj = float("nan")
+    elif kind == "wrong shape":
+        x = x[:-1]
+    elif kind == "no trajectory":
+        x = u = None
+    elif kind == "zeros":
+        x, u, obj = np.zeros_like(x), np.zeros_like(u), 0.0
+    return reference.QPResult("optimal", obj, x, u, 0.0, "Solved")
+
+
+GARBAGE = ["nan x", "inf u", "noise", "low objective", "nan objective", "wrong shape",
+           "no trajectory", "zeros"]
+
+
+@pytest.mark.parametrize("kind", GARBAGE)
+def test_solver_that_returns_garbage(kind, simple4, tmp_path, monkeypatch):
+    good = reference.solve_fixed(simple4, OPT)
+    bad = _garbage(kind, good, simple4)
+    monkeypatch.setattr(reference, "solve_fixed", lambda *a, **k: bad)
+    plan = jaxlns.solve(simple4, method="qp", regions=OPT)
+    assert plan.status == "error" and plan.x is None and plan.objective is None
+    assert "failed the check" in plan.stats["error"]
+    out = tmp_path / "r.json"
+    code, so, err = cli("solve", SIMPLE4, "--method", "qp", "--regions",
+                        ",".join(map(str, OPT)), "--quiet", "--out", out)
+    assert code == 1, (code, err)
+    d = plan_json_is_clean(out.read_text())
+    assert d["status"] == "error"
+    report(f"faults: Clarabel returns garbage ({kind}) -> status error, exit 1", 2)
+
+
+def test_batched_solver_returning_garbage_is_never_feasible(simple4, monkeypatch):
+    """batched-lns trusting a batch solver that calls garbage feasible: the dispatcher's check
+    turns the plan into status "error" (or the search keeps a genuinely valid one)."""
+    import jaxlns.qp.batched as batched
+
+    def fake(problem, regions, **kw):
+        regions = np.asarray(regions)
+        n = len(regions)
+        rng = np.random.default_rng(n)
+        return batched.BatchResult(
+            objective=np.full(n, 1e-3), feasible=np.ones(n, bool), violation=np.zeros(n),
+            x=rng.normal(size=(n, problem.T, problem.nx)),
+            u=rng.normal(size=(n, problem.T, problem.nu)),
+            converged=np.ones(n, bool), iterations=np.ones(n, int))
+
+    monkeypatch.setattr(batched, "solve_fixed_batch", fake)
+    plan = jaxlns.solve(simple4, method="batched-lns", time_limit=5, certify=False, batch=32)
+    assert plan.status in ("error", "feasible", "no_solution")
+    if plan.status == "feasible":
+        assert check_plan(simple4, plan).valid
+    else:
+        assert plan.x is None
+    report(f"faults: batched solver returns garbage -> batched-lns {plan.status}", 1)
+
+
+# -- non-convergence is a status -------------------------------------------------------------------
+def test_clarabel_not_converging_is_a_status(simple4, tmp_path, monkeypatch):
+    real = reference._settings
+
+    def one_iteration(verbose=False):
+        s = real(verbose)
+        s.max_iter = 1
+        return s
+
+    monkeypatch.setattr(reference, "_settings", one_iteration)
+    plan = jaxlns.solve(simple4, method="qp", regions=OPT)
+    assert plan.status == "error" and plan.x is None
+    assert plan.stats["solver_status"] in ("MaxIterations", "AlmostSolved", "InsufficientProgress")
+    out = tmp_path / "r.json"
+    code, _, err = cli("solve", SIMPLE4, "--method", "qp", "--quiet", "--out", out)
+    assert code == 1, err
+    assert plan_json_is_clean(out.read_text())["status"] == "error"
+    report("faults: Clarabel stopped after 1 iteration -> status error, exit 1", 2)
+
+
+# -- the MIQP: time limit, crash ------------------------------------------------------------------
+def test_scip_time_limit():
+    p = jaxlns.generate("hard", seed=0, T=80)
+    limit = 1.0
+    plan = jaxlns.solve(p, method="miqp", time_limit=limit)
+    assert plan.status in ("feasible", "no_solution", "optimal"), plan.stats
+    if plan.status != "no_solution":
+        assert check_plan(p, plan).valid
+    startup = 8.0  # child interpreter, cvxpy import and model build on a shared 2-core box
+    assert plan.runtime_s <= 1.1 * limit + startup, plan.runtime_s
+    report(f"faults: SCIP time limit 1 s on hard T=80 -> {plan.status} in "
+           f"{plan.runtime_s:.1f} s", 1)
+
+
+def test_solver_crash_is_status_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXLNS_TEST_SOLVER_CRASH", "1")
+    out = tmp_path / "r.json"
+    code, so, err = cli("solve", SIMPLE4, "--method", "miqp", "--time-limit", "10", "--quiet",
+                        "--out", out)
+    assert code == 1, (code, err)
+    d = plan_json_is_clean(out.read_text())
+    assert d["status"] == "error" and "died" in d["stats"]["error"]
+    assert "Traceback" not in err
+    report("faults: MIQP child aborts -> exit 1, plan status error", 1)
+
+
+# -- SIGINT / SIGTERM mid-run ---------------------------------------------------------------------
+def _interrupt(method: str, sig: int, delay: float, out, results: dict):
+    out.write_text(PRIOR)
+    proc = popen_cli("solve", SIMPLE4, "--method", method, "--time-limit", "60", "--quiet",
+                     "--out", out)
+    time.sleep(delay)
+    sent = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        so, se = proc.communicate(timeout=45)
+        hung = False
+    except Exception:
+        proc.kill()
+        so, se = proc.communicate()
+        hung = True
+    results[(method, sig)] = (proc.returncode, time.monotonic() - sent, so, se, hung)
+
+
+def test_sigint_sigterm_mid_solve(tmp_path):
+    """Four solves in parallel, each interrupted; exit 130 and the output is the complete
+    earlier file or a complete plan that `jaxlns check` accepts when it says feasible."""
+    runs = [("gar-lns", signal.SIGINT, 6.0), ("gar-lns", signal.SIGTERM, 6.5),
+            ("batched-lns", signal.SIGINT, 13.0), ("batched-lns", signal.SIGTERM, 14.0)]
+    results: dict = {}
+    outs = {(m, s): tmp_path / f"{m}-{int(s)}.json" for m, s, _ in runs}
+    threads = [threading.Thread(target=_interrupt, args=(m, s, d, outs[(m, s)], results))
+               for m, s, d in runs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seen = []
+    for (method, sig), (code, after, _so, se, hung) in sorted(results.items()):
+        name = f"{method} {signal.Signals(sig).name}"
+        assert not hung, name
+        assert "Traceback" not in se, (name, se)
+        assert code == 130, (name, code, se[-500:])
+        text = outs[(method, sig)].read_text()
+        if text == PRIOR:
+            seen.append(f"{name}: prior file kept")
+            continue
+        d = plan_json_is_clean(text)
+        if d["status"] in ("feasible", "optimal"):
+            c, o, e = cli("check", SIMPLE4, outs[(method, sig)])
+            assert c == 0, (name, o)
+        seen.append(f"{name}: {d['status']} plan, stopped {after:.1f} s after the signal")
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    report("faults: SIGINT/SIGTERM mid-solve -> exit 130, complete file", len(results),
+           "; ".join(seen))
+
+
+def test_interrupt_inside_gc_callback_is_not_lost():
+    """Python ignores exceptions raised in gc callbacks (JAX registers one): a Ctrl-C landing
+    there used to vanish and the solve ran on to its time limit. The CLI's handler defers it."""
+    import gc
+    import sys
+
+    from jaxlns import cli as c
+
+    hit = []
+
+    def cb(phase, info):
+        if phase == "start" and not hit:
+            hit.append(1)
+            c._on_interrupt(signal.SIGINT, sys._getframe())  # must not raise in here
+
+    old = signal.signal(signal.SIGINT, c._on_interrupt)
+    gc.callbacks.append(cb)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            gc.collect()
+            time.sleep(3)  # the re-delivered interrupt lands here
+    finally:
+        gc.callbacks.remove(cb)
+        signal.signal(signal.SIGINT, old)
+    assert hit
+    report("faults: interrupt inside a gc callback is re-delivered, not lost", 1)
+
+
+# -- atomic writes -------------------------------------------------------------------------------
+def test_bad_input_leaves_prior_output_intact(tmp_path):
+    out = tmp_path / "r.json"
+    bad = tmp_path / "bad.json"
+    n = 0
+    for text in ("{", json.dumps({**small_doc(), "T": 1}), json.dumps({**small_doc(),
+                                                                       "xf": [99, 99, 0, 0]})):
+        bad.write_text(text)
+        out.write_text(PRIOR)
+        code, _, err = cli("solve", bad, "--method", "qp", "--out", out)
+        assert code == 2 and out.read_text() == PRIOR
+        n += 1
+    code, _, _ = cli("solve", SIMPLE4, "--method", "qp", "--time-limit", "-1", "--out", out)
+    assert code == 2 and out.read_text() == PRIOR
+    report("faults: bad input leaves an existing output file intact", n + 1)
+
+
+@pytest.mark.parametrize("fail", ["fsync", "replace", "fchmod", "interrupt"])
+def test_atomic_write_leaves_no_temp_files(fail, tmp_path, monkeypatch):
+    target = tmp_path / "plan.json"
+    target.write_text(PRIOR)
+    exc = KeyboardInterrupt if fail == "interrupt" else OSError
+
+    def broken(*a, **k):
+        raise exc("injected")
+
+    if fail in ("fsync", "interrupt"):
+        monkeypatch.setattr(jaxlns.io.os, "fsync", broken)
+    elif fail == "replace":
+        monkeypatch.setattr(jaxlns.io.os, "replace", broken)
+    else:
+        monkeypatch.setattr(jaxlns.io.os, "fchmod", broken)
+    with pytest.raises((OSError, KeyboardInterrupt)):
+        jaxlns.io.atomic_write_text(target, '{"new": 1}\n')
+    monkeypatch.undo()
+    assert target.read_text() == PRIOR
+    assert sorted(os.listdir(tmp_path)) == ["plan.json"]
+    report(f"faults: atomic write failing at {fail} -> old file kept, no temp file", 1)
+
+
+def test_unwritable_plan_leaves_prior_file(tmp_path):
+    """A plan holding NaN is refused before the file is touched (no NaN token is written)."""
+    target = tmp_path / "plan.json"
+    target.write_text(PRIOR)
+    x = np.zeros((3, 4))
+    x[1, 1] = np.nan
+    plan = Plan("p", "m", "feasible", 1.0, None, np.zeros(2, int), x, np.zeros((3, 2)))
+    with pytest.raises(ValueError):
+        plan.save(target)
+    assert target.read_text() == PRIOR and sorted(os.listdir(tmp_path)) == ["plan.json"]
+    # non-finite objective / bound / stats become null, never NaN tokens
+    ok = Plan("p", "m", "no_solution", float("nan"), float("inf"),
+              stats={"gap": float("nan"), "a": [np.float64("inf"), 1]})
+    ok.save(target)
+    d = strict_json(target.read_text())
+    assert d["objective"] is None and d["lower_bound"] is None and d["stats"]["gap"] is None
+    report("faults: NaN never reaches a plan file", 2)
