@@ -427,11 +427,14 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
                 try:
                     time.sleep(0.05)
                 except KeyboardInterrupt:
-                    # SIGINT/SIGTERM here: ask SCIP to stop (it returns its incumbent), then
-                    # wait a little for that answer
+                    # SIGINT/SIGTERM here: ask SCIP to stop (it returns its incumbent) and wait
+                    # a little for that answer; before SCIP runs there is nothing to wait for
                     interrupted = True
-                    proc.send_signal(signal.SIGINT)
-                    hard_stop = min(hard_stop, time.monotonic() + 10.0)
+                    if started.exists():
+                        proc.send_signal(signal.SIGINT)
+                        hard_stop = min(hard_stop, time.monotonic() + 5.0)
+                    else:
+                        hard_stop = time.monotonic()
         finally:
             if proc.poll() is None:
                 proc.kill()

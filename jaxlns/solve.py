@@ -74,16 +74,17 @@ def _default_assignment(problem: Problem) -> np.ndarray:
 
 def check_regions(problem: Problem, regions: Any) -> np.ndarray:
     """Validate a user-given assignment; raises ValueError naming what is wrong."""
-    r = np.asarray(regions)
+    try:
+        r = np.asarray(regions, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError("regions: entries must be integers") from None
     if r.ndim != 1 or r.size != problem.n_assign:
         raise ValueError(
             f"regions: needs {problem.n_assign} entries ({problem.safety} mode, T={problem.T}), "
             f"got {r.size}"
         )
-    if not np.issubdtype(r.dtype, np.integer):
-        if not np.all(np.isfinite(r.astype(float))) or np.any(r != np.round(r)):
-            raise ValueError("regions: entries must be integers")
-        r = r.astype(int)
+    if not np.all(np.isfinite(r)) or np.any(r != np.round(r)):
+        raise ValueError("regions: entries must be integers")
     if np.any((r < 0) | (r >= problem.n_regions)):
         raise ValueError(f"regions: entries must lie in 0..{problem.n_regions - 1}")
     return r.astype(int)
