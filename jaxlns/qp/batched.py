@@ -18,7 +18,7 @@ rank-one updates (O(k²) per step, one ``k``-row gather of ``Gpos``), and the tr
 multipliers is one exact linear pass (``lax.scan`` over time) with forces ``C_J' λ``. Multipliers
 stay ``>= 0``, so when nothing is violated the point satisfies KKT: it is the QP optimum
 (``converged``). All arrays have the batch as the last (wide) axis; when few sequences remain
-live they are moved to a batch a quarter the size (down to 16), so a handful of hard or
+live they are moved to a batch half the size (down to 16), so a handful of hard or
 infeasible sequences never make the whole batch iterate.
 
 The returned trajectory is re-checked with the exact rule of SPEC §1 (trapezoid residual /
@@ -234,6 +234,7 @@ class _Static:
     nx: int
     nu: int
     n_pts: int  # points per assignment entry: 2 (segment) or 1 (waypoint)
+    box: tuple  # components of y_t with bounds
     opts: BatchOptions
 
 
@@ -282,7 +283,8 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
                       overlap=_overlap(problem))
     data = jax.tree_util.tree_map(jnp.asarray, data)
-    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, opts=opts)
+    box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
+    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -322,7 +324,15 @@ def _facet_values(st: _Static, reg: _Reg, x: jnp.ndarray) -> jnp.ndarray:
 def _mat(M: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
     """``M @ x_t`` for x (T, n, B) with a tiny constant M, as broadcast products (XLA's CPU
     batched dots are slow for these shapes)."""
-    return jnp.sum(M[None, :, :, None] * x[:, None, :, :], axis=2)
+    return sum(M[None, :, j, None] * x[:, j][:, None] for j in range(M.shape[1]))
+
+
+def _argmax0(v: jnp.ndarray):
+    """``(max, first argmax)`` over axis 0: two plain reductions (XLA's CPU argmax over a
+    major axis is several times slower)."""
+    m = jnp.max(v, axis=0)
+    i = jnp.min(jnp.where(v == m[None], jnp.arange(v.shape[0])[:, None], v.shape[0]), axis=0)
+    return m, jnp.minimum(i, v.shape[0] - 1)
 
 
 class _Check(NamedTuple):
@@ -398,12 +408,13 @@ def _values(data: SolverData, st: _Static, s: _Dual, x, y):
     t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
     free = (t_pt > 0) & (t_pt < T - 1)
     vf = jnp.where(free[:, :, None, None], vf, -jnp.inf).reshape(-1, nb)
-    lim = jnp.stack([data.hi, -data.lo])  # (2, ny)
-    okb = jnp.isfinite(lim)[:, None, :] & ~(
-        ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (np.arange(ny) < nx)[None]
-    )[None]
-    vb = jnp.stack([y, -y]) - jnp.where(jnp.isfinite(lim), lim, 0.0)[:, None, :, None]
-    vb = jnp.where(okb[..., None], vb, -jnp.inf).reshape(-1, nb)
+    bc = np.array(st.box, int)  # bounded components (static)
+    lim = jnp.stack([data.hi[bc], -data.lo[bc]])  # (2, nbc)
+    fixed = ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (bc < nx)[None]
+    vb = jnp.stack([y[:, bc], -y[:, bc]]) - lim[:, None, :, None]  # (2, T, nbc, B)
+    vb = jnp.where(fixed[None, :, :, None], -jnp.inf, vb).reshape(-1, nb)
+    if not st.box:  # no bounds: one never-violated dummy row
+        vb = jnp.full((1, nb), -jnp.inf, x.dtype)
     n_f = vf.shape[0]
     cols = jnp.arange(nb)[None, :]
     in_f = jnp.where(s.on & (s.sel < n_f), s.sel, n_f)
@@ -425,10 +436,12 @@ def _coefficients(data: SolverData, st: _Static, reg: _Reg, q: jnp.ndarray, n_f:
     c0f = reg.A0.reshape(n * m, nb)[e * m + f, cols]
     c1f = reg.A1.reshape(n * m, nb)[e * m + f, cols]
     df = reg.b.reshape(n * m, nb)[e * m + f, cols]
+    bc = np.array(st.box or (0,), int)
+    nbc = len(bc)
     qb = jnp.maximum(q - n_f, 0)
-    side, ib = qb // (T * ny), qb % (T * ny)
-    lim = jnp.concatenate([jnp.tile(data.hi, T), -jnp.tile(data.lo, T)])
-    db = jnp.where(jnp.isfinite(lim), lim, 0.0)[qb]
+    side, tb, cb = qb // (T * nbc), (qb // nbc) % T, qb % nbc
+    ib = tb * ny + jnp.asarray(bc)[cb]
+    db = jnp.stack([data.hi[bc], -data.lo[bc]])[side, cb]  # (never used without bounds)
     is_f = q < n_f
     i0 = jnp.where(is_f, t * ny, ib).astype(jnp.int32)
     i1 = jnp.where(is_f, t * ny + 1, ib).astype(jnp.int32)
@@ -447,6 +460,11 @@ def _schur_col(G: jnp.ndarray, i0, i1, c0, c1, p):
             + c1 * (b0 * Gf[i1 * n + a0] + b1 * Gf[i1 * n + a1]))
 
 
+def _matvec(H: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """``H_b v_b`` for H (k, k, B), v (k, B), unrolled over columns (faster than a reduce)."""
+    return sum(H[:, j] * v[j][None] for j in range(H.shape[1]))
+
+
 def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     """One Goldfarb-Idnani iteration of every live sequence.
 
@@ -462,8 +480,8 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     cols = jnp.arange(nb)
     vf, vb = _values(data, st, s, x, y)
     n_f = vf.shape[0]
-    gf, gb = jnp.max(vf, axis=0), jnp.max(vb, axis=0)
-    q = jnp.where(gb > gf, n_f + jnp.argmax(vb, axis=0), jnp.argmax(vf, axis=0))
+    (gf, qf), (gb, qb) = _argmax0(vf), _argmax0(vb)
+    q = jnp.where(gb > gf, n_f + qb, qf)
     gq = jnp.maximum(gf, gb)
     tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
     live = ~s.done & ~s.full
@@ -495,7 +513,7 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     S_pp = at_p(S_p)
     J = on & ~pend
     S_Jp = jnp.where(J, S_p, 0.0)
-    dl = jnp.where(J, -jnp.sum(s.H * S_Jp[None], axis=1), 0.0)
+    dl = jnp.where(J, -_matvec(s.H, S_Jp), 0.0)
     s_pp = S_pp + jnp.sum(S_Jp * dl, axis=0)
     t_f = jnp.maximum(g_p, 0.0) / jnp.maximum(s_pp, 1e-300)
     ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
@@ -532,10 +550,10 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
 
 
 def _stages(nb: int) -> list[int]:
-    """Batch sizes of the compaction stages: B, B/4, B/16, ... (>= 16)."""
+    """Batch sizes of the compaction stages: B, B/2, B/4, ... (>= 16)."""
     out = [nb]
-    while out[-1] // 4 >= 16:
-        out.append(out[-1] // 4)
+    while out[-1] // 2 >= 16:
+        out.append(out[-1] // 2)
     return out
 
 
@@ -604,7 +622,7 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     cols = jnp.arange(nb)[None, :]
     J = dual.on & ~dual.pend
     g_J = jnp.where(J, dual.c0 * yf[dual.i0, cols] + dual.c1 * yf[dual.i1, cols] - dual.d, 0.0)
-    lam = jnp.where(J, jnp.maximum(dual.lam + jnp.sum(dual.H * g_J[None], axis=1), 0.0),
+    lam = jnp.where(J, jnp.maximum(dual.lam + _matvec(dual.H, g_J), 0.0),
                     dual.lam)
     x, u = _trajectory(data, st, dual._replace(lam=lam))
     chk = check_batch(data, st, reg, x, u)
