@@ -202,6 +202,23 @@ def test_chunking_matches_one_call(instance):
     assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-9)
 
 
+def test_compaction_stages(instance):
+    """B=64 runs the dual iterations in stages of 64, 32, 16 live sequences: the results
+    match Clarabel and the one-at-a-time solve (stage size 1)."""
+    from jaxlns.qp.batched import _stages
+
+    assert _stages(64) == [64, 32, 16] and _stages(1) == [1]
+    p = instance("cross6-T30")
+    S = _random_assignments(p, np.random.default_rng(5), 64)
+    n_opt, n_inf = _compare(p, S)
+    assert n_opt >= 10 and n_inf >= 5
+    a = solve_fixed_batch(p, S)
+    b = solve_fixed_batch(p, S[:8], chunk=1)
+    assert np.array_equal(a.feasible[:8], b.feasible)
+    ok = b.feasible
+    assert np.allclose(a.objective[:8][ok], b.objective[ok], rtol=1e-9)
+
+
 def test_batch_evaluator(instance):
     import jax.numpy as jnp
 

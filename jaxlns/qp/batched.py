@@ -69,7 +69,7 @@ class BatchOptions:
 
     k_active: int = 48
     rounds: int = 100
-    chunk: int = 1024
+    chunk: int = 2048
     shard: bool = True
 
 
