@@ -51,7 +51,6 @@ from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
 
 #: internal safety factor on the SPEC §1 tolerances: a "feasible" here is feasible there
 CHECK_MARGIN = 0.9
-_DEBUG = False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -401,7 +400,7 @@ def _trajectory(data: SolverData, st: _Static, s: _Dual):
 def _values(data: SolverData, st: _Static, s: _Dual, x, y):
     """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
     (n_b, B); -inf at the fixed end points, for absent bounds and for the slots in use."""
-    T, ny, nx = st.T, _ny(st), st.nx
+    T, nx = st.T, st.nx
     nb = x.shape[-1]
     vf = _facet_values(st, s.reg, x)  # (n, P, m, B)
     n, P = vf.shape[:2]
