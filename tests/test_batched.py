@@ -14,9 +14,10 @@ import textwrap
 import numpy as np
 import pytest
 
+from jaxlns.graph import region_vertices
 from jaxlns.plan import Plan, check_plan
-from jaxlns.problem import box, make_problem
-from jaxlns.qp.arrays import polygon_vertices, to_arrays
+from jaxlns.problem import Region, box, make_problem
+from jaxlns.qp.arrays import to_arrays
 from jaxlns.qp.batched import solve_fixed_batch
 from jaxlns.qp.reference import solve_fixed
 
@@ -77,13 +78,13 @@ def _random_assignments(problem, rng, n):
 # -- host conversion ---------------------------------------------------------------------------
 def test_polygon_vertices_box_and_triangle():
     A, b = box(0, 0, 2, 1)
-    v = polygon_vertices(A, b)
+    v = region_vertices(Region(A, b))
     assert v.shape == (4, 2)
     assert np.allclose(sorted(map(tuple, v)), [(0, 0), (0, 1), (2, 0), (2, 1)])
     # a triangle with one redundant facet
     A = np.array([[-1, 0], [0, -1], [1, 1], [1, 0]], float)
     b = np.array([0, 0, 1, 5], float)
-    v = polygon_vertices(A, b)
+    v = region_vertices(Region(A, b))
     assert len(v) == 3
     e0, e1 = v[1] - v[0], v[2] - v[1]
     cross = e0[0] * e1[1] - e0[1] * e1[0]

@@ -288,7 +288,7 @@ class _Search:
         return out
 
 
-_BATCH_OPTION_NAMES = ("rho", "alpha", "iters", "k_active", "k_warm", "rounds", "shard")
+_BATCH_OPTION_NAMES = ("k_active", "rounds", "shard")
 
 
 def solve(problem: Problem, req) -> Plan:

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxlns.graph import region_vertices
 from jaxlns.problem import Problem, discrete_step
 
 
@@ -44,34 +45,6 @@ class ProblemArrays(NamedTuple):
     dt: np.ndarray
 
 
-def polygon_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Vertices of the bounded 2-D polytope ``{p : A p <= b}``, counter-clockwise, (k, 2).
-
-    Every pair of facet lines is intersected and the points inside (to a relative 1e-9) are
-    kept; near-duplicates are merged and the rest ordered by angle about their centroid."""
-    A = np.asarray(A, float)
-    b = np.asarray(b, float)
-    scale = 1.0 + np.abs(b).max()
-    pts = []
-    for i in range(len(b)):
-        for j in range(i + 1, len(b)):
-            Mij = A[[i, j]]
-            if abs(np.linalg.det(Mij)) < 1e-12 * np.abs(Mij).max() ** 2:
-                continue
-            p = np.linalg.solve(Mij, b[[i, j]])
-            if np.all(A @ p - b <= 1e-9 * scale):
-                pts.append(p)
-    pts = np.array(pts)
-    keep = []
-    for p in pts:
-        if all(np.linalg.norm(p - q) > 1e-9 * scale for q in keep):
-            keep.append(p)
-    pts = np.array(keep)
-    c = pts.mean(axis=0)
-    ang = np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0])
-    return pts[np.argsort(ang)]
-
-
 def to_arrays(problem: Problem) -> ProblemArrays:
     """Pad and stack the problem's regions and dynamics; see :class:`ProblemArrays`."""
     m_max = max(len(r.b) for r in problem.regions)
@@ -83,7 +56,7 @@ def to_arrays(problem: Problem) -> ProblemArrays:
         m = len(r.b)
         fa[i, :m] = r.A
         fb[i, :m] = r.b
-        v = polygon_vertices(r.A, r.b)
+        v = region_vertices(r)
         verts[i, : len(v)] = v
         verts[i, len(v) :] = v[-1]
     M, N = discrete_step(problem)

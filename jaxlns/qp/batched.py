@@ -45,6 +45,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
+from jaxlns.graph import overlap_matrix  # noqa: E402
 from jaxlns.plan import TOL_BOUND, TOL_BOUNDARY, TOL_DYN, TOL_REGION  # noqa: E402
 from jaxlns.problem import Problem  # noqa: E402
 from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
@@ -241,22 +242,6 @@ def _ny(st: _Static) -> int:
     return st.nx + st.nu
 
 
-def _overlap(problem: Problem) -> np.ndarray:
-    """Region intersection matrix by LPs (a common point with a 1e-9 slack)."""
-    from scipy.optimize import linprog
-
-    n = problem.n_regions
-    out = np.eye(n, dtype=bool)
-    for i in range(n):
-        for j in range(i + 1, n):
-            A = np.vstack([problem.regions[i].A, problem.regions[j].A])
-            b = np.concatenate([problem.regions[i].b, problem.regions[j].b]) + 1e-9
-            res = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(None, None)] * 2,
-                          method="highs")
-            out[i, j] = out[j, i] = res.status == 0
-    return out
-
-
 def prepare(problem: Problem, options: BatchOptions | None = None):
     """Host precomputation for one problem: ``(SolverData, static)``; reuse it across calls."""
     opts = options or BatchOptions()
@@ -280,7 +265,7 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
-                      overlap=_overlap(problem))
+                      overlap=overlap_matrix(problem))
     data = jax.tree_util.tree_map(jnp.asarray, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts)
