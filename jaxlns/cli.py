@@ -320,10 +320,10 @@ def _on_interrupt(signum, frame):
     their incumbent. Never raised inside a gc callback or ``__del__`` (it would be swallowed
     and the run would go on to its time limit): re-delivered 50 ms later instead."""
     if _unraisable(frame):
-        import _thread
         import threading
 
-        threading.Timer(0.05, _thread.interrupt_main, args=(signum,)).start()
+        # a real signal again, 50 ms later (it also wakes a blocking sleep)
+        threading.Timer(0.05, os.kill, args=(os.getpid(), signum)).start()
         return
     raise KeyboardInterrupt
 

@@ -261,7 +261,8 @@ def _warm_scip_class():
     return WarmSCIP
 
 
-def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None = None) -> dict:
+def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None = None,
+                in_child: bool = False) -> dict:
     """Solve in this process; returns plain data (picklable). ``deadline``: wall-clock time
     (``time.time()``) by which the solver must stop."""
     import warnings
@@ -328,6 +329,9 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
             lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 else max(lb, 0.0)
         proven = scip_status in ("optimal", "gaplimit")
         infeasible = scip_status == "infeasible"
+        if scip_status == "userinterrupt" and not in_child:
+            # SCIP took this process's Ctrl-C for itself; the caller must see it too
+            raise KeyboardInterrupt
     elif solver == "GUROBI":
         left = float(options.time_limit) - build_s if deadline is None else deadline - time.time()
         kw = {"TimeLimit": max(0.2, left),
@@ -379,7 +383,8 @@ def _worker_main(in_path: str, out_path: str) -> None:
     with open(in_path, "rb") as f:
         problem_dict, options, deadline = pickle.load(f)
     try:
-        answer = ("ok", _solve_here(problem_from_dict(problem_dict), options, deadline))
+        answer = ("ok", _solve_here(problem_from_dict(problem_dict), options, deadline,
+                                    in_child=True))
     except BaseException as e:  # reported to the parent as a status, never raised across
         answer = ("error", f"{type(e).__name__}: {e}")
     tmp = out_path + ".tmp"

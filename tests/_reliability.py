@@ -100,8 +100,17 @@ def popen_cli(*argv: str, env: dict | None = None) -> subprocess.Popen:
     e.pop("JAXLNS_DEBUG", None)
     if env:
         e.update(env)
+    # a parent that ignores SIGINT (a background job, some CI runners) passes that on; the
+    # child here stands for a program run in a terminal, where Ctrl-C is live
     return subprocess.Popen([sys.executable, "-m", "jaxlns", *map(str, argv)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e,
+                            preexec_fn=_sigint_default)
+
+
+def _sigint_default() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def plan_json_is_clean(text: str) -> dict:

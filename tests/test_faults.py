@@ -246,7 +246,8 @@ def test_interrupt_inside_gc_callback_is_not_lost():
     try:
         with pytest.raises(KeyboardInterrupt):
             gc.collect()
-            time.sleep(3)  # the re-delivered interrupt lands here
+            for _ in range(300):  # the re-delivered interrupt lands here
+                time.sleep(0.01)
     finally:
         gc.callbacks.remove(cb)
         signal.signal(signal.SIGINT, old)
