@@ -5,8 +5,8 @@ Every method (random-lns, gar-lns, batched-lns) and the plain MIQP (SCIP, given
 For batched-lns and SCIP the time each first reached ``1.01 x best`` is read off their
 incumbent histories (SCIP's from its own clock, cvxpy compilation included but not the child
 start-up: a bias in SCIP's favour). The warm latency is a second ``jaxlns.solve`` of
-batched-lns (certify=False) on another problem of the same shape, compilation done: the time to
-its first plan within 5% of that problem's best known (from its own certified run).
+batched-lns (certify=False) on the same problem, its shape compiled: the time to its first plan
+within 5% of the best known.
 
     python bench/planners.py [--families average hard] [--T 100] [--seeds 0 1]
                              [--time-limit 30] [--miqp-time 300] [--quick]
@@ -70,9 +70,9 @@ def run_problem(p, args):
     return best, rows, plans
 
 
-def warm_latency(family, seed, T, best_known):
-    """Second solve of the same shape (compiled): seconds to a plan within 5% of best."""
-    p = generate(family, seed, T=T)
+def warm_latency(p, best_known):
+    """A further solve of the same problem (its shape compiled): seconds to a plan within 5% of
+    the best known."""
     t0 = time.perf_counter()
     pl = jaxlns.solve(p, method="batched-lns", time_limit=30.0, certify=False)
     total = time.perf_counter() - t0
@@ -98,21 +98,17 @@ def main():
     results = []
     for fam in args.families:
         for T in args.T:
-            bests = {}
             for seed in args.seeds:
                 p = generate(fam, seed, T=T)
                 print(f"{p.name} T={T} ({p.n_regions} regions)", flush=True)
                 best, rows, plans = run_problem(p, args)
-                bests[seed] = best
                 results.append(dict(problem=p.name, family=fam, T=T, seed=seed,
                                     regions=p.n_regions, best_known=best, methods=rows))
+                if best is not None:
+                    results[-1]["warm_latency"] = warm_latency(p, best)
                 fig = plot_problem(p, [pl for pl in plans.values() if pl.x is not None],
                                    labels=[k for k, pl in plans.items() if pl.x is not None])
                 save_figure(fig, OUT / f"planners_{p.name}-T{T}.png")
-            # warm latency: solve seed[1] after seed[0] compiled the shape (or itself again)
-            if len(args.seeds) > 1 and bests.get(args.seeds[1]) is not None:
-                results[-1]["warm_latency"] = warm_latency(fam, args.seeds[1], T,
-                                                           bests[args.seeds[1]])
     meta = {"machine": f"{platform.machine()}, 2 cores, jax CPU float64",
             "time_limit_s": args.time_limit, "miqp_time_s": args.miqp_time,
             "date": time.strftime("%Y-%m-%d")}
@@ -131,12 +127,13 @@ def main():
             t1 = "" if t1 == "" else ("never" if t1 is None else f"{t1:.1f}")
             lines.append(f"| {r['problem']} | {r['T']} | {name} | {obj} | "
                          f"{m['runtime_s']:.1f} | {ratio} | {gap} | {t1} |")
+    lines.append("")
     for r in results:
         if "warm_latency" in r:
             w = r["warm_latency"]
             t5 = "never" if w["time_to_5pct_s"] is None else f"{w['time_to_5pct_s']:.2f} s"
-            lines.append(f"\nWarm latency {w['problem']} T={r['T']}: within 5% of best after "
-                         f"{t5} (whole call {w['total_s']:.2f} s).")
+            lines.append(f"- warm latency {w['problem']} T={r['T']}: within 5% of best after "
+                         f"{t5} (converged search, whole call: {w['total_s']:.2f} s)")
     (OUT / "planners.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
