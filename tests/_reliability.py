@@ -102,15 +102,11 @@ def popen_cli(*argv: str, env: dict | None = None) -> subprocess.Popen:
         e.update(env)
     # a parent that ignores SIGINT (a background job, some CI runners) passes that on; the
     # child here stands for a program run in a terminal, where Ctrl-C is live
-    return subprocess.Popen([sys.executable, "-m", "jaxlns", *map(str, argv)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e,
-                            preexec_fn=_sigint_default)
-
-
-def _sigint_default() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    # (done in the child's first line: a preexec_fn would fork a multithreaded JAX process)
+    boot = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "runpy.run_module('jaxlns', run_name='__main__', alter_sys=True)")
+    return subprocess.Popen([sys.executable, "-c", boot, *map(str, argv)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e)
 
 
 def plan_json_is_clean(text: str) -> dict:
