@@ -226,32 +226,44 @@ def test_sigint_sigterm_mid_solve(tmp_path):
            "; ".join(seen))
 
 
-def test_interrupt_inside_gc_callback_is_not_lost():
+def test_interrupt_inside_gc_callback_is_not_lost(monkeypatch):
     """Python ignores exceptions raised in gc callbacks (JAX registers one): a Ctrl-C landing
-    there used to vanish and the solve ran on to its time limit. The CLI's handler defers it."""
+    there used to vanish and the solve ran on to its time limit. The CLI's handler must not
+    raise there, and must send the signal again shortly after; outside, it raises at once.
+    (Checked without real signals: their delivery timing made this test flaky in CI.)"""
     import gc
+    import os
     import sys
+    import threading
 
     from jaxlns import cli as c
 
-    hit = []
+    sent, raised = [], []
+    done = threading.Event()
+
+    def fake_kill(pid, sig):
+        sent.append((pid, sig))
+        done.set()
+
+    monkeypatch.setattr(os, "kill", fake_kill)
 
     def cb(phase, info):
-        if phase == "start" and not hit:
-            hit.append(1)
-            c._on_interrupt(signal.SIGINT, sys._getframe())  # must not raise in here
+        if phase == "start" and not raised and not sent:
+            try:
+                c._on_interrupt(signal.SIGINT, sys._getframe())  # must not raise in here
+            except KeyboardInterrupt:
+                raised.append(1)
 
-    old = signal.signal(signal.SIGINT, c._on_interrupt)
     gc.callbacks.append(cb)
     try:
-        with pytest.raises(KeyboardInterrupt):
-            gc.collect()
-            for _ in range(300):  # the re-delivered interrupt lands here
-                time.sleep(0.01)
+        gc.collect()
     finally:
         gc.callbacks.remove(cb)
-        signal.signal(signal.SIGINT, old)
-    assert hit
+    assert not raised
+    assert done.wait(5.0), "the interrupt was not sent again"
+    assert sent == [(os.getpid(), signal.SIGINT)]
+    with pytest.raises(KeyboardInterrupt):
+        c._on_interrupt(signal.SIGINT, sys._getframe())
     report("faults: interrupt inside a gc callback is re-delivered, not lost", 1)
 
 
