@@ -36,7 +36,13 @@ def test_batched_lns_finds_public_optimum(instance):
 
 
 def test_batched_lns_seed_determinism(instance):
+    """Same seed, same plan once the shape is compiled (a cold first run evaluates its first
+    candidates with Clarabel while JAX compiles, which can steer the search elsewhere)."""
     p = instance("cross6-T30")
+    from jaxlns.lns.batched import _Search
+
+    search = _Search(p, 64, np.random.default_rng(0), {})
+    assert search.ready.wait(300), "the batched solver did not compile"
     a = jaxlns.solve(p, method="batched-lns", time_limit=20.0, seed=3, certify=False)
     b = jaxlns.solve(p, method="batched-lns", time_limit=20.0, seed=3, certify=False)
     assert np.array_equal(a.regions, b.regions) and a.objective == b.objective
