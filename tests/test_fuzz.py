@@ -108,6 +108,15 @@ def _assert_rejected(doc, *fields: str) -> ProblemError:
     return out
 
 
+def _assert_file_rejected(doc) -> None:
+    """``doc`` written as a file (NaN/Infinity as JSON tokens) is refused by the reader."""
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "doc.json"
+        f.write_text(json.dumps(doc, allow_nan=True))
+        with pytest.raises(ProblemError):
+            load_problem(f)
+
+
 # -- the reader (API) ---------------------------------------------------------------------------
 def test_arbitrary_bytes_are_problem_errors():
     n = 0
@@ -138,11 +147,7 @@ def test_arbitrary_json_values_are_problem_errors():
         n += 1
         _assert_rejected(v)
         # the same document as a file, NaN/Infinity written as JSON tokens the reader refuses
-        with tempfile.TemporaryDirectory() as d:
-            f = Path(d) / "v.json"
-            f.write_text(json.dumps(v, allow_nan=True))
-            with pytest.raises(ProblemError):
-                load_problem(f)
+        _assert_file_rejected(v)
 
     case()
     report("reader: arbitrary JSON values (wrong types, shapes)", n)
@@ -231,11 +236,7 @@ def test_non_finite_and_huge_numbers_anywhere():
         doc = copy.deepcopy(doc0)
         _get(doc, path[:-1])[path[-1]] = v
         _assert_rejected(doc, *RELATED.get(path[0], {path[0]}))
-        with tempfile.TemporaryDirectory() as d:
-            f = Path(d) / "n.json"
-            f.write_text(json.dumps(doc, allow_nan=True))
-            with pytest.raises(ProblemError):
-                load_problem(f)
+        _assert_file_rejected(doc)
 
     case()
     report("reader: NaN / inf / huge numbers at every numeric leaf", n)
