@@ -37,6 +37,7 @@ METHODS: dict[str, Method | str] = {
     "random-lns": "jaxlns.lns.random_lns:solve",
     "gar-lns": "jaxlns.lns.gar_lns:solve",
     "batched-lns": "jaxlns.lns.batched:solve",
+    "policy": "jaxlns.rl.policy:solve",
 }
 
 

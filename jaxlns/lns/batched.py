@@ -44,6 +44,16 @@ def assignment(problem: Problem, c: Candidate) -> np.ndarray:
     return path_to_assignment(problem, list(c.path), np.array(c.sw, int) if c.sw else None)
 
 
+def _candidate(regions) -> Candidate | None:
+    """The candidate of an assignment; None when it visits a region twice (not a path)."""
+    r = np.asarray(regions, int)
+    cut = np.flatnonzero(np.diff(r)) + 1
+    path = tuple(int(v) for v in np.r_[r[0], r[cut]])
+    if len(set(path)) != len(path):
+        return None
+    return Candidate(path, tuple(int(k) for k in cut))
+
+
 def _valid_sw(sw, K: int) -> bool:
     return all(1 <= s <= K - 1 for s in sw) and all(a < b for a, b in zip(sw, sw[1:]))
 
@@ -295,7 +305,8 @@ def solve(problem: Problem, req) -> Plan:
     """``req.options``: ``batch`` (candidates per batched call, default 64), ``paths``
     (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
     samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
-    default 4), ``certify`` (run Clarabel + the warm-started MIQP in the time left, default
+    default 4), ``warm`` (assignments to start from, besides ``req.regions``), ``certify``
+    (run Clarabel + the warm-started MIQP in the time left, default
     True), and options of the batched solver."""
     from jaxlns.qp.reference import solve_fixed
 
@@ -325,12 +336,12 @@ def solve(problem: Problem, req) -> Plan:
         bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
 
     defaults, jitters = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
-    if req.regions is not None:
-        r = np.asarray(req.regions)
-        cut = np.flatnonzero(np.diff(r)) + 1
-        path = tuple(int(v) for v in np.r_[r[0], r[cut]])
-        if len(set(path)) == len(path):
-            defaults.insert(0, Candidate(path, tuple(int(k) for k in cut)))
+    # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
+    warm = ([] if req.regions is None else [req.regions]) + list(opts.get("warm", ()))
+    for r in reversed(warm):
+        c = _candidate(r)
+        if c is not None:
+            defaults.insert(0, c)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification
     search_budget = req.time_limit * (0.7 if certify else 0.95)

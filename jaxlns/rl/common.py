@@ -1,0 +1,151 @@
+"""What every learner shares: the training configuration, the rollout of the policy in the
+environment (one ``lax.scan`` over the windows, every problem and episode at once), GAE, and the
+log-probabilities the policy-gradient losses need. Pure functions on named pytrees."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxlns.rl import env as E
+from jaxlns.rl.networks import NetConfig, Norm, PolicyNet, ValueNet, normalize
+
+ALGOS = ("reinforce", "ppo", "trpo", "imitation")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters (hashable; static under jit)."""
+
+    algo: str = "ppo"
+    net: NetConfig = NetConfig()
+    episodes: int = 32  # per problem and iteration
+    lr: float = 3e-4
+    gamma: float = 1.0
+    gae_lambda: float = 0.95
+    # PPO (Algorithm 3)
+    epochs: int = 4
+    minibatches: int = 4
+    clip: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    # TRPO (Algorithm 4)
+    max_kl: float = 0.01
+    cg_iters: int = 10
+    cg_damping: float = 0.1
+    ls_steps: int = 10
+    ls_backtrack: float = 0.5
+    value_epochs: int = 5
+    value_lr: float = 1e-3
+    iters_per_chunk: int = 2  # iterations per compiled call (progress, checkpoints between)
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        if self.episodes < 1 or self.minibatches < 1 or self.epochs < 1:
+            raise ValueError("episodes, epochs and minibatches must be >= 1")
+
+
+class Rollout(NamedTuple):
+    """One iteration's experience, time-major: (W, B, ...) with B = problems × episodes."""
+
+    obs: E.Obs
+    actions: jnp.ndarray  # (W, B) int32
+    logp: jnp.ndarray  # (W, B) log-probability under the acting policy
+    values: jnp.ndarray  # (W, B)
+    rewards: jnp.ndarray  # (W, B): zero but at the last window
+    windows: jnp.ndarray  # (P, E, W) the sequences built
+    outcome: E.Outcome  # (P, E)
+
+
+def _apply_pe(fn, params, obs):
+    """Apply a per-observation network over the leading (P, E) axes."""
+    return jax.vmap(jax.vmap(lambda o: fn(params, o)))(obs)
+
+
+def policy_logits(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray:
+    """Masked logits for one observation (vmap for more)."""
+    return PolicyNet(cfg.net).apply(params["policy"], normalize(norm, obs))
+
+
+def value(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray:
+    return ValueNet(cfg.net).apply(params["value"], normalize(norm, obs))
+
+
+def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: E.EnvParams,
+            key: jax.Array, episodes: int, greedy: bool = False,
+            evaluate: bool = True) -> Rollout:
+    """Run the policy for ``episodes`` episodes on every problem of ``env`` (leading axis P);
+    ``evaluate=False`` leaves out the QPs (``outcome`` and ``rewards`` are then None)."""
+    P = env.feats.shape[0]
+    state0 = jax.vmap(lambda p: jax.vmap(lambda _: E.reset(ecfg, p))(jnp.arange(episodes)))(env)
+
+    def observe(states):
+        return jax.vmap(lambda p, s: jax.vmap(lambda si: E.observe(ecfg, p, si))(s))(env, states)
+
+    def body(carry, k):
+        states = carry
+        obs = observe(states)
+        logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)
+        vals = jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
+        a = jnp.argmax(logits, -1) if greedy else jax.random.categorical(k, logits)
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
+        states = jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
+        return states, (obs, a.astype(jnp.int32), logp, vals)
+
+    states, (obs, a, logp, vals) = jax.lax.scan(body, state0, jax.random.split(key, ecfg.W))
+    W, B = ecfg.W, P * episodes
+    flat = lambda x: x.reshape((W, B) + x.shape[3:])  # noqa: E731
+    outcome = rewards = None
+    if evaluate:
+        outcome = jax.vmap(lambda p, w: E.evaluate(ecfg, p, w))(env, states.windows)
+        rewards = jnp.zeros((W, B), vals.dtype).at[-1].set(outcome.reward.reshape(-1))
+    return Rollout(obs=jax.tree_util.tree_map(flat, obs), actions=flat(a), logp=flat(logp),
+                   values=flat(vals), rewards=rewards, windows=states.windows, outcome=outcome)
+
+
+def gae(rewards: jnp.ndarray, values: jnp.ndarray, gamma: float, lam: float):
+    """Generalised advantage estimates and returns (reverse scan); the episode ends after the
+    last window (value 0 beyond it). ``rewards``, ``values``: (W, B)."""
+
+    def back(carry, inp):
+        adv_next, v_next = carry
+        r, v = inp
+        delta = r + gamma * v_next - v
+        adv = delta + gamma * lam * adv_next
+        return (adv, v), adv
+
+    z = jnp.zeros_like(values[0])
+    _, adv = jax.lax.scan(back, (z, z), (rewards, values), reverse=True)
+    return adv, adv + values
+
+
+def returns_to_go(rewards: jnp.ndarray, gamma: float) -> jnp.ndarray:
+    def back(g, r):
+        g = r + gamma * g
+        return g, g
+
+    _, out = jax.lax.scan(back, jnp.zeros_like(rewards[0]), rewards, reverse=True)
+    return out
+
+
+def log_probs(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs, actions):
+    """(log π(a|s), entropy, logits) over flat leading axes (W, B)."""
+    logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)
+    lsm = jax.nn.log_softmax(logits)
+    lp = jnp.take_along_axis(lsm, actions[..., None], -1)[..., 0]
+    p = jnp.exp(lsm)
+    ent = -jnp.sum(jnp.where(obs.mask, p * lsm, 0.0), -1)
+    return lp, ent, logits
+
+
+def values_of(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs):
+    return jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
+
+
+def normalise_adv(adv: jnp.ndarray) -> jnp.ndarray:
+    return (adv - adv.mean()) / (adv.std() + 1e-8)

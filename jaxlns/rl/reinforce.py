@@ -1,0 +1,33 @@
+"""REINFORCE with a learned baseline (Monte-Carlo policy gradient, the report's §4.2):
+one gradient step per rollout on ``-E[log π(a|s) (G - V(s))] + c_v (V(s) - G)^2``."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxlns.rl import common as C
+
+
+def optimizer(cfg: C.TrainConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+
+
+def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards):
+    del key
+    G = C.returns_to_go(rewards, cfg.gamma)
+
+    def loss_fn(p):
+        lp, ent, _ = C.log_probs(cfg, p, norm, ro.obs, ro.actions)
+        v = C.values_of(cfg, p, norm, ro.obs)
+        adv = C.normalise_adv(jax.lax.stop_gradient(G - v))
+        pg = -jnp.mean(lp * adv)
+        vl = jnp.mean((v - G) ** 2)
+        return pg + cfg.vf_coef * vl - cfg.ent_coef * ent.mean(), (pg, vl, ent.mean())
+
+    (loss, (pg, vl, ent)), g = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    upd, opt_state = optimizer(cfg).update(g, opt_state, params)
+    params = optax.apply_updates(params, upd)
+    return params, opt_state, {"loss": loss, "policy_loss": pg, "value_loss": vl,
+                               "entropy": ent, "kl": jnp.zeros(())}

@@ -1,0 +1,93 @@
+r"""TRPO, the report's Algorithm 4: the policy gradient :math:`\hat g` of the surrogate
+:math:`E[π_θ/π_{old} \hat A]`; :math:`\hat x ≈ H^{-1}\hat g` by ``cg_iters`` conjugate-gradient
+steps on Fisher(KL-Hessian)-vector products (damped); the step
+:math:`θ + α^j \sqrt{2δ / \hat x^T H \hat x}\, \hat x` with the smallest ``j < ls_steps`` that
+improves the surrogate and keeps the mean KL ≤ δ (else no step); then the value function is fit
+by ``value_epochs`` Adam steps on the mean squared error to the returns."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.flatten_util import ravel_pytree
+
+from jaxlns.rl import common as C
+
+
+def optimizer(cfg: C.TrainConfig) -> optax.GradientTransformation:
+    """The value function's optimizer (the policy moves by the natural-gradient step)."""
+    return optax.adam(cfg.value_lr)
+
+
+def _kl(lsm_old, lsm_new, mask):
+    p = jnp.exp(lsm_old)
+    return jnp.mean(jnp.sum(jnp.where(mask, p * (lsm_old - lsm_new), 0.0), -1))
+
+
+def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards):
+    del key
+    adv, ret = C.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
+    adv = C.normalise_adv(adv)
+    flat0, unravel = ravel_pytree(params["policy"])
+    mask = ro.obs.mask
+
+    def lsm(flat):
+        p = dict(params, policy=unravel(flat))
+        _, _, logits = C.log_probs(cfg, p, norm, ro.obs, ro.actions)
+        return jax.nn.log_softmax(logits)
+
+    lsm_old = jax.lax.stop_gradient(lsm(flat0))
+    lp_old = jnp.take_along_axis(lsm_old, ro.actions[..., None], -1)[..., 0]
+
+    def surrogate(flat):
+        lp = jnp.take_along_axis(lsm(flat), ro.actions[..., None], -1)[..., 0]
+        return jnp.mean(jnp.exp(lp - lp_old) * adv)
+
+    def kl(flat):
+        return _kl(lsm_old, lsm(flat), mask)
+
+    g = jax.grad(surrogate)(flat0)
+
+    def fvp(v):
+        return jax.jvp(jax.grad(kl), (flat0,), (v,))[1] + cfg.cg_damping * v
+
+    def cg_step(_, c):
+        x, r, p, rr = c
+        Ap = fvp(p)
+        alpha = rr / (p @ Ap + 1e-12)
+        x, r = x + alpha * p, r - alpha * Ap
+        rr_new = r @ r
+        return x, r, r + (rr_new / (rr + 1e-12)) * p, rr_new
+
+    x, *_ = jax.lax.fori_loop(0, cfg.cg_iters, cg_step, (jnp.zeros_like(g), g, g, g @ g))
+    shs = x @ fvp(x)
+    full = jnp.sqrt(2 * cfg.max_kl / (shs + 1e-12)) * x
+    L0 = surrogate(flat0)
+    fracs = cfg.ls_backtrack ** jnp.arange(cfg.ls_steps)
+    cand = flat0[None] + fracs[:, None] * full[None]
+    Ls, KLs = jax.vmap(lambda f: (surrogate(f), kl(f)))(cand)
+    ok = (Ls > L0) & (KLs <= cfg.max_kl) & jnp.isfinite(Ls)
+    j = jnp.argmax(ok)
+    new = jnp.where(jnp.any(ok), cand[j], flat0)
+    kl_taken = jnp.where(jnp.any(ok), KLs[j], 0.0)
+    params = dict(params, policy=unravel(new))
+
+    opt = optimizer(cfg)
+
+    def vloss(vp):
+        v = C.values_of(cfg, dict(params, value=vp), norm, ro.obs)
+        return jnp.mean((v - ret) ** 2)
+
+    def vstep(carry, _):
+        vp, s = carry
+        loss, gr = jax.value_and_grad(vloss)(vp)
+        upd, s = opt.update(gr, s, vp)
+        return (optax.apply_updates(vp, upd), s), loss
+
+    (vp, opt_state), vl = jax.lax.scan(vstep, (params["value"], opt_state), None,
+                                       length=cfg.value_epochs)
+    params = dict(params, value=vp)
+    _, ent, _ = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    return params, opt_state, {"loss": -L0, "policy_loss": -L0, "value_loss": vl[-1],
+                               "entropy": ent.mean(), "kl": kl_taken}
