@@ -228,6 +228,63 @@ def cmd_demo(args) -> int:
     return EXIT_OK if plan.status in ("optimal", "feasible") else EXIT_NO_PLAN
 
 
+def cmd_train(args) -> int:
+    from jaxlns.envs import FAMILIES
+
+    if args.family not in FAMILIES:
+        raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")
+    if args.steps is None and args.time_limit is None:
+        args.time_limit = 600.0
+    out = _out_path(args.out)
+    curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
+    if curve.suffix.lower() != ".png":
+        raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
+    if args.init and not Path(args.init).exists():
+        raise BadInput(f"{args.init}: --init: no such checkpoint")
+    if args.windows > args.T - 1:
+        raise BadInput(f"--windows: at most T-1 = {args.T - 1} windows, got {args.windows}")
+    from jaxlns.plot import plot_learning_curves, save_figure
+    from jaxlns.rl.common import TrainConfig
+    from jaxlns.rl.networks import NetConfig
+    from jaxlns.rl.train import train
+
+    try:
+        cfg = TrainConfig(algo=args.algo, episodes=args.episodes, lr=args.lr,
+                          net=NetConfig(kind=args.net, hidden=args.hidden, layers=args.layers))
+    except ValueError as e:
+        raise BadInput(f"train: {e}") from None
+    limit = (f"{args.steps} iterations" if args.steps is not None else "") + (
+        " or " if args.steps is not None and args.time_limit is not None else "") + (
+        f"{args.time_limit:g} s" if args.time_limit is not None else "")
+    _say(args, f"training {args.algo} on {args.problems} {args.family} problems (T={args.T}, "
+         f"{args.windows} windows, {args.episodes} episodes each per iteration, "
+         f"{args.seeds} seed(s)) for {limit}; checkpoint {out}")
+    res = None
+    try:
+        res = train(args.family, cfg, T=args.T, windows=args.windows, problems=args.problems,
+                    steps=args.steps, time_limit=args.time_limit, seed=args.seed,
+                    seeds=args.seeds, out=out, init_from=args.init,
+                    expert_time=args.expert_time, progress=_progress_enabled(args),
+                    checkpoint_every_s=args.checkpoint_every,
+                    log=lambda m: _say(args, m))
+    except KeyboardInterrupt:
+        kept = out.exists()
+        print("jaxlns: interrupted: " + (f"the last checkpoint is kept in {out}" if kept
+              else "no checkpoint was written yet"), file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except RuntimeError as e:
+        raise BadInput(f"train: {e}") from None
+    curves = res.curves
+    save_figure(plot_learning_curves({args.algo: curves}, x="time_s"), curve)
+    last = curves[res.best_seed][-5:]
+    mean = lambda k: sum(r[k] for r in last) / len(last)  # noqa: E731
+    print(f"trained {args.algo}: {res.meta['iterations']} iterations in "
+          f"{res.meta['train_time_s']:.0f} s; last iterations (best seed {res.best_seed}): "
+          f"reward {mean('reward'):.4g}, valid {mean('valid'):.2f}, median ratio "
+          f"{mean('ratio_median'):.3f} -> {out}, learning curve {curve}")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
@@ -269,7 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--regions", type=_regions, default=None, help="an assignment, comma "
                    "separated region indices (T-1 for segment safety, T for waypoint): the QP's "
                    "assignment, or a warm start for the other methods")
-    s.add_argument("--policy", default=None, help="policy checkpoint (method policy)")
+    s.add_argument("--policy", default=None, help="policy checkpoint written by `jaxlns "
+                   "train` (method policy: the policy proposes region sequences, batched-lns "
+                   "refines and certifies the best)")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--out", required=True, help="plan file to write (JSON)")
     s.set_defaults(func=cmd_solve)
@@ -289,6 +348,52 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--no-graph", action="store_true", help="leave out the region graph")
     pl.add_argument("--out", required=True, help="figure to write (.png)")
     pl.set_defaults(func=cmd_plot)
+
+    t = sub.add_parser("train", help="train a region-sequence policy (REINFORCE, PPO, TRPO, "
+                       "imitation)",
+                       description="Train a policy that proposes region sequences for problems "
+                       "of one family (the report's §3.5-3.7) on generated training problems "
+                       "(seeds from 100000 on, so smaller seeds stay unseen). Writes a "
+                       "checkpoint (for `jaxlns solve --method policy --policy CKPT`) every "
+                       "--checkpoint-every seconds and at the end, and a learning-curve PNG. "
+                       "Ctrl-C keeps the last checkpoint (exit 130).")
+    t.add_argument("--family", required=True, help="simple, average or hard")
+    t.add_argument("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
+                   help="learner (default ppo); imitation clones batched-lns plans of the "
+                   "training problems")
+    t.add_argument("--steps", type=_int("--steps", 1), default=None,
+                   help="training iterations (each: every problem x --episodes episodes)")
+    t.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None,
+                   help="seconds of training, set-up included (default 600 when --steps is "
+                   "not given)")
+    t.add_argument("--T", type=_int("--T", 3), default=50, help="waypoints of the training "
+                   "problems (default 50)")
+    t.add_argument("--windows", type=_int("--windows", 1), default=10,
+                   help="windows (decisions) per episode (default 10)")
+    t.add_argument("--problems", type=_int("--problems", 1), default=16,
+                   help="training problems (default 16)")
+    t.add_argument("--episodes", type=_int("--episodes", 1), default=32,
+                   help="episodes per problem and iteration (default 32)")
+    t.add_argument("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "
+                   "passing over the region graph, any region count (default); mlp: flat")
+    t.add_argument("--hidden", type=_int("--hidden", 1), default=64, help="hidden width "
+                   "(default 64)")
+    t.add_argument("--layers", type=_int("--layers", 1), default=2, help="layers (default 2)")
+    t.add_argument("--lr", type=_positive_float("--lr"), default=3e-4,
+                   help="learning rate (default 3e-4)")
+    t.add_argument("--seed", type=_int("--seed", 0), default=0, help="random seed (default 0)")
+    t.add_argument("--seeds", type=_int("--seeds", 1), default=1, help="train this many seeds "
+                   "at once (vmapped); the checkpoint keeps the best (default 1)")
+    t.add_argument("--init", default=None, help="start from this checkpoint's parameters "
+                   "(e.g. an imitation policy, then PPO)")
+    t.add_argument("--expert-time", type=_positive_float("--expert-time"), default=2.0,
+                   help="imitation: batched-lns seconds per training problem (default 2)")
+    t.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"),
+                   default=30.0, help="seconds between checkpoints (default 30)")
+    t.add_argument("--curve", default=None, help="learning-curve PNG (default: --out with .png)")
+    t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.add_argument("--out", required=True, help="checkpoint file to write")
+    t.set_defaults(func=cmd_train)
 
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
                        description="Generate the built-in demo problem (average family), plan "

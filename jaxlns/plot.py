@@ -7,6 +7,8 @@ importing this module changes no global backend and PNGs are rendered by Agg.
   region graph as grey dashed lines between centres, start and goal) and each plan's path.
 - :func:`plot_graph`: the region graph drawn as an abstract graph (the report's Figure 2b).
 - :func:`plot_environment`: both side by side (Figure 2a + 2b).
+- :func:`plot_learning_curves`: reward, valid-plan rate and objective ratio per training
+  iteration (the report's Figure 6), one colour per learner, one line per seed.
 - :func:`save_figure`: a PNG, written atomically.
 """
 
@@ -139,6 +141,39 @@ def plot_environment(problem: Problem) -> Figure:
     a, b = fig.subplots(1, 2)
     plot_problem(problem, ax=a, show_graph=False)
     plot_graph(problem, ax=b)
+    fig.tight_layout()
+    return fig
+
+
+def plot_learning_curves(curves: dict, x: str = "iteration") -> Figure:
+    """``curves``: learner name -> list (one per seed) of lists of per-iteration rows with
+    ``reward``, ``valid``, ``ratio_median`` (and ``iteration``, ``time_s``). ``x``:
+    "iteration" or "time_s"."""
+    fig = Figure(figsize=(13.0, 3.8))
+    axes = [fig.add_subplot(1, 3, k + 1) for k in range(3)]
+    panels = [("reward", "mean episode reward (clipped to [-1000, 0])", "symlog"),
+              ("valid", "valid-plan rate of sampled sequences", "linear"),
+              ("ratio_median", "median objective / best known", "log")]
+    for c, (name, seeds) in enumerate(curves.items()):
+        colour = _PLAN_COLOURS[c % len(_PLAN_COLOURS)]
+        for s, rows in enumerate(seeds):
+            if not rows:
+                continue
+            xs = [r[x] for r in rows]
+            for ax, (key, _, _) in zip(axes, panels):
+                ys = [r[key] for r in rows]
+                ax.plot(xs, ys, color=colour, lw=1.2, alpha=0.9 if s == 0 else 0.45,
+                        label=name if s == 0 else None)
+    for ax, (_, title, scale) in zip(axes, panels):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("training iteration" if x == "iteration" else "training time (s)")
+        if scale == "symlog":
+            ax.set_yscale("symlog", linthresh=1e-2)
+        elif scale == "log":
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[1].set_ylim(-0.02, 1.02)
+    axes[0].legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     return fig
 

@@ -13,6 +13,7 @@ best cost any rollout has found (so the reward stays in [-1000, 0]).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.problem import ProblemError
 from jaxlns.rl import common as C
 from jaxlns.rl import env as E
 from jaxlns.rl import imitation, ppo, reinforce, trpo
@@ -33,11 +35,9 @@ CHECKPOINT_FORMAT = "jaxlns.policy/1"
 _LEARNERS = {"reinforce": reinforce, "ppo": ppo, "trpo": trpo, "imitation": imitation}
 
 
-class PolicyError(ValueError):
-    """A checkpoint that cannot be used: ``file: field: what``."""
-
-    def __init__(self, source: str, field: str, what: str):
-        super().__init__(f"{source}: {field}: {what}")
+class PolicyError(ProblemError):
+    """A checkpoint that cannot be used (or does not fit the problem): ``file: field: what``;
+    bad input like a malformed problem file (the CLI exits 2)."""
 
 
 class TrainState(NamedTuple):
@@ -107,6 +107,18 @@ def make_train(cfg: C.TrainConfig, ecfg: E.EnvConfig):
 # ---------------------------------------------------------------------------------------------
 # host side
 # ---------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=8)
+def _compiled_chunk(cfg: C.TrainConfig, ecfg: E.EnvConfig):
+    """The jitted chunk, vmapped over seeds; one per (config, environment shape) and process,
+    so a second ``train`` of the same shape does not compile again."""
+    return jax.jit(jax.vmap(make_train(cfg, ecfg)[1], in_axes=(0, None, None)))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_eval(ecfg: E.EnvConfig):
+    return jax.jit(jax.vmap(lambda d, a: E.evaluate_assignments(ecfg, d, a)))
+
+
 def quick_best(ecfg: E.EnvConfig, env: E.EnvParams, problems, n_paths: int = 8,
                per_path: int = 8, seed: int = 0):
     """(P,) best cost and (P, n_assign) assignment of a sample of graph paths × jittered
@@ -129,7 +141,7 @@ def quick_best(ecfg: E.EnvConfig, env: E.EnvParams, problems, n_paths: int = 8,
         cands = (cands * K)[:K] if cands else [np.zeros(p.n_assign, int)] * K
         rows.append(np.array(cands))
     s = jnp.asarray(np.stack(rows))  # (P, K, n_assign)
-    out = jax.jit(jax.vmap(lambda d, a: E.evaluate_assignments(ecfg, d, a)))(env, s)
+    out = _compiled_eval(ecfg)(env, s)
     obj = np.where(np.asarray(out.feasible), np.asarray(out.objective), np.inf)
     j = np.argmin(obj, 1)
     return obj[np.arange(len(problems)), j], np.asarray(s)[np.arange(len(problems)), j]
@@ -197,7 +209,7 @@ def train(
         bad = [TRAIN_SEED0 + i for i in np.flatnonzero(~np.isfinite(c_star))]
         raise RuntimeError(f"no feasible sample found for training seeds {bad}")
     env = E.with_c_star(env, c_star)
-    init, chunk = make_train(cfg, ecfg)
+    init, _ = make_train(cfg, ecfg)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     state = jax.vmap(init, in_axes=(0, None))(keys, env)
     if init_from is not None:
@@ -208,7 +220,7 @@ def train(
                                         Norm(**params0["norm"])))
         opt_src = state.params if cfg.algo != "trpo" else state.params["value"]
         state = state._replace(opt=jax.vmap(_LEARNERS[cfg.algo].optimizer(cfg).init)(opt_src))
-    step_fn = jax.jit(jax.vmap(chunk, in_axes=(0, None, None)))
+    step_fn = _compiled_chunk(cfg, ecfg)
     expert_j = jnp.asarray(expert)
     meta = {"format": CHECKPOINT_FORMAT, "family": family, "T": T, "safety": ecfg.safety,
             "windows": windows, "n_regions": ecfg.N,

@@ -69,7 +69,7 @@ def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewa
     Ls, KLs = jax.vmap(lambda f: (surrogate(f), kl(f)))(cand)
     ok = (Ls > L0) & (KLs <= cfg.max_kl) & jnp.isfinite(Ls)
     j = jnp.argmax(ok)
-    new = jnp.where(jnp.any(ok), cand[j], flat0)
+    new = jnp.where(jnp.any(ok), cand[j], flat0).astype(flat0.dtype)
     kl_taken = jnp.where(jnp.any(ok), KLs[j], 0.0)
     params = dict(params, policy=unravel(new))
 
