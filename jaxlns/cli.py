@@ -376,8 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes per problem and iteration (default 32)")
     t.add_argument("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "
                    "passing over the region graph, any region count (default); mlp: flat")
-    t.add_argument("--hidden", type=_int("--hidden", 1), default=64, help="hidden width "
-                   "(default 64)")
+    t.add_argument("--hidden", type=_int("--hidden", 1), default=32, help="hidden width "
+                   "(default 32)")
     t.add_argument("--layers", type=_int("--layers", 1), default=2, help="layers (default 2)")
     t.add_argument("--lr", type=_positive_float("--lr"), default=3e-4,
                    help="learning rate (default 3e-4)")

@@ -73,7 +73,8 @@ def policy_logits(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp
 
 
 def value(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray:
-    return ValueNet(cfg.net).apply(params["value"], normalize(norm, obs))
+    # float64 like the rewards (the networks compute in float32)
+    return ValueNet(cfg.net).apply(params["value"], normalize(norm, obs)).astype(jnp.float64)
 
 
 def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: E.EnvParams,
@@ -103,7 +104,7 @@ def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: 
     outcome = rewards = None
     if evaluate:
         outcome = jax.vmap(lambda p, w: E.evaluate(ecfg, p, w))(env, states.windows)
-        rewards = jnp.zeros((W, B), vals.dtype).at[-1].set(outcome.reward.reshape(-1))
+        rewards = jnp.zeros((W, B), outcome.reward.dtype).at[-1].set(outcome.reward.reshape(-1))
     return Rollout(obs=jax.tree_util.tree_map(flat, obs), actions=flat(a), logp=flat(logp),
                    values=flat(vals), rewards=rewards, windows=states.windows, outcome=outcome)
 

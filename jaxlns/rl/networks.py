@@ -26,7 +26,7 @@ NEG = -1e9  # logit of a masked action
 @dataclasses.dataclass(frozen=True)
 class NetConfig:
     kind: str = "gnn"  # "gnn" | "mlp"
-    hidden: int = 64
+    hidden: int = 32
     layers: int = 2
 
     def __post_init__(self):
@@ -134,7 +134,9 @@ def norm_update(norm: Norm, obs: Obs) -> Norm:
 def normalize(norm: Norm, obs: Obs) -> Obs:
     r = (obs.regions - norm.mean_r) / jnp.sqrt(norm.var_r + 1e-8)
     g = (obs.glob - norm.mean_g) / jnp.sqrt(norm.var_g + 1e-8)
-    return obs._replace(regions=jnp.clip(r, -10, 10), glob=jnp.clip(g, -10, 10))
+    # float32 for the networks (their parameters are float32): half the cost of float64 on CPU
+    return obs._replace(regions=jnp.clip(r, -10, 10).astype(jnp.float32),
+                        glob=jnp.clip(g, -10, 10).astype(jnp.float32))
 
 
 def init_params(cfg: NetConfig, key: jax.Array, obs: Obs) -> dict:

@@ -182,9 +182,9 @@ def train(
 ) -> TrainResult:
     """Train ``seeds`` policies at once on ``problems`` training problems of ``family`` for
     ``steps`` iterations or ``time_limit`` seconds (whichever comes first; one of them is
-    required). Writes a checkpoint to ``out`` every ``checkpoint_every_s`` seconds and at the
-    end; on Ctrl-C the last complete checkpoint stays and ``interrupted`` is set (then the
-    KeyboardInterrupt is raised again for the caller)."""
+    required; at least one chunk of iterations runs). Writes a checkpoint to ``out`` every
+    ``checkpoint_every_s`` seconds and at the end; on Ctrl-C the last complete checkpoint
+    stays and ``interrupted`` is set (then the KeyboardInterrupt is raised again)."""
     if steps is None and time_limit is None:
         raise ValueError("give steps or time_limit")
     t0 = time.perf_counter()
@@ -245,7 +245,7 @@ def train(
         while True:
             if steps is not None and it >= steps:
                 break
-            if time_limit is not None and time.perf_counter() - t0 >= time_limit:
+            if it and time_limit is not None and time.perf_counter() - t0 >= time_limit:
                 break
             new_state, m = step_fn(state, env, expert_j)
             m = jax.device_get(m)
