@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -71,6 +72,9 @@ class BatchOptions:
     rounds: int = 100
     chunk: int = 2048
     shard: bool = True
+    candidates: int = 3
+    inner: int = 3
+    block: int = 256
 
 
 class BatchResult(NamedTuple):
@@ -352,9 +356,11 @@ class _Dual(NamedTuple):
     """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
 
     A constraint is ``c0 y[i0] + c1 y[i1] <= d`` on ``y`` (T*ny) flattened t-major; its index
-    ``sel`` counts the facets (entry, point, facet) first, then the boxes (upper, lower)."""
+    ``sel`` numbers the facets first (entry, point, facet), then the boxes (time, upper/lower,
+    bounded component). ``cand`` holds the entering candidates of the last search (one per
+    time window, most violated first) that the cheap iterations take in turn."""
 
-    reg: _Reg
+    asg: jnp.ndarray  # (n_assign, B) int: the region of every entry
     sel: jnp.ndarray  # (k, B) constraint in each slot
     i0: jnp.ndarray  # (k, B)
     i1: jnp.ndarray
@@ -365,10 +371,82 @@ class _Dual(NamedTuple):
     pend: jnp.ndarray  # (k, B) the constraint being added (at most one)
     lam: jnp.ndarray  # (k, B) multipliers, >= 0
     H: jnp.ndarray  # (k, k, B) inverse of S_JJ = C_J Gpos C_J' on the tight slots, else 0
+    Sp: jnp.ndarray  # (k, B) C_slots Gpos c_p' of the pending constraint p (its own slot: S_pp)
+    gp: jnp.ndarray  # (B,) value c_p y - d_p of the pending constraint at the current point
+    tol: jnp.ndarray  # (B,) violation tolerance (from the last search)
+    cand: jnp.ndarray  # (W, B) candidate constraints of the last search, -1: none
+    cpos: jnp.ndarray  # (B,) next candidate to try
     done: jnp.ndarray  # (B,) no violated constraint left (optimal)
     full: jnp.ndarray  # (B,) stopped without an optimum (out of slots, or infeasible)
     bad: jnp.ndarray  # (B,) proved infeasible (pre-screen or the dual step)
     steps: jnp.ndarray  # (B,) iterations used
+
+
+# -- exact linear pass of the base LQ problem (no state weight: K = 0, an LTI recursion) --------
+def _mv(A: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """``A @ v`` over axis -2 of ``v`` (..., n, B) for a tiny constant ``A`` (m, n), as
+    broadcast products (XLA's CPU batched dots are slow for these shapes)."""
+    return sum(A[:, j, None] * v[..., j, None, :] for j in range(A.shape[1]))
+
+
+def _blocks(T: int) -> tuple[int, int]:
+    L = max(1, int(math.ceil(math.sqrt(T))))
+    return L, -(-T // L)
+
+
+def _filter(A: jnp.ndarray, a: jnp.ndarray, reverse: bool) -> jnp.ndarray:
+    """``r_t = a_t + A r_{t-1}`` (``r_{-1} = 0``), or with ``reverse`` ``r_t = a_t + A r_{t+1}``
+    (``r_T = 0``), for ``a`` (T, n, B). Blocked: ~sqrt(T) blocks run their L steps side by
+    side from a zero carry, then ~sqrt(T) steps pass the carries across the blocks and a
+    power of ``A`` adds each block's carry-in (2 sqrt(T) sequential steps, not T)."""
+    T, n, B = a.shape
+    L, nb = _blocks(T)
+    pad = nb * L - T
+    if pad:
+        a = jnp.concatenate([a, jnp.zeros((pad, n, B), a.dtype)])
+    a = jnp.swapaxes(a.reshape(nb, L, n, B), 0, 1)  # (L, nb, n, B)
+    P = [jnp.eye(n, dtype=a.dtype)]
+    for _ in range(L):
+        P.append(A @ P[-1])
+    P = jnp.stack(P)  # A^0 .. A^L
+
+    def local(r, a_l):
+        r = a_l + _mv(A, r)
+        return r, r
+
+    _, rho = lax.scan(local, jnp.zeros((nb, n, B), a.dtype), a, reverse=reverse)
+    AL = P[L]
+
+    def across(c, e):
+        return e + _mv(AL, c), c
+
+    _, cin = lax.scan(across, jnp.zeros((n, B), a.dtype), rho[0] if reverse else rho[-1],
+                      reverse=reverse)  # carry into each block
+    Pl = P[L - np.arange(L)] if reverse else P[1 + np.arange(L)]  # (L, n, n)
+    r = rho + sum(Pl[:, None, :, j, None] * cin[None, :, j, None, :] for j in range(n))
+    return jnp.swapaxes(r, 0, 1).reshape(nb * L, n, B)[:T]
+
+
+def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """:func:`lq_pass` for the base gains of :func:`prepare` (weights 0, so ``K = 0``,
+    ``Qi = G0 = (2R)^-1``, ``c0 = 0``): ``f`` (T, ny, B) -> x (T, nx, B), u (T, nu, B).
+    The costate and the state are LTI recursions, each one blocked :func:`_filter`."""
+    nx = g.M.shape[0]
+    T, _, B = f.shape
+    Q = g.Qi[-1]
+    fx, fu = f[:, :nx], f[:, nx:]
+    # costate after stage t: p_t = f_x,t+1 + M' p_{t+1}
+    p = _filter(g.M.T, jnp.concatenate([fx[1:], jnp.zeros((1, nx, B), f.dtype)]), True)
+    # u_t = -Q (N' f_x,t + f_u,t + Bd' p_t) for t >= 1; u_0 = -Q (f_u,0 + N' p_0) (x_0 fixed)
+    qu = fu + jnp.concatenate([_mv(g.N.T, p[:1]), _mv(g.N.T, fx[1:]) + _mv(g.Bd.T, p[1:])])
+    u = -_mv(Q, qu)
+    z0 = g.x0[:, None] - _mv(g.N, u[0])
+    z = _filter(g.M, jnp.concatenate([z0[None], _mv(g.Bd, u[:-1])]), False)
+    x = z + _mv(g.N, u)
+    nu_ = _mv(g.XVinv, g.xf[:, None] - x[-1])
+    x = x + sum(g.Vx[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
+    u = u + sum(g.Vu[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
+    return x, u
 
 
 def _trajectory(data: SolverData, st: _Static, s: _Dual):
@@ -379,25 +457,28 @@ def _trajectory(data: SolverData, st: _Static, s: _Dual):
     cols = jnp.arange(nb)[None, :]
     f = jnp.zeros((T * ny, nb), s.lam.dtype)
     f = f.at[s.i0, cols].add(s.c0 * s.lam).at[s.i1, cols].add(s.c1 * s.lam)
-    return lq_pass(data.base, f.reshape(T, ny, nb))
+    return base_pass(data.base, f.reshape(T, ny, nb))
 
 
 def _values(data: SolverData, st: _Static, s: _Dual, x, y):
     """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
-    (n_b, B); -inf at the fixed end points, for absent bounds and for the slots in use."""
+    (n_b, B), both time-major; -inf at the fixed end points, for absent bounds and for the
+    slots in use."""
     T, nx = st.T, st.nx
     nb = x.shape[-1]
-    vf = _facet_values(st, s.reg, x)  # (n, P, m, B)
+    vf = _facet_values(st, _gather_regions(data.pa, s.asg), x)  # (n, P, m, B), fused gathers
     n, P = vf.shape[:2]
     t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
     free = (t_pt > 0) & (t_pt < T - 1)
     vf = jnp.where(free[:, :, None, None], vf, -jnp.inf).reshape(-1, nb)
     bc = np.array(st.box, int)  # bounded components (static)
-    lim = jnp.stack([data.hi[bc], -data.lo[bc]])  # (2, nbc)
-    fixed = ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (bc < nx)[None]
-    vb = jnp.stack([y[:, bc], -y[:, bc]]) - lim[:, None, :, None]  # (2, T, nbc, B)
-    vb = jnp.where(fixed[None, :, :, None], -jnp.inf, vb).reshape(-1, nb)
-    if not st.box:  # no bounds: one never-violated dummy row
+    if st.box:
+        lim = jnp.stack([data.hi[bc], -data.lo[bc]])  # (2, nbc)
+        fixed = ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (bc < nx)[None]
+        yb = y[:, bc]  # (T, nbc, B)
+        vb = jnp.stack([yb, -yb], axis=1) - lim[None, :, :, None]  # (T, 2, nbc, B)
+        vb = jnp.where(fixed[:, None, :, None], -jnp.inf, vb).reshape(-1, nb)
+    else:  # no bounds: one never-violated dummy row
         vb = jnp.full((1, nb), -jnp.inf, x.dtype)
     n_f = vf.shape[0]
     cols = jnp.arange(nb)[None, :]
@@ -408,22 +489,27 @@ def _values(data: SolverData, st: _Static, s: _Dual, x, y):
     return vf, vb
 
 
-def _coefficients(data: SolverData, st: _Static, reg: _Reg, q: jnp.ndarray, n_f: int):
+def _n_facet_rows(data: SolverData, st: _Static) -> int:
+    return (st.T - 1 if st.n_pts == 2 else st.T) * st.n_pts * data.pa.facets_b.shape[1]
+
+
+def _coefficients(data: SolverData, st: _Static, asg: jnp.ndarray, q: jnp.ndarray, n_f: int):
     """``(i0, i1, c0, c1, d)`` of constraint ``q`` (B,) int, from the structure."""
     T, ny = st.T, _ny(st)
-    n, m, nb = reg.b.shape
+    m = data.pa.facets_b.shape[1]
     P = st.n_pts
-    cols = jnp.arange(nb)
-    qf = jnp.minimum(q, n_f - 1)
+    cols = jnp.arange(q.shape[0])
+    qf = jnp.clip(q, 0, n_f - 1)
     e, pt, f = qf // (P * m), (qf // m) % P, qf % m
     t = e + pt if P == 2 else e
-    c0f = reg.A0.reshape(n * m, nb)[e * m + f, cols]
-    c1f = reg.A1.reshape(n * m, nb)[e * m + f, cols]
-    df = reg.b.reshape(n * m, nb)[e * m + f, cols]
+    r = asg[e, cols]
+    c0f = data.pa.facets_A[r, f, 0]
+    c1f = data.pa.facets_A[r, f, 1]
+    df = data.pa.facets_b[r, f]
     bc = np.array(st.box or (0,), int)
     nbc = len(bc)
-    qb = jnp.maximum(q - n_f, 0)
-    side, tb, cb = qb // (T * nbc), (qb // nbc) % T, qb % nbc
+    qb = jnp.clip(q - n_f, 0, T * 2 * nbc - 1)
+    tb, side, cb = qb // (2 * nbc), (qb // nbc) % 2, qb % nbc
     ib = tb * ny + jnp.asarray(bc)[cb]
     db = jnp.stack([data.hi[bc], -data.lo[bc]])[side, cb]  # (never used without bounds)
     is_f = q < n_f
@@ -449,55 +535,114 @@ def _matvec(H: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
     return sum(H[:, j] * v[j][None] for j in range(H.shape[1]))
 
 
-def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
-    """One Goldfarb-Idnani iteration of every live sequence.
+def _pin(*xs):
+    """The arrays ``xs`` (batch last), computed once and stored. XLA:CPU fuses cheap chains of
+    per-sequence scalars into every element of their (k, B) and (k, k, B) consumers, so they
+    are recomputed k or k^2 times over, and it drops optimization barriers; a scatter is never
+    fused into, so this identity scatter keeps each chain in one place."""
+    out = tuple(jnp.zeros_like(x).at[..., jnp.arange(x.shape[-1])].set(
+        x, unique_indices=True, indices_are_sorted=True) for x in xs)
+    return out if len(out) > 1 else out[0]
 
-    Without a pending constraint, the most violated one ``p`` enters (multiplier 0). Its
-    multiplier then rises while the tight set stays tight (direction ``dl = -H S_Jp``); a tight
-    multiplier reaching 0 first is dropped (partial step, ``p`` stays pending), otherwise ``p``
-    becomes tight (full step). ``H = S_JJ^-1`` is kept by rank-one updates: the bordered
-    inverse when ``p`` is added, the principal-submatrix inverse when ``j`` is dropped."""
-    k, nb = s.lam.shape
+
+def _window_max(v: jnp.ndarray, W: int):
+    """Largest value and its row in each of ``W`` consecutive row windows of ``v`` (n, B):
+    (W, B) values, (W, B) rows (first maximum)."""
+    n, nb = v.shape
+    c = -(-n // W)
+    if W * c > n:
+        v = jnp.concatenate([v, jnp.full((W * c - n, nb), -jnp.inf, v.dtype)])
+    v = v.reshape(W, c, nb)
+    m = jnp.max(v, axis=1)
+    i = jnp.min(jnp.where(v == m[:, None], jnp.arange(c)[None, :, None], c - 1), axis=1)
+    return m, jnp.arange(W)[:, None] * c + i
+
+
+def _search(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """The exact point of the multipliers and the violated constraints: sequences with nothing
+    violated (and nothing pending) are optimal; the others get the most violated constraint of
+    each time window as candidates, most violated first; the pending value is refreshed."""
+    nb = s.lam.shape[-1]
+    W = s.cand.shape[0]
     x, u = _trajectory(data, st, s)
     y = jnp.concatenate([x, u], axis=1)  # (T, ny, B)
     yf = y.reshape(-1, nb)
     cols = jnp.arange(nb)
     vf, vb = _values(data, st, s, x, y)
     n_f = vf.shape[0]
-    (gf, qf), (gb, qb) = _argmax0(vf), _argmax0(vb)
-    q = jnp.where(gb > gf, n_f + qb, qf)
-    gq = jnp.maximum(gf, gb)
     tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
     live = ~s.done & ~s.full
     has_pend = jnp.any(s.pend, axis=0)
-    done = s.done | (live & ~has_pend & (gq <= tol))
-    new = live & ~has_pend & (gq > tol)
+    (mf, jf), (mb, jb) = _window_max(vf, W), _window_max(vb, W)
+    val = jnp.maximum(mf, mb)
+    ids = jnp.where(mb > mf, n_f + jb, jf).astype(jnp.int32)
+    neg, ids = lax.sort((-val, ids), dimension=0, num_keys=1)
+    cand = jnp.where(-neg > tol[None], ids, -1)
+    gmax = jnp.max(val, axis=0)
+    opt = live & ~has_pend & (gmax <= tol)
+    # the optimal ones: one refinement of the tight multipliers (removes the rounding of the
+    # rank-one updates); they iterate no more
+    J = s.on & ~s.pend
+    g_J = jnp.where(J, s.c0 * yf[s.i0, cols] + s.c1 * yf[s.i1, cols] - s.d, 0.0)
+    lam = jnp.where(J & opt[None], jnp.maximum(s.lam + jnp.sum(s.H * g_J[None], axis=1), 0.0),
+                    s.lam)
+    pi = jnp.argmax(s.pend, axis=0)
+    gp = (s.c0[pi, cols] * yf[s.i0[pi, cols], cols] + s.c1[pi, cols] * yf[s.i1[pi, cols], cols]
+          - s.d[pi, cols])
+    return s._replace(done=s.done | opt, lam=lam, tol=tol, cand=cand,
+                      cpos=jnp.zeros_like(s.cpos), gp=jnp.where(has_pend, gp, s.gp))
+
+
+def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """One Goldfarb-Idnani iteration of every live sequence, without a trajectory.
+
+    Without a pending constraint, the next candidate ``p`` of the last search enters
+    (multiplier 0) if it is still violated: its value ``c_p y - d_p = c_p y* - d_p - S_p' lam``
+    comes from its Schur column ``S_p = C Gpos c_p'``. Its multiplier then rises while the tight
+    set stays tight (direction ``dl = -H S_Jp``); a tight multiplier reaching 0 first is dropped
+    (partial step, ``p`` stays pending), otherwise ``p`` becomes tight (full step). ``H =
+    S_JJ^-1`` is kept by rank-one updates: the bordered inverse when ``p`` is added, the
+    principal-submatrix inverse when ``j`` is dropped. Any violated constraint may enter (the
+    dual objective still rises), so candidates need not be the most violated ones."""
+    k, nb = s.lam.shape
+    W = s.cand.shape[0]
+    cols = jnp.arange(nb)
+    n_f = _n_facet_rows(data, st)
+    live = ~s.done & ~s.full
+    has_pend = jnp.any(s.pend, axis=0)
+    q = s.cand[jnp.minimum(s.cpos, W - 1), cols]
+    want = live & ~has_pend & (s.cpos < W) & (q >= 0)
     free = ~s.on
-    full = s.full | (new & ~jnp.any(free, axis=0))
-    new = new & ~full
+    full = s.full | (want & ~jnp.any(free, axis=0))
+    want = want & ~full
     slot = jnp.argmax(free, axis=0)
-    onehot = (jnp.arange(k)[:, None] == slot[None]) & new[None]
-    cq = _coefficients(data, st, s.reg, q, n_f)
-    sel = jnp.where(onehot, q[None].astype(s.sel.dtype), s.sel)
+    cq = _coefficients(data, st, s.asg, q, n_f)
+    q, want, full, slot, *cq = _pin(q, want, full, slot, *cq)
+    a0, a1, b0, b1, dq = cq
+    S_c = _schur_col(data.Gpos, s.i0, s.i1, s.c0, s.c1, (a0, a1, b0, b1))  # (k, B)
+    S_cc = _schur_col(data.Gpos, a0, a1, b0, b1, (a0, a1, b0, b1))
+    vs = data.vstar
+    g_c = b0 * vs[a0] + b1 * vs[a1] - dq - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0)
+    accept = _pin(want & (g_c > s.tol))
+    cpos = s.cpos + want
+    onehot = (jnp.arange(k)[:, None] == slot[None]) & accept[None]
+    sel = jnp.where(onehot, q[None], s.sel)
     i0, i1, c0, c1, d = (jnp.where(onehot, a[None], b)
                          for a, b in zip(cq, (s.i0, s.i1, s.c0, s.c1, s.d)))
     on = s.on | onehot
     pend = s.pend | onehot
     lam = jnp.where(onehot, 0.0, s.lam)
-    active = live & (has_pend | new) & ~full
-    # the pending constraint p
+    Sp = jnp.where(accept[None], jnp.where(onehot, S_cc[None], S_c), s.Sp)
+    g_p = jnp.where(accept, g_c, s.gp)
+    active = live & (has_pend | accept) & ~full
+    tol = s.tol
+    # the dual step along the pending constraint p
     pi = jnp.argmax(pend, axis=0)
-
-    def at_p(a):
-        return a[pi, cols]
-
-    p = (at_p(i0), at_p(i1), at_p(c0), at_p(c1))
-    g_p = p[2] * yf[p[0], cols] + p[3] * yf[p[1], cols] - at_p(d)
-    S_p = _schur_col(data.Gpos, i0, i1, c0, c1, p)  # (k, B)
-    S_pp = at_p(S_p)
+    S_pp = Sp[pi, cols]
     J = on & ~pend
-    S_Jp = jnp.where(J, S_p, 0.0)
-    dl = jnp.where(J, -_matvec(s.H, S_Jp), 0.0)
+    S_Jp = jnp.where(J, Sp, 0.0)
+    # a reduce, not an unrolled sum: XLA would fuse that into the k^2 H update (k times over)
+    dl = jnp.where(J, -jnp.sum(s.H * S_Jp[None], axis=1), 0.0)
     s_pp = S_pp + jnp.sum(S_Jp * dl, axis=0)
     t_f = jnp.maximum(g_p, 0.0) / jnp.maximum(s_pp, 1e-300)
     ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
@@ -510,10 +655,14 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     active = active & ~infeas
     t = jnp.minimum(t_f, t_p)
     full_step = t_f <= t_p
+    t, full_step, active, bad = _pin(t, full_step, active, bad)
     pf = pend.astype(lam.dtype)
     lam_n = jnp.maximum(lam + t[None] * (dl + pf), 0.0)
     drop = (jnp.arange(k)[:, None] == j_blk[None]) & (active & ~full_step)[None]
     lam_n = jnp.where(drop, 0.0, lam_n)
+    a = active[None]
+    lam_n = jnp.where(a, lam_n, lam)
+    g_p = g_p - jnp.sum(Sp * (lam_n - lam), axis=0)
     # H update: + w w'/s_pp (p becomes tight) or - h_j h_j'/H_jj (j dropped), one rank-one form
     h_j = jnp.take_along_axis(s.H, j_blk[None, None, :], axis=1)[:, 0]  # (k, B)
     H_jj = h_j[j_blk, cols]
@@ -521,16 +670,22 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     coef = jnp.where(full_step, 1.0 / jnp.maximum(s_pp, 1e-300),
                      -1.0 / jnp.where(H_jj != 0, H_jj, 1.0))
     coef = jnp.where(active, coef, 0.0)
+    w, coef, drop = _pin(w, coef, drop)
     H = s.H + coef[None, None] * w[:, None] * w[None, :]
     H = jnp.where(drop[:, None] | drop[None, :], 0.0, H)
     pend_n = pend & ~(full_step & active)[None]
-    a = active[None]
     return _Dual(
-        reg=s.reg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
-        on=jnp.where(a, on & ~drop, s.on), pend=jnp.where(a, pend_n, s.pend),
-        lam=jnp.where(a, lam_n, s.lam), H=H, done=done, full=full | bad, bad=bad,
-        steps=s.steps + active,
+        asg=s.asg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
+        on=jnp.where(a, on & ~drop, on), pend=jnp.where(a, pend_n, pend),
+        lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cpos=cpos,
+        done=s.done, full=full | bad, bad=bad, steps=s.steps + active,
     )
+
+
+def _round(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """One search and ``st.opts.inner`` cheap iterations."""
+    s = _search(data, st, s)
+    return lax.fori_loop(0, st.opts.inner, lambda _, s: _gi_step(data, st, s), s)
 
 
 def _stages(nb: int) -> list[int]:
@@ -541,10 +696,25 @@ def _stages(nb: int) -> list[int]:
     return out
 
 
-def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
-    """Iterate while more than ``sizes[1]`` sequences are live, then move the live ones to a
-    batch of that size and go on there (so a few hard or infeasible sequences run alone)."""
-    nxt = sizes[1] if len(sizes) > 1 else 0
+def _to_blocks(tree, nblk: int):
+    """(..., nblk * b) -> (nblk, ..., b) for every leaf."""
+    return jax.tree_util.tree_map(
+        lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (nblk, -1)), -2, 0), tree)
+
+
+def _from_blocks(tree):
+    return jax.tree_util.tree_map(
+        lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (-1,)), tree)
+
+
+def _nblocks(st: _Static, nb: int) -> int:
+    """Blocks of ``st.opts.block`` sequences that a batch of ``nb`` is cut into (1: whole)."""
+    b = st.opts.block
+    return nb // b if b and nb > b and nb % b == 0 else 1
+
+
+def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
+    """Rounds while more than ``nxt`` sequences are live (and the round cap allows)."""
 
     def cond(c):
         i, s = c
@@ -552,15 +722,53 @@ def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
 
     def body(c):
         i, s = c
-        return i + 1, _gi_step(data, st, s)
+        return i + st.opts.inner, _round(data, st, s)
 
-    it, s = lax.while_loop(cond, body, (it, s))
+    return lax.while_loop(cond, body, (it, s))
+
+
+class _Final(NamedTuple):
+    """What the final check needs of the dual state (the forces and the flags)."""
+
+    asg: jnp.ndarray
+    i0: jnp.ndarray
+    i1: jnp.ndarray
+    c0: jnp.ndarray
+    c1: jnp.ndarray
+    lam: jnp.ndarray
+    done: jnp.ndarray
+    full: jnp.ndarray
+    steps: jnp.ndarray
+
+
+def _final(s: _Dual) -> _Final:
+    return _Final(*(getattr(s, f) for f in _Final._fields))
+
+
+def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
+    """Iterate while more than ``sizes[1]`` sequences are live, then move the live ones to a
+    batch of that size and go on there (so a few hard or infeasible sequences run alone).
+    A large batch iterates as independent blocks of ``st.opts.block`` sequences, one after
+    the other (each block's working set stays in cache; each stops at half its size).
+    Returns the :class:`_Final` part of the state (moving results back is a gather: XLA's
+    CPU scatter is slow)."""
+    nb = sizes[0]
+    nxt = sizes[1] if len(sizes) > 1 else 0
+    nblk = _nblocks(st, nb)
+    if nblk > 1:
+        its, sb = lax.map(lambda b: _loop(data, st, b, it, nxt // nblk), _to_blocks(s, nblk))
+        it, s = jnp.max(its), _from_blocks(sb)
+    else:
+        it, s = _loop(data, st, s, it, nxt)
+    fin = _final(s)
     if nxt:
         idx = jnp.argsort(s.done | s.full, stable=True)[:nxt]
         sub = jax.tree_util.tree_map(lambda a: a[..., idx], s)
-        it, sub = _run(data, st, sub, it, sizes[1:])
-        s = jax.tree_util.tree_map(lambda a, b: a.at[..., idx].set(b), s, sub)
-    return it, s
+        it, fsub = _run(data, st, sub, it, sizes[1:])
+        pos = jnp.zeros((nb,), jnp.int32).at[idx].set(jnp.arange(nxt, dtype=jnp.int32))
+        moved = jnp.zeros((nb,), bool).at[idx].set(True)
+        fin = jax.tree_util.tree_map(lambda a, b: jnp.where(moved, b[..., pos], a), fin, fsub)
+    return it, fin
 
 
 class _Best(NamedTuple):
@@ -586,33 +794,40 @@ def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.nda
     return bad
 
 
+def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
+    """The exact trajectory of the final multipliers and the check of SPEC §1."""
+    nb = fin.lam.shape[-1]
+    T, ny = st.T, _ny(st)
+    cols = jnp.arange(nb)[None, :]
+    f = jnp.zeros((T * ny, nb), fin.lam.dtype)
+    f = f.at[fin.i0, cols].add(fin.c0 * fin.lam).at[fin.i1, cols].add(fin.c1 * fin.lam)
+    x, u = base_pass(data.base, f.reshape(T, ny, nb))
+    chk = check_batch(data, st, _gather_regions(data.pa, fin.asg), x, u)
+    conv = fin.done & ~fin.full & chk.valid
+    return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
+                 violation=chk.violation, converged=conv, rounds=fin.steps)
+
+
 def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
     o = st.opts
     nb = s.shape[1]
     k = o.k_active
-    reg = _gather_regions(data.pa, s)
-    bad = _screen(data, st, reg, s)
+    bad = _screen(data, st, _gather_regions(data.pa, s[np.array([0, -1])]), s)  # end entries
     zi = jnp.zeros((k, nb), jnp.int32)
     zf = jnp.zeros((k, nb), data.vstar.dtype)
     zb = jnp.zeros((k, nb), bool)
-    s0 = _Dual(reg=reg, sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb, pend=zb, lam=zf,
-               H=jnp.zeros((k, k, nb), zf.dtype), done=jnp.zeros((nb,), bool), full=bad,
+    z1 = jnp.zeros((nb,), data.vstar.dtype)
+    s0 = _Dual(asg=s.astype(jnp.int32), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb,
+               pend=zb, lam=zf, H=jnp.zeros((k, k, nb), zf.dtype), Sp=zf, gp=z1, tol=z1,
+               cand=jnp.full((o.candidates, nb), -1, jnp.int32),
+               cpos=jnp.zeros((nb,), jnp.int32), done=jnp.zeros((nb,), bool), full=bad,
                bad=bad, steps=jnp.zeros((nb,), jnp.int32))
-    _, dual = _run(data, st, s0, jnp.array(0), _stages(nb))
-    # one refinement of the tight multipliers (removes the rounding of the rank-one updates)
-    x, u = _trajectory(data, st, dual)
-    yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
-    cols = jnp.arange(nb)[None, :]
-    J = dual.on & ~dual.pend
-    g_J = jnp.where(J, dual.c0 * yf[dual.i0, cols] + dual.c1 * yf[dual.i1, cols] - dual.d, 0.0)
-    lam = jnp.where(J, jnp.maximum(dual.lam + _matvec(dual.H, g_J), 0.0),
-                    dual.lam)
-    x, u = _trajectory(data, st, dual._replace(lam=lam))
-    chk = check_batch(data, st, reg, x, u)
-    conv = dual.done & ~dual.full & chk.valid
-    return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
-                 violation=chk.violation, converged=conv, rounds=dual.steps)
+    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb))
+    nblk = _nblocks(st, nb)
+    if nblk > 1:
+        return _from_blocks(lax.map(lambda f: _finish(data, st, f), _to_blocks(fin, nblk)))
+    return _finish(data, st, fin)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
