@@ -285,6 +285,21 @@ def cmd_train(args) -> int:
     return EXIT_OK
 
 
+def cmd_experiment(args) -> int:
+    from jaxlns.experiment import run_report
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"{args.out}: --out: exists and is not a directory")
+    if not out.parent.is_dir():
+        raise BadInput(f"{args.out}: --out: directory {str(out.parent)!r} does not exist")
+    doc = run_report(out, quick=args.quick, progress=_progress_enabled(args),
+                     log=lambda m: _say(args, m))
+    print(f"wrote {out / 'report.md'} ({len(doc['tables'])} tables, {len(doc['figures'])} "
+          f"figures) in {doc['seconds']:.0f} s")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
@@ -394,6 +409,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress output")
     t.add_argument("--out", required=True, help="checkpoint file to write")
     t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("experiment", help="rerun the report's experiments (tables, figures)",
+                       description="Rerun the report's §4 experiments: Tables 1-2 (GAR LNS, "
+                       "MIQP, TRPO, PPO on the average and simple environments) with "
+                       "random-lns, batched-lns and the policy method beside them, and Figures "
+                       "1, 2, 4-6, into a directory (report.md, report.json, PNGs). The full "
+                       "run (T=100, MIQP 300 s, TRPO(300), PPO(500), PPO(1000)) states its "
+                       "expected time first; --quick shrinks every budget (<= 5 min).")
+    e.add_argument("name", choices=("report",), help="which experiment (report)")
+    e.add_argument("--quick", action="store_true", help="small budgets (T=30, short limits)")
+    e.add_argument("--quiet", action="store_true", help="no progress output")
+    e.add_argument("--out", required=True, help="directory to write (created if missing)")
+    e.set_defaults(func=cmd_experiment)
 
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
                        description="Generate the built-in demo problem (average family), plan "

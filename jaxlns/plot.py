@@ -112,7 +112,9 @@ def plot_problem(
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
     ax.set_title(problem.name or "problem")
-    ax.legend(loc="best", fontsize=7, framealpha=0.85)
+    # below the axes: inside, the regions cover every "best" spot and the legend hides them
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.05), ncol=3, fontsize=7,
+              framealpha=0.85)
     return fig
 
 
@@ -141,6 +143,39 @@ def plot_environment(problem: Problem) -> Figure:
     a, b = fig.subplots(1, 2)
     plot_problem(problem, ax=a, show_graph=False)
     plot_graph(problem, ax=b)
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectory(problem: Problem, plan, title: str | None = None) -> Figure:
+    """One plan over time (the report's Figure 1): the path in the plane, the speed and the
+    controls against time."""
+    fig = Figure(figsize=(13.0, 3.8))
+    a, b, c = (fig.add_subplot(1, 3, k + 1) for k in range(3))
+    x, u = np.asarray(plan.x, float), np.asarray(plan.u, float)
+    t = np.arange(problem.T) * problem.dt
+    a.plot(x[:, 0], x[:, 1], "-o", ms=2.5, color=_PLAN_COLOURS[0])
+    a.plot(*problem.x0[:2], "o", ms=9, color="limegreen", mec="k", label="start")
+    a.plot(*problem.xf[:2], "*", ms=13, color="gold", mec="k", label="goal")
+    a.set_aspect("equal")
+    a.set_title("path", fontsize=10)
+    a.legend(fontsize=7)
+    if problem.nx >= 4:
+        b.plot(t, np.linalg.norm(x[:, 2:4], axis=1), color=_PLAN_COLOURS[1])
+        if problem.v_max is not None:
+            b.axhline(problem.v_max, ls="--", color="grey", lw=0.8, label="v_max")
+            b.legend(fontsize=7)
+    b.set_title("speed |v|", fontsize=10)
+    b.set_xlabel("time (s)")
+    for k in range(u.shape[1]):  # dashed after the first: equal components stay visible
+        c.plot(t, u[:, k], ls="-" if k == 0 else "--", label=f"u{k}")
+    c.set_title("controls", fontsize=10)
+    c.set_xlabel("time (s)")
+    c.legend(fontsize=7)
+    for ax in (b, c):
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return fig
 

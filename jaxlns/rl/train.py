@@ -178,13 +178,16 @@ def train(
     expert_time: float = 2.0,
     progress: bool = False,
     checkpoint_every_s: float = 30.0,
+    snapshots: dict | None = None,
     log: Callable[[str], None] | None = None,
 ) -> TrainResult:
     """Train ``seeds`` policies at once on ``problems`` training problems of ``family`` for
     ``steps`` iterations or ``time_limit`` seconds (whichever comes first; one of them is
     required; at least one chunk of iterations runs). Writes a checkpoint to ``out`` every
     ``checkpoint_every_s`` seconds and at the end; on Ctrl-C the last complete checkpoint
-    stays and ``interrupted`` is set (then the KeyboardInterrupt is raised again)."""
+    stays and ``interrupted`` is set (then the KeyboardInterrupt is raised again).
+    ``snapshots``: {iteration: path}, a checkpoint written as soon as that many iterations are
+    done (PPO(500) and PPO(1000) of one run)."""
     if steps is None and time_limit is None:
         raise ValueError("give steps or time_limit")
     t0 = time.perf_counter()
@@ -264,6 +267,9 @@ def train(
                 bar.update(cfg.iters_per_chunk)
                 bar.set_postfix(reward=f"{last['reward']:.3g}", valid=f"{last['valid']:.2f}",
                                 ratio=f"{last['ratio_median']:.3f}", t=f"{now:.0f}s")
+            for k in sorted(snapshots or {}):
+                if it - cfg.iters_per_chunk < k <= it:
+                    save_checkpoint(snapshots[k], result)
             if out is not None and time.perf_counter() - last_ckpt >= checkpoint_every_s:
                 save_checkpoint(out, result)
                 last_ckpt = time.perf_counter()
