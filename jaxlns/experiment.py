@@ -39,7 +39,8 @@ class Budget:
 
     def expected_seconds(self) -> float:
         """A rough forecast on 2 CPU cores (measured per iteration / per method)."""
-        per_it = 0.025 * self.rl_problems * self.rl_episodes / 32 * self.rl_T / 50
+        # ~2 s per iteration at 16 problems x 32 episodes, T=50 (bench/policy.py, loaded VM)
+        per_it = 2.0 * self.rl_problems * self.rl_episodes / 512 * self.rl_T / 50
         rl = (self.trpo_iters + self.ppo_iters[1]) * per_it + 2 * 40.0
         solve = self.miqp_time + 3 * self.lns_time + self.lns_time + 40.0
         return len(self.families) * (rl + solve)
@@ -47,8 +48,8 @@ class Budget:
 
 FULL = Budget(T=100, miqp_time=300.0, lns_time=60.0, rl_T=50, rl_problems=16, rl_episodes=32,
              trpo_iters=300, ppo_iters=(500, 1000), samples=256)
-QUICK = Budget(T=30, miqp_time=15.0, lns_time=5.0, rl_T=30, rl_problems=4, rl_episodes=16,
-              trpo_iters=12, ppo_iters=(20, 40), samples=64)
+QUICK = Budget(T=30, miqp_time=10.0, lns_time=4.0, rl_T=30, rl_problems=4, rl_episodes=16,
+              trpo_iters=10, ppo_iters=(16, 32), samples=64)
 
 
 def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,

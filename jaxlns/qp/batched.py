@@ -75,6 +75,7 @@ class BatchOptions:
     candidates: int = 3
     inner: int = 3
     block: int = 256
+    shrink: int = 4
 
 
 class BatchResult(NamedTuple):
@@ -374,8 +375,8 @@ class _Dual(NamedTuple):
     Sp: jnp.ndarray  # (k, B) C_slots Gpos c_p' of the pending constraint p (its own slot: S_pp)
     gp: jnp.ndarray  # (B,) value c_p y - d_p of the pending constraint at the current point
     tol: jnp.ndarray  # (B,) violation tolerance (from the last search)
-    cand: jnp.ndarray  # (W, B) candidate constraints of the last search, -1: none
-    cpos: jnp.ndarray  # (B,) next candidate to try
+    cand: jnp.ndarray  # (W, B) candidate constraints of the last search
+    cval: jnp.ndarray  # (W, B) their values then; -inf: none, or already tried
     done: jnp.ndarray  # (B,) no violated constraint left (optimal)
     full: jnp.ndarray  # (B,) stopped without an optimum (out of slots, or infeasible)
     bad: jnp.ndarray  # (B,) proved infeasible (pre-screen or the dual step)
@@ -480,12 +481,14 @@ def _values(data: SolverData, st: _Static, s: _Dual, x, y):
         vb = jnp.where(fixed[:, None, :, None], -jnp.inf, vb).reshape(-1, nb)
     else:  # no bounds: one never-violated dummy row
         vb = jnp.full((1, nb), -jnp.inf, x.dtype)
+    # the slots in use: a scatter into a small mask (the values themselves stay fused into
+    # the reductions that read them)
     n_f = vf.shape[0]
     cols = jnp.arange(nb)[None, :]
-    in_f = jnp.where(s.on & (s.sel < n_f), s.sel, n_f)
-    in_b = jnp.where(s.on & (s.sel >= n_f), s.sel - n_f, vb.shape[0])
-    vf = vf.at[in_f, cols].set(-jnp.inf, mode="drop")
-    vb = vb.at[in_b, cols].set(-jnp.inf, mode="drop")
+    used = jnp.zeros((n_f + vb.shape[0], nb), bool).at[jnp.where(s.on, s.sel, n_f + vb.shape[0]),
+                                                        cols].set(True, mode="drop")
+    vf = jnp.where(used[:n_f], -jnp.inf, vf)
+    vb = jnp.where(used[n_f:], -jnp.inf, vb)
     return vf, vb
 
 
@@ -550,12 +553,17 @@ def _window_max(v: jnp.ndarray, W: int):
     (W, B) values, (W, B) rows (first maximum)."""
     n, nb = v.shape
     c = -(-n // W)
-    if W * c > n:
-        v = jnp.concatenate([v, jnp.full((W * c - n, nb), -jnp.inf, v.dtype)])
-    v = v.reshape(W, c, nb)
-    m = jnp.max(v, axis=1)
-    i = jnp.min(jnp.where(v == m[:, None], jnp.arange(c)[None, :, None], c - 1), axis=1)
-    return m, jnp.arange(W)[:, None] * c + i
+    ms, ids = [], []
+    for w in range(W):  # static slices: the values stay fused into the reductions
+        lo, hi = w * c, min(n, (w + 1) * c)
+        if lo >= hi:
+            ms.append(jnp.full((nb,), -jnp.inf, v.dtype))
+            ids.append(jnp.zeros((nb,), jnp.int32))
+            continue
+        m, i = _argmax0(v[lo:hi])
+        ms.append(m)
+        ids.append(i + lo)
+    return jnp.stack(ms), jnp.stack(ids)
 
 
 def _search(data: SolverData, st: _Static, s: _Dual) -> _Dual:
@@ -576,21 +584,14 @@ def _search(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     (mf, jf), (mb, jb) = _window_max(vf, W), _window_max(vb, W)
     val = jnp.maximum(mf, mb)
     ids = jnp.where(mb > mf, n_f + jb, jf).astype(jnp.int32)
-    neg, ids = lax.sort((-val, ids), dimension=0, num_keys=1)
-    cand = jnp.where(-neg > tol[None], ids, -1)
+    cval = jnp.where(val > tol[None], val, -jnp.inf)
     gmax = jnp.max(val, axis=0)
     opt = live & ~has_pend & (gmax <= tol)
-    # the optimal ones: one refinement of the tight multipliers (removes the rounding of the
-    # rank-one updates); they iterate no more
-    J = s.on & ~s.pend
-    g_J = jnp.where(J, s.c0 * yf[s.i0, cols] + s.c1 * yf[s.i1, cols] - s.d, 0.0)
-    lam = jnp.where(J & opt[None], jnp.maximum(s.lam + jnp.sum(s.H * g_J[None], axis=1), 0.0),
-                    s.lam)
     pi = jnp.argmax(s.pend, axis=0)
     gp = (s.c0[pi, cols] * yf[s.i0[pi, cols], cols] + s.c1[pi, cols] * yf[s.i1[pi, cols], cols]
           - s.d[pi, cols])
-    return s._replace(done=s.done | opt, lam=lam, tol=tol, cand=cand,
-                      cpos=jnp.zeros_like(s.cpos), gp=jnp.where(has_pend, gp, s.gp))
+    return s._replace(done=s.done | opt, tol=tol, cand=ids, cval=cval,
+                      gp=jnp.where(has_pend, gp, s.gp))
 
 
 def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
@@ -610,8 +611,9 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     n_f = _n_facet_rows(data, st)
     live = ~s.done & ~s.full
     has_pend = jnp.any(s.pend, axis=0)
-    q = s.cand[jnp.minimum(s.cpos, W - 1), cols]
-    want = live & ~has_pend & (s.cpos < W) & (q >= 0)
+    cv, ci = _argmax0(s.cval)  # the most violated untried candidate (at the last search)
+    q = s.cand[ci, cols]
+    want = live & ~has_pend & (cv > -jnp.inf)
     free = ~s.on
     full = s.full | (want & ~jnp.any(free, axis=0))
     want = want & ~full
@@ -624,7 +626,7 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     vs = data.vstar
     g_c = b0 * vs[a0] + b1 * vs[a1] - dq - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0)
     accept = _pin(want & (g_c > s.tol))
-    cpos = s.cpos + want
+    cval = jnp.where((jnp.arange(W)[:, None] == ci[None]) & want[None], -jnp.inf, s.cval)
     onehot = (jnp.arange(k)[:, None] == slot[None]) & accept[None]
     sel = jnp.where(onehot, q[None], s.sel)
     i0, i1, c0, c1, d = (jnp.where(onehot, a[None], b)
@@ -677,7 +679,7 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     return _Dual(
         asg=s.asg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
         on=jnp.where(a, on & ~drop, on), pend=jnp.where(a, pend_n, pend),
-        lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cpos=cpos,
+        lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cval=cval,
         done=s.done, full=full | bad, bad=bad, steps=s.steps + active,
     )
 
@@ -688,11 +690,11 @@ def _round(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     return lax.fori_loop(0, st.opts.inner, lambda _, s: _gi_step(data, st, s), s)
 
 
-def _stages(nb: int) -> list[int]:
-    """Batch sizes of the compaction stages: B, B/2, B/4, ... (>= 16)."""
+def _stages(nb: int, shrink: int = 2) -> list[int]:
+    """Batch sizes of the compaction stages: B, B/shrink, B/shrink^2, ... (>= 16)."""
     out = [nb]
-    while out[-1] // 2 >= 16:
-        out.append(out[-1] // 2)
+    while out[-1] // shrink >= 16:
+        out.append(out[-1] // shrink)
     return out
 
 
@@ -820,10 +822,10 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     z1 = jnp.zeros((nb,), data.vstar.dtype)
     s0 = _Dual(asg=s.astype(jnp.int32), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb,
                pend=zb, lam=zf, H=jnp.zeros((k, k, nb), zf.dtype), Sp=zf, gp=z1, tol=z1,
-               cand=jnp.full((o.candidates, nb), -1, jnp.int32),
-               cpos=jnp.zeros((nb,), jnp.int32), done=jnp.zeros((nb,), bool), full=bad,
+               cand=jnp.zeros((o.candidates, nb), jnp.int32),
+               cval=jnp.full((o.candidates, nb), -jnp.inf, zf.dtype), done=jnp.zeros((nb,), bool), full=bad,
                bad=bad, steps=jnp.zeros((nb,), jnp.int32))
-    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb))
+    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, o.shrink))
     nblk = _nblocks(st, nb)
     if nblk > 1:
         return _from_blocks(lax.map(lambda f: _finish(data, st, f), _to_blocks(fin, nblk)))
