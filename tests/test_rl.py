@@ -215,6 +215,22 @@ def test_training_is_deterministic(trained):
         assert a["reward"] == b["reward"] and a["loss"] == b["loss"]
 
 
+def test_init_from_a_checkpoint_starts_where_it_ended(trained):
+    """--init: a run started from the checkpoint begins at the trained policy's level, far
+    better than a fresh start (same seed, same compiled chunk)."""
+    res, path = trained
+    cfg = C.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
+                        net=NetConfig(hidden=32, layers=1))
+    warm = TR.train("average", cfg, steps=5, seeds=2, init_from=path, **SMALL)
+    fresh = res.curves[0][0]["ratio_median"]
+    start = warm.curves[0][0]["ratio_median"]
+    end = res.curves[res.best_seed][-1]["ratio_median"]
+    assert start < fresh and start <= 1.5 * end, (fresh, start, end)
+    with pytest.raises(TR.PolicyError, match="net"):
+        TR.train("average", C.TrainConfig(algo="ppo", net=NetConfig(hidden=8, layers=1)),
+                 steps=1, init_from=path, **SMALL)
+
+
 def test_policy_method_gives_checked_plans_on_unseen_problems(trained):
     _, path = trained
     for seed in (5, 6):
