@@ -269,3 +269,34 @@ def test_sharded_two_devices(tmp_path):
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "OK 2" in out.stdout
+
+
+# -- internals ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("T", [3, 17, 30])
+def test_base_pass_matches_riccati_pass(T):
+    """The blocked LTI pass of the solver equals the general Riccati pass (and its numpy twin)."""
+    import jax.numpy as jnp
+
+    from jaxlns.qp.batched import _np_pass, base_pass, lq_pass, prepare
+
+    p = _rotated_corridor(T=T)
+    data, st = prepare(p)
+    hy = np.random.default_rng(T).standard_normal((T, st.nx + st.nu, 5))
+    x0, u0 = lq_pass(data.base, jnp.asarray(hy))
+    x1, u1 = base_pass(data.base, jnp.asarray(hy))
+    g = type(data.base)(*(np.asarray(a) for a in data.base))
+    x2, u2 = _np_pass(g, hy)
+    scale = 1 + np.abs(x2).max()
+    for a, b in ((x0, x1), (u0, u1), (x1, x2), (u1, u2)):
+        assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-10 * scale
+
+
+def test_blocks_match_one_block(instance):
+    """A batch larger than ``block`` iterates as independent blocks: same answers."""
+    p = instance("cross6-T30")
+    S = _random_assignments(p, np.random.default_rng(7), 64)
+    a = solve_fixed_batch(p, S, block=0)
+    b = solve_fixed_batch(p, S, block=16)
+    assert np.array_equal(a.feasible, b.feasible)
+    ok = a.feasible
+    assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-9)

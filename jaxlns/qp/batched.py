@@ -11,15 +11,20 @@ is solved by a **dual active-set method** (Goldfarb-Idnani) on the Green's funct
 *unconstrained* equality QP. That QP (dynamics and boundary states only) is the same for every
 sequence: its Riccati gains, its optimum ``y*`` and its (T·ny)² Green's function ``Gpos``
 (``y = y* - Gpos f`` for a force ``f`` on ``y``) are computed once per problem on the host.
-Every sequence starts from ``y*`` with an empty active set; each iteration takes the most violated
-constraint and raises its multiplier while the active set stays tight, dropping a multiplier that
-reaches zero. The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
-rank-one updates (O(k²) per step, one ``k``-row gather of ``Gpos``), and the trajectory of the
-multipliers is one exact linear pass (``lax.scan`` over time) with forces ``C_J' λ``. Multipliers
-stay ``>= 0``, so when nothing is violated the point satisfies KKT: it is the QP optimum
-(``converged``). All arrays have the batch as the last (wide) axis; when few sequences remain
-live they are moved to a batch half the size (down to 16), so a handful of hard or
-infeasible sequences never make the whole batch iterate.
+Every sequence starts from ``y*`` with an empty active set. A *search* computes the exact
+trajectory of the multipliers (one linear pass with forces ``C_J' λ``: the base LQ problem has
+no state weight, so it is an LTI recursion, run blocked in ~2√T sequential steps) and the
+values of all constraints; the most violated constraint of each of a few time windows becomes a
+candidate. The *cheap iterations* that follow need no trajectory: a candidate enters if it is
+still violated (its value ``c y* - d - S_p'λ`` from its Schur column ``S_p = C Gpos c_p'``,
+``k`` gathers of ``Gpos``) and its multiplier rises while the active set stays tight, dropping a
+multiplier that reaches zero (any violated constraint may enter: the dual objective still
+rises). The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
+rank-one updates (O(k²) per step). Multipliers stay ``>= 0``, so when a search finds nothing
+violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
+as the last (wide) axis; a large batch iterates as cache-sized blocks, and when few sequences
+remain live they are moved to a batch ``shrink`` times smaller (down to 16), so a handful of
+hard or infeasible sequences never make the whole batch iterate.
 
 The returned trajectory is re-checked with the exact rule of SPEC §1 (trapezoid residual /
 (1+max|x|), boundary, bounds, ``A_i p - b_i``, all at 0.9·1e-5 so rounding never disagrees with
@@ -66,6 +71,11 @@ class BatchOptions:
     rounds:  dual active-set iterations (cap for the whole batch)
     chunk:   largest batch solved in one call; larger batches are split
     shard:   spread the batch over all local devices (jax.sharding) when there are several
+    candidates: entering candidates per search (the most violated constraint of each of this
+             many time windows)
+    inner:   cheap iterations (no trajectory) per search
+    block:   a larger batch iterates as blocks of this many sequences (cache-sized; 0: never)
+    shrink:  compaction factor: live sequences move to a batch this many times smaller
     """
 
     k_active: int = 48
@@ -255,6 +265,8 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     ny = nx + nu
     n_pts = 2 if problem.safety == "segment" else 1
     base = _riccati(pa, np.zeros((T, ny)))
+    # no state weight: the gains vanish and the device pass is the LTI recursion of base_pass
+    assert not np.any(base.K) and np.allclose(base.Qi[1:], base.G0) and not np.any(base.c0)
     # Green's function of the unconstrained QP: y = vstar - Gpos f for a force f on y
     eye = np.eye(T * ny).reshape(T * ny, T, ny).transpose(1, 2, 0)
     hom = base._replace(c0=0 * base.c0, x0=0 * pa.x0, xf=0 * pa.xf)
