@@ -39,9 +39,10 @@ class Budget:
 
     def expected_seconds(self) -> float:
         """A rough forecast on 2 CPU cores (measured per iteration / per method)."""
-        # ~2 s per iteration at 16 problems x 32 episodes, T=50 (bench/policy.py, loaded VM)
-        per_it = 2.0 * self.rl_problems * self.rl_episodes / 512 * self.rl_T / 50
-        rl = (self.trpo_iters + self.ppo_iters[1]) * per_it + 2 * 40.0
+        # per iteration at 16 problems x 32 episodes, T=50 (bench/policy.py, loaded 2-core VM):
+        # PPO ~2.4 s, TRPO ~5.5 s (conjugate gradient + line search over the whole batch)
+        per_it = 2.4 * self.rl_problems * self.rl_episodes / 512 * self.rl_T / 50
+        rl = (2.3 * self.trpo_iters + self.ppo_iters[1]) * per_it + 2 * 40.0
         solve = self.miqp_time + 3 * self.lns_time + self.lns_time + 40.0
         return len(self.families) * (rl + solve)
 
