@@ -545,11 +545,6 @@ def _schur_col(G: jnp.ndarray, i0, i1, c0, c1, p):
             + c1 * (b0 * Gf[i1 * n + a0] + b1 * Gf[i1 * n + a1]))
 
 
-def _matvec(H: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
-    """``H_b v_b`` for H (k, k, B), v (k, B), unrolled over columns (faster than a reduce)."""
-    return sum(H[:, j] * v[j][None] for j in range(H.shape[1]))
-
-
 def _pin(*xs):
     """The arrays ``xs`` (batch last), computed once and stored. XLA:CPU fuses cheap chains of
     per-sequence scalars into every element of their (k, B) and (k, k, B) consumers, so they
@@ -835,8 +830,8 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     s0 = _Dual(asg=s.astype(jnp.int32), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb,
                pend=zb, lam=zf, H=jnp.zeros((k, k, nb), zf.dtype), Sp=zf, gp=z1, tol=z1,
                cand=jnp.zeros((o.candidates, nb), jnp.int32),
-               cval=jnp.full((o.candidates, nb), -jnp.inf, zf.dtype), done=jnp.zeros((nb,), bool), full=bad,
-               bad=bad, steps=jnp.zeros((nb,), jnp.int32))
+               cval=jnp.full((o.candidates, nb), -jnp.inf, zf.dtype),
+               done=jnp.zeros((nb,), bool), full=bad, bad=bad, steps=jnp.zeros((nb,), jnp.int32))
     _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, o.shrink))
     nblk = _nblocks(st, nb)
     if nblk > 1:
