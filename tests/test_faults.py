@@ -176,9 +176,9 @@ def test_solver_crash_is_status_error(tmp_path, monkeypatch):
 
 
 # -- SIGINT / SIGTERM mid-run ---------------------------------------------------------------------
-def _interrupt(method: str, sig: int, delay: float, out, results: dict):
+def _interrupt(method: str, sig: int, delay: float, out, results: dict, problem=SIMPLE4):
     out.write_text(PRIOR)
-    proc = popen_cli("solve", SIMPLE4, "--method", method, "--time-limit", "60", "--quiet",
+    proc = popen_cli("solve", problem, "--method", method, "--time-limit", "60", "--quiet",
                      "--out", out)
     time.sleep(delay)
     sent = time.monotonic()
@@ -200,7 +200,14 @@ def test_sigint_sigterm_mid_solve(tmp_path):
             ("batched-lns", signal.SIGINT, 13.0), ("batched-lns", signal.SIGTERM, 14.0)]
     results: dict = {}
     outs = {(m, s): tmp_path / f"{m}-{int(s)}.json" for m, s, _ in runs}
-    threads = [threading.Thread(target=_interrupt, args=(m, s, d, outs[(m, s)], results))
+    # batched-lns solves simple4 and proves it optimal within seconds once JAX's compilation
+    # is cached: it gets a problem whose certification outlasts the signal (SCIP does not
+    # prove average T=80 in 60 s), so the signal lands mid-run, in the search or the MIQP
+    big = tmp_path / "average-T80.json"
+    jaxlns.save_problem(jaxlns.generate("average", seed=0, T=80), big)
+    probs = {"gar-lns": SIMPLE4, "batched-lns": str(big)}
+    threads = [threading.Thread(target=_interrupt, args=(m, s, d, outs[(m, s)], results,
+                                                         probs[m]))
                for m, s, d in runs]
     for t in threads:
         t.start()
@@ -218,7 +225,7 @@ def test_sigint_sigterm_mid_solve(tmp_path):
             continue
         d = plan_json_is_clean(text)
         if d["status"] in ("feasible", "optimal"):
-            c, o, e = cli("check", SIMPLE4, outs[(method, sig)])
+            c, o, e = cli("check", probs[method], outs[(method, sig)])
             assert c == 0, (name, o)
         seen.append(f"{name}: {d['status']} plan, stopped {after:.1f} s after the signal")
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]

@@ -131,7 +131,7 @@ def test_rollout_sequences_obey_the_filter_and_logp_is_consistent(bank):
         for w in np.asarray(ro.windows[i]):
             assert tuple(int(a) for a in w) in allowed
     lp, _, _ = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
-    np.testing.assert_allclose(lp, ro.logp, atol=1e-9)
+    np.testing.assert_allclose(lp, ro.logp, rtol=1e-5, atol=1e-6)  # float32 networks
     assert np.all(np.asarray(ro.rewards[:-1]) == 0)
     assert np.all(np.asarray(ro.rewards[-1]) <= 0) and np.all(np.asarray(ro.rewards[-1]) >= -1000)
 
@@ -147,7 +147,7 @@ def test_trpo_step_respects_the_trust_region(bank):
     l0, l1 = jax.nn.log_softmax(lg0), jax.nn.log_softmax(lg1)
     kl = float(jnp.mean(jnp.sum(jnp.where(ro.obs.mask, jnp.exp(l0) * (l0 - l1), 0.0), -1)))
     assert kl <= cfg.max_kl * (1 + 1e-6)
-    assert kl == pytest.approx(float(info["kl"]), rel=1e-6, abs=1e-12)
+    assert kl == pytest.approx(float(info["kl"]), rel=1e-4, abs=1e-9)  # float32 networks
     adv = C.normalise_adv(C.gae(rw, ro.values, cfg.gamma, cfg.gae_lambda)[0])
     sur = lambda lp: float(jnp.mean(jnp.exp(lp - lp0) * adv))  # noqa: E731
     if kl > 0:  # a step was taken: it improved the surrogate
