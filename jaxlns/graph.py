@@ -109,6 +109,7 @@ class _Geometry:
     radii: np.ndarray  # (N,)
     areas: np.ndarray  # (N,)
     vertices: tuple[np.ndarray, ...]
+    pair_centres: dict  # (i, j), i < j, overlapping: Chebyshev centre of the intersection
 
 
 _cache: dict[str, _Geometry] = {}
@@ -129,15 +130,18 @@ def _geometry(problem: Problem) -> _Geometry:
     lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     ov = np.eye(n, dtype=bool)
+    pair_centres = {}
     for i, j in itertools.combinations(range(n), 2):
         slack = 1e-7 * (1.0 + max(np.abs(hi[i]).max(), np.abs(hi[j]).max()))
         if np.any(lo[i] > hi[j] + slack) or np.any(lo[j] > hi[i] + slack):
             continue  # bounding boxes apart: disjoint
         A = np.vstack([regs[i].A, regs[j].A])
         b = np.concatenate([regs[i].b, regs[j].b])
-        _, r = chebyshev_centre(A, b)
+        c, r = chebyshev_centre(A, b)
         ov[i, j] = ov[j, i] = -r <= OVERLAP_TOL
-    g = _Geometry(ov, centres, radii, areas, verts)
+        if ov[i, j]:
+            pair_centres[(i, j)] = c
+    g = _Geometry(ov, centres, radii, areas, verts, pair_centres)
     if len(_cache) >= _CACHE_SIZE:
         _cache.pop(next(iter(_cache)))
     _cache[key] = g
@@ -230,12 +234,15 @@ def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
     """The route through ``path``: ``x0[:2]``, a Chebyshev centre of each consecutive
     overlap, ``xf[:2]``; (len(path)+1, 2)."""
     regs = problem.regions
+    known = _geometry(problem).pair_centres  # the overlap LPs already found these centres
     pts = [np.asarray(problem.x0[:2], float)]
     for a, b_ in zip(path[:-1], path[1:], strict=True):
-        A = np.vstack([regs[a].A, regs[b_].A])
-        b = np.concatenate([regs[a].b, regs[b_].b])
-        c, _ = chebyshev_centre(A, b)
-        pts.append(c)
+        c = known.get((min(a, b_), max(a, b_)))
+        if c is None:  # not an overlapping pair: solve its LP here
+            A = np.vstack([regs[a].A, regs[b_].A])
+            b = np.concatenate([regs[a].b, regs[b_].b])
+            c, _ = chebyshev_centre(A, b)
+        pts.append(np.array(c, float))
     pts.append(np.asarray(problem.xf[:2], float))
     return np.array(pts)
 

@@ -74,6 +74,18 @@ def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] |
     return out if _valid_sw(out, K) else None
 
 
+#: shapes the batched solver has been compiled for in this process (see _shape_key)
+_COMPILED: set = set()
+
+
+def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
+    """What the batched solver's compilation depends on: sizes, safety mode, which bounds
+    exist, the batch and the solver options."""
+    m_max = max(len(r.b) for r in problem.regions)
+    return (problem.T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
+            problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
+
+
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
@@ -94,8 +106,12 @@ class _Search:
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
         self.ready = threading.Event()
         self.clarabel_qps = 0
-        # not a daemon: a daemon thread inside XLA at interpreter exit aborts the process
-        threading.Thread(target=self._compile, daemon=False).start()
+        self._key = _shape_key(problem, batch, self._opts)
+        if self._key in _COMPILED:  # this process has compiled the shape: no warm-up call
+            self.ready.set()
+        else:
+            # not a daemon: a daemon thread inside XLA at interpreter exit aborts the process
+            threading.Thread(target=self._compile, daemon=False).start()
 
     def _compile(self) -> None:
         try:
@@ -104,6 +120,7 @@ class _Search:
                         **self._opts)
         except Exception:  # the batched path is then never used; Clarabel carries on
             return
+        _COMPILED.add(self._key)
         self.ready.set()
 
     def _evaluate_one(self, a: np.ndarray):
