@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxlns
-from tests.conftest import KNOWN_OPTIMA
+from tests.conftest import DATA, KNOWN_OPTIMA
 
 METHODS = ["random-lns", "gar-lns", "batched-lns"]
 
@@ -35,17 +35,39 @@ def test_batched_lns_finds_public_optimum(instance):
     assert plan.stats["search_converged"]
 
 
-def test_batched_lns_seed_determinism(instance):
-    """Same seed, same plan once the shape is compiled (a cold first run evaluates its first
-    candidates with Clarabel while JAX compiles, which can steer the search elsewhere)."""
-    p = instance("cross6-T30")
-    from jaxlns.lns.batched import _Search
+def test_batched_lns_seed_determinism_cold_and_warm(tmp_path):
+    """Same seed, same plan: a cold first run (it evaluates candidates with Clarabel while JAX
+    compiles) and a warm second run in the same fresh process pick the same assignment — the
+    search ranks candidates by objective to 9 digits, then by the candidate, and classifies
+    boundary points with a tolerance above the two solvers' 1e-9 disagreement."""
+    import json
+    import subprocess
+    import sys
 
-    search = _Search(p, 64, np.random.default_rng(0), {})
-    assert search.ready.wait(300), "the batched solver did not compile"
-    a = jaxlns.solve(p, method="batched-lns", time_limit=20.0, seed=3, certify=False)
-    b = jaxlns.solve(p, method="batched-lns", time_limit=20.0, seed=3, certify=False)
-    assert np.array_equal(a.regions, b.regions) and a.objective == b.objective
+    script = tmp_path / "det.py"
+    script.write_text(
+        "import json, sys, jaxlns\n"
+        "import numpy as np\n"
+        "from jaxlns.lns.batched import _Search\n"
+        "p = jaxlns.generate('average', seed=0, T=30)\n"
+        "out = []\n"
+        "for k in range(2):\n"
+        "    if k:  # the first run may end before its compilation does: wait for it\n"
+        "        assert _Search(p, 64, np.random.default_rng(0), {}).ready.wait(300)\n"
+        "    pl = jaxlns.solve(p, 'batched-lns', time_limit=60, certify=False, seed=3)\n"
+        "    out.append(dict(regions=[int(r) for r in pl.regions], objective=pl.objective,\n"
+        "                    clarabel=pl.stats['qps_by_clarabel_while_compiling']))\n"
+        "print(json.dumps(out))\n")
+    import os
+
+    root = str(DATA.parent.parent)
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=600, cwd=root, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cold, warm = json.loads(r.stdout.strip().splitlines()[-1])
+    assert cold["clarabel"] > 0 and warm["clarabel"] == 0  # really one cold, one warm run
+    assert cold["regions"] == warm["regions"] and cold["objective"] == warm["objective"]
 
 
 def test_batched_lns_certifies_with_bound(instance):

@@ -74,6 +74,14 @@ def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] |
     return out if _valid_sw(out, K) else None
 
 
+def _rank(objective: float, c: Candidate) -> tuple:
+    """The search's order of candidates: the objective to 9 significant digits, then the
+    candidate itself. Clarabel (while JAX compiles) and the batched solver agree to ~1e-9, so
+    ties and near-ties are broken the same way whichever evaluated them: same seed, same
+    plan, cold or warm."""
+    return (float(f"{objective:.9g}"), c.path, c.sw)
+
+
 #: shapes the batched solver has been compiled for in this process (see _shape_key)
 _COMPILED: set = set()
 
@@ -236,7 +244,9 @@ class _Search:
         K, path, sw = self.K, c.path, list(c.sw)
         if not sw:
             return []
-        inside = {r: np.all(p @ self.p.regions[r].A.T - self.p.regions[r].b <= 1e-9, axis=1)
+        # 1e-6: optimal points sit on region boundaries (active facets); Clarabel and the
+        # batched solver put them there to ~1e-9 either side, and both must classify them alike
+        inside = {r: np.all(p @ self.p.regions[r].A.T - self.p.regions[r].b <= 1e-6, axis=1)
                   for r in set(path)}
         if self.p.safety == "segment":
             ok = {r: v[:-1] & v[1:] for r, v in inside.items()}
@@ -339,14 +349,18 @@ def solve(problem: Problem, req) -> Plan:
     bar = Progress(req.progress, "batched-lns", req.time_limit)
 
     traj: dict[Candidate, np.ndarray] = {}
+    inc_rank = None
 
     def take(results):
-        nonlocal best
+        nonlocal best, inc_rank
         for obj, c, x, u in results:
-            inc.offer(assignment(problem, c), obj, x, u)
+            r = _rank(obj, c)
+            if inc_rank is None or r < inc_rank:
+                inc.offer(assignment(problem, c), obj, x, u, force=True)
+                inc_rank = r
             best.append((obj, c))
             traj[c] = x
-        best = sorted(set(best), key=lambda t: t[0])[: max(8 * pool_n, 32)]
+        best = sorted(set(best), key=lambda t: _rank(*t))[: max(8 * pool_n, 32)]
         for c in list(traj):
             if all(c != b for _, b in best):
                 del traj[c]

@@ -23,9 +23,12 @@ class Incumbent:
     history: list = dataclasses.field(default_factory=list)  # [(seconds, objective)]
     t0: float = dataclasses.field(default_factory=time.perf_counter)
 
-    def offer(self, regions, objective, x, u) -> bool:
-        """Keep ``(regions, x, u)`` when it is strictly better; True when kept."""
-        if objective is None or not np.isfinite(objective) or objective >= self.objective:
+    def offer(self, regions, objective, x, u, force: bool = False) -> bool:
+        """Keep ``(regions, x, u)`` when it is strictly better (or ``force``: the caller has
+        ranked it better by its own rule); True when kept."""
+        if objective is None or not np.isfinite(objective):
+            return False
+        if objective >= self.objective and not force:
             return False
         self.regions = np.asarray(regions, int).copy()
         self.objective = float(objective)
