@@ -88,6 +88,7 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--time-limit", type=float, default=30.0)
     ap.add_argument("--miqp-time", type=float, default=300.0)
+    ap.add_argument("--tag", default="", help="suffix of the result files (planners_TAG.*)")
     ap.add_argument("--quick", action="store_true", help="simple+average, T=50, 1 seed, "
                     "10 s per method, MIQP 60 s")
     args = ap.parse_args()
@@ -112,8 +113,9 @@ def main():
     meta = {"machine": f"{platform.machine()}, 2 cores, jax CPU float64",
             "time_limit_s": args.time_limit, "miqp_time_s": args.miqp_time,
             "date": time.strftime("%Y-%m-%d")}
-    (OUT / "planners.json").write_text(json.dumps({"meta": meta, "results": results},
-                                                  indent=1, default=float))
+    stem = "planners" + (f"_{args.tag}" if args.tag else "")
+    (OUT / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results},
+                                                 indent=1, default=float))
     lines = [f"Machine: {meta['machine']}; methods {args.time_limit:g} s, MIQP "
              f"{args.miqp_time:g} s.", "",
              "| problem | T | method | objective | runtime (s) | ratio to best | gap | "
@@ -134,7 +136,7 @@ def main():
             t5 = "never" if w["time_to_5pct_s"] is None else f"{w['time_to_5pct_s']:.2f} s"
             lines.append(f"- warm latency {w['problem']} T={r['T']}: within 5% of best after "
                          f"{t5} (converged search, whole call: {w['total_s']:.2f} s)")
-    (OUT / "planners.md").write_text("\n".join(lines) + "\n")
+    (OUT / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
