@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import jaxlns
+from jaxlns.lns.batched import _Search
 
 OUT = Path(__file__).parent / "results"
 
@@ -37,6 +38,8 @@ def main():
             t0 = time.perf_counter()
             ref = jaxlns.solve(p, "batched-lns", time_limit=20, certify=False)  # compiles
             cold = time.perf_counter() - t0
+            # a small problem can converge (by Clarabel) before its compilation is done
+            _Search(p, 64, np.random.default_rng(0), {}).ready.wait(600)
             lat, total = [], []
             for _ in range(args.repeats):
                 t0 = time.perf_counter()

@@ -82,8 +82,11 @@ def _rank(objective: float, c: Candidate) -> tuple:
     return (float(f"{objective:.9g}"), c.path, c.sw)
 
 
-#: shapes the batched solver has been compiled for in this process (see _shape_key)
+#: shapes the batched solver has been compiled for in this process (see _shape_key), and
+#: those being compiled now (shape -> the event set when done): one compilation per shape
 _COMPILED: set = set()
+_COMPILING: dict = {}
+_LOCK = threading.Lock()
 
 
 def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
@@ -112,14 +115,19 @@ class _Search:
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
-        self.ready = threading.Event()
         self.clarabel_qps = 0
         self._key = _shape_key(problem, batch, self._opts)
-        if self._key in _COMPILED:  # this process has compiled the shape: no warm-up call
-            self.ready.set()
-        else:
-            # not a daemon: a daemon thread inside XLA at interpreter exit aborts the process
-            threading.Thread(target=self._compile, daemon=False).start()
+        with _LOCK:
+            if self._key in _COMPILED:  # this process has compiled the shape: no warm-up
+                self.ready = threading.Event()
+                self.ready.set()
+            elif self._key in _COMPILING:  # an earlier search is compiling it: share its wait
+                self.ready = _COMPILING[self._key]
+            else:
+                self.ready = _COMPILING[self._key] = threading.Event()
+                # not a daemon: a daemon thread inside XLA at interpreter exit aborts the
+                # process
+                threading.Thread(target=self._compile, daemon=False).start()
 
     def _compile(self) -> None:
         try:
@@ -127,8 +135,12 @@ class _Search:
             self._solve(self.p, np.repeat(a[None], self.batch, axis=0), chunk=self.batch,
                         **self._opts)
         except Exception:  # the batched path is then never used; Clarabel carries on
+            with _LOCK:
+                _COMPILING.pop(self._key, None)  # a later search tries again
             return
-        _COMPILED.add(self._key)
+        with _LOCK:
+            _COMPILED.add(self._key)
+            _COMPILING.pop(self._key, None)
         self.ready.set()
 
     def _evaluate_one(self, a: np.ndarray):
