@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
 from jaxlns.lns.batched import _Search
@@ -46,7 +47,7 @@ def main():
                 pl = jaxlns.solve(p, "batched-lns", time_limit=20, certify=False)
                 total.append(time.perf_counter() - t0)
                 best = min(ref.objective, pl.objective)
-                hit = next((t for t, v in pl.stats["history"] if v <= 1.05 * best), None)
+                hit = first_time_below(pl.stats["history"], 1.05 * best)
                 lat.append(hit)
             rows.append(dict(problem=p.name, T=T, best=ref.objective, cold_s=cold,
                              latency_s=lat, runtime_s=total))

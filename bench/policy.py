@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
 from jaxlns.envs import generate
@@ -39,15 +40,6 @@ from jaxlns.rl.train import train
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"
-
-
-def first_time_below(history, target):
-    best = np.inf
-    for t, v in sorted(history):
-        best = min(best, v)
-        if best <= target:
-            return float(t)
-    return None
 
 
 def main():

@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from jaxlns.rl import env as E
 from jaxlns.rl.networks import NetConfig, Norm, PolicyNet, ValueNet, normalize
@@ -146,6 +147,12 @@ def log_probs(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs, actions):
 
 def values_of(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs):
     return jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
+
+
+def clipped_adam(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Adam at ``cfg.lr`` after clipping the global gradient norm to ``cfg.max_grad_norm``
+    (REINFORCE, PPO and imitation)."""
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
 
 
 def normalise_adv(adv: jnp.ndarray) -> jnp.ndarray:

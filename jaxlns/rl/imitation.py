@@ -14,9 +14,7 @@ import optax
 from jaxlns.rl import common as C
 from jaxlns.rl import env as E
 
-
-def optimizer(cfg: C.TrainConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+optimizer = C.clipped_adam  # one optimizer for policy and value
 
 
 def expert_windows(ecfg: E.EnvConfig, params: E.EnvParams, assignment) -> np.ndarray:
