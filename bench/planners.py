@@ -9,16 +9,21 @@ batched-lns (certify=False) on the same problem, its shape compiled: the time to
 within 5% of the best known.
 
     python bench/planners.py [--families average hard] [--T 100] [--seeds 0 1]
-                             [--time-limit 30] [--miqp-time 300] [--quick]
+                             [--time-limit 30] [--miqp-time 300] [--part all|methods|miqp|none]
+                             [--tag TAG] [--quick]
 
-Writes bench/results/planners.json, bench/results/planners.md and one path-comparison PNG per
-problem (bench/results/planners_<problem>.png).
+Each part of each cell (the jaxlns methods; the MIQP) is saved under
+bench/results/planners_cells/ as it finishes, so a long grid resumes where it stopped and the
+single-threaded MIQP parts can run two at a time on disjoint cells. The merge writes
+bench/results/planners[_TAG].json and .md and one path-comparison PNG per problem
+(bench/results/planners_<problem>-T<T>.png).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -32,6 +37,7 @@ from jaxlns.plot import plot_problem, save_figure
 HERE = Path(__file__).parent
 OUT = HERE / "results"
 METHODS = ("random-lns", "gar-lns", "batched-lns")
+MACHINE = f"{platform.machine()}, {os.cpu_count()} cores, jax CPU float64"
 
 
 def first_time_below(history, target):
@@ -44,80 +50,138 @@ def first_time_below(history, target):
     return None
 
 
-def run_problem(p, args):
+def _row(plan, history_key):
+    return dict(objective=plan.objective, runtime_s=plan.runtime_s, status=plan.status,
+                lower_bound=plan.lower_bound, gap=plan.gap,
+                history=plan.stats.get(history_key, []))
+
+
+def run_part(p, part, args):
+    """One part of a cell: ``methods`` (the jaxlns planners, then the warm latency of
+    batched-lns) or ``miqp`` (SCIP alone). Returns ``{method: row}`` and ``{method: plan}``."""
     rows, plans = {}, {}
-    m = jaxlns.solve(p, method="miqp", time_limit=args.miqp_time)
-    rows["miqp"] = dict(objective=m.objective, runtime_s=m.runtime_s, status=m.status,
-                        lower_bound=m.lower_bound, gap=m.gap,
-                        history=m.stats.get("incumbents", []))
-    plans["miqp"] = m
+    if part == "miqp":
+        m = jaxlns.solve(p, method="miqp", time_limit=args.miqp_time)
+        rows["miqp"], plans["miqp"] = _row(m, "incumbents"), m
+        print(f"  {'miqp':12s} {m.status:11s} {m.objective} {m.runtime_s:.1f} s", flush=True)
+        return rows, plans
     for method in METHODS:
         pl = jaxlns.solve(p, method=method, time_limit=args.time_limit, seed=0)
-        rows[method] = dict(objective=pl.objective, runtime_s=pl.runtime_s, status=pl.status,
-                            lower_bound=pl.lower_bound, gap=pl.gap,
-                            history=pl.stats.get("history", []))
-        plans[method] = pl
+        rows[method], plans[method] = _row(pl, "history"), pl
         print(f"  {method:12s} {pl.status:11s} {pl.objective} {pl.runtime_s:.1f} s", flush=True)
+    # The warm latency needs the best known, which needs the MIQP; keep the raw run here and
+    # score it when the cell is merged.
+    rows["batched-lns"]["warm"] = warm_latency(p)
+    return rows, plans
+
+
+def merge(rows):
+    """Ratios and times to 1.01x best for one cell whose parts are all in ``rows``."""
     objs = [r["objective"] for r in rows.values() if r["objective"] is not None]
     best = min(objs) if objs else None
     for r in rows.values():
         r["ratio"] = None if (best is None or r["objective"] is None) else r["objective"] / best
     if best is not None:
-        t_b = first_time_below(rows["batched-lns"]["history"], 1.01 * best)
-        t_s = first_time_below(rows["miqp"]["history"], 1.01 * best)
-        rows["batched-lns"]["time_to_1pct_s"] = t_b
-        rows["miqp"]["time_to_1pct_s"] = t_s
-    return best, rows, plans
+        for name in ("batched-lns", "miqp"):
+            if name in rows:
+                rows[name]["time_to_1pct_s"] = first_time_below(rows[name]["history"],
+                                                                1.01 * best)
+    return best
 
 
-def warm_latency(p, best_known):
-    """A further solve of the same problem (its shape compiled): seconds to a plan within 5% of
-    the best known."""
+def warm_latency(p):
+    """A further solve of the same problem (its shape compiled): its history, scored against
+    the best known once the cell is complete (the time to a plan within 5% of it)."""
     t0 = time.perf_counter()
     pl = jaxlns.solve(p, method="batched-lns", time_limit=30.0, certify=False)
-    total = time.perf_counter() - t0
-    t5 = first_time_below(pl.stats.get("history", []), 1.05 * best_known)
-    return dict(problem=p.name, total_s=total, time_to_5pct_s=t5, objective=pl.objective,
-                best_known=best_known)
+    return dict(total_s=time.perf_counter() - t0, objective=pl.objective,
+                history=pl.stats.get("history", []))
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--families", nargs="+", default=["average", "hard"])
-    ap.add_argument("--T", type=int, nargs="+", default=[100])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--time-limit", type=float, default=30.0)
-    ap.add_argument("--miqp-time", type=float, default=300.0)
-    ap.add_argument("--tag", default="", help="suffix of the result files (planners_TAG.*)")
-    ap.add_argument("--quick", action="store_true", help="simple+average, T=50, 1 seed, "
-                    "10 s per method, MIQP 60 s")
-    args = ap.parse_args()
-    if args.quick:
-        args.families, args.T, args.seeds = ["simple", "average"], [50], [0]
-        args.time_limit, args.miqp_time = 10.0, 60.0
-    OUT.mkdir(exist_ok=True)
-    results = []
-    for fam in args.families:
-        for T in args.T:
-            for seed in args.seeds:
-                p = generate(fam, seed, T=T)
-                print(f"{p.name} T={T} ({p.n_regions} regions)", flush=True)
-                best, rows, plans = run_problem(p, args)
-                results.append(dict(problem=p.name, family=fam, T=T, seed=seed,
-                                    regions=p.n_regions, best_known=best, methods=rows))
-                if best is not None:
-                    results[-1]["warm_latency"] = warm_latency(p, best)
-                fig = plot_problem(p, [pl for pl in plans.values() if pl.x is not None],
-                                   labels=[k for k, pl in plans.items() if pl.x is not None])
-                save_figure(fig, OUT / f"planners_{p.name}-T{T}.png")
-    meta = {"machine": f"{platform.machine()}, 2 cores, jax CPU float64",
-            "time_limit_s": args.time_limit, "miqp_time_s": args.miqp_time,
-            "date": time.strftime("%Y-%m-%d")}
+def score_warm(warm, best_known):
+    return dict(total_s=warm["total_s"], objective=warm["objective"], best_known=best_known,
+                time_to_5pct_s=first_time_below(warm["history"], 1.05 * best_known))
+
+
+CELLS = OUT / "planners_cells"  # one folder per --tag: planners_cells[_TAG]
+
+
+def cell_file(name, T, what):
+    return CELLS / f"{name}-T{T}.{what}.json"
+
+
+def run_cells(cells, parts, args):
+    """Runs every missing part of every cell; each part is saved as it finishes, so an
+    interrupted run resumes where it stopped (``--force`` reruns)."""
+    CELLS.mkdir(parents=True, exist_ok=True)
+    for fam, T, seed in cells:
+        p = generate(fam, seed, T=T)
+        for part in parts:
+            f = cell_file(p.name, T, part)
+            if f.exists() and not args.force:
+                continue
+            print(f"{p.name} T={T} ({p.n_regions} regions): {part}", flush=True)
+            rows, plans = run_part(p, part, args)
+            for method, pl in plans.items():
+                if pl.x is not None:
+                    pl.save(cell_file(p.name, T, f"{method}.plan"))
+            meta = dict(time_limit_s=args.time_limit, miqp_time_s=args.miqp_time,
+                        date=time.strftime("%Y-%m-%d %H:%M"), machine=MACHINE)
+            f.write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
+
+
+def collect(cells):
+    """Merges the saved parts of each cell; a cell lacking a part is reported as missing."""
+    results, missing = [], []
+    for fam, T, seed in cells:
+        p = generate(fam, seed, T=T)
+        parts = {part: cell_file(p.name, T, part) for part in ("methods", "miqp")}
+        if not all(f.exists() for f in parts.values()):
+            missing.append(f"{p.name}-T{T}")
+            continue
+        rows, meta = {}, {}
+        for part in ("miqp", "methods"):
+            d = json.loads(parts[part].read_text())
+            rows.update(d["rows"])
+            meta[part] = d["meta"]
+        best = merge(rows)
+        r = dict(problem=p.name, family=fam, T=T, seed=seed, regions=p.n_regions,
+                 best_known=best, methods=rows, meta=meta)
+        warm = rows["batched-lns"].pop("warm", None)
+        if best is not None and warm is not None:
+            r["warm_latency"] = score_warm(warm, best)
+        results.append(r)
+        plans, labels = [], []
+        for method in ("miqp",) + METHODS:
+            f = cell_file(p.name, T, f"{method}.plan")
+            if f.exists():
+                plans.append(jaxlns.load_plan(f))
+                labels.append(method)
+        save_figure(plot_problem(p, plans, labels=labels), OUT / f"planners_{p.name}-T{T}.png")
+    return results, missing
+
+
+def speedup_line(r):
+    """batched-lns against SCIP on one cell: the time each took to reach 1.01x best."""
+    tb = r["methods"]["batched-lns"].get("time_to_1pct_s")
+    ts = r["methods"]["miqp"].get("time_to_1pct_s")
+    if tb is None:
+        return "batched-lns never within 1.01x best"
+    if ts is None:
+        miqp_s = r["methods"]["miqp"]["runtime_s"]
+        return f"SCIP never within 1.01x best in {miqp_s:.0f} s: > {miqp_s / tb:.0f}x"
+    return f"SCIP {ts:.1f} s vs batched-lns {tb:.1f} s: {ts / tb:.1f}x"
+
+
+def report(results, missing, args):
+    meta = {"machine": MACHINE, "time_limit_s": args.time_limit,
+            "miqp_time_s": args.miqp_time, "date": time.strftime("%Y-%m-%d"),
+            "missing_cells": missing}
     stem = "planners" + (f"_{args.tag}" if args.tag else "")
     (OUT / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results},
                                                  indent=1, default=float))
-    lines = [f"Machine: {meta['machine']}; methods {args.time_limit:g} s, MIQP "
-             f"{args.miqp_time:g} s.", "",
+    lines = [f"Machine: {MACHINE}; methods {args.time_limit:g} s, MIQP "
+             f"{args.miqp_time:g} s. Best known = the best objective any method found.", "",
              "| problem | T | method | objective | runtime (s) | ratio to best | gap | "
              "time to 1.01x best (s) |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -129,15 +193,59 @@ def main():
             t1 = "" if t1 == "" else ("never" if t1 is None else f"{t1:.1f}")
             lines.append(f"| {r['problem']} | {r['T']} | {name} | {obj} | "
                          f"{m['runtime_s']:.1f} | {ratio} | {gap} | {t1} |")
+    lines += ["", "Methods per cell: how often each found the best known (ratio <= 1.001) "
+              "and its median ratio.", "", "| method | best known | median ratio |",
+              "|---|---|---|"]
+    for name in ("miqp",) + METHODS:
+        ratios = [r["methods"][name]["ratio"] for r in results]
+        finite = [x if x is not None else np.inf for x in ratios]
+        wins = sum(x <= 1.001 for x in finite)
+        med = float(np.median(finite)) if finite else np.nan
+        lines.append(f"| {name} | {wins}/{len(finite)} | {med:.3f} |")
+    lines += ["", "batched-lns against SCIP, time to 1.01x best (the issue's target is a "
+              "ratio >= 20 on average and hard at T=100):", ""]
+    for r in results:
+        lines.append(f"- {r['problem']} T={r['T']}: {speedup_line(r)}")
     lines.append("")
     for r in results:
         if "warm_latency" in r:
             w = r["warm_latency"]
             t5 = "never" if w["time_to_5pct_s"] is None else f"{w['time_to_5pct_s']:.2f} s"
-            lines.append(f"- warm latency {w['problem']} T={r['T']}: within 5% of best after "
+            lines.append(f"- warm latency {r['problem']} T={r['T']}: within 5% of best after "
                          f"{t5} (converged search, whole call: {w['total_s']:.2f} s)")
+    if missing:
+        lines += ["", "Cells not yet run: " + ", ".join(missing)]
     (OUT / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--families", nargs="+", default=["average", "hard"])
+    ap.add_argument("--T", type=int, nargs="+", default=[100])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--time-limit", type=float, default=30.0)
+    ap.add_argument("--miqp-time", type=float, default=300.0)
+    ap.add_argument("--part", choices=["all", "methods", "miqp", "none"], default="all",
+                    help="which part of each cell to run (none: only merge what is saved); "
+                    "two miqp runs on disjoint cells can share the 2 cores, SCIP being "
+                    "single-threaded, but methods must run alone to time them fairly")
+    ap.add_argument("--force", action="store_true", help="rerun parts already saved")
+    ap.add_argument("--tag", default="", help="suffix of the result files (planners_TAG.*)")
+    ap.add_argument("--quick", action="store_true", help="simple+average, T=50, 1 seed, "
+                    "10 s per method, MIQP 60 s")
+    args = ap.parse_args()
+    if args.quick:
+        args.families, args.T, args.seeds = ["simple", "average"], [50], [0]
+        args.time_limit, args.miqp_time = 10.0, 60.0
+    OUT.mkdir(exist_ok=True)
+    global CELLS
+    CELLS = OUT / ("planners_cells" + (f"_{args.tag}" if args.tag else ""))
+    cells = [(fam, T, seed) for fam in args.families for T in args.T for seed in args.seeds]
+    parts = {"all": ["methods", "miqp"], "methods": ["methods"], "miqp": ["miqp"],
+             "none": []}[args.part]
+    run_cells(cells, parts, args)
+    report(*collect(cells), args)
 
 
 if __name__ == "__main__":
