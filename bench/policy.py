@@ -17,7 +17,11 @@ bench/results/policy.json, policy.md and policy_curves.png (the report's Figure 
 
     python bench/policy.py [--family average] [--T 50] [--train-time 600] [--other-time 300]
                            [--algos reinforce ppo trpo imitation] [--test-seeds 0 1 ...]
-                           [--eval-T 50 100] [--time-limit 10] [--samples 256] [--quick]
+                           [--eval-T 50 100] [--time-limit 10] [--samples 256]
+                           [--temperatures 1 4] [--reuse] [--quick]
+
+``--reuse`` judges the checkpoints already in ``--ckpt-dir`` (their recorded training time and
+learning curves) instead of training again.
 """
 
 from __future__ import annotations
@@ -35,8 +39,8 @@ import jaxlns
 from jaxlns.envs import generate
 from jaxlns.plot import plot_learning_curves, save_figure
 from jaxlns.rl.common import TrainConfig
-from jaxlns.rl.policy import sample_plans
-from jaxlns.rl.train import train
+from jaxlns.rl.policy import TEMPERATURES, sample_plans
+from jaxlns.rl.train import load_checkpoint, train
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"
@@ -54,6 +58,10 @@ def main():
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--ckpt-dir", default="/tmp/jaxlns-bench-policy")
+    ap.add_argument("--reuse", action="store_true", help="judge the checkpoints already in "
+                    "--ckpt-dir (their recorded training time and curves) instead of training")
+    ap.add_argument("--temperatures", type=float, nargs="+", default=list(TEMPERATURES),
+                    help="sampling temperatures of the policy (samples split evenly)")
     ap.add_argument("--quick", action="store_true", help="tiny run (smoke test)")
     args = ap.parse_args()
     if args.quick:
@@ -67,11 +75,18 @@ def main():
     for algo in args.algos:
         t0 = time.perf_counter()
         limit = args.train_time if algo == "ppo" else args.other_time
-        res = train(args.family, TrainConfig(algo=algo), T=args.T, time_limit=limit,
-                    out=ck / f"{algo}.ckpt", log=lambda m: print("  ", m, flush=True))
-        curves[algo] = res.curves
-        last = res.curves[res.best_seed][-5:]
-        training[algo] = dict(seconds=time.perf_counter() - t0, iterations=res.meta["iterations"],
+        if args.reuse:
+            _, meta = load_checkpoint(ck / f"{algo}.ckpt")
+            seconds, its, algo_curves, best_seed = (meta["train_time_s"], meta["iterations"],
+                                                     meta["curves"], meta["best_seed"])
+        else:
+            res = train(args.family, TrainConfig(algo=algo), T=args.T, time_limit=limit,
+                        out=ck / f"{algo}.ckpt", log=lambda m: print("  ", m, flush=True))
+            seconds, its = time.perf_counter() - t0, res.meta["iterations"]
+            algo_curves, best_seed = res.curves, res.best_seed
+        curves[algo] = algo_curves
+        last = algo_curves[best_seed][-5:]
+        training[algo] = dict(seconds=seconds, iterations=its,
                               reward=float(np.mean([r["reward"] for r in last])),
                               valid=float(np.mean([r["valid"] for r in last])),
                               ratio_median=float(np.mean([r["ratio_median"] for r in last])))
@@ -91,11 +106,12 @@ def main():
             best = lns.objective
             for algo in args.algos:
                 pol = str(ck / f"{algo}.ckpt")
-                sample_plans(p, pol, args.samples)  # compile
-                s = sample_plans(p, pol, args.samples, seed=1)
+                temps = tuple(args.temperatures)
+                sample_plans(p, pol, args.samples, temperatures=temps)  # compile
+                s = sample_plans(p, pol, args.samples, seed=1, temperatures=temps)
                 raw = float(np.min(s.objective))
                 plan = jaxlns.solve(p, "policy", time_limit=args.time_limit, policy=pol,
-                                    samples=args.samples, certify=False)
+                                    samples=args.samples, temperatures=temps, certify=False)
                 t_hit = first_time_below(plan.stats.get("history", []),
                                          lns.objective * (1 + 1e-6))
                 row["algos"][algo] = dict(

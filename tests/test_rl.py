@@ -250,6 +250,34 @@ def test_policy_method_gives_checked_plans_on_unseen_problems(trained):
         jaxlns.solve(jaxlns.generate("average", seed=0, T=T), "policy")
 
 
+def test_sampling_temperatures(trained, bank):
+    """Near zero every sample is the greedy sequence; very hot, the samples spread over the
+    sequences the filter allows; ``logp`` stays the untempered policy's; bad values refused."""
+    from jaxlns.rl.policy import sample_plans
+
+    _, path = trained
+    p = jaxlns.generate("average", seed=5, T=T)
+    cold = sample_plans(p, str(path), 24, temperatures=1e-6)
+    assert cold.regions.shape == (25, p.n_assign)
+    assert (cold.regions == cold.regions[0]).all()
+    hot = sample_plans(p, str(path), 24, temperatures=1e6)
+    assert len({r.tobytes() for r in hot.regions}) > 3
+    mixed = sample_plans(p, str(path), 10, temperatures=(1.0, 2.0, 4.0))
+    assert mixed.regions.shape == (11, p.n_assign) and np.isfinite(mixed.objective[0])
+    for bad in (0.0, -1.0, (), (1.0, np.nan)):
+        with pytest.raises(ValueError, match="temperatures"):
+            sample_plans(p, str(path), 4, temperatures=bad)
+    cfg = C.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    _, ecfg, env = bank
+    obs0 = E.observe(ecfg, _sub(env, 0), E.reset(ecfg, _sub(env, 0)))
+    params = init_params(cfg.net, jax.random.PRNGKey(0), obs0)
+    norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
+    ro = C.rollout(cfg, ecfg, params, norm, env, jax.random.PRNGKey(1), 8, evaluate=False,
+                   temperature=3.0)
+    lp, _, _ = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    np.testing.assert_allclose(lp, ro.logp, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("algo", ["reinforce", "trpo"])
 def test_other_learners_improve(algo):
     cfg = C.TrainConfig(algo=algo, episodes=16, lr=3e-3, iters_per_chunk=5, max_kl=0.02,

@@ -80,9 +80,11 @@ def value(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray
 
 def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: E.EnvParams,
             key: jax.Array, episodes: int, greedy: bool = False,
-            evaluate: bool = True) -> Rollout:
+            evaluate: bool = True, temperature: float = 1.0) -> Rollout:
     """Run the policy for ``episodes`` episodes on every problem of ``env`` (leading axis P);
-    ``evaluate=False`` leaves out the QPs (``outcome`` and ``rewards`` are then None)."""
+    ``evaluate=False`` leaves out the QPs (``outcome`` and ``rewards`` are then None).
+    ``temperature`` > 1 samples from ``softmax(logits / temperature)`` (more diverse sequences;
+    ``logp`` stays the policy's own); training rollouts use 1."""
     P = env.feats.shape[0]
     state0 = jax.vmap(lambda p: jax.vmap(lambda _: E.reset(ecfg, p))(jnp.arange(episodes)))(env)
 
@@ -94,7 +96,8 @@ def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: 
         obs = observe(states)
         logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)
         vals = jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
-        a = jnp.argmax(logits, -1) if greedy else jax.random.categorical(k, logits)
+        a = (jnp.argmax(logits, -1) if greedy
+             else jax.random.categorical(k, logits / temperature))
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
         states = jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
         return states, (obs, a.astype(jnp.int32), logp, vals)

@@ -66,13 +66,26 @@ def _compatible(pol: Loaded, problem: Problem, source: str) -> None:
                           f"{meta['n_regions']} regions, the problem has {problem.n_regions}")
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 5))
-def _sample(cfg, ecfg, params, norm, env, samples, key):
-    """(1 + samples, W) window regions: the greedy sequence, then sampled ones (no QPs here:
-    the batched solver runs outside, at the shape batched-lns compiles anyway)."""
-    ro = C.rollout(cfg, ecfg, params, norm, env, key, samples, evaluate=False)
+#: default sampling temperatures (chosen on validation seeds 50-57 of the average family,
+#: disjoint from the training and the benchmark's test seeds; see README)
+TEMPERATURES = (1.0, 4.0)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 5, 7))
+def _sample(cfg, ecfg, params, norm, env, samples, key, temperatures):
+    """(1 + samples, W) window regions: the greedy sequence, then sampled ones, split evenly
+    over ``temperatures`` (no QPs here: the batched solver runs outside, at the shape
+    batched-lns compiles anyway)."""
     gr = C.rollout(cfg, ecfg, params, norm, env, key, 1, greedy=True, evaluate=False)
-    return E.to_assignment(ecfg, jnp.concatenate([gr.windows[0], ro.windows[0]]))
+    out = [gr.windows[0]]
+    per = -(-samples // len(temperatures))
+    for i, tau in enumerate(temperatures):
+        n = min(per, samples - i * per)
+        if n > 0:
+            ro = C.rollout(cfg, ecfg, params, norm, env, jax.random.fold_in(key, i), n,
+                           evaluate=False, temperature=tau)
+            out.append(ro.windows[0])
+    return E.to_assignment(ecfg, jnp.concatenate(out))
 
 
 class Samples(NamedTuple):
@@ -82,29 +95,36 @@ class Samples(NamedTuple):
 
 
 def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
-                 chunk: int = 64) -> Samples:
+                 chunk: int = 64, temperatures=TEMPERATURES) -> Samples:
     """The policy's greedy sequence and ``samples`` sampled ones, each solved by
     :func:`jaxlns.solve_fixed_batch` (``chunk`` per call: 64 is batched-lns's batch, so the
-    compilation serves both). Raises :class:`PolicyError` for an unusable checkpoint."""
+    compilation serves both). The samples are split evenly over ``temperatures`` (a float or a
+    sequence of floats > 0): a policy trained to near-determinism (PPO often is) still proposes
+    varied sequences at 4, while those at 1 follow it. Raises :class:`PolicyError` for an
+    unusable checkpoint."""
     from jaxlns.qp.batched import solve_fixed_batch
 
     t0 = time.perf_counter()
+    temps = tuple(float(t) for t in np.atleast_1d(temperatures))
+    if not temps or not all(np.isfinite(t) and t > 0 for t in temps):
+        raise ValueError(f"temperatures must be positive numbers, got {temperatures!r}")
     pol = load_policy(policy)
     _compatible(pol, problem, str(policy))
     n_pad = int(pol.meta.get("n_regions", problem.n_regions))
     ecfg, env = E.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
     regions = np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
-                                 jax.random.PRNGKey(seed)))
+                                 jax.random.PRNGKey(seed), temps))
     res = solve_fixed_batch(problem, regions, chunk=chunk)
     obj = np.where(res.feasible, res.objective, np.inf)
     return Samples(regions, obj, time.perf_counter() - t0)
 
 
 def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``samples`` (default 256), ``warm`` (how many of the best distinct
-    sampled assignments seed batched-lns, default 8), ``refine`` (default True; False returns
-    the best sample), and batched-lns options."""
+    """``req.options``: ``samples`` (default 256), ``temperatures`` (default 1 and 4: see
+    :func:`sample_plans`), ``warm`` (how many of the best distinct sampled assignments seed
+    batched-lns, default 8), ``refine`` (default True; False returns the best sample), and
+    batched-lns options."""
     from jaxlns.lns.common import Clock
 
     if req.policy is None:
@@ -114,7 +134,8 @@ def solve(problem: Problem, req) -> Plan:
     samples = int(opts.pop("samples", 256))
     n_warm = int(opts.pop("warm", 8))
     refine = bool(opts.pop("refine", True))
-    s = sample_plans(problem, req.policy, samples, req.seed)
+    temps = opts.pop("temperatures", TEMPERATURES)
+    s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
     order = np.argsort(s.objective, kind="stable")
     seen, warm = set(), []
     for i in order:
