@@ -4,7 +4,8 @@ QPs per second for T in {50, 100, 200, 400} and B in {1, 64, 1024, 4096} on the 
 family (seed 0), region paths from the overlap graph with default and random switch times.
 Compilation is timed apart (first call at each shape); the Clarabel baseline solves a sample of
 the same QPs one by one from prebuilt matrices (``build_qp`` once, ``solve_built`` timed).
-Writes bench/results/qp_batch.json and qp_batch.png. ``--quick``: T in {50, 200}, B in {1, 64}.
+Writes bench/results/qp_batch.json and qp_batch.png. ``--quick``: T in {50, 200}, B in {1, 64};
+``--T``/``--B`` pick other cells, ``--reps`` timed repetitions (the fastest is reported).
 """
 
 from __future__ import annotations
@@ -44,9 +45,13 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--clarabel-sample", type=int, default=100)
     ap.add_argument("--out", default=str(OUT / "qp_batch.json"))
+    ap.add_argument("--T", type=int, nargs="+", default=None, help="horizons (overrides)")
+    ap.add_argument("--B", type=int, nargs="+", default=None, help="batch sizes (overrides)")
+    ap.add_argument("--reps", type=int, default=None, help="timed repetitions per cell "
+                    "(default 3 for B <= 64, else 1); the best is reported")
     a = ap.parse_args()
-    Ts = [50, 200] if a.quick else [50, 100, 200, 400]
-    Bs = [1, 64] if a.quick else [1, 64, 1024, 4096]
+    Ts = a.T or ([50, 200] if a.quick else [50, 100, 200, 400])
+    Bs = a.B or ([1, 64] if a.quick else [1, 64, 1024, 4096])
     rows = []
     for T in Ts:
         p = envs.generate("average", 0, T=T)
@@ -62,12 +67,14 @@ def main():
             t0 = time.perf_counter()
             solve_fixed_batch(p, S)  # compile (and run once)
             t_first = time.perf_counter() - t0
-            reps = 3 if B <= 64 else 1
-            t0 = time.perf_counter()
+            reps = a.reps or (3 if B <= 64 else 1)
+            times = []
             for _ in range(reps):
+                t0 = time.perf_counter()
                 r = solve_fixed_batch(p, S)
-            t = (time.perf_counter() - t0) / reps
-            row = dict(T=T, B=B, seconds=t, qps=B / t, compile_s=max(t_first - t, 0.0),
+                times.append(time.perf_counter() - t0)
+            t = min(times)
+            row = dict(T=T, B=B, seconds=t, times=times, qps=B / t, compile_s=max(t_first - t, 0.0),
                        clarabel_qps=cl_rate, ratio=(B / t) / cl_rate,
                        feasible=float(r.feasible.mean()), converged=float(r.converged.mean()),
                        max_iterations=int(r.iterations.max()),
