@@ -206,10 +206,11 @@ def test_chunking_matches_one_call(instance):
 def test_compaction_stages(instance):
     """B=64 runs the dual iterations in stages of 64 and 16 live sequences: the results
     match Clarabel and the one-at-a-time solve (stage size 1)."""
-    from jaxlns.qp.batched import BatchOptions, _stages
+    from jaxlns.qp.batched import BatchOptions, _shrink, _stages
 
     assert _stages(64, 2) == [64, 32, 16] and _stages(1) == [1]
-    assert _stages(64, BatchOptions().shrink) == [64, 16]
+    assert _stages(64, _shrink(BatchOptions(), 64)) == [64, 16]
+    assert _shrink(BatchOptions(), 4096) == 2 and _shrink(BatchOptions(shrink=3), 64) == 3
     p = instance("cross6-T30")
     S = _random_assignments(p, np.random.default_rng(5), 64)
     n_opt, n_inf = _compare(p, S)

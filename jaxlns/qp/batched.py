@@ -76,6 +76,8 @@ class BatchOptions:
     inner:   cheap iterations (no trajectory) per search
     block:   a larger batch iterates as blocks of this many sequences (cache-sized; 0: never)
     shrink:  compaction factor: live sequences move to a batch this many times smaller
+             (0, the default: 2 for batches of 1024 or more, where the finer stages pay for
+             their longer compilation, else 4)
     """
 
     k_active: int = 48
@@ -85,7 +87,7 @@ class BatchOptions:
     candidates: int = 3
     inner: int = 3
     block: int = 256
-    shrink: int = 4
+    shrink: int = 0
 
 
 class BatchResult(NamedTuple):
@@ -697,6 +699,10 @@ def _round(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     return lax.fori_loop(0, st.opts.inner, lambda _, s: _gi_step(data, st, s), s)
 
 
+def _shrink(opts: BatchOptions, nb: int) -> int:
+    return opts.shrink or (2 if nb >= 1024 else 4)
+
+
 def _stages(nb: int, shrink: int = 2) -> list[int]:
     """Batch sizes of the compaction stages: B, B/shrink, B/shrink^2, ... (>= 16)."""
     out = [nb]
@@ -832,7 +838,7 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
                cand=jnp.zeros((o.candidates, nb), jnp.int32),
                cval=jnp.full((o.candidates, nb), -jnp.inf, zf.dtype),
                done=jnp.zeros((nb,), bool), full=bad, bad=bad, steps=jnp.zeros((nb,), jnp.int32))
-    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, o.shrink))
+    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
     nblk = _nblocks(st, nb)
     if nblk > 1:
         return _from_blocks(lax.map(lambda f: _finish(data, st, f), _to_blocks(fin, nblk)))
