@@ -103,39 +103,43 @@ def score_warm(warm, best_known):
                 time_to_5pct_s=first_time_below(warm["history"], 1.05 * best_known))
 
 
-CELLS = OUT / "planners_cells"  # one folder per --tag: planners_cells[_TAG]
+def cells_dir(tag):
+    """Where the parts of each cell are saved: one folder per ``--tag``."""
+    return OUT / ("planners_cells" + (f"_{tag}" if tag else ""))
 
 
-def cell_file(name, T, what):
-    return CELLS / f"{name}-T{T}.{what}.json"
+def cell_file(cells, name, T, what):
+    return cells / f"{name}-T{T}.{what}.json"
 
 
 def run_cells(cells, parts, args):
     """Runs every missing part of every cell; each part is saved as it finishes, so an
     interrupted run resumes where it stopped (``--force`` reruns)."""
-    CELLS.mkdir(parents=True, exist_ok=True)
+    folder = cells_dir(args.tag)
+    folder.mkdir(parents=True, exist_ok=True)
     for fam, T, seed in cells:
         p = generate(fam, seed, T=T)
         for part in parts:
-            f = cell_file(p.name, T, part)
+            f = cell_file(folder, p.name, T, part)
             if f.exists() and not args.force:
                 continue
             print(f"{p.name} T={T} ({p.n_regions} regions): {part}", flush=True)
             rows, plans = run_part(p, part, args)
             for method, pl in plans.items():
                 if pl.x is not None:
-                    pl.save(cell_file(p.name, T, f"{method}.plan"))
+                    pl.save(cell_file(folder, p.name, T, f"{method}.plan"))
             meta = dict(time_limit_s=args.time_limit, miqp_time_s=args.miqp_time,
                         date=time.strftime("%Y-%m-%d %H:%M"), machine=MACHINE)
             f.write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
 
 
-def collect(cells):
+def collect(cells, tag):
     """Merges the saved parts of each cell; a cell lacking a part is reported as missing."""
+    folder = cells_dir(tag)
     results, missing = [], []
     for fam, T, seed in cells:
         p = generate(fam, seed, T=T)
-        parts = {part: cell_file(p.name, T, part) for part in ("methods", "miqp")}
+        parts = {part: cell_file(folder, p.name, T, part) for part in ("methods", "miqp")}
         if not all(f.exists() for f in parts.values()):
             missing.append(f"{p.name}-T{T}")
             continue
@@ -153,7 +157,7 @@ def collect(cells):
         results.append(r)
         plans, labels = [], []
         for method in ("miqp",) + METHODS:
-            f = cell_file(p.name, T, f"{method}.plan")
+            f = cell_file(folder, p.name, T, f"{method}.plan")
             if f.exists():
                 plans.append(jaxlns.load_plan(f))
                 labels.append(method)
@@ -239,13 +243,11 @@ def main():
         args.families, args.T, args.seeds = ["simple", "average"], [50], [0]
         args.time_limit, args.miqp_time = 10.0, 60.0
     OUT.mkdir(exist_ok=True)
-    global CELLS
-    CELLS = OUT / ("planners_cells" + (f"_{args.tag}" if args.tag else ""))
     cells = [(fam, T, seed) for fam in args.families for T in args.T for seed in args.seeds]
     parts = {"all": ["methods", "miqp"], "methods": ["methods"], "miqp": ["miqp"],
              "none": []}[args.part]
     run_cells(cells, parts, args)
-    report(*collect(cells), args)
+    report(*collect(cells, args.tag), args)
 
 
 if __name__ == "__main__":

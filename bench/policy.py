@@ -94,6 +94,7 @@ def main():
     save_figure(plot_learning_curves(curves, x="time_s"), OUT / "policy_curves.png")
 
     rows = []
+    temps = tuple(args.temperatures)
     for T in args.eval_T:
         for seed in args.test_seeds:
             p = generate(args.family, seed=seed, T=T)
@@ -106,7 +107,6 @@ def main():
             best = lns.objective
             for algo in args.algos:
                 pol = str(ck / f"{algo}.ckpt")
-                temps = tuple(args.temperatures)
                 sample_plans(p, pol, args.samples, temperatures=temps)  # compile
                 s = sample_plans(p, pol, args.samples, seed=1, temperatures=temps)
                 raw = float(np.min(s.objective))

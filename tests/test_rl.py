@@ -111,14 +111,14 @@ def test_gae_matches_a_plain_loop():
     np.testing.assert_allclose(g, np.cumsum(r[::-1], 0)[::-1], rtol=1e-12)
 
 
-def _rollout(bank, cfg, key=0):
+def _rollout(bank, cfg, key=0, **kw):
     probs, ecfg, env = bank
     env = E.with_c_star(env, TR.quick_best(ecfg, env, probs)[0])
     obs0 = E.observe(ecfg, _sub(env, 0), E.reset(ecfg, _sub(env, 0)))
     params = init_params(cfg.net, jax.random.PRNGKey(key), obs0)
     norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
-    ro = jax.jit(lambda p, k: C.rollout(cfg, ecfg, p, norm, env, k, 8))(params,
-                                                                       jax.random.PRNGKey(key))
+    ro = jax.jit(lambda p, k: C.rollout(cfg, ecfg, p, norm, env, k, 8, **kw))(
+        params, jax.random.PRNGKey(key))
     return env, params, norm, ro
 
 
@@ -268,12 +268,7 @@ def test_sampling_temperatures(trained, bank):
         with pytest.raises(ValueError, match="temperatures"):
             sample_plans(p, str(path), 4, temperatures=bad)
     cfg = C.TrainConfig(net=NetConfig(hidden=16, layers=1))
-    _, ecfg, env = bank
-    obs0 = E.observe(ecfg, _sub(env, 0), E.reset(ecfg, _sub(env, 0)))
-    params = init_params(cfg.net, jax.random.PRNGKey(0), obs0)
-    norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
-    ro = C.rollout(cfg, ecfg, params, norm, env, jax.random.PRNGKey(1), 8, evaluate=False,
-                   temperature=3.0)
+    _, params, norm, ro = _rollout(bank, cfg, key=1, evaluate=False, temperature=3.0)
     lp, _, _ = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
     np.testing.assert_allclose(lp, ro.logp, rtol=1e-5, atol=1e-6)
 
