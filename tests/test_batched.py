@@ -301,3 +301,29 @@ def test_blocks_match_one_block(instance):
     assert np.array_equal(a.feasible, b.feasible)
     ok = a.feasible
     assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-9)
+
+
+def test_window_max_matches_numpy():
+    """The keyed one-pass window argmax equals numpy's first-maximum argmax per window, with
+    ties, -inf rows and mixed signs (float64 keys)."""
+    import jax.numpy as jnp
+
+    from jaxlns.qp.batched import _window_max
+
+    rng = np.random.default_rng(3)
+    v = rng.standard_normal((37, 50)) * 10.0 ** rng.integers(-9, 4, (37, 50))
+    v[rng.random(v.shape) < 0.2] = -np.inf
+    v[5:9, :10] = 2.5  # a tie: the first row wins
+    v[:, 10:13] = -np.inf  # nothing at all
+    v[:, 13] = -0.0
+    for W in (1, 3, 4):
+        m, i = map(np.asarray, _window_max(jnp.asarray(v), W))
+        c = -(-v.shape[0] // W)
+        for w in range(W):
+            blk = v[w * c:(w + 1) * c]
+            j = np.argmax(blk, axis=0)
+            want = blk[j, np.arange(v.shape[1])]
+            assert np.allclose(m[w], want, rtol=1e-12, atol=0) or np.array_equal(m[w], want)
+            fin = np.isfinite(want)
+            assert np.array_equal(i[w][fin], (j + w * c)[fin])
+            assert np.all(np.isneginf(m[w][~fin]))

@@ -475,13 +475,13 @@ def _trajectory(data: SolverData, st: _Static, s: _Dual):
     return base_pass(data.base, f.reshape(T, ny, nb))
 
 
-def _values(data: SolverData, st: _Static, s: _Dual, x, y):
+def _values(data: SolverData, st: _Static, reg: _Reg, s: _Dual, x, y):
     """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
     (n_b, B), both time-major; -inf at the fixed end points, for absent bounds and for the
-    slots in use."""
+    slots in use. ``reg``: the facets of ``s.asg`` (gathered once per loop, not per search)."""
     T, nx = st.T, st.nx
     nb = x.shape[-1]
-    vf = _facet_values(st, _gather_regions(data.pa, s.asg), x)  # (n, P, m, B), fused gathers
+    vf = _facet_values(st, reg, x)  # (n, P, m, B)
     n, P = vf.shape[:2]
     t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
     free = (t_pt > 0) & (t_pt < T - 1)
@@ -557,11 +557,31 @@ def _pin(*xs):
     return out if len(out) > 1 else out[0]
 
 
+def _order_key(v: jnp.ndarray) -> jnp.ndarray:
+    """float64 -> int64 with the same order (``-0.0 < +0.0``; NaN above ``+inf``)."""
+    b = lax.bitcast_convert_type(v, jnp.int64)
+    return jnp.where(b >= 0, b, b ^ jnp.int64(0x7FFFFFFFFFFFFFFF))
+
+
+def _from_key(k: jnp.ndarray) -> jnp.ndarray:
+    return lax.bitcast_convert_type(jnp.where(k >= 0, k, k ^ jnp.int64(0x7FFFFFFFFFFFFFFF)),
+                                    jnp.float64)
+
+
 def _window_max(v: jnp.ndarray, W: int):
     """Largest value and its row in each of ``W`` consecutive row windows of ``v`` (n, B):
-    (W, B) values, (W, B) rows (first maximum)."""
+    (W, B) values, (W, B) rows (first maximum).
+
+    In float64 each window is one max-reduction over int64 keys: the order-preserving bits of
+    the value with the row in the low bits (so the first maximal row wins), the values fused
+    into it (a two-pass argmax reads them, and recomputes them, twice). The value returned
+    keeps 52 - log2(rows) mantissa bits, rounded towards zero (relative error < 2^-40 for
+    windows up to 4096 rows)."""
     n, nb = v.shape
     c = -(-n // W)
+    keyed = v.dtype == jnp.float64
+    nbits = max(1, (c - 1).bit_length())
+    low = (1 << nbits) - 1
     ms, ids = [], []
     for w in range(W):  # static slices: the values stay fused into the reductions
         lo, hi = w * c, min(n, (w + 1) * c)
@@ -569,13 +589,20 @@ def _window_max(v: jnp.ndarray, W: int):
             ms.append(jnp.full((nb,), -jnp.inf, v.dtype))
             ids.append(jnp.zeros((nb,), jnp.int32))
             continue
-        m, i = _argmax0(v[lo:hi])
-        ms.append(m)
-        ids.append(i + lo)
+        if keyed:
+            r = jnp.arange(hi - lo, dtype=jnp.int64)[:, None]
+            km = jnp.max((_order_key(v[lo:hi]) & jnp.int64(~low)) | (low - r), axis=0)
+            # the value of the key's high bits, rounded towards zero (so -inf stays -inf)
+            ms.append(_from_key(jnp.where(km < 0, km | low, km & jnp.int64(~low))))
+            ids.append((low - (km & low)).astype(jnp.int32) + lo)
+        else:
+            m, i = _argmax0(v[lo:hi])
+            ms.append(m)
+            ids.append(i + lo)
     return jnp.stack(ms), jnp.stack(ids)
 
 
-def _search(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
     """The exact point of the multipliers and the violated constraints: sequences with nothing
     violated (and nothing pending) are optimal; the others get the most violated constraint of
     each time window as candidates, most violated first; the pending value is refreshed."""
@@ -585,7 +612,7 @@ def _search(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     y = jnp.concatenate([x, u], axis=1)  # (T, ny, B)
     yf = y.reshape(-1, nb)
     cols = jnp.arange(nb)
-    vf, vb = _values(data, st, s, x, y)
+    vf, vb = _values(data, st, reg, s, x, y)
     n_f = vf.shape[0]
     tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
     live = ~s.done & ~s.full
@@ -693,9 +720,9 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     )
 
 
-def _round(data: SolverData, st: _Static, s: _Dual) -> _Dual:
-    """One search and ``st.opts.inner`` cheap iterations."""
-    s = _search(data, st, s)
+def _round(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
+    """One search and ``st.opts.inner`` cheap iterations (``reg``: the facets of ``s.asg``)."""
+    s = _search(data, st, reg, s)
     return lax.fori_loop(0, st.opts.inner, lambda _, s: _gi_step(data, st, s), s)
 
 
@@ -730,6 +757,7 @@ def _nblocks(st: _Static, nb: int) -> int:
 
 def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
     """Rounds while more than ``nxt`` sequences are live (and the round cap allows)."""
+    reg = _gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
 
     def cond(c):
         i, s = c
@@ -737,7 +765,7 @@ def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
 
     def body(c):
         i, s = c
-        return i + st.opts.inner, _round(data, st, s)
+        return i + st.opts.inner, _round(data, st, reg, s)
 
     return lax.while_loop(cond, body, (it, s))
 
