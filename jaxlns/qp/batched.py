@@ -788,29 +788,49 @@ def _final(s: _Dual) -> _Final:
     return _Final(*(getattr(s, f) for f in _Final._fields))
 
 
+def _take_lanes(a: jnp.ndarray, blk: jnp.ndarray, col: jnp.ndarray) -> jnp.ndarray:
+    """Lanes of a blocked leaf ``a`` (nblk, ..., b): ``out[i, ..., j] = a[blk[i, j], ...,
+    col[i, j]]`` for index arrays (nblk2, b2), the result blocked as it is stored (one gather,
+    no transposes)."""
+    nd = a.ndim
+    dn = lax.GatherDimensionNumbers(offset_dims=tuple(range(1, nd - 1)),
+                                    collapsed_slice_dims=(0, nd - 1),
+                                    start_index_map=(0, nd - 1))
+    idx = jnp.stack([blk, col], axis=-1).astype(jnp.int32)
+    return lax.gather(a, idx, dn, (1,) + a.shape[1:-1] + (1,),
+                      mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
 def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
     """Iterate while more than ``sizes[1]`` sequences are live, then move the live ones to a
     batch of that size and go on there (so a few hard or infeasible sequences run alone).
-    A large batch iterates as independent blocks of ``st.opts.block`` sequences, one after
-    the other (each block's working set stays in cache; each stops at half its size).
-    Returns the :class:`_Final` part of the state (moving results back is a gather: XLA's
-    CPU scatter is slow)."""
-    nb = sizes[0]
+    The state is stored blocked, (nblk, ..., b) with lane ``blk * b + col``: the blocks of
+    ``st.opts.block`` sequences iterate one after the other (each block's working set stays
+    in cache; each stops at ``sizes[1] / nblk`` live), and the moves gather straight from
+    one blocked layout into the next. Returns the :class:`_Final` part of the state, blocked
+    (moving results back is a gather: XLA's CPU scatter is slow)."""
+    nblk, b = s.done.shape
     nxt = sizes[1] if len(sizes) > 1 else 0
-    nblk = _nblocks(st, nb)
-    if nblk > 1:
-        its, sb = lax.map(lambda b: _loop(data, st, b, it, nxt // nblk), _to_blocks(s, nblk))
-        it, s = jnp.max(its), _from_blocks(sb)
-    else:
-        it, s = _loop(data, st, s, it, nxt)
+    its, s = lax.map(lambda blk: _loop(data, st, blk, it, nxt // nblk), s)
+    it = jnp.max(its)
     fin = _final(s)
     if nxt:
-        idx = jnp.argsort(s.done | s.full, stable=True)[:nxt]
-        sub = jax.tree_util.tree_map(lambda a: a[..., idx], s)
+        nb = nblk * b
+        idx = jnp.argsort((s.done | s.full).reshape(-1), stable=True)[:nxt].astype(jnp.int32)
+        nblk2 = _nblocks(st, nxt)
+        b2 = nxt // nblk2
+        i2 = idx.reshape(nblk2, b2)
+        sub = jax.tree_util.tree_map(lambda a: _take_lanes(a, i2 // b, i2 % b), s)
         it, fsub = _run(data, st, sub, it, sizes[1:])
         pos = jnp.zeros((nb,), jnp.int32).at[idx].set(jnp.arange(nxt, dtype=jnp.int32))
         moved = jnp.zeros((nb,), bool).at[idx].set(True)
-        fin = jax.tree_util.tree_map(lambda a, b: jnp.where(moved, b[..., pos], a), fin, fsub)
+        pos, moved = pos.reshape(nblk, b), moved.reshape(nblk, b)
+
+        def back(a, c):
+            m = moved.reshape((nblk,) + (1,) * (a.ndim - 2) + (b,))
+            return jnp.where(m, _take_lanes(c, pos // b2, pos % b2), a)
+
+        fin = jax.tree_util.tree_map(back, fin, fsub)
     return it, fin
 
 
@@ -857,20 +877,21 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     nb = s.shape[1]
     k = o.k_active
     bad = _screen(data, st, _gather_regions(data.pa, s[np.array([0, -1])]), s)  # end entries
-    zi = jnp.zeros((k, nb), jnp.int32)
-    zf = jnp.zeros((k, nb), data.vstar.dtype)
-    zb = jnp.zeros((k, nb), bool)
-    z1 = jnp.zeros((nb,), data.vstar.dtype)
-    s0 = _Dual(asg=s.astype(jnp.int32), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf, d=zf, on=zb,
-               pend=zb, lam=zf, H=jnp.zeros((k, k, nb), zf.dtype), Sp=zf, gp=z1, tol=z1,
-               cand=jnp.zeros((o.candidates, nb), jnp.int32),
-               cval=jnp.full((o.candidates, nb), -jnp.inf, zf.dtype),
-               done=jnp.zeros((nb,), bool), full=bad, bad=bad, steps=jnp.zeros((nb,), jnp.int32))
-    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
     nblk = _nblocks(st, nb)
-    if nblk > 1:
-        return _from_blocks(lax.map(lambda f: _finish(data, st, f), _to_blocks(fin, nblk)))
-    return _finish(data, st, fin)
+    b = nb // nblk
+    zi = jnp.zeros((nblk, k, b), jnp.int32)
+    zf = jnp.zeros((nblk, k, b), data.vstar.dtype)
+    zb = jnp.zeros((nblk, k, b), bool)
+    z1 = jnp.zeros((nblk, b), data.vstar.dtype)
+    bad = _to_blocks(bad, nblk)
+    s0 = _Dual(asg=_to_blocks(s.astype(jnp.int32), nblk), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf,
+               d=zf, on=zb, pend=zb, lam=zf, H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf,
+               gp=z1, tol=z1, cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
+               cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
+               done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
+               steps=jnp.zeros((nblk, b), jnp.int32))
+    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
+    return _from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
