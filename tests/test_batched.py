@@ -327,3 +327,44 @@ def test_window_max_matches_numpy():
             fin = np.isfinite(want)
             assert np.array_equal(i[w][fin], (j + w * c)[fin])
             assert np.all(np.isneginf(m[w][~fin]))
+
+
+def test_slot_tiers_match_all_slots():
+    """Blocks of 256 lanes run their cheap iterations on the first third / two thirds of the
+    slots while no sequence can outgrow them: the same answers as blocks of 128 (all slots
+    always), and right against Clarabel, on a batch whose sequences go deep (up to ~90
+    iterations, so they cross the tiers)."""
+    from jaxlns import envs
+
+    p = envs.generate("hard", 1, T=40)
+    S = _random_assignments(p, np.random.default_rng(5), 256)
+    a = solve_fixed_batch(p, S)  # one block of 256: tiers
+    b = solve_fixed_batch(p, S, block=128)  # two blocks of 128: all slots
+    assert a.iterations.max() >= 40
+    assert np.array_equal(a.feasible, b.feasible)
+    ok = a.feasible
+    assert ok.sum() >= 100
+    assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-7)
+    # every QP against Clarabel: a sequence can need more than k_active=48 constraints (it
+    # then stops out of slots: not feasible, not converged) but never claims a wrong optimum
+    n_opt = n_miss = 0
+    for i, s in enumerate(S):
+        ref = solve_fixed(p, s)
+        if ref.status == "infeasible":
+            assert not a.feasible[i]
+        if a.converged[i]:
+            assert a.gap[i] <= 1e-6 * (1 + a.objective[i])
+            assert ref.status == "optimal"
+            assert abs(a.objective[i] - ref.objective) <= REL * ref.objective, i
+        if ref.status == "optimal":
+            n_opt += 1
+            n_miss += not a.converged[i]
+    assert n_opt >= 100 and n_miss <= 0.02 * n_opt, (n_opt, n_miss)
+    # sequence 69 alone with 96 slots: its active set turns nearly dependent and the rank-one
+    # updates lose tightness; it ends 0.6% above Clarabel's optimum, so the duality gap must
+    # withhold "converged" (it was claimed before the gap check)
+    one = solve_fixed_batch(p, S[69:70], k_active=96, rounds=400)
+    ref = solve_fixed(p, S[69])
+    assert ref.status == "optimal"
+    if one.feasible[0] and one.objective[0] > ref.objective * (1 + REL):
+        assert not one.converged[0] and one.gap[0] >= one.objective[0] - ref.objective

@@ -24,7 +24,12 @@ rank-one updates (O(k²) per step). Multipliers stay ``>= 0``, so when a search 
 violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
 as the last (wide) axis; a large batch iterates as cache-sized blocks, and when few sequences
 remain live they are moved to a batch ``shrink`` times smaller (down to 16), so a handful of
-hard or infeasible sequences never make the whole batch iterate.
+hard or infeasible sequences never make the whole batch iterate. In blocks of 256 sequences or
+more the cheap iterations run on the first third or two thirds of the slots while no sequence
+of the block can outgrow them (the rank-one updates cost t², not k²). ``converged`` also
+needs the duality gap ``sum lam_j (d_j - c_j y)`` of the final trajectory to be small: it bounds
+the distance to the optimum even where rounding in a nearly dependent active set broke the
+tightness the iterations assume (the sequence is then feasible but not ``converged``).
 
 The returned trajectory is re-checked with the exact rule of SPEC §1 (trapezoid residual /
 (1+max|x|), boundary, bounds, ``A_i p - b_i``, all at 0.9·1e-5 so rounding never disagrees with
@@ -58,6 +63,8 @@ from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
 
 #: internal safety factor on the SPEC §1 tolerances: a "feasible" here is feasible there
 CHECK_MARGIN = 0.9
+#: "converged" needs a duality gap below this, relative to 1 + objective
+GAP_TOL = 1e-6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -97,8 +104,11 @@ class BatchResult(NamedTuple):
     feasible:  (B,) bool, the trajectory is valid within the tolerances of SPEC §1
     violation: (B,) largest violation of the returned trajectory (dynamics scaled as in §1)
     x, u:      (B, T, nx), (B, T, nu)
-    converged: (B,) bool, the polish proved optimality (KKT, multipliers >= 0)
+    converged: (B,) bool, optimality is proved: no constraint violated, multipliers >= 0 and a
+               duality gap ``<= GAP_TOL (1 + objective)``
     iterations: (B,) dual active-set iterations used
+    gap:       (B,) duality gap of the returned trajectory and multipliers, an upper bound on
+               ``objective - QP optimum`` where feasible
     """
 
     objective: np.ndarray
@@ -108,6 +118,7 @@ class BatchResult(NamedTuple):
     u: np.ndarray
     converged: np.ndarray
     iterations: np.ndarray
+    gap: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -720,10 +731,53 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     )
 
 
+_SLOTTED = ("sel", "i0", "i1", "c0", "c1", "d", "on", "pend", "lam", "Sp")
+
+
+#: blocks narrower than this run their cheap iterations on all slots (the tiers' extra
+#: compilation pays off only where the k^2 updates are wide)
+_TIER_LANES = 256
+
+
+def _tiers(k: int) -> tuple[int, ...]:
+    """Slot counts the cheap iterations may run on: thirds of ``k`` (``k`` itself last)."""
+    return tuple(sorted({t for t in (k // 3, (2 * k) // 3) if t >= 8} | {k}))
+
+
+def _inner(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """``st.opts.inner`` cheap iterations on the first ``t`` slots only, for the smallest tier
+    ``t`` that no sequence of the block can outgrow in them: a new constraint takes the lowest
+    free slot, so ``inner`` steps after the round starts every used slot is below ``t`` when
+    the highest used one is below ``t - inner``. The rank-one updates of H then cost
+    ``t^2``, not ``k^2`` (most sequences hold a handful of constraints)."""
+    k = s.lam.shape[0]
+    n = st.opts.inner
+
+    def steps(s):
+        return lax.fori_loop(0, n, lambda _, s: _gi_step(data, st, s), s)
+
+    tiers = _tiers(k)
+    if len(tiers) == 1 or s.lam.shape[1] < _TIER_LANES:  # small blocks: not worth compiling
+        return steps(s)
+    top = jnp.max(jnp.where(s.on, jnp.arange(1, k + 1)[:, None], 0))  # highest used slot + 1
+
+    def on_slots(t):
+        def run(s):
+            sub = s._replace(H=s.H[:t, :t], **{f: getattr(s, f)[:t] for f in _SLOTTED})
+            out = steps(sub)
+            return out._replace(H=s.H.at[:t, :t].set(out.H),
+                                **{f: getattr(s, f).at[:t].set(getattr(out, f))
+                                   for f in _SLOTTED})
+        return run
+
+    branches = [on_slots(t) for t in tiers[:-1]] + [steps]
+    which = jnp.sum(top + n > jnp.array(tiers[:-1]))
+    return lax.switch(which, branches, s)
+
+
 def _round(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
     """One search and ``st.opts.inner`` cheap iterations (``reg``: the facets of ``s.asg``)."""
-    s = _search(data, st, reg, s)
-    return lax.fori_loop(0, st.opts.inner, lambda _, s: _gi_step(data, st, s), s)
+    return _inner(data, st, _search(data, st, reg, s))
 
 
 def _shrink(opts: BatchOptions, nb: int) -> int:
@@ -778,6 +832,7 @@ class _Final(NamedTuple):
     i1: jnp.ndarray
     c0: jnp.ndarray
     c1: jnp.ndarray
+    d: jnp.ndarray
     lam: jnp.ndarray
     done: jnp.ndarray
     full: jnp.ndarray
@@ -842,6 +897,7 @@ class _Best(NamedTuple):
     violation: jnp.ndarray
     converged: jnp.ndarray
     rounds: jnp.ndarray
+    gap: jnp.ndarray
 
 
 def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.ndarray:
@@ -866,9 +922,17 @@ def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
     f = f.at[fin.i0, cols].add(fin.c0 * fin.lam).at[fin.i1, cols].add(fin.c1 * fin.lam)
     x, u = base_pass(data.base, f.reshape(T, ny, nb))
     chk = check_batch(data, st, _gather_regions(data.pa, fin.asg), x, u)
-    conv = fin.done & ~fin.full & chk.valid
+    # duality gap: the trajectory minimises the Lagrangian of the multipliers exactly, so
+    # objective - dual value = sum lam_j (d_j - c_j y) bounds the distance to the QP optimum
+    # (rounding in the rank-one updates of a nearly dependent active set can break the
+    # tightness the iterations assume; then "converged" must not be claimed)
+    yf = jnp.concatenate([x, u], axis=1).reshape(T * ny, nb)
+    g = fin.c0 * yf[fin.i0, cols] + fin.c1 * yf[fin.i1, cols] - fin.d
+    gap = jnp.sum(fin.lam * jnp.abs(g), axis=0)
+    tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
+    conv = fin.done & ~fin.full & chk.valid & tight
     return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
-                 violation=chk.violation, converged=conv, rounds=fin.steps)
+                 violation=chk.violation, converged=conv, rounds=fin.steps, gap=gap)
 
 
 def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
@@ -951,7 +1015,7 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
     return BatchResult(
         objective=best.objective, feasible=best.valid, violation=best.violation,
         x=np.transpose(best.x, (2, 0, 1)), u=np.transpose(best.u, (2, 0, 1)),
-        converged=best.converged, iterations=best.rounds,
+        converged=best.converged, iterations=best.rounds, gap=best.gap,
     )
 
 
