@@ -3,9 +3,8 @@ process, the time from calling ``jaxlns.solve(..., certify=False)`` to its first
 of the best known (the best of a 20 s run). The figure that decides whether jaxlns fits a
 receding-horizon controller (goal: <= 0.2 s at T=100 on 2 cores).
 
-    python bench/latency.py [--families simple average hard] [--T 50 100 200] [--repeats 3]
-
-Writes bench/results/latency.json.
+    python bench/latency.py [--families simple average hard] [--T 50 100 200] [--seed 0]
+                            [--repeats 3] [--out bench/results/latency.json]
 """
 
 from __future__ import annotations
@@ -31,6 +30,7 @@ def main():
     ap.add_argument("--T", type=int, nargs="+", default=[50, 100, 200])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=str(OUT / "latency.json"))
     args = ap.parse_args()
     rows = []
     for fam in args.families:
@@ -54,8 +54,8 @@ def main():
             print(f"{p.name:11s} T={T:3d}: latency to 5% {[round(x, 3) for x in lat]} s, "
                   f"converged in {np.median(total):.2f} s (first call {cold:.1f} s)",
                   flush=True)
-    OUT.mkdir(exist_ok=True)
-    (OUT / "latency.json").write_text(json.dumps(dict(
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(dict(
         machine=f"{platform.machine()}, 2-core VM, JAX CPU", rows=rows), indent=1))
 
 
