@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxlns import graph
-from jaxlns.problem import SAFETY_MODES, Problem, make_problem
+from jaxlns.problem import SAFETY_MODES, Problem, ProblemError, make_problem
 from jaxlns.qp.reference import solve_fixed
 
 FAMILIES = ("simple", "average", "hard")
@@ -476,20 +476,25 @@ def generate(family: str, seed: int, T: int = 100, safety: str = "segment") -> P
         regions, obstacles, start, goal = _draw_world(family, rng)
         if not lo <= len(regions) <= hi:
             continue
-        problem = make_problem(
-            regions,
-            x0=[*start, 0.0, 0.0],
-            xf=[*goal, 0.0, 0.0],
-            T=T,
-            dt=HORIZON / (T - 1),
-            u_max=U_MAX,
-            v_max=V_MAX,
-            safety=safety,
-            obstacles=obstacles,
-            name=f"{family}-s{seed}",
-            family=family,
-            seed=seed,
-        )
+        try:
+            problem = make_problem(
+                regions,
+                x0=[*start, 0.0, 0.0],
+                xf=[*goal, 0.0, 0.0],
+                T=T,
+                dt=HORIZON / (T - 1),
+                u_max=U_MAX,
+                v_max=V_MAX,
+                safety=safety,
+                obstacles=obstacles,
+                name=f"{family}-s{seed}",
+                family=family,
+                seed=seed,
+            )
+        except ProblemError as e:
+            if e.field not in ("x0", "xf"):
+                raise
+            continue  # the start or the goal lies outside every drawn region: draw again
         starts, goals = graph.start_regions(problem), graph.goal_regions(problem)
         if set(starts) & set(goals):
             continue

@@ -138,3 +138,14 @@ def test_fast_at_T100():
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError, match=r"family|seed|T|safety"):
         envs.generate(**kwargs)
+
+
+def test_redraws_a_world_whose_goal_is_uncovered():
+    """average seed 1613 first draws a world whose goal lies outside every region (found by
+    hypothesis in test_problem_files_round_trip): generate draws again instead of raising."""
+    from jaxlns.graph import goal_regions, start_regions
+
+    for T in (10, 50):
+        p = envs.generate("average", 1613, T=T)
+        assert start_regions(p) and goal_regions(p)
+        assert p.to_dict() == envs.generate("average", 1613, T=T).to_dict()
