@@ -368,3 +368,46 @@ def test_slot_tiers_match_all_slots():
     assert ref.status == "optimal"
     if one.feasible[0] and one.objective[0] > ref.objective * (1 + REL):
         assert not one.converged[0] and one.gap[0] >= one.objective[0] - ref.objective
+
+
+@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+def test_reach_screen_is_sound(safety):
+    """The reach screen (bounding boxes, bounded position steps) only ever rejects assignments
+    Clarabel proves infeasible, and catches the switch times that leave no time to get there."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxlns import envs
+    from jaxlns.qp.batched import _reach_screen, prepare
+
+    caught = 0
+    for fam in ("simple", "average", "hard"):
+        p = envs.generate(fam, 3, T=25, safety=safety)
+        S = _random_assignments(p, np.random.default_rng(11), 96)
+        data, st = prepare(p)
+        assert st.reach
+        screen = jax.jit(lambda s, data=data, st=st: _reach_screen(data, st, s))
+        bad = np.asarray(screen(jnp.asarray(S.T)))
+        for i in np.nonzero(bad)[0]:
+            assert solve_fixed(p, S[i]).status == "infeasible", (fam, i)
+        caught += bad.sum()
+    assert caught >= 30
+
+
+def test_reach_screen_off_without_a_step_bound():
+    """No v_max, or a position that drifts by itself (A couples positions): no step bound, so
+    the screen is off and nothing is rejected by it."""
+    from jaxlns.qp.batched import prepare
+
+    p = _rotated_corridor(T=12)
+    d = p.to_dict()
+    d["v_max"] = None
+    from jaxlns.problem import problem_from_dict
+
+    assert not prepare(problem_from_dict(d))[1].reach
+    d = p.to_dict()
+    A = np.array(d["dynamics"]["A"], float)
+    A[0, 0] = 0.1
+    d["dynamics"]["A"] = A.tolist()
+    assert not prepare(problem_from_dict(d))[1].reach
+    assert prepare(p)[1].reach == (p.v_max is not None)

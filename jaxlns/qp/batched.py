@@ -254,6 +254,10 @@ class SolverData(NamedTuple):
     lo: jnp.ndarray  # (ny,) box bounds of y_t
     hi: jnp.ndarray
     overlap: jnp.ndarray  # (N, N) bool, regions i and j intersect
+    box_lo: jnp.ndarray  # (N, 2) bounding boxes of the regions (padded by a margin)
+    box_hi: jnp.ndarray
+    step: jnp.ndarray  # (2,) bound on |p_{t+1} - p_t| per axis (0 where no reach screen)
+    reach_tol: jnp.ndarray  # () slack of the reach test's L_t <= H_t (rounding in t * step)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,6 +268,7 @@ class _Static:
     n_pts: int  # points per assignment entry: 2 (segment) or 1 (waypoint)
     box: tuple  # components of y_t with bounds
     opts: BatchOptions
+    reach: bool = False  # the position steps are bounded: screen with the reach test
 
 
 def _ny(st: _Static) -> int:
@@ -294,11 +299,38 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
         lo[2:nx], hi[2:nx] = -pa.v_max, pa.v_max
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
+    step, box_lo, box_hi = _reach_bounds(pa)
+    step0 = np.where(np.isfinite(step), step, 0.0)
+    scale = 1.0 + np.abs(box_lo).max() + np.abs(box_hi).max() + T * step0.max()
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
-                      overlap=overlap_matrix(problem))
+                      overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
+                      step=step0, reach_tol=np.array(1e-9 * scale))
     data = jax.tree_util.tree_map(jnp.asarray, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
-    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts)
+    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
+                         reach=bool(np.all(np.isfinite(step))))
+
+
+def _reach_bounds(pa: ProblemArrays):
+    """For the reach screen: a bound on the position step ``|p_{t+1} - p_t|`` per axis, and
+    the regions' bounding boxes, each widened by a margin that covers rounding.
+
+    The trapezoid rule gives ``p_{t+1} - p_t = dt/2 (pdot_t + pdot_{t+1})``. Where the rows of
+    ``pdot = A x + B u`` for the position read only non-position states, which ``v_max`` bounds
+    (the boundary states may exceed it), ``|pdot_k| <= sum_j |A_kj| vm``, so each step moves
+    at most ``dt`` times that. Otherwise the bound is ``inf`` and the screen is off."""
+    A, B = np.asarray(pa.A, float), np.asarray(pa.B, float)
+    nx = A.shape[0]
+    scale = 1.0 + max(np.abs(pa.verts).max(), np.abs(pa.x0[:2]).max(), np.abs(pa.xf[:2]).max())
+    eps = 1e-7 * scale
+    box_lo, box_hi = pa.verts.min(axis=1) - eps, pa.verts.max(axis=1) + eps
+    step = np.full(2, np.inf)
+    if np.isfinite(pa.v_max) and nx > 2:
+        vm = max(float(pa.v_max), np.abs(pa.x0[2:]).max(), np.abs(pa.xf[2:]).max())
+        pure = ~np.any(A[:2, :2], axis=1) & ~np.any(B[:2], axis=1)
+        rate = np.abs(A[:2, 2:]).sum(axis=1) * vm
+        step = np.where(pure, float(pa.dt) * rate * (1 + 1e-9) + eps, np.inf)
+    return step, box_lo, box_hi
 
 
 # ---------------------------------------------------------------------------------------------
@@ -913,6 +945,30 @@ def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.nda
     return bad
 
 
+def _reach_screen(data: SolverData, st: _Static, s: jnp.ndarray) -> jnp.ndarray:
+    """(B,) True where no position path can follow the assignment ``s`` (n_assign, B) at all:
+    ``p_t`` must lie in the bounding box ``[a_t, b_t]`` of its regions (``x0`` and ``xf`` at
+    the ends) and move at most ``step`` per axis and waypoint. Per axis that relaxation is
+    exact by interval propagation, ``L_t = max(L_{t-1} - step, a_t)``, ``H_t = min(H_{t-1} +
+    step, b_t)``, i.e. ``L_t = cummax_s (a_s + s step) - t step``; the path exists iff
+    ``L_t <= H_t`` for every t. It catches switch times that leave no time to reach a region
+    (most infeasible sequences, which otherwise iterate until they run out of slots)."""
+    pa = data.pa
+    T = st.T
+    lo, hi = data.box_lo[s], data.box_hi[s]  # (n_assign, B, 2)
+    if st.n_pts == 2:  # p_t is in the regions of segments t-1 and t
+        a = jnp.maximum(jnp.concatenate([lo[:1], lo]), jnp.concatenate([lo, lo[-1:]]))
+        b = jnp.minimum(jnp.concatenate([hi[:1], hi]), jnp.concatenate([hi, hi[-1:]]))
+    else:
+        a, b = lo, hi
+    a = a.at[0].set(jnp.maximum(a[0], pa.x0[:2])).at[-1].set(jnp.maximum(a[-1], pa.xf[:2]))
+    b = b.at[0].set(jnp.minimum(b[0], pa.x0[:2])).at[-1].set(jnp.minimum(b[-1], pa.xf[:2]))
+    ts = (jnp.arange(T, dtype=a.dtype)[:, None, None] * data.step)  # (T, 1, 2)
+    L = lax.cummax(a + ts, axis=0) - ts
+    H = lax.cummin(b - ts, axis=0) + ts
+    return jnp.any(L > H + data.reach_tol, axis=(0, 2))
+
+
 def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
     """The exact trajectory of the final multipliers and the check of SPEC §1."""
     nb = fin.lam.shape[-1]
@@ -941,6 +997,8 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     nb = s.shape[1]
     k = o.k_active
     bad = _screen(data, st, _gather_regions(data.pa, s[np.array([0, -1])]), s)  # end entries
+    if st.reach:
+        bad = bad | _reach_screen(data, st, s)
     nblk = _nblocks(st, nb)
     b = nb // nblk
     zi = jnp.zeros((nblk, k, b), jnp.int32)
