@@ -161,7 +161,15 @@ def _pad_solver(data: qpb.SolverData, N: int, m: int) -> qpb.SolverData:
                      verts=pad(pa.verts, None, None))
     ov = np.zeros((N, N), bool)
     ov[:n, :n] = np.asarray(data.overlap)
-    return jax.tree_util.tree_map(jnp.asarray, data._replace(pa=pa, overlap=ov))
+    return jax.tree_util.tree_map(jnp.asarray, data._replace(
+        pa=pa, overlap=ov, box_lo=_pad_regions(data.box_lo, N),
+        box_hi=_pad_regions(data.box_hi, N)))
+
+
+def _pad_regions(a, N: int) -> np.ndarray:
+    """(n, ...) per-region array padded to N rows with copies of region 0."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.repeat(a[:1], N - len(a), axis=0)]) if N > len(a) else a
 
 
 def make_env(problems: list[Problem], windows: int, c_star=None, n_regions: int | None = None,
@@ -192,9 +200,9 @@ def make_env(problems: list[Problem], windows: int, c_star=None, n_regions: int 
             data, st, overlap = None, st0, overlap_matrix(p)
         if st0 is None:
             st0 = st
-        elif st is not None and st.box != st0.box:
+        elif st is not None and (st.box, st.reach) != (st0.box, st0.reach):
             raise ValueError("all problems of one environment batch need the same bounds "
-                             "(u_max / v_max present or absent alike)")
+                             "(u_max / v_max present or absent alike) and dynamics structure")
         n = p.n_regions
         feats = np.zeros((N, N_REGION_FEATURES))
         feats[:n] = region_features(p)
