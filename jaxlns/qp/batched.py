@@ -299,21 +299,20 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
         lo[2:nx], hi[2:nx] = -pa.v_max, pa.v_max
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
-    step, box_lo, box_hi = _reach_bounds(pa)
-    step0 = np.where(np.isfinite(step), step, 0.0)
-    scale = 1.0 + np.abs(box_lo).max() + np.abs(box_hi).max() + T * step0.max()
+    step, box_lo, box_hi, reach_tol = _reach_bounds(pa, T)
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
-                      step=step0, reach_tol=np.array(1e-9 * scale))
+                      step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol)
     data = jax.tree_util.tree_map(jnp.asarray, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
                          reach=bool(np.all(np.isfinite(step))))
 
 
-def _reach_bounds(pa: ProblemArrays):
-    """For the reach screen: a bound on the position step ``|p_{t+1} - p_t|`` per axis, and
-    the regions' bounding boxes, each widened by a margin that covers rounding.
+def _reach_bounds(pa: ProblemArrays, T: int):
+    """For the reach screen: a bound on the position step ``|p_{t+1} - p_t|`` per axis, the
+    regions' bounding boxes, each widened by a margin that covers rounding, and the slack of
+    the test ``L_t <= H_t`` (rounding in ``t * step``).
 
     The trapezoid rule gives ``p_{t+1} - p_t = dt/2 (pdot_t + pdot_{t+1})``. Where the rows of
     ``pdot = A x + B u`` for the position read only non-position states, which ``v_max`` bounds
@@ -330,7 +329,9 @@ def _reach_bounds(pa: ProblemArrays):
         pure = ~np.any(A[:2, :2], axis=1) & ~np.any(B[:2], axis=1)
         rate = np.abs(A[:2, 2:]).sum(axis=1) * vm
         step = np.where(pure, float(pa.dt) * rate * (1 + 1e-9) + eps, np.inf)
-    return step, box_lo, box_hi
+    span = 1.0 + np.abs(box_lo).max() + np.abs(box_hi).max() + T * np.where(
+        np.isfinite(step), step, 0.0).max()
+    return step, box_lo, box_hi, np.array(1e-9 * span)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -507,7 +508,7 @@ def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return x, u
 
 
-def _trajectory(data: SolverData, st: _Static, s: _Dual):
+def _trajectory(data: SolverData, st: _Static, s: _Dual | _Final):
     """x (T, nx, B), u (T, nu, B) of the multipliers: one exact linear pass with the forces
     ``C_J' lam`` (so no error accumulates in the primal iterate)."""
     T, ny = st.T, _ny(st)
@@ -974,9 +975,7 @@ def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
     nb = fin.lam.shape[-1]
     T, ny = st.T, _ny(st)
     cols = jnp.arange(nb)[None, :]
-    f = jnp.zeros((T * ny, nb), fin.lam.dtype)
-    f = f.at[fin.i0, cols].add(fin.c0 * fin.lam).at[fin.i1, cols].add(fin.c1 * fin.lam)
-    x, u = base_pass(data.base, f.reshape(T, ny, nb))
+    x, u = _trajectory(data, st, fin)
     chk = check_batch(data, st, _gather_regions(data.pa, fin.asg), x, u)
     # duality gap: the trajectory minimises the Lagrangian of the multipliers exactly, so
     # objective - dual value = sum lam_j (d_j - c_j y) bounds the distance to the QP optimum

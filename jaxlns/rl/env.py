@@ -147,18 +147,16 @@ def _pad_solver(data: qpb.SolverData, N: int, m: int) -> qpb.SolverData:
     pa = data.pa
     n, m0 = pa.facets_b.shape
 
-    def pad(a, fill_rows, fill_regions):
+    def pad(a, fill_rows):
         a = np.asarray(a)
         if m > m0:  # facets: always-true rows (0·p <= 1), vertices: repeat the last
             extra = np.repeat(a[:, -1:], m - m0, axis=1) if fill_rows is None else \
                 np.full((n, m - m0) + a.shape[2:], fill_rows)
             a = np.concatenate([a, extra], axis=1)
-        if N > n:  # padded regions: copies of region 0 (never chosen: masked out)
-            a = np.concatenate([a, np.repeat(a[:1], N - n, axis=0)], axis=0)
-        return a
+        return _pad_regions(a, N)
 
-    pa = pa._replace(facets_A=pad(pa.facets_A, 0.0, None), facets_b=pad(pa.facets_b, 1.0, None),
-                     verts=pad(pa.verts, None, None))
+    pa = pa._replace(facets_A=pad(pa.facets_A, 0.0), facets_b=pad(pa.facets_b, 1.0),
+                     verts=pad(pa.verts, None))
     ov = np.zeros((N, N), bool)
     ov[:n, :n] = np.asarray(data.overlap)
     return jax.tree_util.tree_map(jnp.asarray, data._replace(
@@ -167,7 +165,8 @@ def _pad_solver(data: qpb.SolverData, N: int, m: int) -> qpb.SolverData:
 
 
 def _pad_regions(a, N: int) -> np.ndarray:
-    """(n, ...) per-region array padded to N rows with copies of region 0."""
+    """(n, ...) per-region array padded to N rows with copies of region 0 (never chosen: the
+    padded regions are masked out)."""
     a = np.asarray(a)
     return np.concatenate([a, np.repeat(a[:1], N - len(a), axis=0)]) if N > len(a) else a
 
