@@ -78,26 +78,46 @@ def value(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray
     return ValueNet(cfg.net).apply(params["value"], normalize(norm, obs)).astype(jnp.float64)
 
 
+def _per_episode(env: E.EnvParams, f, xs):
+    """``f(problem, x)`` over the leading (P, E) axes of the pytree ``xs``, ``env`` batched over
+    P only. One problem is passed unbatched: XLA then keeps the network's products with the
+    shared adjacency as plain matrix products, three times faster on CPU than batched over P."""
+    tm = jax.tree_util.tree_map
+    if env.feats.shape[0] == 1:
+        one = tm(lambda a: a[0], env)
+        out = jax.vmap(lambda x: f(one, x))(tm(lambda a: a[0], xs))
+        return tm(lambda a: a[None], out)
+    return jax.vmap(lambda p, x: jax.vmap(lambda xi: f(p, xi))(x))(env, xs)
+
+
 def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: E.EnvParams,
             key: jax.Array, episodes: int, greedy: bool = False,
-            evaluate: bool = True, temperature: float = 1.0) -> Rollout:
+            evaluate: bool = True, temperature=1.0, values: bool = True) -> Rollout:
     """Run the policy for ``episodes`` episodes on every problem of ``env`` (leading axis P);
     ``evaluate=False`` leaves out the QPs (``outcome`` and ``rewards`` are then None).
-    ``temperature`` > 1 samples from ``softmax(logits / temperature)`` (more diverse sequences;
-    ``logp`` stays the policy's own); training rollouts use 1."""
+    ``temperature`` (a scalar or one per episode, shape ``(episodes,)``) > 1 samples from
+    ``softmax(logits / temperature)`` (more diverse sequences; ``logp`` stays the policy's own),
+    0 takes the argmax; training rollouts use 1. ``values=False`` skips the value network
+    (``values`` are then zeros): sampling plans needs only the policy."""
     P = env.feats.shape[0]
-    state0 = jax.vmap(lambda p: jax.vmap(lambda _: E.reset(ecfg, p))(jnp.arange(episodes)))(env)
 
-    def observe(states):
-        return jax.vmap(lambda p, s: jax.vmap(lambda si: E.observe(ecfg, p, si))(s))(env, states)
+    def act(p, s):
+        obs = E.observe(ecfg, p, s)
+        logits = policy_logits(cfg, params, norm, obs)
+        v = value(cfg, params, norm, obs) if values else jnp.zeros((), jnp.float64)
+        return obs, logits, v
+
+    state0 = _per_episode(env, lambda p, i: E.reset(ecfg, p),
+                          jnp.broadcast_to(jnp.arange(episodes), (P, episodes)))
 
     def body(carry, k):
         states = carry
-        obs = observe(states)
-        logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)
-        vals = jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
-        a = (jnp.argmax(logits, -1) if greedy
-             else jax.random.categorical(k, logits / temperature))
+        obs, logits, vals = _per_episode(env, act, states)
+        a = jnp.argmax(logits, -1)
+        if not greedy:
+            tau = jnp.broadcast_to(jnp.asarray(temperature, logits.dtype), (episodes,))
+            hot = jax.random.categorical(k, logits / jnp.where(tau > 0, tau, 1.0)[:, None])
+            a = jnp.where(tau > 0, hot, a)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
         states = jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
         return states, (obs, a.astype(jnp.int32), logp, vals)

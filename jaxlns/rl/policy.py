@@ -74,18 +74,13 @@ TEMPERATURES = (1.0, 4.0)
 @functools.partial(jax.jit, static_argnums=(0, 1, 5, 7))
 def _sample(cfg, ecfg, params, norm, env, samples, key, temperatures):
     """(1 + samples, W) window regions: the greedy sequence, then sampled ones, split evenly
-    over ``temperatures`` (no QPs here: the batched solver runs outside, at the shape
-    batched-lns compiles anyway)."""
-    gr = C.rollout(cfg, ecfg, params, norm, env, key, 1, greedy=True, evaluate=False)
-    out = [gr.windows[0]]
+    over ``temperatures``, all in one rollout without the value network (no QPs here: the
+    batched solver runs outside, at the shape batched-lns compiles anyway)."""
     per = -(-samples // len(temperatures))
-    for i, tau in enumerate(temperatures):
-        n = min(per, samples - i * per)
-        if n > 0:
-            ro = C.rollout(cfg, ecfg, params, norm, env, jax.random.fold_in(key, i), n,
-                           evaluate=False, temperature=tau)
-            out.append(ro.windows[0])
-    return E.to_assignment(ecfg, jnp.concatenate(out))
+    tau = [0.0] + [temperatures[i // per] for i in range(samples)]  # 0: greedy
+    ro = C.rollout(cfg, ecfg, params, norm, env, key, 1 + samples, evaluate=False,
+                   temperature=jnp.asarray(tau), values=False)
+    return E.to_assignment(ecfg, ro.windows[0])
 
 
 class Samples(NamedTuple):
@@ -97,10 +92,11 @@ class Samples(NamedTuple):
 def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
                  chunk: int = 64, temperatures=TEMPERATURES) -> Samples:
     """The policy's greedy sequence and ``samples`` sampled ones, each solved by
-    :func:`jaxlns.solve_fixed_batch` (``chunk`` per call: 64 is batched-lns's batch, so the
-    compilation serves both). The samples are split evenly over ``temperatures`` (a float or a
-    sequence of floats > 0): a policy trained to near-determinism (PPO often is) still proposes
-    varied sequences at 4, while those at 1 follow it. Raises :class:`PolicyError` for an
+    :func:`jaxlns.solve_fixed_batch` (each distinct sequence once, ``chunk`` per call: 64 is
+    batched-lns's batch, so the compilation serves both). The samples are split evenly over
+    ``temperatures`` (a float or a sequence of floats > 0): a policy trained to
+    near-determinism (PPO often is) still proposes varied sequences at 4, while those at 1
+    follow it. Raises :class:`PolicyError` for an
     unusable checkpoint."""
     from jaxlns.qp.batched import solve_fixed_batch
 
@@ -115,8 +111,14 @@ def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
     regions = np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
                                  jax.random.PRNGKey(seed), temps))
-    res = solve_fixed_batch(problem, regions, chunk=chunk)
-    obj = np.where(res.feasible, res.objective, np.inf)
+    # the samples repeat (a trained policy is sharp: often a fifth are distinct); each
+    # distinct sequence is solved once
+    # once, padded to whole chunks so the compiled shape does not depend on how many
+    uniq, back = np.unique(regions, axis=0, return_inverse=True)
+    pad = -len(uniq) % chunk
+    res = solve_fixed_batch(problem, np.concatenate([uniq, np.repeat(uniq[:1], pad, 0)]),
+                            chunk=chunk)
+    obj = np.where(res.feasible, res.objective, np.inf)[back.reshape(-1)]
     return Samples(regions, obj, time.perf_counter() - t0)
 
 
