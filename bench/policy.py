@@ -13,12 +13,13 @@ others, set-up included; 16 training problems, seeds 100000+), then on each test
   batched-lns (certification off, same limit, warm) needs to reach it.
 
 "Best known" is the best objective of every run on that problem. Writes
-bench/results/policy.json, policy.md and policy_curves.png (the report's Figure 6).
+bench/results/policy.json, policy.md and policy_curves.png (the report's Figure 6); ``--tag X``
+writes policy_X.json, policy_X.md and policy_X_curves.png instead.
 
     python bench/policy.py [--family average] [--T 50] [--train-time 600] [--other-time 300]
                            [--algos reinforce ppo trpo imitation] [--test-seeds 0 1 ...]
                            [--eval-T 50 100] [--time-limit 10] [--samples 256]
-                           [--temperatures 1 4] [--reuse] [--quick]
+                           [--temperatures 1 4] [--reuse] [--quick] [--tag X]
 
 ``--reuse`` judges the checkpoints already in ``--ckpt-dir`` (their recorded training time and
 learning curves) instead of training again.
@@ -37,6 +38,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
+from jaxlns.lns.batched import _Search
 from jaxlns.plot import plot_learning_curves, save_figure
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans
@@ -63,6 +65,7 @@ def main():
     ap.add_argument("--temperatures", type=float, nargs="+", default=list(TEMPERATURES),
                     help="sampling temperatures of the policy (samples split evenly)")
     ap.add_argument("--quick", action="store_true", help="tiny run (smoke test)")
+    ap.add_argument("--tag", default="", help="suffix of the result files (policy_TAG.*)")
     args = ap.parse_args()
     if args.quick:
         args.train_time, args.other_time, args.test_seeds = 40.0, 30.0, [0, 1]
@@ -91,7 +94,8 @@ def main():
                               valid=float(np.mean([r["valid"] for r in last])),
                               ratio_median=float(np.mean([r["ratio_median"] for r in last])))
         print(f"trained {algo}: {training[algo]}", flush=True)
-    save_figure(plot_learning_curves(curves, x="time_s"), OUT / "policy_curves.png")
+    stem = f"policy_{args.tag}" if args.tag else "policy"
+    save_figure(plot_learning_curves(curves, x="time_s"), OUT / f"{stem}_curves.png")
 
     rows = []
     temps = tuple(args.temperatures)
@@ -99,6 +103,9 @@ def main():
         for seed in args.test_seeds:
             p = generate(args.family, seed=seed, T=T)
             jaxlns.solve(p, "batched-lns", time_limit=3, certify=False)  # compile this shape
+            # the compilation runs on in the background (Clarabel stands in meanwhile): wait
+            # for it, or the "warm" baseline below is partly cold (10 s on hard T=50)
+            _Search(p, 64, np.random.default_rng(0), {}).ready.wait(600)
             lns = jaxlns.solve(p, "batched-lns", time_limit=args.time_limit, certify=False)
             row = dict(problem=p.name, T=T, lns_objective=lns.objective,
                        lns_time_to_final=first_time_below(lns.stats["history"],
@@ -139,8 +146,11 @@ def main():
                       if x["raw_objective"] is not None]
             pol_ratio = [x["policy_objective"] / r["best_known"] for x, r in zip(a, sub)
                          if x["policy_objective"] is not None]
-            speed = [r["lns_time_to_final"] / x["policy_time_to_lns"] for x, r in zip(a, sub)
-                     if x["policy_time_to_lns"] and r["lns_time_to_final"]]
+            # a problem where the policy method never reached batched-lns's objective counts
+            # as a speed-up of 0 in the median over all problems
+            speed = [r["lns_time_to_final"] / x["policy_time_to_lns"]
+                     if x["policy_time_to_lns"] else 0.0 for x, r in zip(a, sub)]
+            reached = [v for v in speed if v > 0]
             summary[f"{algo}@T{T}"] = dict(
                 valid_plan_rate=float(np.mean([x["raw_valid"] for x in a])),
                 sample_valid_rate=float(np.mean([x["sample_valid_rate"] for x in a])),
@@ -149,17 +159,20 @@ def main():
                 median_time_to_plan_s=float(np.median([x["sample_s"] for x in a])),
                 reached_lns_objective=f"{sum(x['policy_time_to_lns'] is not None for x in a)}"
                                       f"/{len(a)}",
-                median_speedup_to_lns_objective=float(np.median(speed)) if speed else None,
+                median_speedup_to_lns_objective=float(np.median(speed)),
+                median_speedup_where_reached=float(np.median(reached)) if reached else None,
+                speedup_at_least_10x=f"{sum(v >= 10 for v in speed)}/{len(speed)}",
                 median_lns_time_to_final_s=float(np.median(
                     [r["lns_time_to_final"] for r in sub if r["lns_time_to_final"]])),
             )
     result = dict(machine=f"{platform.machine()} {platform.node()}, 2-core VM, JAX "
                   f"{__import__('jax').__version__} CPU", args=vars(args), training=training,
                   summary=summary, rows=rows)
-    (OUT / "policy.json").write_text(json.dumps(result, indent=1))
+    (OUT / f"{stem}.json").write_text(json.dumps(result, indent=1))
     lines = ["| learner @ T | trained (s, iters) | valid plans | valid samples | median ratio "
              "(policy alone) | median ratio (policy + batched-lns) | time to plan (s) | "
-             "reached batched-lns obj. | speed-up to it |", "|---" * 9 + "|"]
+             "reached batched-lns obj. | speed-up to it (misses 0) | where reached | >= 10x |",
+             "|---" * 11 + "|"]
     for key, s in summary.items():
         algo = key.split("@")[0]
         tr = training[algo]
@@ -169,8 +182,10 @@ def main():
                      f"{fmt(s['median_ratio_policy_alone'])} | "
                      f"{fmt(s['median_ratio_policy_method'])} | "
                      f"{s['median_time_to_plan_s']:.3f} | {s['reached_lns_objective']} | "
-                     f"{fmt(s['median_speedup_to_lns_objective'], '{:.2f}x')} |")
-    (OUT / "policy.md").write_text("\n".join(lines) + "\n")
+                     f"{fmt(s['median_speedup_to_lns_objective'], '{:.2f}x')} | "
+                     f"{fmt(s['median_speedup_where_reached'], '{:.2f}x')} | "
+                     f"{s['speedup_at_least_10x']} |")
+    (OUT / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

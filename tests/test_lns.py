@@ -90,3 +90,28 @@ def test_given_regions_are_a_warm_start(instance):
     opt = np.array([0] * 9 + [1] * 11 + [2] * 9)
     plan = jaxlns.solve(p, method="gar-lns", time_limit=4.0, regions=opt)
     assert plan.objective == pytest.approx(KNOWN_OPTIMA["simple4-T30"], rel=1e-5)
+
+
+def test_warm_first_searches_from_the_warm_starts(instance):
+    """With ``warm_first`` the first incumbent is the (worse than optimal) warm start itself, at
+    Clarabel's objective; the global sample still follows, and the plan is valid and no worse
+    than the warm start."""
+    from jaxlns.qp.reference import solve_fixed
+
+    p = instance("simple4-T30")
+    warm = np.array([0] * 6 + [1] * 17 + [2] * 6)
+    ref = solve_fixed(p, warm)
+    assert ref.status == "optimal" and ref.objective > KNOWN_OPTIMA["simple4-T30"] * 1.001
+    plan = jaxlns.solve(p, method="batched-lns", time_limit=6.0, certify=False,
+                        warm=[warm], warm_first=True)
+    first = plan.stats["history"][0][1]
+    assert first == pytest.approx(ref.objective, rel=1e-6)
+    st = plan.stats["stages"]
+    assert [s["stage"] for s in st][:2] == ["warm", "global"]
+    assert st[0]["qps"] == 0 and st[1]["rounds"] >= 1  # local search before the global sample
+    plain = jaxlns.solve(p, method="batched-lns", time_limit=6.0, certify=False, warm=[warm])
+    assert plain.stats["stages"][0]["stage"] == "global"
+    assert plain.objective == pytest.approx(plan.objective, rel=1e-6)
+    assert jaxlns.check_plan(p, plan).valid
+    assert KNOWN_OPTIMA["simple4-T30"] * (1 - 1e-5) <= plan.objective <= first
+

@@ -136,6 +136,30 @@ def test_rollout_sequences_obey_the_filter_and_logp_is_consistent(bank):
     assert np.all(np.asarray(ro.rewards[-1]) <= 0) and np.all(np.asarray(ro.rewards[-1]) >= -1000)
 
 
+def test_one_problem_rollout_matches_the_batched_one(bank):
+    """A single problem takes its own (unbatched) path through the rollout: greedy sequences,
+    log-probabilities, values and observations equal those of the same problem in a batch;
+    per-episode temperatures, 0 meaning greedy, sample only where positive."""
+    cfg = C.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    probs, ecfg, _ = bank
+    env, params, norm, ro = _rollout(bank, cfg, greedy=True, evaluate=False)
+    for i in range(len(probs)):
+        one = jax.tree_util.tree_map(lambda x, i=i: x[i : i + 1], env)
+        r1 = C.rollout(cfg, ecfg, params, norm, one, jax.random.PRNGKey(0), 8, greedy=True,
+                       evaluate=False)
+        np.testing.assert_array_equal(r1.windows[0], ro.windows[i])
+        sl = slice(8 * i, 8 * i + 8)
+        np.testing.assert_allclose(r1.logp, ro.logp[:, sl], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(r1.values, ro.values[:, sl], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(r1.obs.mask, ro.obs.mask[:, sl])
+        tau = jnp.array([0.0, 1e6] * 4)
+        hot = C.rollout(cfg, ecfg, params, norm, one, jax.random.PRNGKey(1), 8, evaluate=False,
+                        temperature=tau, values=False)
+        np.testing.assert_array_equal(hot.windows[0, ::2],
+                                      np.broadcast_to(ro.windows[i, 0], (4, ecfg.W)))
+        assert np.all(np.asarray(hot.values) == 0)
+
+
 def test_trpo_step_respects_the_trust_region(bank):
     cfg = C.TrainConfig(algo="trpo", net=NetConfig(hidden=16, layers=1), max_kl=0.005)
     env, params, norm, ro = _rollout(bank, cfg, key=3)

@@ -344,7 +344,8 @@ def solve(problem: Problem, req) -> Plan:
     """``req.options``: ``batch`` (candidates per batched call, default 64), ``paths``
     (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
     samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
-    default 4), ``warm`` (assignments to start from, besides ``req.regions``), ``certify``
+    default 4), ``warm`` (assignments to start from, besides ``req.regions``), ``warm_first``
+    (search from the warm starts alone before the global sample, default False), ``certify``
     (run Clarabel + the warm-started MIQP in the time left, default
     True), and options of the batched solver."""
     from jaxlns.qp.reference import solve_fixed
@@ -378,17 +379,26 @@ def solve(problem: Problem, req) -> Plan:
                 del traj[c]
         bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
 
-    defaults, jitters = search.initial(int(opts.get("paths", 32)), int(opts.get("per_path", 8)))
     # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
     warm = ([] if req.regions is None else [req.regions]) + list(opts.get("warm", ()))
-    for r in reversed(warm):
-        c = _candidate(r)
-        if c is not None:
-            defaults.insert(0, c)
+    warm = [c for c in map(_candidate, warm) if c is not None]
+
+    def stages():
+        """The candidate sets evaluated in turn, each followed by local search: the warm
+        starts with every path's default switch times, then random switch-time jitters of
+        every path (to diversify); with ``warm_first``, the warm starts alone come first and
+        the global sample is drawn only after their local search."""
+        if warm and opts.get("warm_first", False):
+            yield "warm", warm
+        defaults, jitters = search.initial(int(opts.get("paths", 32)),
+                                           int(opts.get("per_path", 8)))
+        yield "global", ([] if opts.get("warm_first", False) else warm) + defaults
+        yield "jitters", jitters
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification
     search_budget = req.time_limit * (0.7 if certify else 0.95)
     rounds, converged, interrupted = 0, False, False
+    stage_log: list[dict] = []  # when each stage began (stats["stages"])
 
     def pool_now():
         """The best candidate of each of the best few routes: the pool stays diverse. Routes
@@ -433,18 +443,20 @@ def solve(problem: Problem, req) -> Plan:
     try:
         try:
             out_of_time = lambda: clock.elapsed() >= search_budget  # noqa: E731
-            # every path's default switch times, then local search from the best: a good
-            # plan early; then random switch-time jitters of every path, to diversify
-            search.evaluate(defaults, out_of_time, take)
-            converged = local_search()
-            if converged and clock.elapsed() < search_budget:
-                search.evaluate(jitters, out_of_time, take)
+            # each stage's candidates, then local search from the best: a good plan early
+            for i, (name, cands) in enumerate(stages()):
+                if i > 0 and not (converged and clock.elapsed() < search_budget):
+                    break
+                stage_log.append({"stage": name, "start_s": clock.elapsed(), "rounds": rounds,
+                                  "qps": search.qps})
+                search.evaluate(cands, out_of_time, take)
                 converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True
         stats = {"interrupted": interrupted, "qps_evaluated": search.qps,
                  "qps_by_clarabel_while_compiling": search.clarabel_qps, "rounds": rounds,
                  "search_converged": converged, "search_s": clock.elapsed(),
+                 "stages": stage_log,
                  "history": list(inc.history)}
         if not inc.found:
             return Plan("", "batched-lns", "no_solution", stats=stats)

@@ -126,7 +126,8 @@ def solve(problem: Problem, req) -> Plan:
     """``req.options``: ``samples`` (default 256), ``temperatures`` (default 1 and 4: see
     :func:`sample_plans`), ``warm`` (how many of the best distinct sampled assignments seed
     batched-lns, default 8), ``refine`` (default True; False returns the best sample), and
-    batched-lns options."""
+    batched-lns options (``warm_first`` defaults to True here: the local search starts from
+    the policy's samples, batched-lns's own global sample comes after it)."""
     from jaxlns.lns.common import Clock
 
     if req.policy is None:
@@ -165,8 +166,10 @@ def solve(problem: Problem, req) -> Plan:
     from jaxlns.lns import batched
     from jaxlns.solve import SolveRequest
 
+    # the local search starts from the policy's best; batched-lns's own global sample follows
     sub = SolveRequest(time_limit=clock.left(), seed=req.seed, regions=req.regions,
-                       progress=req.progress, options=dict(opts, warm=warm))
+                       progress=req.progress,
+                       options=dict({"warm_first": True}, **opts, warm=warm))
     plan = batched.solve(problem, sub)
     hist = [(t + s.seconds, v) for t, v in plan.stats.get("history", [])]
     if stats["policy_objective"] is not None:
