@@ -10,7 +10,8 @@ others, set-up included; 16 training problems, seeds 100000+), then on each test
   rate, the objective ratio to the best known, and the time to plan (warm: shapes compiled);
 * ``--method policy``: those samples as warm starts of batched-lns (certification off), and the
   time its incumbent first reaches batched-lns's own final objective, against the time
-  batched-lns (certification off, same limit, warm) needs to reach it.
+  batched-lns (certification off, same limit, warm: its compilation finished) needs to reach
+  it; a miss counts as a speed-up of 0. Beside it, the same to within 1% of that objective.
 
 "Best known" is the best objective of every run on that problem. Writes
 bench/results/policy.json, policy.md and policy_curves.png (the report's Figure 6); ``--tag X``
@@ -110,6 +111,8 @@ def main():
             row = dict(problem=p.name, T=T, lns_objective=lns.objective,
                        lns_time_to_final=first_time_below(lns.stats["history"],
                                                           lns.objective * (1 + 1e-6)),
+                       lns_time_to_1pct=first_time_below(lns.stats["history"],
+                                                         lns.objective * 1.01),
                        lns_runtime=lns.runtime_s, algos={})
             best = lns.objective
             for algo in args.algos:
@@ -126,7 +129,9 @@ def main():
                     raw_valid=bool(np.isfinite(raw)),
                     sample_valid_rate=float(np.mean(np.isfinite(s.objective))),
                     sample_s=s.seconds, policy_objective=plan.objective,
-                    policy_runtime=plan.runtime_s, policy_time_to_lns=t_hit)
+                    policy_runtime=plan.runtime_s, policy_time_to_lns=t_hit,
+                    policy_time_to_1pct=first_time_below(plan.stats.get("history", []),
+                                                         lns.objective * 1.01))
                 for v in (raw, plan.objective):
                     if v is not None and np.isfinite(v):
                         best = min(best, v)
@@ -151,6 +156,9 @@ def main():
             speed = [r["lns_time_to_final"] / x["policy_time_to_lns"]
                      if x["policy_time_to_lns"] else 0.0 for x, r in zip(a, sub)]
             reached = [v for v in speed if v > 0]
+            # supplementary: the time to a plan within 1% of batched-lns's objective
+            speed1 = [r["lns_time_to_1pct"] / x["policy_time_to_1pct"]
+                      if x["policy_time_to_1pct"] else 0.0 for x, r in zip(a, sub)]
             summary[f"{algo}@T{T}"] = dict(
                 valid_plan_rate=float(np.mean([x["raw_valid"] for x in a])),
                 sample_valid_rate=float(np.mean([x["sample_valid_rate"] for x in a])),
@@ -162,6 +170,7 @@ def main():
                 median_speedup_to_lns_objective=float(np.median(speed)),
                 median_speedup_where_reached=float(np.median(reached)) if reached else None,
                 speedup_at_least_10x=f"{sum(v >= 10 for v in speed)}/{len(speed)}",
+                median_speedup_to_1pct=float(np.median(speed1)),
                 median_lns_time_to_final_s=float(np.median(
                     [r["lns_time_to_final"] for r in sub if r["lns_time_to_final"]])),
             )
@@ -171,8 +180,8 @@ def main():
     (OUT / f"{stem}.json").write_text(json.dumps(result, indent=1))
     lines = ["| learner @ T | trained (s, iters) | valid plans | valid samples | median ratio "
              "(policy alone) | median ratio (policy + batched-lns) | time to plan (s) | "
-             "reached batched-lns obj. | speed-up to it (misses 0) | where reached | >= 10x |",
-             "|---" * 11 + "|"]
+             "reached batched-lns obj. | speed-up to it (misses 0) | where reached | >= 10x | "
+             "speed-up to within 1% of it |", "|---" * 12 + "|"]
     for key, s in summary.items():
         algo = key.split("@")[0]
         tr = training[algo]
@@ -184,7 +193,8 @@ def main():
                      f"{s['median_time_to_plan_s']:.3f} | {s['reached_lns_objective']} | "
                      f"{fmt(s['median_speedup_to_lns_objective'], '{:.2f}x')} | "
                      f"{fmt(s['median_speedup_where_reached'], '{:.2f}x')} | "
-                     f"{s['speedup_at_least_10x']} |")
+                     f"{s['speedup_at_least_10x']} | "
+                     f"{fmt(s['median_speedup_to_1pct'], '{:.2f}x')} |")
     (OUT / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -96,8 +96,7 @@ def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 
     batched-lns's batch, so the compilation serves both). The samples are split evenly over
     ``temperatures`` (a float or a sequence of floats > 0): a policy trained to
     near-determinism (PPO often is) still proposes varied sequences at 4, while those at 1
-    follow it. Raises :class:`PolicyError` for an
-    unusable checkpoint."""
+    follow it. Raises :class:`PolicyError` for an unusable checkpoint."""
     from jaxlns.qp.batched import solve_fixed_batch
 
     t0 = time.perf_counter()
@@ -111,9 +110,9 @@ def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
     regions = np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
                                  jax.random.PRNGKey(seed), temps))
-    # the samples repeat (a trained policy is sharp: often a fifth are distinct); each
-    # distinct sequence is solved once
-    # once, padded to whole chunks so the compiled shape does not depend on how many
+    # the samples repeat (a trained policy is sharp: often a fifth are distinct): each
+    # distinct sequence is solved once, padded to whole chunks so that the compiled shape
+    # does not depend on how many there are
     uniq, back = np.unique(regions, axis=0, return_inverse=True)
     pad = -len(uniq) % chunk
     res = solve_fixed_batch(problem, np.concatenate([uniq, np.repeat(uniq[:1], pad, 0)]),
