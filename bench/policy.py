@@ -2,7 +2,8 @@
 one family, then judged on unseen seeds of it.
 
 For every learner: a training run (``--train-time`` seconds for PPO, ``--other-time`` for the
-others, set-up included; 16 training problems, seeds 100000+), then on each test problem
+others, set-up included; ``--problems`` training problems (16), seeds 100000+, ``--episodes``
+episodes each per iteration (32)), then on each test problem
 (seeds ``--test-seeds``, never trained on) at each ``--eval-T``:
 
 * the policy alone: its greedy sequence and ``--samples`` sampled ones, solved by the batched QP
@@ -67,6 +68,9 @@ def main():
                     help="sampling temperatures of the policy (samples split evenly)")
     ap.add_argument("--quick", action="store_true", help="tiny run (smoke test)")
     ap.add_argument("--tag", default="", help="suffix of the result files (policy_TAG.*)")
+    ap.add_argument("--problems", type=int, default=16, help="training problems")
+    ap.add_argument("--episodes", type=int, default=32,
+                    help="episodes per training problem and iteration")
     args = ap.parse_args()
     if args.quick:
         args.train_time, args.other_time, args.test_seeds = 40.0, 30.0, [0, 1]
@@ -84,8 +88,9 @@ def main():
             seconds, its, algo_curves, best_seed = (meta["train_time_s"], meta["iterations"],
                                                      meta["curves"], meta["best_seed"])
         else:
-            res = train(args.family, TrainConfig(algo=algo), T=args.T, time_limit=limit,
-                        out=ck / f"{algo}.ckpt", log=lambda m: print("  ", m, flush=True))
+            res = train(args.family, TrainConfig(algo=algo, episodes=args.episodes), T=args.T,
+                        problems=args.problems, time_limit=limit, out=ck / f"{algo}.ckpt",
+                        log=lambda m: print("  ", m, flush=True))
             seconds, its = time.perf_counter() - t0, res.meta["iterations"]
             algo_curves, best_seed = res.curves, res.best_seed
         curves[algo] = algo_curves

@@ -365,5 +365,7 @@ def test_same_seed_same_plan(method, kw, simple4):
                       if k not in ("history", "search_s", "solve_s",
                                    # wall-clock dependent: Clarabel runs while JAX compiles
                                    "qps_by_clarabel_while_compiling")}
+        for stage in d["stats"].get("stages", []):
+            stage.pop("start_s")  # wall clock
     assert a == b
     report(f"properties: same input and seed -> same plan ({method})", 2)
