@@ -142,9 +142,12 @@ def solve(
         raise ValueError(f"time_limit must be > 0, got {time_limit}")
     if regions is not None:
         regions = check_regions(problem, regions)
+    # the method's module first (the policy method's imports flax and optax: ~1 s, once per
+    # process), so that its clock, which the time limit bounds, and runtime_s start together
+    fn = _resolve(method)
     t0 = time.perf_counter()
     req = SolveRequest(float(time_limit), int(seed), regions, policy, progress, dict(options))
-    plan = _resolve(method)(problem, req)
+    plan = fn(problem, req)
     plan = plan.replace(problem=problem.label(), method=method,
                         runtime_s=time.perf_counter() - t0)
     if plan.status in ("optimal", "feasible"):
