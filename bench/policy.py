@@ -40,7 +40,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
-from jaxlns.lns.batched import _Search
+from jaxlns.lns.batched import wait_compiled
 from jaxlns.plot import plot_learning_curves, save_figure
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans
@@ -48,6 +48,13 @@ from jaxlns.rl.train import load_checkpoint, train
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"
+
+
+def _speedups(rows, algo_rows, lns_key, policy_key):
+    """batched-lns's time over the policy method's, per problem; a problem where the policy
+    method never got there counts as a speed-up of 0 (in the median over all problems)."""
+    return [r[lns_key] / x[policy_key] if x[policy_key] else 0.0
+            for x, r in zip(algo_rows, rows)]
 
 
 def main():
@@ -111,7 +118,7 @@ def main():
             jaxlns.solve(p, "batched-lns", time_limit=3, certify=False)  # compile this shape
             # the compilation runs on in the background (Clarabel stands in meanwhile): wait
             # for it, or the "warm" baseline below is partly cold (10 s on hard T=50)
-            _Search(p, 64, np.random.default_rng(0), {}).ready.wait(600)
+            wait_compiled(p)
             lns = jaxlns.solve(p, "batched-lns", time_limit=args.time_limit, certify=False)
             row = dict(problem=p.name, T=T, lns_objective=lns.objective,
                        lns_time_to_final=first_time_below(lns.stats["history"],
@@ -156,14 +163,10 @@ def main():
                       if x["raw_objective"] is not None]
             pol_ratio = [x["policy_objective"] / r["best_known"] for x, r in zip(a, sub)
                          if x["policy_objective"] is not None]
-            # a problem where the policy method never reached batched-lns's objective counts
-            # as a speed-up of 0 in the median over all problems
-            speed = [r["lns_time_to_final"] / x["policy_time_to_lns"]
-                     if x["policy_time_to_lns"] else 0.0 for x, r in zip(a, sub)]
+            speed = _speedups(sub, a, "lns_time_to_final", "policy_time_to_lns")
             reached = [v for v in speed if v > 0]
             # supplementary: the time to a plan within 1% of batched-lns's objective
-            speed1 = [r["lns_time_to_1pct"] / x["policy_time_to_1pct"]
-                      if x["policy_time_to_1pct"] else 0.0 for x, r in zip(a, sub)]
+            speed1 = _speedups(sub, a, "lns_time_to_1pct", "policy_time_to_1pct")
             summary[f"{algo}@T{T}"] = dict(
                 valid_plan_rate=float(np.mean([x["raw_valid"] for x in a])),
                 sample_valid_rate=float(np.mean([x["sample_valid_rate"] for x in a])),

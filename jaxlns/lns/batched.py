@@ -97,6 +97,15 @@ def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
             problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
 
 
+def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
+                  **options) -> bool:
+    """Block until the batched solver is compiled for ``problem``'s shape at ``batch`` (and
+    the batched-solver ``options``), starting that compilation if no search has; False if
+    ``timeout`` seconds pass first. A search started before then runs on Clarabel while it
+    waits, so benchmarks of warm latency call this first."""
+    return _Search(problem, batch, np.random.default_rng(0), options).ready.wait(timeout)
+
+
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
@@ -388,11 +397,12 @@ def solve(problem: Problem, req) -> Plan:
         starts with every path's default switch times, then random switch-time jitters of
         every path (to diversify); with ``warm_first``, the warm starts alone come first and
         the global sample is drawn only after their local search."""
-        if warm and opts.get("warm_first", False):
+        first = bool(warm) and bool(opts.get("warm_first", False))
+        if first:
             yield "warm", warm
         defaults, jitters = search.initial(int(opts.get("paths", 32)),
                                            int(opts.get("per_path", 8)))
-        yield "global", ([] if opts.get("warm_first", False) else warm) + defaults
+        yield "global", ([] if first else warm) + defaults
         yield "jitters", jitters
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification

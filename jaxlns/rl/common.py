@@ -110,14 +110,15 @@ def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: 
     state0 = _per_episode(env, lambda p, i: E.reset(ecfg, p),
                           jnp.broadcast_to(jnp.arange(episodes), (P, episodes)))
 
+    tau = jnp.broadcast_to(jnp.asarray(temperature, jnp.float32), (episodes,))
+    hot_div = jnp.where(tau > 0, tau, 1.0)[:, None]  # 0: argmax (the divisor is unused)
+
     def body(carry, k):
         states = carry
         obs, logits, vals = _per_episode(env, act, states)
         a = jnp.argmax(logits, -1)
         if not greedy:
-            tau = jnp.broadcast_to(jnp.asarray(temperature, logits.dtype), (episodes,))
-            hot = jax.random.categorical(k, logits / jnp.where(tau > 0, tau, 1.0)[:, None])
-            a = jnp.where(tau > 0, hot, a)
+            a = jnp.where(tau > 0, jax.random.categorical(k, logits / hot_div), a)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
         states = jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
         return states, (obs, a.astype(jnp.int32), logp, vals)
