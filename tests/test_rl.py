@@ -264,6 +264,11 @@ def test_policy_method_gives_checked_plans_on_unseen_problems(trained):
         assert plan.status == "feasible" and jaxlns.check_plan(p, plan).valid
         assert plan.stats["samples"] == 32 and plan.stats["refined"]
         assert plan.objective <= plan.stats["policy_objective"] * (1 + 1e-9)
+        # the samples are batched-lns's first stage; its times count from the policy's start
+        first = plan.stats["stages"][0]
+        assert first["stage"] == "warm" and first["incumbent"] == plan.stats["policy_objective"]
+        assert first["start_s"] >= plan.stats["sample_s"]
+        assert plan.stats["history"][0][0] >= first["start_s"]
         raw = jaxlns.solve(p, "policy", time_limit=20, policy=str(path), samples=32,
                            refine=False)
         assert raw.status == "feasible" and jaxlns.check_plan(p, raw).valid
@@ -272,6 +277,15 @@ def test_policy_method_gives_checked_plans_on_unseen_problems(trained):
         jaxlns.solve(jaxlns.generate("simple", seed=0, T=T), "policy", policy=str(path))
     with pytest.raises(ValueError, match="checkpoint"):
         jaxlns.solve(jaxlns.generate("average", seed=0, T=T), "policy")
+
+
+def test_warm_starts_greedy_first_then_most_often_sampled():
+    from jaxlns.rl.policy import _by_frequency
+
+    r = np.array([[0, 0], [1, 1], [2, 2], [1, 1], [3, 3], [2, 2], [1, 1], [0, 0]])
+    got = [tuple(a) for a in _by_frequency(r)]
+    assert got == [(0, 0), (1, 1), (2, 2), (3, 3)]
+    assert [tuple(a) for a in _by_frequency(r[1:])] == [(1, 1), (2, 2), (3, 3), (0, 0)]
 
 
 def test_sampling_temperatures(trained, bank):

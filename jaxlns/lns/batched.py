@@ -97,13 +97,20 @@ def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
             problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
 
 
+def compile_in_background(problem: Problem, batch: int = 64, **options) -> threading.Event:
+    """Start compiling the batched solver for ``problem``'s shape at ``batch`` (and the
+    batched-solver ``options``) in a background thread, unless this process has compiled it
+    or is compiling it; the event is set when it is ready. A search started before then
+    evaluates on Clarabel meanwhile."""
+    return _Search(problem, batch, np.random.default_rng(0), options).ready
+
+
 def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
                   **options) -> bool:
-    """Block until the batched solver is compiled for ``problem``'s shape at ``batch`` (and
-    the batched-solver ``options``), starting that compilation if no search has; False if
-    ``timeout`` seconds pass first. A search started before then runs on Clarabel while it
-    waits, so benchmarks of warm latency call this first."""
-    return _Search(problem, batch, np.random.default_rng(0), options).ready.wait(timeout)
+    """Block until the batched solver is compiled for ``problem``'s shape (see
+    :func:`compile_in_background`); False if ``timeout`` seconds pass first. Benchmarks of
+    warm latency call this first."""
+    return compile_in_background(problem, batch, **options).wait(timeout)
 
 
 class _Search:
@@ -460,6 +467,8 @@ def solve(problem: Problem, req) -> Plan:
                 stage_log.append({"stage": name, "start_s": clock.elapsed(), "rounds": rounds,
                                   "qps": search.qps})
                 search.evaluate(cands, out_of_time, take)
+                # the incumbent once the stage's candidates are evaluated, before its search
+                stage_log[-1]["incumbent"] = inc.objective if inc.found else None
                 converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True

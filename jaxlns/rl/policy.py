@@ -1,9 +1,10 @@
 """The ``policy`` planning method: a trained policy samples ``samples`` region sequences (plus
-its greedy one) for the problem, the batched JAX QP solver evaluates them all in one call, and
-the best few become the warm starts of ``batched-lns``, which refines them and certifies the
+its greedy one) for the problem in one rollout, and they become the warm starts of
+``batched-lns``, which evaluates them in its batches, searches from the best and certifies the
 result (Clarabel + warm-started MIQP) in the time left.
 
-Also :func:`sample_plans`, the policy alone (no refinement), which the benchmark uses.
+Also :func:`sample_sequences` (the rollout alone) and :func:`sample_plans` (the policy alone:
+every sample solved, no refinement), which the benchmark uses.
 """
 
 from __future__ import annotations
@@ -89,27 +90,39 @@ class Samples(NamedTuple):
     seconds: float
 
 
-def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
-                 chunk: int = 64, temperatures=TEMPERATURES) -> Samples:
-    """The policy's greedy sequence and ``samples`` sampled ones, each solved by
-    :func:`jaxlns.solve_fixed_batch` (each distinct sequence once, ``chunk`` per call: 64 is
-    batched-lns's batch, so the compilation serves both). The samples are split evenly over
-    ``temperatures`` (a float or a sequence of floats > 0): a policy trained to
-    near-determinism (PPO often is) still proposes varied sequences at 4, while those at 1
-    follow it. Raises :class:`PolicyError` for an unusable checkpoint."""
-    from jaxlns.qp.batched import solve_fixed_batch
-
-    t0 = time.perf_counter()
+def _temperatures(temperatures) -> tuple[float, ...]:
     temps = tuple(float(t) for t in np.atleast_1d(temperatures))
     if not temps or not all(np.isfinite(t) and t > 0 for t in temps):
         raise ValueError(f"temperatures must be positive numbers, got {temperatures!r}")
+    return temps
+
+
+def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
+                     temperatures=TEMPERATURES) -> np.ndarray:
+    """``(1 + samples, n_assign)`` assignments: the policy's greedy sequence, then
+    ``samples`` sampled ones split evenly over ``temperatures`` (a float or a sequence of
+    floats > 0), drawn in one rollout; none is solved here. Raises :class:`PolicyError` for
+    an unusable checkpoint."""
+    temps = _temperatures(temperatures)
     pol = load_policy(policy)
     _compatible(pol, problem, str(policy))
     n_pad = int(pol.meta.get("n_regions", problem.n_regions))
     ecfg, env = E.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
-    regions = np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
-                                 jax.random.PRNGKey(seed), temps))
+    return np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
+                              jax.random.PRNGKey(seed), temps))
+
+
+def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
+                 chunk: int = 64, temperatures=TEMPERATURES) -> Samples:
+    """:func:`sample_sequences`, each solved by :func:`jaxlns.solve_fixed_batch` (each
+    distinct sequence once, ``chunk`` per call: 64 is batched-lns's batch, so the
+    compilation serves both). A policy trained to near-determinism (PPO often is) still
+    proposes varied sequences at temperature 4, while those at 1 follow it."""
+    from jaxlns.qp.batched import solve_fixed_batch
+
+    t0 = time.perf_counter()
+    regions = sample_sequences(problem, policy, samples, seed, temperatures)
     # the samples repeat (a trained policy is sharp: often a fifth are distinct): each
     # distinct sequence is solved once, padded to whole chunks so that the compiled shape
     # does not depend on how many there are
@@ -121,12 +134,23 @@ def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 
     return Samples(regions, obj, time.perf_counter() - t0)
 
 
+def _by_frequency(regions: np.ndarray) -> list[np.ndarray]:
+    """The distinct sequences, the greedy one (row 0) first, then the most often sampled."""
+    uniq, first, counts = np.unique(regions, axis=0, return_index=True, return_counts=True)
+    order = sorted(range(len(uniq)), key=lambda i: (first[i] != 0, -counts[i], first[i]))
+    return [uniq[i] for i in order]
+
+
 def solve(problem: Problem, req) -> Plan:
     """``req.options``: ``samples`` (default 256), ``temperatures`` (default 1 and 4: see
-    :func:`sample_plans`), ``warm`` (how many of the best distinct sampled assignments seed
-    batched-lns, default 8), ``refine`` (default True; False returns the best sample), and
-    batched-lns options (``warm_first`` defaults to True here: the local search starts from
-    the policy's samples, batched-lns's own global sample comes after it)."""
+    :func:`sample_sequences`), ``refine`` (default True; False returns the best sample),
+    ``warm`` (at most this many distinct samples seed batched-lns, default all), and
+    batched-lns options. Refined, every distinct sample (the greedy one first, then the most
+    often sampled) is a warm start of batched-lns with ``warm_first`` (its local search
+    starts from the best of them; its own global sample comes after): batched-lns evaluates
+    them in its batches, or with Clarabel while its batch compiles in the background, which
+    starts before the sampling, so a fresh process does not wait for it."""
+    from jaxlns.lns import batched
     from jaxlns.lns.common import Clock
 
     if req.policy is None:
@@ -134,44 +158,44 @@ def solve(problem: Problem, req) -> Plan:
     clock = Clock(req.time_limit)
     opts = dict(req.options)
     samples = int(opts.pop("samples", 256))
-    n_warm = int(opts.pop("warm", 8))
     refine = bool(opts.pop("refine", True))
-    temps = opts.pop("temperatures", TEMPERATURES)
-    s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
-    order = np.argsort(s.objective, kind="stable")
-    seen, warm = set(), []
-    for i in order:
-        if not np.isfinite(s.objective[i]) or len(warm) >= n_warm:
-            break
-        key = s.regions[i].tobytes()
-        if key not in seen:
-            seen.add(key)
-            warm.append(s.regions[i])
-    stats = {"policy": str(req.policy), "samples": samples, "sample_s": s.seconds,
-             "samples_feasible": int(np.isfinite(s.objective).sum()),
-             "policy_objective": float(s.objective[order[0]])
-             if np.isfinite(s.objective[order[0]]) else None,
-             "greedy_objective": float(s.objective[0]) if np.isfinite(s.objective[0]) else None}
-    if not refine or clock.left() < 0.5:
-        if not warm:
+    n_warm = opts.pop("warm", None)
+    temps = _temperatures(opts.pop("temperatures", TEMPERATURES))
+    stats = {"policy": str(req.policy), "samples": samples}
+    if not refine:
+        s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
+        i = int(np.argmin(s.objective))
+        stats.update(sample_s=s.seconds, samples_feasible=int(np.isfinite(s.objective).sum()),
+                     policy_objective=float(s.objective[i])
+                     if np.isfinite(s.objective[i]) else None,
+                     greedy_objective=float(s.objective[0])
+                     if np.isfinite(s.objective[0]) else None)
+        if not np.isfinite(s.objective[i]):
             return Plan("", "policy", "no_solution", stats=stats)
         from jaxlns.qp.reference import solve_fixed
 
-        r = solve_fixed(problem, warm[0])
+        r = solve_fixed(problem, s.regions[i])
         if r.status != "optimal":
             return Plan("", "policy", "no_solution", stats=stats)
-        return Plan("", "policy", "feasible", r.objective, None, warm[0], r.x, r.u,
+        return Plan("", "policy", "feasible", r.objective, None, s.regions[i], r.x, r.u,
                     stats=dict(stats, refined=False))
-    from jaxlns.lns import batched
     from jaxlns.solve import SolveRequest
 
-    # the local search starts from the policy's best; batched-lns's own global sample follows
+    t0 = time.perf_counter()
+    warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
+    ready = batched.compile_in_background(problem, int(opts.get("batch", 64)), **opts)
+    warm = warm if n_warm is None else warm[: max(1, int(n_warm))]
+    stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm),
+                 batch_compiled_before_search=ready.is_set())
+    offset = clock.elapsed()  # batched-lns's times count from its own start: shift them
     sub = SolveRequest(time_limit=clock.left(), seed=req.seed, regions=req.regions,
                        progress=req.progress,
                        options=dict({"warm_first": True}, **opts, warm=warm))
     plan = batched.solve(problem, sub)
-    hist = [(t + s.seconds, v) for t, v in plan.stats.get("history", [])]
-    if stats["policy_objective"] is not None:
-        hist.insert(0, (s.seconds, stats["policy_objective"]))
-    return plan.replace(method="policy", stats=dict(plan.stats, **stats, refined=True,
-                                                   history=hist))
+    st = dict(plan.stats)
+    st["history"] = [(t + offset, v) for t, v in st.get("history", [])]
+    st["stages"] = [dict(g, start_s=g["start_s"] + offset) for g in st.get("stages", [])]
+    # the best of the policy's samples (and of ``regions``, when given): the warm stage's
+    warm_stage = next((g for g in st["stages"] if g["stage"] == "warm"), {})
+    stats["policy_objective"] = warm_stage.get("incumbent")
+    return plan.replace(method="policy", stats=dict(st, **stats, refined=True))
