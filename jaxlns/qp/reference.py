@@ -16,6 +16,7 @@ Clarabel proves infeasibility with a certificate; that is reported as ``status="
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import clarabel
@@ -113,6 +114,20 @@ def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
     return sp.vstack([S, -S]), np.concatenate([L, L])
 
 
+@functools.lru_cache(maxsize=16)
+def _fixed_parts(problem: Problem):
+    """What does not depend on the assignment: the cost, the dynamics and the bounds (kept
+    per problem object, which hashes by identity: the dynamics rows were two thirds of the
+    assembly time of a T=50 QP)."""
+    T, nx = problem.T, problem.nx
+    P = sp.block_diag(
+        [sp.csr_matrix((T * nx, T * nx)), sp.kron(sp.eye(T), 2.0 * problem.R)], format="csc"
+    )
+    G, g = _dynamics_rows(problem)
+    Bd, bd = _bound_rows(problem)
+    return P, G.tocsr(), g, Bd.tocsr(), bd
+
+
 def build_qp(problem: Problem, regions) -> BuiltQP:
     """Clarabel data ``min 1/2 v'Pv  s.t.  A v + s = b, s in cones`` for one assignment."""
     regions = np.asarray(regions, int)
@@ -123,13 +138,9 @@ def build_qp(problem: Problem, regions) -> BuiltQP:
         )
     if np.any((regions < 0) | (regions >= problem.n_regions)):
         raise ValueError(f"regions must lie in 0..{problem.n_regions - 1}")
+    P, G, g, Bd, bd = _fixed_parts(problem)
     T, nx, nu = problem.T, problem.nx, problem.nu
-    P = sp.block_diag(
-        [sp.csr_matrix((T * nx, T * nx)), sp.kron(sp.eye(T), 2.0 * problem.R)], format="csc"
-    )
-    G, g = _dynamics_rows(problem)
     H, h = _region_rows(problem, regions)
-    Bd, bd = _bound_rows(problem)
     A = sp.vstack([G, H, Bd], format="csc")
     b = np.concatenate([g, h, bd])
     cones = [clarabel.ZeroConeT(G.shape[0]), clarabel.NonnegativeConeT(H.shape[0] + Bd.shape[0])]
