@@ -348,10 +348,11 @@ def load_checkpoint(path: str | Path, family: str | None = None,
     # the parameters must have exactly the shapes of the recorded network
     n_feat, n_glob = meta["features"]
     N = int(meta.get("n_regions", 8))
-    obs = E.Obs(regions=jnp.zeros((N, n_feat)), glob=jnp.zeros(n_glob),
-                adj=jnp.ones((N, N), bool), valid=jnp.ones(N, bool), mask=jnp.ones(N, bool))
-    # shapes only (no computation: an eager init took ~3.5 s in a fresh process)
-    want = jax.eval_shape(functools.partial(init_params, rec), jax.random.PRNGKey(0), obs)
+    # shapes only, no computation (an eager init took ~3.5 s in a fresh process)
+    sds = jax.ShapeDtypeStruct
+    obs = E.Obs(regions=sds((N, n_feat), jnp.float32), glob=sds((n_glob,), jnp.float32),
+                adj=sds((N, N), bool), valid=sds((N,), bool), mask=sds((N,), bool))
+    want = jax.eval_shape(functools.partial(init_params, rec), sds((2,), jnp.uint32), obs)
     got = blob.get("params")
     shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
     try:
