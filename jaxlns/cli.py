@@ -507,6 +507,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
+    from jaxlns.lns import compile_cache
+
+    # the process ends with its command: a background compilation it cannot finish is lost
+    compile_cache.EXITS_AFTER_SOLVE = True
     code = main()
     # leave at once: a background JAX compilation (batched-lns starts one) must not hold the
     # process after the plan is written

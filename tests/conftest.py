@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# the CLI runs of the tests leave no compiling children behind (tests/test_compile_cache.py
+# turns them on where it tests them)
+os.environ.setdefault("JAXLNS_PRECOMPILE", "0")
 
 DATA = Path(__file__).parent / "data"
 

@@ -29,6 +29,7 @@ import networkx as nx
 import numpy as np
 
 from jaxlns.graph import path_to_assignment, random_path, region_graph, simple_paths
+from jaxlns.lns import compile_cache
 from jaxlns.lns.common import Clock, Incumbent, Progress
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
@@ -116,9 +117,8 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
-    def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict):
-        from jaxlns.qp.batched import solve_fixed_batch
-
+    def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict,
+                 time_limit: float | None = None):
         self.p = problem
         self.K = problem.n_assign
         self.batch = batch
@@ -126,7 +126,6 @@ class _Search:
         self.seen: dict[bytes, float] = {}
         self.qps = 0
         self.G = region_graph(problem)
-        self._solve = solve_fixed_batch
         self._opts = {k: v for k, v in options.items() if k in _BATCH_OPTION_NAMES}
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
@@ -139,11 +138,21 @@ class _Search:
                 self.ready.set()
             elif self._key in _COMPILING:  # an earlier search is compiling it: share its wait
                 self.ready = _COMPILING[self._key]
+            elif not compile_cache.worth_compiling(self._key, time_limit):
+                # a short run of a process that exits after it, on a shape not yet in the
+                # persistent cache: Clarabel keeps the CPU, a detached child compiles
+                self.ready = threading.Event()
+                compile_cache.precompile_detached(self._key, problem, batch, self._opts)
             else:
                 self.ready = _COMPILING[self._key] = threading.Event()
                 # not a daemon: a daemon thread inside XLA at interpreter exit aborts the
                 # process
                 threading.Thread(target=self._compile, daemon=False).start()
+
+    def _solve(self, *args, **kwargs):
+        from jaxlns.qp.batched import solve_fixed_batch  # imports JAX (1.3 s, once)
+
+        return solve_fixed_batch(*args, **kwargs)
 
     def _compile(self) -> None:
         try:
@@ -157,6 +166,7 @@ class _Search:
         with _LOCK:
             _COMPILED.add(self._key)
             _COMPILING.pop(self._key, None)
+        compile_cache.mark_cached(self._key)
         self.ready.set()
 
     def _evaluate_one(self, a: np.ndarray):
@@ -372,7 +382,7 @@ def solve(problem: Problem, req) -> Plan:
     batch = int(opts.get("batch", 64))
     pool_n = int(opts.get("pool", 4))
     certify = bool(opts.get("certify", True))
-    search = _Search(problem, batch, rng, opts)
+    search = _Search(problem, batch, rng, opts, time_limit=req.time_limit)
     inc = Incumbent(t0=clock.t0)
     best: list[tuple[float, Candidate]] = []
     bar = Progress(req.progress, "batched-lns", req.time_limit)

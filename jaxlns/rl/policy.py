@@ -148,8 +148,8 @@ def solve(problem: Problem, req) -> Plan:
     batched-lns options. Refined, every distinct sample (the greedy one first, then the most
     often sampled) is a warm start of batched-lns with ``warm_first`` (its local search
     starts from the best of them; its own global sample comes after): batched-lns evaluates
-    them in its batches, or with Clarabel while its batch compiles in the background, which
-    starts before the sampling, so a fresh process does not wait for it."""
+    them in its batches, or with Clarabel while its batch compiles in the background, so a
+    fresh process does not wait for the compilation."""
     from jaxlns.lns import batched
     from jaxlns.lns.common import Clock
 
@@ -183,10 +183,8 @@ def solve(problem: Problem, req) -> Plan:
 
     t0 = time.perf_counter()
     warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
-    ready = batched.compile_in_background(problem, int(opts.get("batch", 64)), **opts)
     warm = warm if n_warm is None else warm[: max(1, int(n_warm))]
-    stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm),
-                 batch_compiled_before_search=ready.is_set())
+    stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm))
     offset = clock.elapsed()  # batched-lns's times count from its own start: shift them
     sub = SolveRequest(time_limit=clock.left(), seed=req.seed, regions=req.regions,
                        progress=req.progress,

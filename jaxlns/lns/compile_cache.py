@@ -1,0 +1,144 @@
+"""When a short-lived process should compile the batched solver, and the compilation that
+carries on after it (host side: files and a child process, no JAX here).
+
+JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 1.5 s
+when JAX's persistent cache (the CLI keeps one) already holds it. A ``jaxlns solve`` that
+leaves before its background compilation is done loses that work (the cache is written only
+when the compilation ends), and meanwhile the compilation halves what Clarabel evaluates:
+measured on fresh hard T=50 shapes at ``--time-limit 5``, 80-226 candidates instead of
+429-503. So a process that exits after its solve (:data:`EXITS_AFTER_SOLVE`, set by the CLI)
+compiles only when the time limit leaves room for it: :data:`MIN_LIMIT_S`, or
+:data:`MIN_LIMIT_CACHED_S` when the shape is known to be cached (a marker written beside JAX's
+cache after each compilation). Otherwise Clarabel has the CPU, and, for a shape not cached
+yet, a detached child at the lowest priority (``nice 19``, one at a time) compiles it for the
+next run. ``JAXLNS_PRECOMPILE=0`` turns the child off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from importlib import metadata
+
+#: set by the CLI: the process ends when its solve does, so an unfinished compilation is lost
+EXITS_AFTER_SOLVE = False
+#: a limit this long leaves a cold compilation (5-10 s alone, over 8 s beside Clarabel on
+#: 2 cores) time to pay off within the run
+MIN_LIMIT_S = 20.0
+#: the same when the persistent cache holds the shape: importing JAX, tracing and loading
+#: take ~3 s beside Clarabel; at 5 s (3.5 s of search) they had not finished, at 7 s the
+#: search ended as well as Clarabel alone, at 10 s 1 s sooner
+MIN_LIMIT_CACHED_S = 7.0
+
+
+def _dir() -> str | None:
+    """Where the markers live: beside JAX's persistent cache, None when there is none."""
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    return None if not cache else os.path.normpath(cache) + "-shapes"
+
+
+def _name(key: tuple) -> str:
+    try:
+        versions = (metadata.version("jax"), metadata.version("jaxlib"))
+    except metadata.PackageNotFoundError:  # pragma: no cover
+        versions = ()
+    return hashlib.sha1(repr((key, versions)).encode()).hexdigest()
+
+
+def is_cached(key: tuple) -> bool:
+    d = _dir()
+    return d is not None and os.path.exists(os.path.join(d, _name(key)))
+
+
+def mark_cached(key: tuple) -> None:
+    """Record that JAX's persistent cache now holds the compilation of ``key``."""
+    d = _dir()
+    if d is None:
+        return
+    try:
+        os.makedirs(d, exist_ok=True)
+        with open(os.path.join(d, _name(key)), "w") as f:
+            f.write(repr(key) + "\n")
+    except OSError:
+        pass
+
+
+def worth_compiling(key: tuple, time_limit: float | None) -> bool:
+    """Whether a search with ``time_limit`` should compile the batched solver now."""
+    if not EXITS_AFTER_SOLVE or time_limit is None or time_limit >= MIN_LIMIT_S:
+        return True
+    return time_limit >= MIN_LIMIT_CACHED_S and is_cached(key)
+
+
+def _lock_path(d: str) -> str:
+    return os.path.join(d, "precompile.lock")
+
+
+def _try_lock(d: str):
+    """An open file holding the child's lock, or None if another child holds it."""
+    import fcntl
+
+    os.makedirs(d, exist_ok=True)
+    f = open(_lock_path(d), "a")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        return None
+    return f
+
+
+def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
+    """Start the detached child that compiles ``problem``'s shape (``key``) into the
+    persistent cache, unless that is off, impossible (no cache), done already or another
+    child is busy; True if started."""
+    d = _dir()
+    if d is None or os.environ.get("JAXLNS_PRECOMPILE", "1") == "0" or is_cached(key):
+        return False
+    try:
+        args = json.dumps({"batch": int(batch), "options": options})
+        held = _try_lock(d)
+        if held is None:  # a child is compiling another shape: no second one
+            return False
+        held.close()
+        from jaxlns.problem import save_problem
+
+        fd, path = tempfile.mkstemp(prefix="problem-", suffix=".json", dir=d)
+        os.close(fd)
+        save_problem(problem, path)
+        subprocess.Popen([sys.executable, "-m", "jaxlns.lns.compile_cache", path, args],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+        return True
+    except (OSError, TypeError, ValueError):
+        return False
+
+
+def _child(path: str, args: str) -> None:
+    os.nice(19)
+    d = _dir()
+    held = _try_lock(d) if d else None
+    try:
+        if held is None:
+            return
+        from jaxlns.lns.batched import wait_compiled
+        from jaxlns.problem import load_problem
+
+        problem = load_problem(path)
+        a = json.loads(args)
+        wait_compiled(problem, a["batch"], timeout=1800.0, **a["options"])
+    finally:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1], sys.argv[2])
+    sys.stdout.flush()
+    os._exit(0)  # the compilation thread has finished (or failed): nothing left to wait for

@@ -1,0 +1,56 @@
+"""When a process that exits after its solve (the CLI) compiles the batched solver, and the
+detached child that compiles a shape for the next run (jaxlns/lns/compile_cache.py)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jaxlns
+from jaxlns.lns import compile_cache as CC
+from jaxlns.lns.batched import _shape_key
+from tests._reliability import cli_subprocess
+
+
+def test_worth_compiling_rules(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    a = _shape_key(jaxlns.generate("simple", seed=0, T=20), 64, {})
+    b = _shape_key(jaxlns.generate("simple", seed=0, T=21), 64, {})
+    monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", False)  # a notebook, a benchmark: always
+    assert CC.worth_compiling(a, 1.0) and CC.worth_compiling(a, None)
+    monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", True)
+    assert not CC.worth_compiling(a, 5.0) and not CC.worth_compiling(a, 10.0)
+    assert CC.worth_compiling(a, CC.MIN_LIMIT_S)
+    CC.mark_cached(a)
+    assert CC.is_cached(a) and not CC.is_cached(b)
+    assert CC.worth_compiling(a, CC.MIN_LIMIT_CACHED_S) and not CC.worth_compiling(b, 10.0)
+    assert not CC.worth_compiling(a, CC.MIN_LIMIT_CACHED_S - 1)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")  # no persistent cache: nothing is cached
+    assert not CC.is_cached(a) and not CC.precompile_detached(b, None, 64, {})
+
+
+def test_a_short_cli_run_leaves_the_compilation_to_a_child(tmp_path):
+    """A 3 s ``jaxlns solve`` on a shape never compiled evaluates everything with Clarabel
+    (no compilation competing with it), and a detached child then compiles the shape into the
+    persistent cache and marks it, so the next run knows it is cached."""
+    cache = tmp_path / "jax"
+    # (an in-process CLI test may have set JAX_COMPILATION_CACHE_DIR, which would win)
+    env = {"JAXLNS_CACHE_DIR": str(cache), "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAXLNS_PRECOMPILE": "1"}
+    prob, out = tmp_path / "p.json", tmp_path / "r.json"
+    jaxlns.save_problem(jaxlns.generate("simple", seed=3, T=23), prob)
+    r = cli_subprocess("solve", prob, "--method", "batched-lns", "--time-limit", "3",
+                       "--quiet", "--out", out, env=env)
+    assert r.returncode == 0, r.stderr
+    st = json.loads(out.read_text())["stats"]
+    assert st["qps_evaluated"] > 0 and st["qps_by_clarabel_while_compiling"] == st["qps_evaluated"]
+    marks = cache.parent / "jax-shapes"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        names = {p.name for p in marks.iterdir()} if marks.exists() else set()
+        done = [n for n in names if len(n) == 40]
+        if done and not any(n.startswith("problem-") for n in names):
+            break
+        time.sleep(0.5)
+    assert len(done) == 1, names
+    assert any(cache.iterdir())  # JAX's persistent cache holds the compilation
