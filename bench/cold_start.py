@@ -1,7 +1,8 @@
 """Fresh-process planning, the way a user runs the CLI: ``jaxlns solve`` in a new process per
 problem, for batched-lns and for the policy method, with JAX's persistent compilation cache
 already holding the problem's shapes (one untimed run of each method first; the very first run
-on a machine compiles and is slower). Records the process's wall time and, from the plan's
+on a machine compiles and is slower; a short run leaves the compilation to a detached child,
+which this waits for). Records the process's wall time and, from the plan's
 history, when its first plan came and when it first reached batched-lns's final objective,
 counted from the process's start.
 
@@ -27,6 +28,9 @@ from pathlib import Path
 
 import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
+
+from jaxlns.cli import _compilation_cache
+from jaxlns.lns import compile_cache
 
 OUT = Path(__file__).parent / "results"
 METHODS = ("batched-lns", "policy")
@@ -56,6 +60,7 @@ def main():
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
+    _compilation_cache()  # the CLI's cache location, where the children's lock lives
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -66,6 +71,8 @@ def main():
                             str(prob)], check=True, stdout=subprocess.DEVNULL)
             for m in METHODS:  # fill the persistent cache for this shape
                 run(prob, m, args.policy, 4.0, tmp / "warmup.json")
+            # a 4 s run leaves the batched solver's compilation to a detached child: wait
+            assert compile_cache.wait_for_child(), "the precompiling child did not finish"
             row = {"problem": prob.stem, "T": args.T}
             for m in METHODS:
                 row[m] = run(prob, m, args.policy, args.time_limit, tmp / f"{m}.json")

@@ -25,6 +25,12 @@ def test_worth_compiling_rules(monkeypatch, tmp_path):
     assert CC.is_cached(a) and not CC.is_cached(b)
     assert CC.worth_compiling(a, CC.MIN_LIMIT_CACHED_S) and not CC.worth_compiling(b, 10.0)
     assert not CC.worth_compiling(a, CC.MIN_LIMIT_CACHED_S - 1)
+    monkeypatch.setenv("JAXLNS_COMPILE", "always")
+    assert CC.worth_compiling(b, 1.0)
+    monkeypatch.setenv("JAXLNS_COMPILE", "never")
+    monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", False)
+    assert not CC.worth_compiling(a, None)
+    monkeypatch.delenv("JAXLNS_COMPILE")
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")  # no persistent cache: nothing is cached
     assert not CC.is_cached(a) and not CC.precompile_detached(b, None, 64, {})
 

@@ -11,7 +11,8 @@ compiles only when the time limit leaves room for it: :data:`MIN_LIMIT_S`, or
 :data:`MIN_LIMIT_CACHED_S` when the shape is known to be cached (a marker written beside JAX's
 cache after each compilation). Otherwise Clarabel has the CPU, and, for a shape not cached
 yet, a detached child at the lowest priority (``nice 19``, one at a time) compiles it for the
-next run. ``JAXLNS_PRECOMPILE=0`` turns the child off.
+next run. ``JAXLNS_PRECOMPILE=0`` turns the child off; ``JAXLNS_COMPILE=always`` (the
+behaviour before this module) or ``never`` overrides the rule.
 """
 
 from __future__ import annotations
@@ -68,7 +69,11 @@ def mark_cached(key: tuple) -> None:
 
 
 def worth_compiling(key: tuple, time_limit: float | None) -> bool:
-    """Whether a search with ``time_limit`` should compile the batched solver now."""
+    """Whether a search with ``time_limit`` should compile the batched solver now
+    (``JAXLNS_COMPILE=always`` or ``never`` overrides the rule, in any process)."""
+    force = os.environ.get("JAXLNS_COMPILE", "auto")
+    if force in ("always", "never"):
+        return force == "always"
     if not EXITS_AFTER_SOLVE or time_limit is None or time_limit >= MIN_LIMIT_S:
         return True
     return time_limit >= MIN_LIMIT_CACHED_S and is_cached(key)
@@ -90,6 +95,25 @@ def _try_lock(d: str):
         f.close()
         return None
     return f
+
+
+def wait_for_child(timeout: float = 600.0) -> bool:
+    """Block until no detached child is compiling (benchmarks call this between runs, so a
+    run does not start beside one); False if ``timeout`` seconds pass first."""
+    import time
+
+    d = _dir()
+    if d is None:
+        return True
+    deadline = time.monotonic() + timeout
+    while True:
+        held = _try_lock(d)
+        if held is not None:
+            held.close()
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.2)
 
 
 def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:

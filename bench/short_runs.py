@@ -1,0 +1,77 @@
+"""Short CLI runs on shapes never compiled: does the background compilation pay? ``jaxlns
+solve --method batched-lns --time-limit S`` in a fresh process with an empty persistent cache,
+once with ``JAXLNS_COMPILE=always`` (compile beside Clarabel: the behaviour before session 6)
+and once with the default rule (a short run leaves the compilation to a detached child; the
+child is off here, so nothing runs beside the next measurement). Alternated per problem.
+
+    python bench/short_runs.py [--family hard] [--seeds 0 1 2 3 4 5] [--T 50] [--time-limit 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).parent / "results"
+
+
+def solve(prob: Path, limit: float, mode: str, tmp: Path) -> dict:
+    cache = Path(tempfile.mkdtemp(dir=tmp))  # empty: the shape is new
+    env = dict(os.environ, JAXLNS_CACHE_DIR=str(cache), JAX_COMPILATION_CACHE_DIR=str(cache),
+               JAXLNS_PRECOMPILE="0", JAXLNS_COMPILE=mode)
+    out = tmp / "plan.json"
+    subprocess.run([sys.executable, "-m", "jaxlns", "solve", str(prob), "--method",
+                    "batched-lns", "--time-limit", str(limit), "--quiet", "--out", str(out)],
+                   check=True, env=env, stdout=subprocess.DEVNULL)
+    plan = json.loads(out.read_text())
+    st = plan["stats"]
+    return dict(objective=plan["objective"], runtime_s=plan["runtime_s"],
+                qps=st["qps_evaluated"], qps_clarabel=st["qps_by_clarabel_while_compiling"])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--family", default="hard")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(6)))
+    ap.add_argument("--T", type=int, default=50)
+    ap.add_argument("--time-limit", type=float, default=5.0)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for i, seed in enumerate(args.seeds):
+            prob = tmp / f"{args.family}-s{seed}.json"
+            subprocess.run([sys.executable, "-m", "jaxlns", "generate", "--family",
+                            args.family, "--seed", str(seed), "--T", str(args.T), "--out",
+                            str(prob)], check=True, stdout=subprocess.DEVNULL)
+            order = ("always", "auto") if i % 2 == 0 else ("auto", "always")
+            row = {"problem": prob.stem, "T": args.T}
+            for mode in order:
+                row[mode] = solve(prob, args.time_limit, mode, tmp)
+            rows.append(row)
+            a, b = row["always"], row["auto"]
+            print(f"{prob.stem}: compile beside Clarabel {a['objective']:.4f} ({a['qps']} QPs, "
+                  f"{a['qps_clarabel']} by Clarabel) | default {b['objective']:.4f} "
+                  f"({b['qps']} QPs)", flush=True)
+    ratio = [r["auto"]["objective"] / r["always"]["objective"] for r in rows]
+    qps = [r["auto"]["qps"] / max(r["always"]["qps"], 1) for r in rows]
+    summary = dict(median_objective_ratio_default_to_compiling=float(np.median(ratio)),
+                   better=sum(x < 1 - 1e-9 for x in ratio), worse=sum(x > 1 + 1e-9 for x in ratio),
+                   median_qps_ratio=float(np.median(qps)))
+    print(json.dumps(summary, indent=1))
+    OUT.mkdir(exist_ok=True)
+    (OUT / f"short_runs_{args.family}_T{args.T}_{args.time_limit:g}s.json").write_text(
+        json.dumps(dict(machine=f"{platform.machine()}, {os.cpu_count()}-core VM, JAX CPU",
+                        time_limit=args.time_limit, summary=summary, rows=rows), indent=1))
+
+
+if __name__ == "__main__":
+    main()
