@@ -30,6 +30,9 @@ def test_worth_compiling_rules(monkeypatch, tmp_path):
     monkeypatch.setenv("JAXLNS_COMPILE", "never")
     monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", False)
     assert not CC.worth_compiling(a, None)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    monkeypatch.setenv("JAXLNS_PRECOMPILE", "1")
+    assert not CC.precompile_detached(b, None, 64, {})  # "never" starts no child either
     monkeypatch.delenv("JAXLNS_COMPILE")
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")  # no persistent cache: nothing is cached
     assert not CC.is_cached(a) and not CC.precompile_detached(b, None, 64, {})

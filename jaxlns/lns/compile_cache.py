@@ -121,7 +121,8 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
     persistent cache, unless that is off, impossible (no cache), done already or another
     child is busy; True if started."""
     d = _dir()
-    if d is None or os.environ.get("JAXLNS_PRECOMPILE", "1") == "0" or is_cached(key):
+    if d is None or os.environ.get("JAXLNS_PRECOMPILE", "1") == "0" \
+            or os.environ.get("JAXLNS_COMPILE") == "never" or is_cached(key):
         return False
     try:
         args = json.dumps({"batch": int(batch), "options": options})
@@ -144,6 +145,7 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
 
 def _child(path: str, args: str) -> None:
     os.nice(19)
+    os.environ["JAXLNS_COMPILE"] = "always"  # this process is the compilation
     d = _dir()
     held = _try_lock(d) if d else None
     try:
