@@ -461,6 +461,10 @@ def _on_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+#: set by :func:`entry` (the ``jaxlns`` command): the process ends with its command
+_EXITS_AFTER_COMMAND = False
+
+
 def _compilation_cache() -> None:
     """JAX's persistent compilation cache: a second run of the same shape does not compile."""
     cache = os.environ.get("JAXLNS_CACHE_DIR") or os.path.join(
@@ -489,6 +493,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if _EXITS_AFTER_COMMAND and args.func in (cmd_solve, cmd_demo):
+            from jaxlns.lns import compile_cache
+
+            # one solve, then the process ends: a compilation it cannot finish is lost
+            # (train and experiment solve many times in one process and compile as the API)
+            compile_cache.EXITS_AFTER_SOLVE = True
         return args.func(args)
     except (BadInput, ProblemError) as e:
         print(f"jaxlns: error: {_one_line(str(e))}", file=sys.stderr)
@@ -507,10 +517,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    from jaxlns.lns import compile_cache
-
-    # the process ends with its command: a background compilation it cannot finish is lost
-    compile_cache.EXITS_AFTER_SOLVE = True
+    global _EXITS_AFTER_COMMAND
+    _EXITS_AFTER_COMMAND = True
     code = main()
     # leave at once: a background JAX compilation (batched-lns starts one) must not hold the
     # process after the plan is written
