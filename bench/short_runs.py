@@ -20,17 +20,23 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxlns.lns import compile_cache
+
 OUT = Path(__file__).parent / "results"
 
 
-def solve(prob: Path, limit: float, mode: str, tmp: Path) -> dict:
+def solve(prob: Path, limit: float, mode: str, tmp: Path, child: bool = False) -> dict:
     cache = Path(tempfile.mkdtemp(dir=tmp))  # empty: the shape is new
     env = dict(os.environ, JAXLNS_CACHE_DIR=str(cache), JAX_COMPILATION_CACHE_DIR=str(cache),
-               JAXLNS_PRECOMPILE="0", JAXLNS_COMPILE=mode)
+               JAXLNS_PRECOMPILE="1" if child else "0", JAXLNS_COMPILE=mode)
     out = tmp / "plan.json"
     subprocess.run([sys.executable, "-m", "jaxlns", "solve", str(prob), "--method",
                     "batched-lns", "--time-limit", str(limit), "--quiet", "--out", str(out)],
                    check=True, env=env, stdout=subprocess.DEVNULL)
+    if child:  # let the detached child finish before the next measurement
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+        assert compile_cache.wait_for_child(900)
+        del os.environ["JAX_COMPILATION_CACHE_DIR"]
     plan = json.loads(out.read_text())
     st = plan["stats"]
     return dict(objective=plan["objective"], runtime_s=plan["runtime_s"],
@@ -43,7 +49,11 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(6)))
     ap.add_argument("--T", type=int, default=50)
     ap.add_argument("--time-limit", type=float, default=5.0)
+    ap.add_argument("--with-child", action="store_true",
+                    help="the default arm with its detached compiling child on (as users run "
+                         "it), waited for after each run")
     args = ap.parse_args()
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -55,7 +65,8 @@ def main():
             order = ("always", "auto") if i % 2 == 0 else ("auto", "always")
             row = {"problem": prob.stem, "T": args.T}
             for mode in order:
-                row[mode] = solve(prob, args.time_limit, mode, tmp)
+                row[mode] = solve(prob, args.time_limit, mode, tmp,
+                                  child=args.with_child and mode == "auto")
             rows.append(row)
             a, b = row["always"], row["auto"]
             print(f"{prob.stem}: compile beside Clarabel {a['objective']:.4f} ({a['qps']} QPs, "
@@ -68,7 +79,8 @@ def main():
                    median_qps_ratio=float(np.median(qps)))
     print(json.dumps(summary, indent=1))
     OUT.mkdir(exist_ok=True)
-    (OUT / f"short_runs_{args.family}_T{args.T}_{args.time_limit:g}s.json").write_text(
+    tag = "_with_child" if args.with_child else ""
+    (OUT / f"short_runs_{args.family}_T{args.T}_{args.time_limit:g}s{tag}.json").write_text(
         json.dumps(dict(machine=f"{platform.machine()}, {os.cpu_count()}-core VM, JAX CPU",
                         time_limit=args.time_limit, summary=summary, rows=rows), indent=1))
 

@@ -139,7 +139,7 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
         return True
-    except (OSError, TypeError, ValueError):
+    except (OSError, TypeError, ValueError, ImportError):  # ImportError: no fcntl (Windows)
         return False
 
 
