@@ -176,6 +176,26 @@ def cmd_check(args) -> int:
     return EXIT_NO_PLAN
 
 
+def cmd_compile(args) -> int:
+    import time
+
+    from jaxlns.lns import batched, compile_cache
+    from jaxlns.problem import load_problem
+
+    os.environ["JAXLNS_COMPILE"] = "always"  # compiling is this command's purpose
+    problems = [load_problem(f) for f in args.problems]  # all read before any compiles
+    for f, problem in zip(args.problems, problems):
+        key = batched._shape_key(problem, args.batch, {})
+        was = compile_cache.is_cached(key)
+        t0 = time.perf_counter()
+        if not batched.wait_compiled(problem, args.batch, timeout=3600.0):
+            raise RuntimeError(f"{f}: the compilation did not finish in an hour")
+        print(f"{f}: T={problem.T}, {problem.n_regions} regions, {problem.safety} safety: "
+              f"{'in the cache, loaded' if was else 'compiled'} in "
+              f"{time.perf_counter() - t0:.1f} s", flush=True)
+    return EXIT_OK
+
+
 def cmd_plot(args) -> int:
     from jaxlns.plan import load_plan
     from jaxlns.plot import plot_problem, save_figure
@@ -354,6 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("problem", help="problem file")
     c.add_argument("result", help="plan file")
     c.set_defaults(func=cmd_check)
+
+    k = sub.add_parser("compile", help="compile the batched solver for problems' shapes",
+                       description="Compile the batched QP solver for each problem's shape "
+                       "into the persistent cache, in the foreground. A later `jaxlns solve` "
+                       "of that shape (or of any problem with the same T, region count, most "
+                       "facets per region and safety mode) then runs on it from 7 s of time "
+                       "limit up; without this, a solve under 20 s on a new shape evaluates "
+                       "with Clarabel and leaves the compilation to a background process.")
+    k.add_argument("problems", nargs="+", help="problem files")
+    k.add_argument("--batch", type=_int("--batch", 1), default=64,
+                   help="candidates per batched call (batched-lns's default 64)")
+    k.set_defaults(func=cmd_compile)
 
     pl = sub.add_parser("plot", help="draw a problem and plans as PNG",
                         description="Draw the regions, obstacles, region graph, start/goal "

@@ -63,3 +63,21 @@ def test_a_short_cli_run_leaves_the_compilation_to_a_child(tmp_path):
         time.sleep(0.5)
     assert len(done) == 1, names
     assert any(cache.iterdir())  # JAX's persistent cache holds the compilation
+
+
+def test_the_compile_command_fills_the_cache_ahead(tmp_path):
+    """``jaxlns compile`` compiles in the foreground and marks the shape; run again, it finds
+    the shape in the cache; a missing file is bad input before anything compiles."""
+    cache = tmp_path / "jax"
+    env = {"JAXLNS_CACHE_DIR": str(cache), "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAXLNS_COMPILE": "never"}  # overridden: compiling is the command's purpose
+    prob = tmp_path / "p.json"
+    jaxlns.save_problem(jaxlns.generate("simple", seed=4, T=19), prob)
+    r = cli_subprocess("compile", prob, env=env)
+    assert r.returncode == 0 and "compiled in" in r.stdout, r.stderr
+    marks = [p for p in (cache.parent / "jax-shapes").iterdir() if len(p.name) == 40]
+    assert len(marks) == 1
+    r = cli_subprocess("compile", prob, env=env)
+    assert r.returncode == 0 and "in the cache, loaded" in r.stdout, r.stderr
+    r = cli_subprocess("compile", prob, tmp_path / "missing.json", env=env)
+    assert r.returncode == 2 and "missing.json" in r.stderr
