@@ -182,7 +182,6 @@ def cmd_compile(args) -> int:
     from jaxlns.lns import batched, compile_cache
     from jaxlns.problem import load_problem
 
-    os.environ["JAXLNS_COMPILE"] = "always"  # compiling is this command's purpose
     problems = [load_problem(f) for f in args.problems]  # all read before any compiles
     for f, problem in zip(args.problems, problems):
         key = batched._shape_key(problem, args.batch, {})

@@ -98,20 +98,14 @@ def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
             problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
 
 
-def compile_in_background(problem: Problem, batch: int = 64, **options) -> threading.Event:
-    """Start compiling the batched solver for ``problem``'s shape at ``batch`` (and the
-    batched-solver ``options``) in a background thread, unless this process has compiled it
-    or is compiling it; the event is set when it is ready. A search started before then
-    evaluates on Clarabel meanwhile."""
-    return _Search(problem, batch, np.random.default_rng(0), options).ready
-
-
 def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
                   **options) -> bool:
-    """Block until the batched solver is compiled for ``problem``'s shape (see
-    :func:`compile_in_background`); False if ``timeout`` seconds pass first. Benchmarks of
-    warm latency call this first."""
-    return compile_in_background(problem, batch, **options).wait(timeout)
+    """Block until the batched solver is compiled for ``problem``'s shape at ``batch`` (and
+    the batched-solver ``options``), starting that compilation if no search has, whatever
+    the CLI's short-run rule (``jaxlns compile`` and the precompiling child call this);
+    False if ``timeout`` seconds pass first. A search started before then runs on Clarabel
+    while it waits, so benchmarks of warm latency call this first."""
+    return _Search(problem, batch, np.random.default_rng(0), options).ready.wait(timeout)
 
 
 class _Search:
@@ -119,6 +113,8 @@ class _Search:
 
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict,
                  time_limit: float | None = None):
+        """``time_limit``: the search's, for the CLI's short-run compile rule; None (no
+        search, only the compilation) always compiles."""
         self.p = problem
         self.K = problem.n_assign
         self.batch = batch
@@ -138,9 +134,10 @@ class _Search:
                 self.ready.set()
             elif self._key in _COMPILING:  # an earlier search is compiling it: share its wait
                 self.ready = _COMPILING[self._key]
-            elif not compile_cache.worth_compiling(self._key, time_limit):
-                # a short run of a process that exits after it, on a shape not yet in the
-                # persistent cache: Clarabel keeps the CPU, a detached child compiles
+            elif time_limit is not None \
+                    and not compile_cache.worth_compiling(self._key, time_limit):
+                # a search too short to gain from compiling in a process that exits after
+                # it: Clarabel keeps the CPU, a detached child compiles a shape not cached
                 self.ready = threading.Event()
                 compile_cache.precompile_detached(self._key, problem, batch, self._opts)
             else:

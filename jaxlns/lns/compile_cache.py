@@ -145,7 +145,6 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
 
 def _child(path: str, args: str) -> None:
     os.nice(19)
-    os.environ["JAXLNS_COMPILE"] = "always"  # this process is the compilation
     d = _dir()
     held = _try_lock(d) if d else None
     try:

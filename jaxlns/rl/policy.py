@@ -183,8 +183,8 @@ def solve(problem: Problem, req) -> Plan:
 
     t0 = time.perf_counter()
     warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
-    warm = warm if n_warm is None else warm[: max(1, int(n_warm))]
     stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm))
+    warm = warm if n_warm is None else warm[: max(1, int(n_warm))]
     offset = clock.elapsed()  # batched-lns's times count from its own start: shift them
     sub = SolveRequest(time_limit=clock.left(), seed=req.seed, regions=req.regions,
                        progress=req.progress,
