@@ -289,3 +289,28 @@ def path_to_assignment(problem: Problem, path, switch_times=None) -> np.ndarray:
     for j, r in enumerate(path):
         out[bounds[j] : bounds[j + 1]] = r
     return out
+
+
+def random_assignments(problem: Problem, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` test assignments, int (n, n_assign), in turn: a short region path with its
+    default switch times, one of them with random switch times, a random path
+    (:func:`random_path`) with random switch times, and a random jump between 2-4 regions
+    (mostly infeasible). For tests and benchmarks of the fixed-assignment solvers."""
+    paths = simple_paths(problem, max_paths=20)
+    out = []
+    for i in range(n):
+        kind = i % 4
+        if kind == 0 and paths:
+            out.append(path_to_assignment(problem, paths[i % len(paths)]))
+            continue
+        if kind == 1 and paths:
+            path = paths[rng.integers(len(paths))]
+        elif kind == 2:
+            path = random_path(problem, rng) or [int(rng.integers(problem.n_regions))]
+        else:
+            path = list(rng.integers(0, problem.n_regions, rng.integers(2, 5)))
+        k = min(len(path), problem.n_assign)
+        path = path[:k]
+        sw = np.sort(rng.choice(np.arange(1, problem.n_assign), k - 1, replace=False))
+        out.append(path_to_assignment(problem, path, sw if k > 1 else None))
+    return np.array(out)

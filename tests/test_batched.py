@@ -52,27 +52,9 @@ def _compare(problem, S, **options):
 
 
 def _random_assignments(problem, rng, n):
-    """Region paths from the overlap graph with default and random switch times, plus random
-    region jumps (mostly infeasible)."""
     from jaxlns import graph
 
-    paths = graph.simple_paths(problem, max_paths=20)
-    out = []
-    for i in range(n):
-        kind = i % 4
-        if kind == 0 and paths:
-            out.append(graph.path_to_assignment(problem, paths[i % len(paths)]))
-            continue
-        if kind == 1 and paths:
-            path = paths[rng.integers(len(paths))]
-        elif kind == 2:
-            path = graph.random_path(problem, rng)
-        else:
-            path = list(rng.integers(0, problem.n_regions, rng.integers(2, 5)))
-        k = len(path)
-        sw = np.sort(rng.choice(np.arange(1, problem.n_assign), k - 1, replace=False))
-        out.append(graph.path_to_assignment(problem, path, sw if k > 1 else None))
-    return np.array(out)
+    return graph.random_assignments(problem, rng, n)
 
 
 # -- host conversion ---------------------------------------------------------------------------
@@ -345,8 +327,9 @@ def test_slot_tiers_match_all_slots():
     ok = a.feasible
     assert ok.sum() >= 100
     assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-7)
-    # every QP against Clarabel: a sequence can need more than k_active=48 constraints (it
-    # then stops out of slots: not feasible, not converged) but never claims a wrong optimum
+    # every QP against Clarabel: never a wrong optimum claimed, and (the refactorization of
+    # the last compaction stage) none left unsettled: without it 3 of the 168 stopped with a
+    # constraint violated by ~1e-5 or out of slots, their active sets nearly dependent
     n_opt = n_miss = 0
     for i, s in enumerate(S):
         ref = solve_fixed(p, s)
@@ -359,7 +342,7 @@ def test_slot_tiers_match_all_slots():
         if ref.status == "optimal":
             n_opt += 1
             n_miss += not a.converged[i]
-    assert n_opt >= 100 and n_miss <= 0.02 * n_opt, (n_opt, n_miss)
+    assert n_opt >= 100 and n_miss == 0, (n_opt, n_miss)
     # sequence 69 alone with 96 slots: its active set turns nearly dependent and the rank-one
     # updates lose tightness; it ends 0.6% above Clarabel's optimum, so the duality gap must
     # withhold "converged" (it was claimed before the gap check)

@@ -20,7 +20,9 @@ still violated (its value ``c y* - d - S_p'λ`` from its Schur column ``S_p = C 
 ``k`` gathers of ``Gpos``) and its multiplier rises while the active set stays tight, dropping a
 multiplier that reaches zero (any violated constraint may enter: the dual objective still
 rises). The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
-rank-one updates (O(k²) per step). Multipliers stay ``>= 0``, so when a search finds nothing
+rank-one updates (O(k²) per step); in the last compaction stage, where the few long-running
+sequences end up, it is recomputed from scratch every few searches and the tight set re-tightened
+(:func:`_refactor`), since rounding builds up in nearly dependent active sets. Multipliers stay ``>= 0``, so when a search finds nothing
 violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
 as the last (wide) axis; a large batch iterates as cache-sized blocks, and when few sequences
 remain live they are moved to a batch ``shrink`` times smaller (down to 16), so a handful of
@@ -65,6 +67,9 @@ from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
 CHECK_MARGIN = 0.9
 #: "converged" needs a duality gap below this, relative to 1 + objective
 GAP_TOL = 1e-6
+#: the refactorization runs only while a live sequence has taken this many steps (fewer
+#: rank-one updates have not accumulated rounding worth the cost)
+REFACTOR_STEPS = 24
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,6 +90,8 @@ class BatchOptions:
     shrink:  compaction factor: live sequences move to a batch this many times smaller
              (0, the default: 2 for batches of 1024 or more, where the finer stages pay for
              their longer compilation, else 4)
+    refactor: in the last compaction stage, every this many searches recompute the inverse
+             Schur complement from scratch and re-tighten the active set (0: never)
     """
 
     k_active: int = 48
@@ -95,6 +102,7 @@ class BatchOptions:
     inner: int = 3
     block: int = 256
     shrink: int = 0
+    refactor: int = 4
 
 
 class BatchResult(NamedTuple):
@@ -843,7 +851,9 @@ def _nblocks(st: _Static, nb: int) -> int:
 
 
 def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
-    """Rounds while more than ``nxt`` sequences are live (and the round cap allows)."""
+    """Rounds while more than ``nxt`` sequences are live (and the round cap allows); in the
+    last stage (``nxt == 0``) every ``refactor``-th search starts from :func:`_refactor`
+    while a live sequence has taken ``REFACTOR_STEPS`` steps."""
     reg = _gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
 
     def cond(c):
@@ -852,9 +862,44 @@ def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
 
     def body(c):
         i, s = c
+        r = st.opts.refactor
+        if r and nxt == 0:  # the last compaction stage: the few long-running sequences
+            deep = jnp.any(~s.done & ~s.full & (s.steps >= REFACTOR_STEPS))
+            s = lax.cond(deep & ((i // st.opts.inner) % r == r - 1),
+                         lambda s: _refactor(data, st, s), lambda s: s, s)
         return i + st.opts.inner, _round(data, st, reg, s)
 
     return lax.while_loop(cond, body, (it, s))
+
+
+def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """``H`` recomputed from scratch, ``(C_J Gpos C_J')^-1`` on the tight slots, and the tight
+    multipliers moved by one Newton step, ``lam_J += H g_J``, so that the tight constraints are
+    tight again at the exact trajectory (clipped at 0: the multipliers stay dual feasible).
+    The rank-one updates lose precision once an active set turns nearly dependent (cond 1e19
+    seen on the hard family); the iterations then stop with a constraint violated by ~1e-5 or
+    run out of slots. Costs two gathers of ``k^2`` Schur entries, a batched ``k x k`` inverse
+    and one trajectory pass; done on the few sequences of the last compaction stage only."""
+    k, nb = s.lam.shape
+    J = s.on & ~s.pend
+    n = data.Gpos.shape[0]
+    Gf = data.Gpos.reshape(-1)
+
+    def g(ia, ib):  # Gpos[ia_a, ib_b] for slot arrays (k, B): (k, k, B)
+        return Gf[ia[:, None] * n + ib[None]]
+
+    S = (s.c0[:, None] * (s.c0[None] * g(s.i0, s.i0) + s.c1[None] * g(s.i0, s.i1))
+         + s.c1[:, None] * (s.c0[None] * g(s.i1, s.i0) + s.c1[None] * g(s.i1, s.i1)))
+    JJ = J[:, None] & J[None]
+    M = jnp.where(JJ, S, jnp.eye(k, dtype=S.dtype)[:, :, None])
+    H = jnp.where(JJ, jnp.moveaxis(jnp.linalg.inv(jnp.moveaxis(M, -1, 0)), 0, -1), 0.0)
+    x, u = _trajectory(data, st, s)
+    yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
+    cols = jnp.arange(nb)[None, :]
+    gJ = jnp.where(J, s.c0 * yf[s.i0, cols] + s.c1 * yf[s.i1, cols] - s.d, 0.0)
+    lam = jnp.where(J, jnp.maximum(s.lam + jnp.sum(H * gJ[None], axis=1), 0.0), s.lam)
+    live = (~s.done & ~s.full)[None]
+    return s._replace(H=jnp.where(live[None], H, s.H), lam=jnp.where(live, lam, s.lam))
 
 
 class _Final(NamedTuple):
