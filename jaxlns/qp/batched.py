@@ -22,7 +22,8 @@ multiplier that reaches zero (any violated constraint may enter: the dual object
 rises). The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
 rank-one updates (O(k²) per step); in the last compaction stage, where the few long-running
 sequences end up, it is recomputed from scratch every few searches and the tight set re-tightened
-(:func:`_refactor`), since rounding builds up in nearly dependent active sets. Multipliers stay ``>= 0``, so when a search finds nothing
+(:func:`_refactor`), since rounding builds up in nearly dependent active sets. Multipliers
+stay ``>= 0``, so when a search finds nothing
 violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
 as the last (wide) axis; a large batch iterates as cache-sized blocks, and when few sequences
 remain live they are moved to a batch ``shrink`` times smaller (down to 16), so a handful of
