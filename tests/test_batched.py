@@ -394,3 +394,29 @@ def test_reach_screen_off_without_a_step_bound():
     d["dynamics"]["A"] = A.tolist()
     assert not prepare(problem_from_dict(d))[1].reach
     assert prepare(p)[1].reach == (p.v_max is not None)
+
+
+def test_sweep_inverse_matches_numpy():
+    """The refactorization's pure-XLA inverse (pivoted sweep operator) of the tight submatrix,
+    against numpy, on well and badly conditioned SPD matrices with holes in the mask."""
+    import jax.numpy as jnp
+
+    from jaxlns.qp.batched import _sweep_inverse
+
+    rng = np.random.default_rng(0)
+    k, nb = 12, 6
+    Ms, Js = [], []
+    for b in range(nb):
+        A = rng.standard_normal((k, k - 3 * (b % 2)))  # odd lanes: rank-deficient + ridge
+        M = A @ A.T + (1e-6 if b % 2 else 1.0) * np.eye(k)
+        Ms.append(M)
+        Js.append(rng.random(k) < 0.7)
+    M = np.stack(Ms, -1)
+    J = np.stack(Js, -1)
+    H = np.asarray(_sweep_inverse(jnp.asarray(M), jnp.asarray(J)))
+    for b in range(nb):
+        j = J[:, b]
+        ref = np.linalg.inv(M[np.ix_(j, j, [b])][..., 0])
+        got = H[:, :, b]
+        assert np.allclose(got[np.ix_(j, j)], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+        assert np.all(got[~j] == 0) and np.all(got[:, ~j] == 0)

@@ -68,8 +68,8 @@ from jaxlns.qp.arrays import ProblemArrays, to_arrays  # noqa: E402
 CHECK_MARGIN = 0.9
 #: "converged" needs a duality gap below this, relative to 1 + objective
 GAP_TOL = 1e-6
-#: the refactorization runs only while a live sequence has taken this many steps (fewer
-#: rank-one updates have not accumulated rounding worth the cost)
+#: the refactorization touches only sequences that have taken this many steps (fewer rank-one
+#: updates have not accumulated rounding worth the cost, or the perturbation)
 REFACTOR_STEPS = 24
 
 
@@ -854,7 +854,7 @@ def _nblocks(st: _Static, nb: int) -> int:
 def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
     """Rounds while more than ``nxt`` sequences are live (and the round cap allows); in the
     last stage (``nxt == 0``) every ``refactor``-th search starts from :func:`_refactor`
-    while a live sequence has taken ``REFACTOR_STEPS`` steps."""
+    for the sequences that have taken ``REFACTOR_STEPS`` steps."""
     reg = _gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
 
     def cond(c):
@@ -871,6 +871,34 @@ def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
         return i + st.opts.inner, _round(data, st, reg, s)
 
     return lax.while_loop(cond, body, (it, s))
+
+
+def _sweep_inverse(M: jnp.ndarray, J: jnp.ndarray) -> jnp.ndarray:
+    """The inverse of the symmetric positive (semi)definite submatrices ``M[J, J]`` of ``M``
+    (k, k, B), batch last, for index masks ``J`` (k, B) (0 elsewhere), by the sweep operator:
+    one fused rank-one step per index, each sweeping the index of ``J`` with the largest
+    remaining diagonal (symmetric pivoting, as in pivoted Cholesky: the nearly dependent
+    active sets this is for need it), as many steps as the largest ``J`` holds. Pure XLA on
+    purpose: the batched LAPACK inverse behind ``jnp.linalg.inv`` went from 1 ms to 120-170 ms
+    (16 matrices of 48 x 48) while other processes loaded the CPU."""
+    k, nb = M.shape[0], M.shape[-1]
+    ar = jnp.arange(k)
+    cols = jnp.arange(nb)
+    M = jnp.where(J[:, None] & J[None, :], M, 0.0)
+
+    def step(_, c):
+        M, left = c
+        diag = M[ar, ar]  # (k, B)
+        j = jnp.argmax(jnp.where(left, diag, -jnp.inf), axis=0)  # (B,)
+        e = (ar[:, None] == j[None]) & jnp.any(left, axis=0)[None]  # (k, B); none: no-op
+        col = jnp.take_along_axis(M, j[None, None], axis=1)[:, 0]  # (k, B)
+        w = jnp.where(e, -1.0, col)
+        piv = jnp.where(jnp.any(e, axis=0), col[j, cols], jnp.inf)
+        cut = e[:, None] | e[None, :]
+        return jnp.where(cut, 0.0, M) - w[:, None] * w[None, :] / piv, left & ~e
+
+    M, _ = lax.fori_loop(0, jnp.max(jnp.sum(J, axis=0)), step, (M, J))
+    return -M
 
 
 def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
@@ -891,16 +919,14 @@ def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
 
     S = (s.c0[:, None] * (s.c0[None] * g(s.i0, s.i0) + s.c1[None] * g(s.i0, s.i1))
          + s.c1[:, None] * (s.c0[None] * g(s.i1, s.i0) + s.c1[None] * g(s.i1, s.i1)))
-    JJ = J[:, None] & J[None]
-    M = jnp.where(JJ, S, jnp.eye(k, dtype=S.dtype)[:, :, None])
-    H = jnp.where(JJ, jnp.moveaxis(jnp.linalg.inv(jnp.moveaxis(M, -1, 0)), 0, -1), 0.0)
+    H = _sweep_inverse(S, J)
     x, u = _trajectory(data, st, s)
     yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
     cols = jnp.arange(nb)[None, :]
     gJ = jnp.where(J, s.c0 * yf[s.i0, cols] + s.c1 * yf[s.i1, cols] - s.d, 0.0)
     lam = jnp.where(J, jnp.maximum(s.lam + jnp.sum(H * gJ[None], axis=1), 0.0), s.lam)
-    live = (~s.done & ~s.full)[None]
-    return s._replace(H=jnp.where(live[None], H, s.H), lam=jnp.where(live, lam, s.lam))
+    on = (~s.done & ~s.full & (s.steps >= REFACTOR_STEPS))[None]  # live, long-running
+    return s._replace(H=jnp.where(on[None], H, s.H), lam=jnp.where(on, lam, s.lam))
 
 
 class _Final(NamedTuple):
