@@ -156,6 +156,30 @@ def test_rotated_regions(safety):
     assert n_opt >= 3 and n_inf >= 2
 
 
+@pytest.mark.parametrize("case", ["diagonal_nu1", "constant_state", "unreachable_state"])
+def test_uncontrollable_dynamics(case):
+    """(A, B) not controllable: one control along the diagonal (nx=2), or a third state no
+    control reaches. The terminal response is then singular (it raised LinAlgError): agree
+    with Clarabel, and where that state cannot reach xf, every assignment is infeasible."""
+    regions = [box(0, 0, 5, 5), box(4, 4, 10, 10)]
+    if case == "diagonal_nu1":
+        A, B, x0, xf = np.zeros((2, 2)), [[1.0], [1.0]], [1, 1], [9, 9]
+    else:
+        A, B = np.zeros((3, 3)), [[1.0, 0], [0, 1], [0, 0]]
+        x0, xf = [1, 1, 5], [9, 9, 5 if case == "constant_state" else 6]
+    p = make_problem(regions, x0, xf, T=20, dt=0.5, A=A, B=B, u_max=20.0, v_max=10.0)
+    n = p.n_assign
+    S = [[0] * 9 + [1] * (n - 9), [0] * 12 + [1] * (n - 12), [0] * n]
+    n_opt, n_inf = _compare(p, S)
+    assert (n_opt, n_inf) == ((2, 1) if case != "unreachable_state" else (0, 3))
+
+
+def test_empty_batch(instance):
+    p = instance("simple4-T30")
+    res = solve_fixed_batch(p, np.zeros((0, p.n_assign), int))
+    assert res.objective.shape == (0,) and res.x.shape == (0, p.T, p.nx)
+
+
 def test_ill_conditioned():
     """Tiny dt, large R, thin regions: converge to Clarabel's answer or say not feasible."""
     for kw in (dict(dt=0.005, T=40), dict(R=np.diag([1e4, 1e-2])), dict(thin=0.02)):

@@ -184,7 +184,10 @@ def _riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
     hy = np.zeros((T, nx + nu, nx))
     hy[T - 1, :nx] = np.eye(nx)
     xv, uv = _np_pass(g._replace(c0=0 * c0, x0=0 * pa.x0), hy, terminal=False)
-    return g._replace(Vx=xv, Vu=uv, XVinv=np.linalg.inv(xv[-1]))
+    # a pseudo-inverse: with (A, B) not controllable (a constant or decaying state no control
+    # reaches) the terminal response is singular, and no multiplier acts in those directions;
+    # there x_{T-1} = xf either holds by itself or fails the final check (infeasible)
+    return g._replace(Vx=xv, Vu=uv, XVinv=np.linalg.pinv(xv[-1], rcond=1e-13))
 
 
 def _np_pass(g: Gains, hy: np.ndarray, terminal: bool = True):
@@ -1123,8 +1126,14 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
     one compilation serves all; the batch axis is sharded over all local devices."""
     opts = BatchOptions(**options)
     r = _check_regions(problem, regions)
-    data, st = _prepared(problem, opts)
     nb = r.shape[0]
+    if nb == 0:  # nothing to solve (and nothing to compile)
+        z, zi, zb = np.zeros(0), np.zeros(0, np.int32), np.zeros(0, bool)
+        return BatchResult(objective=z, feasible=zb, violation=z,
+                           x=np.zeros((0, problem.T, problem.nx)),
+                           u=np.zeros((0, problem.T, problem.nu)), converged=zb,
+                           iterations=zi, gap=z)
+    data, st = _prepared(problem, opts)
     ndev = jax.local_device_count() if opts.shard else 1
     chunk = max(1, min(opts.chunk, nb))
     chunk = -(-chunk // ndev) * ndev
