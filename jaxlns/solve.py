@@ -64,13 +64,11 @@ def default_method() -> str:
 
 
 def _default_assignment(problem: Problem) -> np.ndarray:
-    """The shortest region-graph path, switch times spread by distance."""
-    from jaxlns.graph import path_to_assignment, simple_paths
+    """The shortest region-graph path, switch times spread by distance (where no path fits:
+    a jump from a start region to a goal region, see ``lns.common.default_assignment``)."""
+    from jaxlns.lns.common import default_assignment
 
-    paths = simple_paths(problem, max_paths=1)
-    if not paths:
-        raise ValueError("no path of overlapping regions joins the start to the goal")
-    return path_to_assignment(problem, paths[0])
+    return default_assignment(problem)
 
 
 def check_regions(problem: Problem, regions: Any) -> np.ndarray:
@@ -95,7 +93,16 @@ def check_regions(problem: Problem, regions: Any) -> np.ndarray:
 def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.qp.reference import solve_fixed
 
-    regions = _default_assignment(problem) if req.regions is None else req.regions
+    if req.regions is None:
+        from jaxlns.lns.common import infeasibility_proof
+
+        why = infeasibility_proof(problem)
+        if why is not None:  # no assignment at all can be feasible: the MIQP is infeasible
+            return Plan("", "qp", "infeasible", None, None, None, None, None, 0.0,
+                        {"assignment": None, "proof": why})
+        regions = _default_assignment(problem)
+    else:
+        regions = req.regions
     res = solve_fixed(problem, regions)
     stats = {"solver": "CLARABEL", "solver_status": res.solver_status,
              "solve_s": res.solve_time, "assignment": "given" if req.regions is not None

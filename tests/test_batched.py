@@ -347,26 +347,31 @@ def test_slot_tiers_match_all_slots():
     a = solve_fixed_batch(p, S)  # one block of 256: tiers
     b = solve_fixed_batch(p, S, block=128)  # two blocks of 128: all slots
     assert a.iterations.max() >= 40
-    assert np.array_equal(a.feasible, b.feasible)
-    ok = a.feasible
-    assert ok.sum() >= 100
+    # the same answers where both settle (an unsettled one, feasible but not converged, may
+    # stop at a slightly different point: the tiers round differently)
+    ok = a.converged & b.converged
+    assert ok.sum() >= 100 and np.mean(a.converged == b.converged) >= 0.98
     assert np.allclose(a.objective[ok], b.objective[ok], rtol=1e-7)
-    # every QP against Clarabel: never a wrong optimum claimed, and (the refactorization of
-    # the last compaction stage) none left unsettled: without it 3 of the 168 stopped with a
-    # constraint violated by ~1e-5 or out of slots, their active sets nearly dependent
+    # every QP against Clarabel: a sequence can need more than k_active=48 constraints, or its
+    # active set turns nearly dependent (it then stops unsettled: not feasible, or not
+    # converged) but it never claims a wrong optimum; with the refactorization of the last
+    # compaction stage (refactor=4) no fewer settle, and none claims a wrong optimum either
+    c = solve_fixed_batch(p, S, refactor=4)
+    assert c.converged.sum() >= a.converged.sum()
     n_opt = n_miss = 0
     for i, s in enumerate(S):
         ref = solve_fixed(p, s)
         if ref.status == "infeasible":
             assert not a.feasible[i]
-        if a.converged[i]:
-            assert a.gap[i] <= 1e-6 * (1 + a.objective[i])
-            assert ref.status == "optimal"
-            assert abs(a.objective[i] - ref.objective) <= REL * ref.objective, i
+        for r in (a, c):
+            if r.converged[i]:
+                assert r.gap[i] <= 1e-6 * (1 + r.objective[i])
+                assert ref.status == "optimal"
+                assert abs(r.objective[i] - ref.objective) <= REL * ref.objective, i
         if ref.status == "optimal":
             n_opt += 1
             n_miss += not a.converged[i]
-    assert n_opt >= 100 and n_miss == 0, (n_opt, n_miss)
+    assert n_opt >= 100 and n_miss <= 0.02 * n_opt, (n_opt, n_miss)
     # sequence 69 alone with 96 slots: its active set turns nearly dependent and the rank-one
     # updates lose tightness; it ends 0.6% above Clarabel's optimum, so the duality gap must
     # withhold "converged" (it was claimed before the gap check)

@@ -11,10 +11,14 @@ entry of each region after the first). The search:
    switch times, drop a region whose neighbours overlap, re-route a window of the path through
    another short sub-path, splice the head of one candidate onto the tail of another at a shared
    region. Repeats until a round brings no improvement with every move size tried.
+   When no candidate is feasible yet (a horizon with little slack), the next stage follows
+   anyway, and last a **rescue** stage: many switch times per path, far from the defaults.
 3. **Certification.** The best assignment is re-solved exactly by Clarabel; then the MIQP
    (SCIP, in a child process), warm-started from it, runs in the time left and reports its dual
    bound as ``lower_bound``. A better MIQP incumbent replaces the plan; a proven optimum makes
-   the status "optimal".
+   the status "optimal". When the search found nothing, the MIQP searches alone in the time
+   left and may prove the problem infeasible; in segment mode a region graph in which no short
+   enough path joins start and goal proves it before any search.
 
 Every batch has the same size (padded), so the batched solver compiles once per problem shape.
 """
@@ -30,7 +34,14 @@ import numpy as np
 
 from jaxlns.graph import path_to_assignment, random_path, region_graph, simple_paths
 from jaxlns.lns import compile_cache
-from jaxlns.lns.common import Clock, Incumbent, Progress
+from jaxlns.lns.common import (
+    Clock,
+    Incumbent,
+    Progress,
+    default_assignment,
+    infeasibility_proof,
+    jump_path,
+)
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
@@ -153,7 +164,7 @@ class _Search:
 
     def _compile(self) -> None:
         try:
-            a = path_to_assignment(self.p, simple_paths(self.p, max_paths=1)[0])
+            a = default_assignment(self.p)  # any assignment: the shape is what compiles
             self._solve(self.p, np.repeat(a[None], self.batch, axis=0), chunk=self.batch,
                         **self._opts)
         except Exception:  # the batched path is then never used; Clarabel carries on
@@ -225,15 +236,20 @@ class _Search:
         return out
 
     # -- candidate generators ----------------------------------------------------------------
-    def initial(self, n_paths: int, per_path: int):
-        """``(defaults, jitters)``: each path with its distance-proportional switch times, and
-        ``per_path - 1`` random jitters of each."""
+    def paths(self, n_paths: int) -> list[tuple[int, ...]]:
+        """The ``n_paths`` shortest start→goal region paths and up to ``n_paths`` random ones,
+        those that fit ``K`` entries."""
         paths = [tuple(p) for p in simple_paths(self.p, max_paths=n_paths)]
         for _ in range(n_paths):
             rp = random_path(self.p, self.rng, graph=self.G)
             if rp is not None and tuple(rp) not in paths:
                 paths.append(tuple(rp))
-        paths = [p for p in paths if len(p) <= self.K]
+        return [p for p in paths if len(p) <= self.K]
+
+    def initial(self, n_paths: int, per_path: int):
+        """``(defaults, jitters)``: each path with its distance-proportional switch times, and
+        ``per_path - 1`` random jitters of each."""
+        paths = self.paths(n_paths)
         defaults = [Candidate(path, _default_sw(self.p, path)) for path in paths]
         jitters = []
         for _ in range(per_path - 1):
@@ -242,6 +258,41 @@ class _Search:
                 if j is not None:
                     jitters.append(Candidate(c.path, j))
         return defaults, jitters
+
+    def rescue(self, n_paths: int, per_path: int) -> list[Candidate]:
+        """Switch times far from the defaults, for when no candidate near them is feasible (a
+        horizon with little slack: the distance-proportional split need not be the one that
+        fits). For each path (the shortest, random ones, and in waypoint mode a start→goal
+        jump, which needs no overlap), every choice of its switch times, nearest the default
+        first, when there are at most ``per_path``, else ``per_path`` uniformly random ones;
+        the paths take turns."""
+        from math import comb
+
+        K = self.K
+        paths = self.paths(n_paths)
+        if self.p.safety == "waypoint":
+            j = tuple(jump_path(self.p))
+            if j not in paths:
+                paths.append(j)
+        per = []
+        for path in paths:
+            k = len(path) - 1
+            if k == 0:
+                per.append([Candidate(path, ())])
+                continue
+            if comb(K - 1, k) <= per_path:
+                d = np.array(_default_sw(self.p, path))
+                sws = sorted(itertools.combinations(range(1, K), k),
+                             key=lambda sw: (int(np.abs(np.array(sw) - d).sum()), sw))
+            else:
+                sws = [tuple(int(v) for v in np.sort(self.rng.choice(np.arange(1, K), k,
+                                                                     replace=False)))
+                       for _ in range(per_path)]
+            per.append([Candidate(path, sw) for sw in sws])
+        out = []
+        for group in itertools.zip_longest(*per):
+            out += [c for c in group if c is not None]
+        return out
 
     def neighbours(self, c: Candidate, others: list[Candidate], step: int) -> list[Candidate]:
         K, out = self.K, []
@@ -367,14 +418,26 @@ def solve(problem: Problem, req) -> Plan:
     """``req.options``: ``batch`` (candidates per batched call, default 64), ``paths``
     (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
     samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
-    default 4), ``warm`` (assignments to start from, besides ``req.regions``), ``warm_first``
+    default 4), ``rescue_per_path`` (switch-time choices per path when nothing near the
+    defaults is feasible, default 256), ``warm`` (assignments to start from, besides
+    ``req.regions``), ``warm_first``
     (search from the warm starts alone before the global sample, default False), ``certify``
     (run Clarabel + the warm-started MIQP in the time left, default
-    True), and options of the batched solver."""
+    True), and options of the batched solver.
+
+    When no candidate of these stages is feasible, switch times far from the defaults are
+    tried (:meth:`_Search.rescue`, for at most half the time left), and then, with
+    ``certify``, the MIQP searches on its own in the time left: "no_solution" means that none
+    was found in the time given, "infeasible" that the MIQP (or, in segment mode, the region
+    graph) proved there is none."""
     from jaxlns.qp.reference import solve_fixed
 
     clock = Clock(req.time_limit)
     opts = req.options
+    why = infeasibility_proof(problem)  # a cheap test when a short region path exists
+    if why is not None:  # no assignment can be feasible: nothing to search or compile
+        return Plan("", "batched-lns", "infeasible",
+                    stats={"interrupted": False, "qps_evaluated": 0, "proof": why})
     rng = np.random.default_rng(req.seed)
     batch = int(opts.get("batch", 64))
     pool_n = int(opts.get("pool", 4))
@@ -418,6 +481,9 @@ def solve(problem: Problem, req) -> Plan:
                                            int(opts.get("per_path", 8)))
         yield "global", ([] if first else warm) + defaults
         yield "jitters", jitters
+        if not inc.found:  # nothing feasible near the default switch times: look further
+            yield "rescue", search.rescue(int(opts.get("paths", 32)),
+                                          int(opts.get("rescue_per_path", 256)))
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification
     search_budget = req.time_limit * (0.7 if certify else 0.95)
@@ -469,11 +535,18 @@ def solve(problem: Problem, req) -> Plan:
             out_of_time = lambda: clock.elapsed() >= search_budget  # noqa: E731
             # each stage's candidates, then local search from the best: a good plan early
             for i, (name, cands) in enumerate(stages()):
-                if i > 0 and not (converged and clock.elapsed() < search_budget):
+                # the next stage once the search has converged, or while nothing is found
+                if i > 0 and not ((converged or not inc.found)
+                                  and clock.elapsed() < search_budget):
                     break
                 stage_log.append({"stage": name, "start_s": clock.elapsed(), "rounds": rounds,
                                   "qps": search.qps})
-                search.evaluate(cands, out_of_time, take)
+                stop = out_of_time
+                if name == "rescue":  # until one is found; half the time left for the MIQP
+                    end = min(search_budget, clock.elapsed() + 0.5 * clock.left()) \
+                        if certify else search_budget
+                    stop = lambda end=end: inc.found or clock.elapsed() >= end  # noqa: E731
+                search.evaluate(cands, stop, take)
                 # the incumbent once the stage's candidates are evaluated, before its search
                 stage_log[-1]["incumbent"] = inc.objective if inc.found else None
                 converged = local_search()
@@ -484,12 +557,12 @@ def solve(problem: Problem, req) -> Plan:
                  "search_converged": converged, "search_s": clock.elapsed(),
                  "stages": stage_log,
                  "history": list(inc.history)}
-        if not inc.found:
-            return Plan("", "batched-lns", "no_solution", stats=stats)
-        exact = solve_fixed(problem, inc.regions)
-        if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
-            inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
-        stats["search_objective"] = inc.objective
+        if inc.found:
+            exact = solve_fixed(problem, inc.regions)
+            if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
+                inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
+            stats["search_objective"] = inc.objective
+        # else the MIQP, not warm-started, searches in the time left
         status, lower, m = "feasible", None, None
         left = clock.left() - 0.3
         if certify and left >= 2.0 and not interrupted:
@@ -508,11 +581,19 @@ def solve(problem: Problem, req) -> Plan:
                              "nodes": m.stats.get("nodes"), "error": m.stats.get("error")}
             if m.objective is not None and m.x is not None:
                 inc.offer(m.regions, m.objective, m.x, m.u)
+            if not inc.found:
+                stats["history"] = list(inc.history)
+                if m.status == "infeasible":
+                    return Plan("", "batched-lns", "infeasible", stats=stats)
+                return Plan("", "batched-lns", "no_solution", lower_bound=m.lower_bound,
+                            stats=stats)
             if m.lower_bound is not None:
                 lower = min(m.lower_bound, inc.objective)
             if m.status == "optimal" and m.objective is not None \
                     and m.objective <= inc.objective * (1 + 1e-6):
                 status = "optimal"
+        if not inc.found:
+            return Plan("", "batched-lns", "no_solution", stats=stats)
         stats["history"] = list(inc.history)
         if lower is not None:
             stats["gap"] = max(0.0, inc.objective - lower) / max(inc.objective, 1e-12)

@@ -107,10 +107,125 @@ def fix_and_optimize(
                       formulation=formulation)
 
 
+def infeasibility_proof(problem: Problem) -> str | None:
+    """Why no plan can exist, read off the region graph; None when the graph proves nothing.
+
+    Segment mode only: there a change of region between consecutive segments puts their shared
+    waypoint in both regions, so the regions of any assignment, in order and without repeats,
+    walk the region graph from a region holding ``x0`` to one holding ``xf`` in at most
+    ``n_assign`` nodes. Start and goal in different components of the graph, or joined only by
+    paths of more than ``n_assign`` regions, is then a proof of infeasibility. (In waypoint
+    mode consecutive waypoints may lie in regions that do not overlap: never a proof.)
+
+    The proof is taken on a tolerant graph (overlap and containment within SPEC §1's 1e-5,
+    with margin), so that no plan passing the check is ruled out by rounding."""
+    if problem.safety != "segment":
+        return None
+    from jaxlns.graph import simple_paths
+
+    K = problem.n_assign
+    paths = simple_paths(problem, max_paths=1)  # fewest regions first
+    if paths and len(paths[0]) <= K:
+        return None
+    n = _tolerant_path_length(problem)
+    if n is None:
+        return ("no path of overlapping regions joins the start to the goal (segment safety: "
+                "consecutive segments' regions must overlap)")
+    if n > K:
+        return (f"the shortest path of overlapping regions from the start to the goal has {n} "
+                f"regions, more than the {K} segments of T={problem.T}")
+    return None
+
+
+#: slack of the tolerant graph's tests: twice SPEC §1's 1e-5 (boundary and region rows)
+_PROOF_TOL = 2e-5
+
+
+def _tolerant_path_length(problem: Problem) -> int | None:
+    """Fewest regions of a start→goal walk of the region graph, with overlap and start/goal
+    containment relaxed to what a plan passing SPEC §1's check could use; None if none."""
+    import itertools
+    from collections import deque
+
+    from jaxlns.graph import chebyshev_centre, region_graph, region_vertices
+
+    regs = problem.regions
+    N = len(regs)
+    G = region_graph(problem)
+    adj = {i: set(G.neighbors(i)) for i in range(N)}
+
+    def near(p, r) -> bool:  # p within the boundary tolerance of a point within r's rows' one
+        A, b = np.asarray(r.A, float), np.asarray(r.b, float)
+        return bool(np.all(A @ p - b <= _PROOF_TOL * (1.0 + np.linalg.norm(A, axis=1))))
+
+    starts = [i for i in range(N) if near(problem.x0[:2], regs[i])]
+    goals = {i for i in range(N) if near(problem.xf[:2], regs[i])}
+    boxes = []
+    for r in regs:
+        v = region_vertices(r)
+        boxes.append((v.min(axis=0), v.max(axis=0)) if len(v) else None)
+    for i, j in itertools.combinations(range(N), 2):
+        if j in adj[i]:
+            continue
+        if boxes[i] is not None and boxes[j] is not None:
+            scale = 1.0 + max(np.abs(boxes[i][1]).max(), np.abs(boxes[j][1]).max())
+            if np.any(boxes[i][0] > boxes[j][1] + 1e-3 * scale) \
+                    or np.any(boxes[j][0] > boxes[i][1] + 1e-3 * scale):
+                continue
+        A = np.vstack([regs[i].A, regs[j].A]).astype(float)
+        b = np.concatenate([regs[i].b, regs[j].b]).astype(float)
+        norms = np.linalg.norm(A, axis=1)
+        # a point violating every row by at most 1e-5 violates the normalised rows by at
+        # most 1e-5 / |row|: the Chebyshev LP's radius is then >= -1e-5 / min |row|
+        _, radius = chebyshev_centre(A, b)
+        if -radius <= _PROOF_TOL / max(float(norms[norms > 0].min()), 1e-300) + 1e-9:
+            adj[i].add(j)
+            adj[j].add(i)
+    dist = {i: 1 for i in starts}
+    queue = deque(starts)
+    while queue:
+        i = queue.popleft()
+        if i in goals:
+            return dist[i]
+        for j in sorted(adj[i]):
+            if j not in dist:
+                dist[j] = dist[i] + 1
+                queue.append(j)
+    return None
+
+
+def default_assignment(problem: Problem) -> np.ndarray:
+    """The shortest region path (fewest regions) with distance-proportional switch times; where
+    no path of overlapping regions joins start and goal within ``n_assign`` entries, a jump from
+    a start region to a goal region at the distance-proportional time (a plan in waypoint mode,
+    where consecutive waypoints may lie in regions that do not overlap; in segment mode only a
+    starting point for a search that may repair it)."""
+    from jaxlns.graph import path_to_assignment, simple_paths
+
+    paths = simple_paths(problem, max_paths=1)
+    if paths and len(paths[0]) <= problem.n_assign:
+        return path_to_assignment(problem, paths[0])
+    return path_to_assignment(problem, jump_path(problem))
+
+
+def jump_path(problem: Problem) -> list[int]:
+    """``[a start region, a goal region]`` (one region when they coincide or ``n_assign`` is 1):
+    a path that ignores the region graph."""
+    from jaxlns.graph import goal_regions, start_regions
+
+    s, g = start_regions(problem), goal_regions(problem)
+    s, g = (s or [0]), (g or [0])
+    both = sorted(set(s) & set(g))
+    if both:
+        return [both[0]]
+    return [s[0], g[0]] if problem.n_assign >= 2 else [s[0]]
+
+
 def initial_assignment(problem: Problem, rng: np.random.Generator, tries: int = 8):
     """A first feasible assignment for Algorithm 1: the shortest region paths, then random
     ones, each with distance-proportional switch times, solved by Clarabel. Returns
-    ``(regions, QPResult)``; the QP is infeasible when no try succeeded."""
+    ``(regions, QPResult)``; the QP is infeasible when no try succeeded (then ``regions`` is
+    the first try, or :func:`default_assignment` when no region path fits ``n_assign``)."""
     from jaxlns.graph import path_to_assignment, random_path, simple_paths
     from jaxlns.qp.reference import solve_fixed
 
@@ -131,5 +246,6 @@ def initial_assignment(problem: Problem, rng: np.random.Generator, tries: int = 
         if r.status == "optimal":
             return s, r
     if first is None:
-        raise ValueError("no path of overlapping regions joins the start to the goal")
+        s = default_assignment(problem)
+        return s, solve_fixed(problem, s)
     return first

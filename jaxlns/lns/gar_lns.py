@@ -5,7 +5,9 @@ assignment (switch times spread by distance), then slides a window of ``window``
 consecutive entries from the start of the horizon to its end, re-optimizing each window by
 FIX_AND_OPTIMIZE (the MIQP over the window, everything else fixed). New random paths follow
 until the time limit. When no window ever yields a feasible plan — the report saw this on hard
-environments — the result is ``no_solution``.
+environments — the result is ``no_solution``; "infeasible" when, in segment mode, no short
+enough path of overlapping regions joins start and goal (a proof). Where no region path fits,
+the sweeps start from a start→goal jump (waypoint mode) and go on from their last assignment.
 """
 
 from __future__ import annotations
@@ -13,7 +15,14 @@ from __future__ import annotations
 import numpy as np
 
 from jaxlns.graph import path_to_assignment, random_path, region_graph
-from jaxlns.lns.common import Clock, Incumbent, Progress, fix_and_optimize
+from jaxlns.lns.common import (
+    Clock,
+    Incumbent,
+    Progress,
+    default_assignment,
+    fix_and_optimize,
+    infeasibility_proof,
+)
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.qp.reference import solve_fixed
@@ -29,18 +38,24 @@ def solve(problem: Problem, req) -> Plan:
     sub_limit = float(req.options.get("sub_time_limit", 10.0))
     G = region_graph(problem)
     inc = Incumbent(t0=clock.t0)
+    why = infeasibility_proof(problem)
+    if why is not None:  # no assignment can be feasible (segment mode, region graph)
+        return Plan("", "gar-lns", "infeasible", stats={"interrupted": False, "proof": why})
     bar = Progress(req.progress, "gar-lns", req.time_limit)
     restarts = subs = failed_paths = 0
     interrupted = False
+    S = None
     try:
         while clock.left() > 0.3:
             if restarts == 0 and req.regions is not None:
                 S = np.asarray(req.regions, int)
             else:
                 path = random_path(problem, rng, graph=G)
-                if path is None or len(path) > K:
-                    break
-                S = path_to_assignment(problem, path)
+                if path is not None and len(path) <= K:
+                    S = path_to_assignment(problem, path)
+                elif S is None:  # no region path fits: a jump from start to goal
+                    S = default_assignment(problem)
+                # else: the next sweep of windows goes on from the last assignment
             restarts += 1
             qp = solve_fixed(problem, S)
             feasible = qp.status == "optimal"

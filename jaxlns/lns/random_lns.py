@@ -4,14 +4,22 @@ Starting from a feasible assignment (:func:`initial_assignment`), each round dra
 partition of the assignment entries into disjoint subsets ``X_1 … X_k`` (entries scattered
 over the whole horizon, not windows) and, for each subset in turn, re-solves the MIQP over that
 subset with every other entry fixed (FIX_AND_OPTIMIZE), keeping the result when it is better.
-Rounds repeat until the time limit.
+Rounds repeat until the time limit. "infeasible" when, in segment mode, no short enough path
+of overlapping regions joins start and goal (a proof); "no_solution" when nothing was found.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxlns.lns.common import Clock, Incumbent, Progress, fix_and_optimize, initial_assignment
+from jaxlns.lns.common import (
+    Clock,
+    Incumbent,
+    Progress,
+    fix_and_optimize,
+    infeasibility_proof,
+    initial_assignment,
+)
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
@@ -25,6 +33,9 @@ def solve(problem: Problem, req) -> Plan:
     sub_limit = float(req.options.get("sub_time_limit", 10.0))
     K = problem.n_assign
     inc = Incumbent(t0=clock.t0)
+    why = infeasibility_proof(problem)
+    if why is not None:  # no assignment can be feasible (segment mode, region graph)
+        return Plan("", "random-lns", "infeasible", stats={"interrupted": False, "proof": why})
     start = req.regions
     if start is None:
         start, qp = initial_assignment(problem, rng)

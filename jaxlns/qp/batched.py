@@ -20,9 +20,10 @@ still violated (its value ``c y* - d - S_p'λ`` from its Schur column ``S_p = C 
 ``k`` gathers of ``Gpos``) and its multiplier rises while the active set stays tight, dropping a
 multiplier that reaches zero (any violated constraint may enter: the dual objective still
 rises). The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
-rank-one updates (O(k²) per step); in the last compaction stage, where the few long-running
-sequences end up, it is recomputed from scratch every few searches and the tight set re-tightened
-(:func:`_refactor`), since rounding builds up in nearly dependent active sets. Multipliers
+rank-one updates (O(k²) per step); with ``refactor``, in the last compaction stage, where the
+few long-running sequences end up, it is recomputed from scratch every few searches and the
+tight set re-tightened (:func:`_refactor`), since rounding builds up in nearly dependent active
+sets. Multipliers
 stay ``>= 0``, so when a search finds nothing
 violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
 as the last (wide) axis; a large batch iterates as cache-sized blocks, and when few sequences
@@ -92,7 +93,10 @@ class BatchOptions:
              (0, the default: 2 for batches of 1024 or more, where the finer stages pay for
              their longer compilation, else 4)
     refactor: in the last compaction stage, every this many searches recompute the inverse
-             Schur complement from scratch and re-tighten the active set (0: never)
+             Schur complement from scratch and re-tighten the active set of the sequences
+             that have taken REFACTOR_STEPS steps (0, the default: never; 4 settles the rare
+             nearly dependent active sets of the hard family, at +35-65% time on its
+             batches of 128)
     """
 
     k_active: int = 48
@@ -103,7 +107,7 @@ class BatchOptions:
     inner: int = 3
     block: int = 256
     shrink: int = 0
-    refactor: int = 4
+    refactor: int = 0
 
 
 class BatchResult(NamedTuple):
