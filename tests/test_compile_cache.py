@@ -81,3 +81,21 @@ def test_the_compile_command_fills_the_cache_ahead(tmp_path):
     assert r.returncode == 0 and "in the cache, loaded" in r.stdout, r.stderr
     r = cli_subprocess("compile", prob, tmp_path / "missing.json", env=env)
     assert r.returncode == 2 and "missing.json" in r.stderr
+
+
+def test_a_failed_compilation_ends_the_wait(monkeypatch):
+    """A compilation that raises wakes its waiters with the error at once (they waited out
+    the whole timeout, an hour for ``jaxlns compile``, before)."""
+    import pytest
+
+    from jaxlns.lns import batched
+
+    def broken(self, *a, **k):
+        raise FloatingPointError("no compile today")
+
+    monkeypatch.setattr(batched._Search, "_solve", broken)
+    p = jaxlns.generate("simple", seed=3, T=13)  # a shape no other test compiles
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match="no compile today"):
+        batched.wait_compiled(p, batch=8, timeout=120.0)
+    assert time.perf_counter() - t0 < 30

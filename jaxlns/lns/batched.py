@@ -98,6 +98,7 @@ def _rank(objective: float, c: Candidate) -> tuple:
 #: those being compiled now (shape -> the event set when done): one compilation per shape
 _COMPILED: set = set()
 _COMPILING: dict = {}
+_FAILED: dict = {}  # shape key -> the error of its last compilation
 _LOCK = threading.Lock()
 
 
@@ -114,9 +115,20 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
     """Block until the batched solver is compiled for ``problem``'s shape at ``batch`` (and
     the batched-solver ``options``), starting that compilation if no search has, whatever
     the CLI's short-run rule (``jaxlns compile`` and the precompiling child call this);
-    False if ``timeout`` seconds pass first. A search started before then runs on Clarabel
-    while it waits, so benchmarks of warm latency call this first."""
-    return _Search(problem, batch, np.random.default_rng(0), options).ready.wait(timeout)
+    False if ``timeout`` seconds pass first; RuntimeError (at once, not after ``timeout``) if
+    the compilation raises. A search started before then runs on Clarabel while it waits, so
+    benchmarks of warm latency call this first."""
+    import time
+
+    search = _Search(problem, batch, np.random.default_rng(0), options)
+    end = time.monotonic() + timeout
+    while not search.ready.wait(min(0.5, max(0.0, end - time.monotonic()))):
+        err = _FAILED.get(search._key)
+        if err is not None:  # the compilation raised: it will never be ready
+            raise RuntimeError(f"the batched solver did not compile: {err}")
+        if time.monotonic() >= end:
+            return False
+    return True
 
 
 class _Search:
@@ -153,6 +165,7 @@ class _Search:
                 compile_cache.precompile_detached(self._key, problem, batch, self._opts)
             else:
                 self.ready = _COMPILING[self._key] = threading.Event()
+                _FAILED.pop(self._key, None)
                 # not a daemon: a daemon thread inside XLA at interpreter exit aborts the
                 # process
                 threading.Thread(target=self._compile, daemon=False).start()
@@ -167,9 +180,10 @@ class _Search:
             a = default_assignment(self.p)  # any assignment: the shape is what compiles
             self._solve(self.p, np.repeat(a[None], self.batch, axis=0), chunk=self.batch,
                         **self._opts)
-        except Exception:  # the batched path is then never used; Clarabel carries on
+        except Exception as e:  # the batched path is then never used; Clarabel carries on
             with _LOCK:
                 _COMPILING.pop(self._key, None)  # a later search tries again
+                _FAILED[self._key] = f"{type(e).__name__}: {e}"  # wait_compiled stops waiting
             return
         with _LOCK:
             _COMPILED.add(self._key)
