@@ -83,7 +83,9 @@ def _progress_enabled(args) -> bool:
 
 
 def _say(args, msg: str) -> None:
-    if not getattr(args, "quiet", False):
+    """A progress message: on stderr only when progress output is on (SPEC §4: off with
+    --quiet and whenever stderr is not a terminal)."""
+    if _progress_enabled(args):
         print(msg, file=sys.stderr)
 
 
@@ -99,7 +101,7 @@ def cmd_generate(args) -> int:
     out = _out_path(args.out)
     try:
         problem = generate(args.family, seed=args.seed, T=args.T, safety=args.safety)
-    except ValueError as e:
+    except (ValueError, RuntimeError) as e:  # RuntimeError: no feasible world was drawn
         raise BadInput(f"generate: {e}") from None
     save_problem(problem, out)
     print(
@@ -223,7 +225,10 @@ def cmd_demo(args) -> int:
     from jaxlns.solve import default_method
 
     out = _out_path(args.out)
-    problem = generate("average", seed=args.seed, T=args.T)
+    try:
+        problem = generate("average", seed=args.seed, T=args.T)
+    except (ValueError, RuntimeError) as e:
+        raise BadInput(f"demo: {e}") from None
     method = default_method()
     print(
         f"demo problem {problem.name}: {problem.n_regions} convex safe regions, T={problem.T} "
@@ -339,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(6-10 regions, several routes) or hard (12-30 regions, narrow passages)")
     g.add_argument("--seed", required=True, type=_int("--seed", 0), help="random seed (>= 0)")
     g.add_argument("--T", type=_int("--T", 2), default=100, help="number of waypoints "
-                   "(default 100)")
+                   "(default 100; the generated families need T >= 5)")
     g.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
                    help="segment: every segment in one region (default); waypoint: the "
                    "report's eq. 7, waypoints only")
@@ -412,8 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None,
                    help="seconds of training, set-up included (default 600 when --steps is "
                    "not given)")
-    t.add_argument("--T", type=_int("--T", 3), default=50, help="waypoints of the training "
-                   "problems (default 50)")
+    t.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints of the training "
+                   "problems (default 50; the generated families need T >= 5)")
     t.add_argument("--windows", type=_int("--windows", 1), default=10,
                    help="windows (decisions) per episode (default 10)")
     t.add_argument("--problems", type=_int("--problems", 1), default=16,
@@ -458,7 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Generate the built-in demo problem (average family), plan "
                        "on it with the default method, print the result and write a figure.")
     d.add_argument("--seed", type=_int("--seed", 0), default=0, help="problem seed (default 0)")
-    d.add_argument("--T", type=_int("--T", 2), default=50, help="waypoints (default 50)")
+    d.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints (default 50, at "
+                   "least 5)")
     d.add_argument("--time-limit", type=_positive_float("--time-limit"), default=30.0,
                    help="seconds (default 30)")
     d.add_argument("--out", default="jaxlns-demo.png", help="figure (default jaxlns-demo.png)")

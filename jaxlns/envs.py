@@ -32,7 +32,10 @@ HORIZON = 20.0
 DRAG = 0.1
 U_MAX = 20.0
 V_MAX = 10.0
-MIN_T = 10
+#: fewest waypoints: start and goal never share a region and routes cross several regions, so
+#: with T <= 4 (at most 3 segments) no drawn world of any family is feasible (every seed tried
+#: for simple and average, all but a few for hard); T = 5 works for every seed tried
+MIN_T = 5
 MAX_T = 100_000
 _REGION_COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30)}
 _MAX_WORLDS = 25  # worlds drawn before giving up
@@ -458,14 +461,22 @@ def generate(family: str, seed: int, T: int = 100, safety: str = "segment") -> P
 
     The same arguments give the same problem, byte for byte; the world does not depend on ``T``
     or ``safety`` unless its first draw was infeasible at that ``T``. Raises ``ValueError`` for
-    bad arguments and ``RuntimeError`` when no feasible world was found in a bounded number of
-    draws (only for very small ``T``)."""
+    bad arguments (``T`` outside :data:`MIN_T`..:data:`MAX_T`) and ``RuntimeError`` when no
+    feasible world was found in a bounded number of draws."""
     if family not in FAMILIES:
         raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or not MIN_T <= T <= MAX_T:
-        raise ValueError(f"T must be an integer in {MIN_T}..{MAX_T}, got {T!r}")
+    if isinstance(T, bool) or not isinstance(T, (int, np.integer)):
+        raise ValueError(f"T must be an integer, got {T!r}")
+    if T < MIN_T:
+        raise ValueError(
+            f"T must be >= {MIN_T} for the generated families, got {T}: start and goal lie in "
+            f"different regions and every route crosses several of them, so with fewer "
+            f"waypoints the generator finds no feasible world (a problem file may have any "
+            f"T >= 2)")
+    if T > MAX_T:
+        raise ValueError(f"T must be <= {MAX_T}, got {T}")
     if safety not in SAFETY_MODES:
         raise ValueError(f"safety must be 'segment' or 'waypoint', got {safety!r}")
     seed, T = int(seed), int(T)

@@ -16,6 +16,18 @@ overlapping one). In "segment" mode this is implied by the model (consecutive se
 point), so it only tightens the relaxation; in "waypoint" mode it is a restriction of the problem
 and therefore off by default there.
 
+The model is solved in scaled units (:class:`Scaling`): states and controls divided by a
+power of ten near a tenth of the regions' extent, and the objective divided by a reference
+value (the warm start's QP optimum, else the closed-form minimum-energy bound of
+:func:`energy_bound`), so that the solver's absolute tolerances (SCIP: feasibility 1e-6, epsilon
+1e-9) act on numbers of order one whatever the units of the problem. Every value handed back
+(trajectory, objective, bound, incumbents) is in the problem's own units.
+
+"optimal" is reported only when the solver stopped with a proof (SCIP: optimal or gap limit)
+*and* ``objective - lower_bound <= mip_gap * max(|objective|, GAP_FLOOR)`` holds for the
+returned (re-solved) objective and the solver's dual bound; otherwise a valid plan is
+"feasible". ``stats`` states ``mip_gap_target``, ``gap_floor`` and ``gap``.
+
 Solver calls run in a child process (``isolate=True``, default) so that a solver crash - SCIP's
 Ipopt path has corrupted the heap on large MIQPs - is reported as ``status="error"`` instead of
 taking the caller down. Every returned trajectory is re-solved as the fixed-assignment QP by
@@ -39,6 +51,11 @@ FORMULATIONS = ("hull", "bigm")
 #: 18-region MIQPs (pyscipopt 5.7 and 6.3); the quadratic objective reaches SCIP as a second-order
 #: cone, which SCIP handles by outer approximation without an NLP solver.
 SCIP_SAFE_PARAMS = {"nlp/disable": True}
+#: the absolute floor of the relative gap's denominator: ``gap = (obj - lb) / max(|obj|, floor)``
+GAP_FLOOR = 1e-12
+#: the solver is asked for this share of ``mip_gap``, so that the certificate, re-measured on
+#: the re-solved objective in the problem's units, still meets ``mip_gap``
+SOLVER_GAP_SHARE = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +98,20 @@ class MIQPResult:
     def gap(self) -> float | None:
         if self.objective is None or self.lower_bound is None:
             return None
-        return max(0.0, self.objective - self.lower_bound) / max(abs(self.objective), 1e-12)
+        return relative_gap(self.objective, self.lower_bound)
+
+
+def relative_gap(objective: float, lower_bound: float) -> float:
+    """``max(0, objective - lower_bound) / max(|objective|, GAP_FLOOR)``."""
+    return max(0.0, objective - lower_bound) / max(abs(objective), GAP_FLOOR)
+
+
+def gap_proven(objective: float, lower_bound: float | None, mip_gap: float) -> bool:
+    """Whether ``lower_bound`` proves ``objective`` optimal to the relative gap ``mip_gap``:
+    ``objective - lower_bound <= mip_gap * max(|objective|, GAP_FLOOR)``."""
+    if lower_bound is None or not np.isfinite(lower_bound) or not np.isfinite(objective):
+        return False
+    return objective - lower_bound <= mip_gap * max(abs(objective), GAP_FLOOR)
 
 
 def gurobi_available() -> bool:
@@ -120,22 +150,100 @@ def big_m(problem: Problem) -> list[np.ndarray]:
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
 
 
+def energy_bound(problem: Problem) -> float | None:
+    """``min sum_t u_t' R u_t`` subject to the trapezoid dynamics and the two boundary states
+    only (no regions, no bounds): a lower bound of the MIQP optimum, in closed form.
+
+    ``x_{T-1} = M^{T-1} x0 + sum_k G_k u_k`` with ``G_k = M^{T-2-k} N + M^{T-1-k} N`` (the terms
+    that exist), so the bound is ``d' W^+ d`` with ``d = xf - M^{T-1} x0`` and the Gramian
+    ``W = sum_k G_k R^-1 G_k'``. None when it is not a finite positive number (overflowing
+    powers of ``M``, or ``d = 0``)."""
+    from jaxlns.problem import discrete_step
+
+    T = problem.T
+    try:
+        with np.errstate(all="ignore"):
+            M, N = discrete_step(problem)
+            P = np.empty((T - 1, problem.nx, problem.nu))  # P[j] = M^j N
+            P[0] = N
+            for j in range(1, T - 1):
+                P[j] = M @ P[j - 1]
+            rev = P[::-1]
+            G = np.zeros((T, problem.nx, problem.nu))
+            G[: T - 1] += rev
+            G[1:] += rev
+            W = np.einsum("kia,ab,kjb->ij", G, np.linalg.inv(problem.R), G)
+            xT = problem.x0.copy()
+            for _ in range(T - 1):
+                xT = M @ xT
+            d = problem.xf - xT
+            if not (np.all(np.isfinite(W)) and np.all(np.isfinite(d))):
+                return None
+            y = np.linalg.lstsq(W, d, rcond=1e-12)[0]
+            J = float(d @ y)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    return J if np.isfinite(J) and J > 0 else None
+
+
+@dataclasses.dataclass(frozen=True)
+class Scaling:
+    """The model's units: ``x = length * x_model``, ``u = length * u_model`` (one factor for
+    every state and control keeps the linear dynamics unchanged), and ``sum u'Ru = objective *
+    (model objective)``."""
+
+    length: float = 1.0
+    objective: float = 1.0
+
+
+def length_scale(problem: Problem) -> float:
+    """A power of ten near a tenth of the largest side of the regions' bounding box (1 for the
+    0..10 worlds of the generated families: their models are the unscaled ones)."""
+    from jaxlns.graph import region_vertices
+
+    pts = np.vstack([region_vertices(r) for r in problem.regions])
+    if pts.size == 0:
+        return 1.0
+    L = float((pts.max(0) - pts.min(0)).max())
+    if not np.isfinite(L) or L <= 0:
+        return 1.0
+    return float(10.0 ** round(np.log10(L / 10.0)))
+
+
+def model_scaling(problem: Problem, reference: float | None = None) -> Scaling:
+    """:class:`Scaling` of ``problem``'s model. ``reference``: an objective of the order of the
+    optimum (a warm start's QP optimum); else :func:`energy_bound`. Kept within 1e-10..1e10 of
+    ``length^2 * |R|``, the cost of a control of one model unit."""
+    length = length_scale(problem)
+    unit = length**2 * float(np.linalg.norm(problem.R, 2))
+    ref = reference if reference is not None and np.isfinite(reference) and reference > 0 \
+        else energy_bound(problem)
+    if ref is None or not np.isfinite(ref) or ref <= 0:
+        ref = unit
+    return Scaling(length, float(np.clip(ref, 1e-10 * unit, 1e10 * unit)))
+
+
 @dataclasses.dataclass
 class Model:
-    """The cvxpy problem and its variables; ``hull[g][i]`` is the copy of point group ``g``
-    (segment starts, segment ends; or waypoints) for region ``i`` in the hull formulation."""
+    """The cvxpy problem and its variables (in the units of ``scaling``); ``hull[g][i]`` is the
+    copy of point group ``g`` (segment starts, segment ends; or waypoints) for region ``i`` in
+    the hull formulation."""
 
     prob: Any
     x: Any
     u: Any
     z: Any
     hull: list
+    scaling: Scaling = dataclasses.field(default_factory=Scaling)
 
     def values_for(self, problem: Problem, regions: np.ndarray, x: np.ndarray, u: np.ndarray):
-        """Values of every variable at the trajectory ``(x, u)`` of assignment ``regions``."""
+        """Values of every variable (model units) at the trajectory ``(x, u)`` (the problem's
+        units) of assignment ``regions``."""
         K, N = problem.n_assign, problem.n_regions
         zv = np.zeros((K, N))
         zv[np.arange(K), regions] = 1.0
+        x = np.asarray(x, float) / self.scaling.length
+        u = np.asarray(u, float) / self.scaling.length
         vals = [(self.x, x), (self.u, u), (self.z, zv)]
         p = x[:, :2]
         groups = [p[: problem.T - 1], p[1:]] if problem.safety == "segment" else [p]
@@ -145,12 +253,15 @@ class Model:
         return vals
 
 
-def build_model(problem: Problem, options: MIQPOptions) -> Model:
-    """The cvxpy model of the MIQP with ``options``' formulation."""
+def build_model(problem: Problem, options: MIQPOptions, scaling: Scaling | None = None) -> Model:
+    """The cvxpy model of the MIQP with ``options``' formulation, in the units of ``scaling``
+    (default :func:`model_scaling`)."""
     import cvxpy as cp
 
     from jaxlns.graph import overlap_matrix
 
+    sc = scaling if scaling is not None else model_scaling(problem)
+    ell = sc.length
     T, nx, nu, N = problem.T, problem.nx, problem.nu, problem.n_regions
     K = problem.n_assign
     x = cp.Variable((T, nx), name="x")
@@ -160,14 +271,14 @@ def build_model(problem: Problem, options: MIQPOptions) -> Model:
     A, B = problem.A, problem.B
     cons = [
         x[1:] - x[:-1] == h * (x[1:] @ A.T + u[1:] @ B.T + x[:-1] @ A.T + u[:-1] @ B.T),
-        x[0] == problem.x0,
-        x[T - 1] == problem.xf,
+        x[0] == problem.x0 / ell,
+        x[T - 1] == problem.xf / ell,
         cp.sum(z, axis=1) == 1,
     ]
     if problem.u_max is not None:
-        cons.append(cp.abs(u) <= problem.u_max)
+        cons.append(cp.abs(u) <= problem.u_max / ell)
     if problem.v_max is not None and nx > 2:
-        cons.append(cp.abs(x[:, 2:]) <= problem.v_max)
+        cons.append(cp.abs(x[:, 2:]) <= problem.v_max / ell)
     if options.allowed is not None:
         allowed = np.asarray(options.allowed, bool)
         if allowed.shape != (K, N):
@@ -188,14 +299,15 @@ def build_model(problem: Problem, options: MIQPOptions) -> Model:
                 q = cp.Variable((K, 2), name=f"q{i}")
                 copies.append(q)
                 # A_i q_k <= b_i z_ki, for every k at once: (K, m_i)
-                cons.append(q @ reg.A.T <= cp.reshape(z[:, i], (K, 1), order="F") @ reg.b[None, :])
+                cons.append(q @ reg.A.T
+                            <= cp.reshape(z[:, i], (K, 1), order="F") @ (reg.b / ell)[None, :])
             cons.append(pts == sum(copies))
     elif options.formulation == "bigm":
         M = big_m(problem)
         for pts in groups:
             for i, reg in enumerate(problem.regions):
-                slack = cp.reshape(1 - z[:, i], (K, 1), order="F") @ M[i][None, :]
-                cons.append(pts @ reg.A.T <= reg.b[None, :] + slack)
+                slack = cp.reshape(1 - z[:, i], (K, 1), order="F") @ (M[i] / ell)[None, :]
+                cons.append(pts @ reg.A.T <= (reg.b / ell)[None, :] + slack)
     else:
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {options.formulation!r}")
     transitions = options.transitions
@@ -204,9 +316,10 @@ def build_model(problem: Problem, options: MIQPOptions) -> Model:
     if transitions and K > 1:
         adj = overlap_matrix(problem).astype(float)  # includes the diagonal
         cons.append(z[1:] <= z[:-1] @ adj)
-    L = np.linalg.cholesky(problem.R)
+    # sum u'Ru / objective = sum |u_model L ell / sqrt(objective)|^2
+    L = np.linalg.cholesky(problem.R) * (ell / np.sqrt(sc.objective))
     prob = cp.Problem(cp.Minimize(cp.sum_squares(u @ L)), cons)
-    return Model(prob, x, u, z, hull)
+    return Model(prob, x, u, z, hull, sc)
 
 
 def _warm_scip_class():
@@ -272,11 +385,8 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
     t0 = time.perf_counter()
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     solver = resolve_solver(options.solver)
-    model = build_model(problem, options)
-    prob, x, u, z = model.prob, model.x, model.u, model.z
-    build_s = time.perf_counter() - t0
     K = problem.n_assign
-    warm_vals = None  # [(variable, value)] of a warm start
+    qp = w = None
     if options.warm_start is not None:
         from jaxlns.qp.reference import solve_fixed
 
@@ -284,18 +394,30 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
         if w.shape != (K,):
             raise ValueError(f"warm_start must have {K} entries, got shape {w.shape}")
         qp = solve_fixed(problem, w)
+    scaling = model_scaling(problem, qp.objective if qp is not None and qp.status == "optimal"
+                            else None)
+    model = build_model(problem, options, scaling)
+    prob, x, u, z = model.prob, model.x, model.u, model.z
+    build_s = time.perf_counter() - t0
+    warm_vals = None  # [(variable, value)] of a warm start
+    if qp is not None:
         if qp.status == "optimal":
             warm_vals = model.values_for(problem, w, qp.x, qp.u)
         else:  # only the assignment: the solver may still repair it
             warm_vals = model.values_for(problem, w, np.zeros((problem.T, problem.nx)),
                                          np.zeros((problem.T, problem.nu)))[2:3]
     warm = warm_vals is not None
+    solver_gap = float(options.mip_gap) * SOLVER_GAP_SHARE
     stats: dict[str, Any] = {"solver": solver, "formulation": options.formulation,
-                             "build_s": build_s, "mip_gap_target": options.mip_gap}
+                             "build_s": build_s, "mip_gap_target": options.mip_gap,
+                             "gap_floor": GAP_FLOOR, "solver_gap_limit": solver_gap,
+                             "scaling": {"length": scaling.length,
+                                         "objective": scaling.objective}}
     if solver == "SCIP":
         params = {
             "limits/time": max(1.0, float(options.time_limit) - build_s),
-            "limits/gap": float(options.mip_gap),
+            "limits/gap": solver_gap,
+            "limits/absgap": 0.0,
             "parallel/maxnthreads": int(options.threads),
             **SCIP_SAFE_PARAMS,
             **options.solver_params,
@@ -320,13 +442,14 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
         # when each incumbent was found (SCIP's clock, from the start of its solve)
         try:
             sols = sorted((model.getSolTime(q), model.getSolObjVal(q)) for q in model.getSols())
-            stats["incumbents"] = [(build_s + t, v) for t, v in sols]
+            stats["incumbents"] = [(build_s + t, v * scaling.objective) for t, v in sols]
         except Exception:  # not every SCIP build keeps them
             pass
         has_sol = model.getNSols() > 0 and x.value is not None
         lb = float(model.getDualbound()) if scip_status != "infeasible" else None
         if lb is not None:  # SCIP's infinity means no bound; u'Ru >= 0 bounds it below
-            lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 else max(lb, 0.0)
+            lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 \
+                else max(lb, 0.0) * scaling.objective
         proven = scip_status in ("optimal", "gaplimit")
         infeasible = scip_status == "infeasible"
         if scip_status == "userinterrupt" and not in_child:
@@ -335,7 +458,7 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
     elif solver == "GUROBI":
         left = float(options.time_limit) - build_s if deadline is None else deadline - time.time()
         kw = {"TimeLimit": max(0.2, left),
-              "MIPGap": float(options.mip_gap), "Threads": int(options.threads),
+              "MIPGap": solver_gap, "MIPGapAbs": 0.0, "Threads": int(options.threads),
               **options.solver_params}
         for v, val in warm_vals or ():
             v.value = val
@@ -344,7 +467,7 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
         stats["solver_status"] = prob.status
         has_sol = x.value is not None
         try:
-            lb = float(model.ObjBound)
+            lb = max(float(model.ObjBound), 0.0) * scaling.objective
         except Exception:
             lb = None
         proven = prob.status == cp.OPTIMAL
@@ -356,13 +479,16 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
                    **options.solver_params)
         stats["solver_status"] = prob.status
         has_sol = x.value is not None
-        lb = None
         proven = prob.status == cp.OPTIMAL
+        # no dual bound from a generic cvxpy solver: its proven optimum is the bound
+        lb = max(float(prob.value), 0.0) * scaling.objective \
+            if proven and prob.value is not None and np.isfinite(prob.value) else None
         infeasible = prob.status == cp.INFEASIBLE
     out = {"lower_bound": lb, "proven": proven, "infeasible": infeasible, "stats": stats,
            "x": None, "u": None, "z": None}
     if has_sol and x.value is not None:
-        out.update(x=np.asarray(x.value), u=np.asarray(u.value), z=np.asarray(z.value))
+        out.update(x=np.asarray(x.value) * scaling.length,
+                   u=np.asarray(u.value) * scaling.length, z=np.asarray(z.value))
     stats["solve_s"] = time.perf_counter() - t0 - build_s
     return out
 
@@ -506,12 +632,21 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
         plan = Plan("", "miqp", "feasible", obj, lb, regions, xc, uc)
         if check_plan(problem, plan).valid:
             stats["trajectory_from"] = src
-            status = "optimal" if raw["proven"] else "feasible"
             if lb is not None and np.isfinite(lb):
                 lb = min(lb, obj)  # the bound is proven to the solver's tolerance
-                stats["gap"] = max(0.0, obj - lb) / max(abs(obj), 1e-12)
+                stats["gap"] = relative_gap(obj, lb)
             else:
                 lb = None
+            # "optimal" needs the solver's proof and the gap, re-measured here on the returned
+            # objective: a solver's absolute tolerances can end a solve far from the target
+            status = "feasible"
+            if raw["proven"]:
+                if gap_proven(obj, lb, float(options.mip_gap)):
+                    status = "optimal"
+                else:
+                    stats["not_proven"] = (
+                        "the solver reported an optimum, but the gap of the returned "
+                        f"objective to its bound is above the target {options.mip_gap:g}")
             return MIQPResult(status, obj, lb, regions, xc, uc, time.perf_counter() - t0, stats)
     stats["error"] = "the solver's solution failed the plan check"
     return MIQPResult("error", None, lb, None, None, None, time.perf_counter() - t0, stats)

@@ -82,6 +82,9 @@ class Problem:
     family: str | None = None
     seed: int | None = None
     extra: dict = dataclasses.field(default_factory=dict)  # unknown fields, kept as read
+    #: sha256 (hex) of the bytes of the file the problem was read from (:func:`load_problem`);
+    #: None for a problem built in memory. Not part of the problem's content (``to_dict``).
+    file_sha256: str | None = dataclasses.field(default=None, compare=False)
 
     # -- sizes -----------------------------------------------------------------------------
     @property
@@ -130,11 +133,18 @@ class Problem:
         return json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
 
     def digest(self) -> str:
+        """sha256 (hex) of the canonical JSON :meth:`to_json`: the same for equal content
+        whatever the file's layout."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
     def label(self) -> str:
-        """What a plan file records in its ``problem`` field: the name, else the sha256."""
-        return self.name if self.name else "sha256:" + self.digest()
+        """What a plan file records in its ``problem`` field (SPEC §3): the name; else the
+        sha256 hex digest of the problem file's bytes when the problem was read from a file
+        (``sha256sum FILE``); else, for a problem built in memory, :meth:`digest`, the sha256 of
+        its canonical JSON, which is the file's sha256 once written by :func:`save_problem`."""
+        if self.name:
+            return self.name
+        return self.file_sha256 if self.file_sha256 else self.digest()
 
     def replace(self, **changes: Any) -> Problem:
         """A validated copy with some fields changed (``problem.replace(T=100)``)."""
@@ -326,7 +336,9 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     u_max = None if u_max is None else ck.number(u_max, "u_max", positive=True)
     v_max = d.get("v_max")
     v_max = None if v_max is None else ck.number(v_max, "v_max", positive=True)
-    safety = d.get("safety", "segment")
+    safety = d.get("safety")
+    if safety is None:  # optional: absent or null means the default
+        safety = "segment"
     if safety not in SAFETY_MODES:
         ck.fail("safety", f"must be 'segment' or 'waypoint', got {safety!r}")
 
@@ -449,9 +461,15 @@ def _reject_constant(name: str):
 
 def read_json(path: str | Path, what: str = "file") -> Any:
     """Parse a JSON file; any failure is a :class:`ProblemError` naming the file."""
+    return _read_json_bytes(path, what)[0]
+
+
+def _read_json_bytes(path: str | Path, what: str = "file") -> tuple[Any, bytes]:
+    """:func:`read_json` and the file's bytes."""
     path = str(path)
     try:
-        text = Path(path).read_bytes().decode("utf-8")
+        raw = Path(path).read_bytes()
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ProblemError(path, "", f"no such {what}") from None
     except IsADirectoryError:
@@ -463,14 +481,17 @@ def read_json(path: str | Path, what: str = "file") -> Any:
     except ValueError as e:  # e.g. an embedded NUL byte in the path
         raise ProblemError(path.replace("\0", "\\0"), "", f"cannot be read ({e})") from None
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=_reject_constant), raw
     except (ValueError, RecursionError) as e:
         raise ProblemError(path, "", f"is not valid JSON ({e})") from None
 
 
 def load_problem(path: str | Path) -> Problem:
-    """Read and validate a ``jaxlns.problem/1`` file."""
-    return problem_from_dict(read_json(path, "problem file"), source=str(path))
+    """Read and validate a ``jaxlns.problem/1`` file; the problem keeps the sha256 of the
+    file's bytes (``file_sha256``), which labels plans of an unnamed problem."""
+    d, raw = _read_json_bytes(path, "problem file")
+    problem = problem_from_dict(d, source=str(path))
+    return dataclasses.replace(problem, file_sha256=hashlib.sha256(raw).hexdigest())
 
 
 def save_problem(problem: Problem, path: str | Path) -> None:

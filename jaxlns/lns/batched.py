@@ -580,7 +580,7 @@ def solve(problem: Problem, req) -> Plan:
         status, lower, m = "feasible", None, None
         left = clock.left() - 0.3
         if certify and left >= 2.0 and not interrupted:
-            from jaxlns.miqp import solve_miqp
+            from jaxlns.miqp import gap_proven, solve_miqp
 
             bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps, phase="MIQP")
             try:
@@ -592,7 +592,8 @@ def solve(problem: Problem, req) -> Plan:
             stats["interrupted"] |= bool(m.stats.get("interrupted"))
             stats["miqp"] = {"status": m.status, "objective": m.objective,
                              "lower_bound": m.lower_bound, "gap": m.gap,
-                             "nodes": m.stats.get("nodes"), "error": m.stats.get("error")}
+                             "nodes": m.stats.get("nodes"), "error": m.stats.get("error"),
+                             "mip_gap_target": m.stats.get("mip_gap_target")}
             if m.objective is not None and m.x is not None:
                 inc.offer(m.regions, m.objective, m.x, m.u)
             if not inc.found:
@@ -603,8 +604,10 @@ def solve(problem: Problem, req) -> Plan:
                             stats=stats)
             if m.lower_bound is not None:
                 lower = min(m.lower_bound, inc.objective)
-            if m.status == "optimal" and m.objective is not None \
-                    and m.objective <= inc.objective * (1 + 1e-6):
+            # "optimal" for the incumbent: the MIQP's proof, re-measured on the incumbent
+            target = m.stats.get("mip_gap_target")
+            if m.status == "optimal" and target is not None \
+                    and gap_proven(inc.objective, lower, float(target)):
                 status = "optimal"
         if not inc.found:
             return Plan("", "batched-lns", "no_solution", stats=stats)
