@@ -385,6 +385,8 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if family is not None and not isinstance(family, str):
         ck.fail("family", f"must be a string, got {_kind(family)}")
     seed = d.get("seed")
+    if isinstance(seed, float) and math.isfinite(seed) and seed.is_integer():
+        seed = int(seed)  # as for T: 3.0 is the integer 3
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         ck.fail("seed", f"must be an integer, got {_kind(seed)}")
 

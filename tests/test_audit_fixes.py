@@ -155,3 +155,13 @@ def test_safety_null_means_default():
     assert problem_from_dict(d).safety == "segment"
     del d["safety"]
     assert problem_from_dict(d).safety == "segment"
+
+
+def test_integral_float_seed_is_an_integer():
+    """``"seed": 3.0`` was refused while ``"T": 20.0`` was read as 20; 3.5 stays bad input."""
+    d = json.loads(base_problem().to_json())
+    d["seed"] = 3.0
+    assert problem_from_dict(d).seed == 3
+    d["seed"] = 3.5
+    with pytest.raises(Exception, match="seed"):
+        problem_from_dict(d)
