@@ -208,6 +208,14 @@ class _Checker:
     def fail(self, field: str, what: str):
         raise ProblemError(self.source, field, what)
 
+    def integer(self, v: Any, field: str) -> int:
+        """``v`` as an int: an int, or a float with an integral value (``20.0`` is 20)."""
+        if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+            v = int(v)
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(field, f"must be an integer, got {_kind(v)}")
+        return v
+
     def number(self, v: Any, field: str, *, positive: bool = False) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             self.fail(field, f"must be a number, got {_kind(v)}")
@@ -316,11 +324,7 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if np.linalg.eigvalsh(R).min() <= 1e-12 * max(1.0, np.abs(R).max()):
         ck.fail("R", "must be positive definite")
 
-    T = d.get("T")
-    if isinstance(T, float) and math.isfinite(T) and T.is_integer():
-        T = int(T)
-    if isinstance(T, bool) or not isinstance(T, int):
-        ck.fail("T", f"must be an integer, got {_kind(T)}")
+    T = ck.integer(d.get("T"), "T")
     if T < 2:
         ck.fail("T", f"must be >= 2, got {T}")
     if T > 100_000:
@@ -385,10 +389,8 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if family is not None and not isinstance(family, str):
         ck.fail("family", f"must be a string, got {_kind(family)}")
     seed = d.get("seed")
-    if isinstance(seed, float) and math.isfinite(seed) and seed.is_integer():
-        seed = int(seed)  # as for T: 3.0 is the integer 3
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-        ck.fail("seed", f"must be an integer, got {_kind(seed)}")
+    if seed is not None:
+        seed = ck.integer(seed, "seed")
 
     extra = {k: v for k, v in d.items() if k not in _KNOWN}
     for k, v in extra.items():  # kept and written back: must stay plain, finite JSON

@@ -63,14 +63,6 @@ def default_method() -> str:
     return "batched-lns" if "batched-lns" in METHODS else "miqp"
 
 
-def _default_assignment(problem: Problem) -> np.ndarray:
-    """The shortest region-graph path, switch times spread by distance (where no path fits:
-    a jump from a start region to a goal region, see ``lns.common.default_assignment``)."""
-    from jaxlns.lns.common import default_assignment
-
-    return default_assignment(problem)
-
-
 def check_regions(problem: Problem, regions: Any) -> np.ndarray:
     """Validate a user-given assignment; raises ValueError naming what is wrong."""
     try:
@@ -94,13 +86,12 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.qp.reference import solve_fixed
 
     if req.regions is None:
-        from jaxlns.lns.common import infeasibility_proof
+        from jaxlns.lns.common import default_assignment, infeasible_plan
 
-        why = infeasibility_proof(problem)
-        if why is not None:  # no assignment at all can be feasible: the MIQP is infeasible
-            return Plan("", "qp", "infeasible", None, None, None, None, None, 0.0,
-                        {"assignment": None, "proof": why})
-        regions = _default_assignment(problem)
+        proof = infeasible_plan(problem, "qp", assignment=None)
+        if proof is not None:  # no assignment at all can be feasible: the MIQP is infeasible
+            return proof
+        regions = default_assignment(problem)
     else:
         regions = req.regions
     res = solve_fixed(problem, regions)

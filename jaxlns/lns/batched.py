@@ -39,7 +39,7 @@ from jaxlns.lns.common import (
     Incumbent,
     Progress,
     default_assignment,
-    infeasibility_proof,
+    infeasible_plan,
     jump_path,
 )
 from jaxlns.plan import Plan
@@ -448,10 +448,10 @@ def solve(problem: Problem, req) -> Plan:
 
     clock = Clock(req.time_limit)
     opts = req.options
-    why = infeasibility_proof(problem)  # a cheap test when a short region path exists
-    if why is not None:  # no assignment can be feasible: nothing to search or compile
-        return Plan("", "batched-lns", "infeasible",
-                    stats={"interrupted": False, "qps_evaluated": 0, "proof": why})
+    # a cheap test when a short region path exists
+    proof = infeasible_plan(problem, "batched-lns", interrupted=False, qps_evaluated=0)
+    if proof is not None:  # no assignment can be feasible: nothing to search or compile
+        return proof
     rng = np.random.default_rng(req.seed)
     batch = int(opts.get("batch", 64))
     pool_n = int(opts.get("pool", 4))
@@ -613,7 +613,9 @@ def solve(problem: Problem, req) -> Plan:
             return Plan("", "batched-lns", "no_solution", stats=stats)
         stats["history"] = list(inc.history)
         if lower is not None:
-            stats["gap"] = max(0.0, inc.objective - lower) / max(inc.objective, 1e-12)
+            from jaxlns.miqp import relative_gap
+
+            stats["gap"] = relative_gap(inc.objective, lower)
         return Plan("", "batched-lns", status, inc.objective, lower, inc.regions, inc.x, inc.u,
                     stats=stats)
     finally:

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
 
@@ -135,6 +136,15 @@ def infeasibility_proof(problem: Problem) -> str | None:
         return (f"the shortest path of overlapping regions from the start to the goal has {n} "
                 f"regions, more than the {K} segments of T={problem.T}")
     return None
+
+
+def infeasible_plan(problem: Problem, method: str, **stats):
+    """The ``"infeasible"`` plan of ``method`` when :func:`infeasibility_proof` holds (its
+    reason in ``stats["proof"]``, beside ``stats``), else None: a method's first check."""
+    why = infeasibility_proof(problem)
+    if why is None:
+        return None
+    return Plan("", method, "infeasible", stats=dict(stats, proof=why))
 
 
 #: slack of the tolerant graph's tests: twice SPEC §1's 1e-5 (boundary and region rows)

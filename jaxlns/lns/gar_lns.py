@@ -21,7 +21,7 @@ from jaxlns.lns.common import (
     Progress,
     default_assignment,
     fix_and_optimize,
-    infeasibility_proof,
+    infeasible_plan,
 )
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
@@ -38,9 +38,9 @@ def solve(problem: Problem, req) -> Plan:
     sub_limit = float(req.options.get("sub_time_limit", 10.0))
     G = region_graph(problem)
     inc = Incumbent(t0=clock.t0)
-    why = infeasibility_proof(problem)
-    if why is not None:  # no assignment can be feasible (segment mode, region graph)
-        return Plan("", "gar-lns", "infeasible", stats={"interrupted": False, "proof": why})
+    proof = infeasible_plan(problem, "gar-lns", interrupted=False)
+    if proof is not None:  # no assignment can be feasible (segment mode, region graph)
+        return proof
     bar = Progress(req.progress, "gar-lns", req.time_limit)
     restarts = subs = failed_paths = 0
     interrupted = False

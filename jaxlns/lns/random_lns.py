@@ -17,7 +17,7 @@ from jaxlns.lns.common import (
     Incumbent,
     Progress,
     fix_and_optimize,
-    infeasibility_proof,
+    infeasible_plan,
     initial_assignment,
 )
 from jaxlns.plan import Plan
@@ -33,9 +33,9 @@ def solve(problem: Problem, req) -> Plan:
     sub_limit = float(req.options.get("sub_time_limit", 10.0))
     K = problem.n_assign
     inc = Incumbent(t0=clock.t0)
-    why = infeasibility_proof(problem)
-    if why is not None:  # no assignment can be feasible (segment mode, region graph)
-        return Plan("", "random-lns", "infeasible", stats={"interrupted": False, "proof": why})
+    proof = infeasible_plan(problem, "random-lns", interrupted=False)
+    if proof is not None:  # no assignment can be feasible (segment mode, region graph)
+        return proof
     start = req.regions
     if start is None:
         start, qp = initial_assignment(problem, rng)
