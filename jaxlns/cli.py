@@ -146,6 +146,9 @@ def cmd_solve(args) -> int:
             raise BadInput(f"{args.problem}: --{e}") from None
     if method == "policy" and not args.policy:
         raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
+    if args.policy and method != "policy":
+        print(f"jaxlns: warning: --policy is ignored: only method 'policy' uses a checkpoint "
+              f"(the method is {method!r})", file=sys.stderr)
     if args.policy and not Path(args.policy).exists():
         raise BadInput(f"{args.policy}: --policy: no such checkpoint")
     _say(args, f"solving {args.problem} with {method} (time limit {args.time_limit:g} s)")
@@ -212,6 +215,21 @@ def cmd_plot(args) -> int:
             raise BadInput(
                 f"{r}: x: shape {plan.x.shape} does not fit the problem ({problem.T}, {problem.nx})"
             )
+    from jaxlns.plan import check_plan
+
+    for r, plan in zip(args.results, plans):
+        # drawn anyway (the figure is how one looks at a broken plan), but never silently
+        if plan.problem and plan.problem != problem.label():
+            print(f"jaxlns: warning: {r}: problem: the plan is for {plan.problem!r}, not "
+                  f"{problem.label()!r}", file=sys.stderr)
+        if plan.has_trajectory:
+            try:
+                ok = check_plan(problem, plan).valid
+            except Exception:
+                ok = False
+            if not ok:
+                print(f"jaxlns: warning: {r}: the plan fails `jaxlns check` (drawn dashed, "
+                      f"marked INVALID)", file=sys.stderr)
     fig = plot_problem(problem, plans, show_graph=not args.no_graph)
     save_figure(fig, out)
     print(f"wrote {out}")
@@ -225,6 +243,8 @@ def cmd_demo(args) -> int:
     from jaxlns.solve import default_method
 
     out = _out_path(args.out)
+    if out.suffix.lower() != ".png":
+        raise BadInput(f"{args.out}: --out: the figure is written as PNG; name it *.png")
     try:
         problem = generate("average", seed=args.seed, T=args.T)
     except (ValueError, RuntimeError) as e:
@@ -263,6 +283,10 @@ def cmd_train(args) -> int:
     curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
     if curve.suffix.lower() != ".png":
         raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
+    if curve.resolve() == out.resolve():
+        raise BadInput(f"{args.out}: --out: the learning curve would overwrite the checkpoint "
+                       f"(--curve defaults to --out with .png): name the checkpoint *.ckpt or "
+                       f"give --curve")
     if args.init and not Path(args.init).exists():
         raise BadInput(f"{args.init}: --init: no such checkpoint")
     if args.windows > args.T - 1:
@@ -281,25 +305,37 @@ def cmd_train(args) -> int:
         " or " if args.steps is not None and args.time_limit is not None else "") + (
         f"{args.time_limit:g} s" if args.time_limit is not None else "")
     _say(args, f"training {args.algo} on {args.problems} {args.family} problems (T={args.T}, "
-         f"{args.windows} windows, {args.episodes} episodes each per iteration, "
-         f"{args.seeds} seed(s)) for {limit}; checkpoint {out}")
+         f"{args.safety} safety, {args.windows} windows, {args.episodes} episodes each per "
+         f"iteration, {args.seeds} seed(s)) for {limit}; checkpoint {out}")
     res = None
     try:
-        res = train(args.family, cfg, T=args.T, windows=args.windows, problems=args.problems,
+        res = train(args.family, cfg, T=args.T, safety=args.safety, windows=args.windows,
+                    problems=args.problems,
                     steps=args.steps, time_limit=args.time_limit, seed=args.seed,
                     seeds=args.seeds, out=out, init_from=args.init,
                     expert_time=args.expert_time, progress=_progress_enabled(args),
                     checkpoint_every_s=args.checkpoint_every,
                     log=lambda m: _say(args, m))
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         kept = out.exists()
+        part = getattr(e, "result", None)
+        if part is not None:  # the curve so far, beside the checkpoint kept
+            save_figure(plot_learning_curves({args.algo: part.curves}, x="time_s",
+                                             best=part.best_seed), curve)
         print("jaxlns: interrupted: " + (f"the last checkpoint is kept in {out}" if kept
-              else "no checkpoint was written yet"), file=sys.stderr)
+              else "no checkpoint was written yet")
+              + (f", the learning curve so far in {curve}" if part is not None else ""),
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     except RuntimeError as e:
+        import jax
+
+        if isinstance(e, jax.errors.JaxRuntimeError):  # XLA failed (memory, ...): internal
+            raise
         raise BadInput(f"train: {e}") from None
     curves = res.curves
-    save_figure(plot_learning_curves({args.algo: curves}, x="time_s"), curve)
+    save_figure(plot_learning_curves({args.algo: curves}, x="time_s", best=res.best_seed),
+                curve)
     last = curves[res.best_seed][-5:]
     mean = lambda k: sum(r[k] for r in last) / len(last)  # noqa: E731
     print(f"trained {args.algo}: {res.meta['iterations']} iterations in "
@@ -317,6 +353,9 @@ def cmd_experiment(args) -> int:
         raise BadInput(f"{args.out}: --out: exists and is not a directory")
     if not out.parent.is_dir():
         raise BadInput(f"{args.out}: --out: directory {str(out.parent)!r} does not exist")
+    where = out if out.is_dir() else out.parent
+    if not os.access(where, os.W_OK):
+        raise BadInput(f"{args.out}: --out: directory {str(where)!r} is not writable")
     doc = run_report(out, quick=args.quick, progress=_progress_enabled(args),
                      log=lambda m: _say(args, m))
     print(f"wrote {out / 'report.md'} ({len(doc['tables'])} tables, {len(doc['figures'])} "
@@ -353,12 +392,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("solve", help="plan on a problem file",
                        description="Solve a problem file and write a jaxlns.result/1 plan. "
-                       "Exit 0 with a valid plan, 1 when none was found.")
+                       "Exit 0 with a valid plan, 1 when none was found, 2 on bad input, 130 "
+                       "when interrupted (the incumbent is written).")
     s.add_argument("problem", help="problem file (jaxlns.problem/1)")
-    s.add_argument("--method", default=None, help="planning method: miqp (full MIQP, SCIP or "
-                   "Gurobi, with a proven lower bound), qp (the QP of one fixed assignment, "
-                   "--regions or the shortest graph path), and the LNS/policy methods this "
-                   "build has; default batched-lns when built, else miqp")
+    s.add_argument("--method", default=None, help="planning method: batched-lns (the default: "
+                   "batched JAX QPs, neighbourhood search, then MIQP certification), miqp "
+                   "(full MIQP, SCIP or Gurobi, with a proven lower bound), qp (the QP of one "
+                   "fixed assignment, --regions or the shortest graph path), random-lns and "
+                   "gar-lns (the report's Algorithms 1-2), policy (a trained policy's "
+                   "proposals refined by batched-lns; needs --policy)")
     s.add_argument("--time-limit", type=_positive_float("--time-limit"), default=60.0,
                    help="wall-clock limit in seconds (default 60)")
     s.add_argument("--seed", type=_int("--seed", 0), default=0, help="random seed (default 0)")
@@ -385,15 +427,19 @@ def build_parser() -> argparse.ArgumentParser:
                        "of that shape (or of any problem with the same T, region count, most "
                        "facets per region and safety mode) then runs on it from 7 s of time "
                        "limit up; without this, a solve under 20 s on a new shape evaluates "
-                       "with Clarabel and leaves the compilation to a background process.")
+                       "with Clarabel and leaves the compilation to a background process. Exit 0 "
+                       "when every shape is compiled, 2 on bad input.")
     k.add_argument("problems", nargs="+", help="problem files")
     k.add_argument("--batch", type=_int("--batch", 1), default=64,
-                   help="candidates per batched call (batched-lns's default 64)")
+                   help="candidates per batched call (default 64, batched-lns's)")
     k.set_defaults(func=cmd_compile)
 
     pl = sub.add_parser("plot", help="draw a problem and plans as PNG",
                         description="Draw the regions, obstacles, region graph, start/goal "
-                        "and any number of plans.")
+                        "and any number of plans. A plan that fails `jaxlns check` is drawn "
+                        "dashed and marked INVALID, with a warning on stderr; a plan of another "
+                        "problem gets a warning too. Exit 0 when the figure is written, 2 on "
+                        "bad input.")
     pl.add_argument("problem", help="problem file")
     pl.add_argument("results", nargs="*", help="plan files to draw")
     pl.add_argument("--no-graph", action="store_true", help="leave out the region graph")
@@ -407,7 +453,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "(seeds from 100000 on, so smaller seeds stay unseen). Writes a "
                        "checkpoint (for `jaxlns solve --method policy --policy CKPT`) every "
                        "--checkpoint-every seconds and at the end, and a learning-curve PNG. "
-                       "Ctrl-C keeps the last checkpoint (exit 130).")
+                       "Training stops after --steps iterations or --time-limit seconds, "
+                       "whichever comes first; set-up (generating the problems, imitation's "
+                       "experts, compilation) counts towards the limit, and the first "
+                       "compiled chunk of iterations always runs, so a limit shorter than the "
+                       "set-up is overrun. Exit 0 with a checkpoint, 2 on bad input, 130 on "
+                       "Ctrl-C (the last checkpoint and the curve so far are kept).")
     t.add_argument("--family", required=True, help="simple, average or hard")
     t.add_argument("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
                    help="learner (default ppo); imitation clones batched-lns plans of the "
@@ -419,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "not given)")
     t.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints of the training "
                    "problems (default 50; the generated families need T >= 5)")
+    t.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
+                   help="safety mode of the training problems (SPEC §1; default segment): a "
+                   "policy plans problems of its own mode only")
     t.add_argument("--windows", type=_int("--windows", 1), default=10,
                    help="windows (decisions) per episode (default 10)")
     t.add_argument("--problems", type=_int("--problems", 1), default=16,
@@ -452,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "random-lns, batched-lns and the policy method beside them, and Figures "
                        "1, 2, 4-6, into a directory (report.md, report.json, PNGs). The full "
                        "run (T=100, MIQP 300 s, TRPO(300), PPO(500), PPO(1000)) states its "
-                       "expected time first; --quick shrinks every budget (<= 5 min).")
+                       "expected time first; --quick shrinks every budget (<= 5 min). Exit 0 when "
+                       "the report is written, 2 on bad input, 130 when interrupted.")
     e.add_argument("name", choices=("report",), help="which experiment (report)")
     e.add_argument("--quick", action="store_true", help="small budgets (T=30, short limits)")
     e.add_argument("--quiet", action="store_true", help="no progress output")
@@ -461,14 +516,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
                        description="Generate the built-in demo problem (average family), plan "
-                       "on it with the default method, print the result and write a figure.")
+                       "on it with the default method, print the result and write a figure. "
+                       "Exit 0 with a valid plan, 1 when none was found, 2 on bad input.")
     d.add_argument("--seed", type=_int("--seed", 0), default=0, help="problem seed (default 0)")
     d.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints (default 50, at "
                    "least 5)")
     d.add_argument("--time-limit", type=_positive_float("--time-limit"), default=30.0,
                    help="seconds (default 30)")
+    d.add_argument("--quiet", action="store_true", help="no progress output")
     d.add_argument("--out", default="jaxlns-demo.png", help="figure (default jaxlns-demo.png)")
-    d.set_defaults(func=cmd_demo, quiet=False)
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -15,7 +15,8 @@ importing this module changes no global backend and PNGs are rendered by Agg.
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -23,6 +24,14 @@ import networkx as nx
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from matplotlib.ticker import (
+    Formatter,
+    FuncFormatter,
+    Locator,
+    MaxNLocator,
+    NullFormatter,
+    SymmetricalLogLocator,
+)
 
 from jaxlns import graph
 from jaxlns.io import atomic_write_bytes
@@ -31,6 +40,10 @@ from jaxlns.problem import Problem
 _OBSTACLE = "#d62728"
 _REGION = "#1f77b4"
 _PLAN_COLOURS = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+# one marker per drawn plan, so that coinciding plans stay told apart
+_PLAN_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">")
+_LW_THIN = 1.5  # the last plan drawn, on top
+_LW_SPAN = 4.0  # at most this much wider for the first plan, underneath
 
 
 def _new_axes(ax, size=(6.0, 6.0)):
@@ -48,6 +61,60 @@ def _plan_label(plan, k: int, labels) -> str:
     return f"{method} ({obj:.4g})" if obj is not None else str(method)
 
 
+def _plan_invalid(problem: Problem, plan) -> bool:
+    """Whether ``plan`` is a :class:`jaxlns.plan.Plan` with a trajectory that fails
+    :func:`jaxlns.plan.check_plan` (a check that raises counts as failed); other objects, and
+    plans without a trajectory, are not checked (False)."""
+    from jaxlns.plan import Plan, check_plan
+
+    if not isinstance(plan, Plan) or not plan.has_trajectory:
+        return False
+    try:
+        # check_plan checks the shapes of x, u, regions first and fails on a mismatch
+        return not check_plan(problem, plan).valid
+    except Exception:  # noqa: BLE001 - any failure of the check means "not shown valid"
+        return True
+
+
+def _drawable(x) -> np.ndarray | None:
+    """``x`` as a (T, >=2) float array, or None when it cannot be drawn as a path."""
+    try:
+        a = np.asarray(x, float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.ndim == 2 and a.shape[0] >= 1 and a.shape[1] >= 2 else None
+
+
+def _draw_plans(ax, problem: Problem, plans: list, labels) -> None:
+    xs = [None if getattr(p, "x", None) is None else _drawable(p.x) for p in plans]
+    n = sum(x is not None for x in xs)
+    step = min(1.0, _LW_SPAN / (n - 1)) if n > 1 else 0.0
+    i = 0  # index among the plans drawn
+    for k, (plan, x) in enumerate(zip(plans, xs)):
+        colour = _PLAN_COLOURS[k % len(_PLAN_COLOURS)]
+        label = _plan_label(plan, k, labels)
+        if x is None:
+            status = getattr(plan, "status", None)
+            why = "no trajectory" if getattr(plan, "x", None) is None else "trajectory not drawable"
+            text = f"{label}: {status} ({why})" if status else f"{label} ({why})"
+            ax.plot([], [], ls="none", marker="none", color=colour, label=text)
+            continue
+        invalid = _plan_invalid(problem, plan)
+        under = n - 1 - i  # how many plans are drawn on top of this one
+        ax.plot(
+            x[:, 0],
+            x[:, 1],
+            ls="--" if invalid else "-",
+            marker=_PLAN_MARKERS[i % len(_PLAN_MARKERS)],
+            ms=2.5 + 1.2 * step * under,
+            lw=_LW_THIN + step * under,
+            zorder=5 + 0.01 * i,
+            color=colour,
+            label=label + " INVALID" if invalid else label,
+        )
+        i += 1
+
+
 def plot_problem(
     problem: Problem,
     plans: Sequence = (),
@@ -56,8 +123,18 @@ def plot_problem(
     labels: Sequence[str] | None = None,
 ) -> Figure:
     """Draw the world of ``problem`` and the trajectories ``plan.x[:, :2]`` of ``plans``
-    (objects with ``x`` (T, nx), ``method``, ``objective``; those without ``x`` are skipped).
-    ``labels`` override the legend entries, one per plan. Returns the figure drawn on."""
+    (objects with ``x`` (T, nx), ``method``, ``objective``). ``labels`` override the legend
+    entries, one per plan. Returns the figure drawn on.
+
+    - A :class:`jaxlns.plan.Plan` with a trajectory that fails :func:`jaxlns.plan.check_plan`
+      (or whose check raises) is drawn dashed, its legend entry ending in " INVALID". Other
+      objects (notebooks' lightweight ones) are drawn unchecked.
+    - A plan without a trajectory (``x`` None: "no_solution", "infeasible", "error", ...) gets
+      a legend entry "<label>: <status> (no trajectory)" with an invisible handle.
+    - Plans are drawn in order, each on top of the previous, the first widest and the last
+      thinnest (``lw`` 1.5), each with its own marker: coinciding plans all stay visible.
+    - In waypoint safety mode the title says that only the waypoints must lie in the regions
+      (segments between waypoints may cross obstacles)."""
     fig, ax = _new_axes(ax)
     for poly in problem.obstacles:
         ax.add_patch(Polygon(poly, closed=True, fc=_OBSTACLE, ec="none", alpha=0.85, zorder=1))
@@ -77,21 +154,7 @@ def plot_problem(
         for i, j in G.edges():
             a, b = anchors[i], anchors[j]
             ax.plot([a[0], b[0]], [a[1], b[1]], ls="--", color="grey", lw=0.8, zorder=3)
-    for k, plan in enumerate(plans):
-        x = getattr(plan, "x", None)
-        if x is None:
-            continue
-        x = np.asarray(x, float)
-        ax.plot(
-            x[:, 0],
-            x[:, 1],
-            "-o",
-            ms=2.5,
-            lw=1.5,
-            zorder=5,
-            color=_PLAN_COLOURS[k % len(_PLAN_COLOURS)],
-            label=_plan_label(plan, k, labels),
-        )
+    _draw_plans(ax, problem, list(plans), labels)
     ax.plot(
         *problem.x0[:2],
         marker="o",
@@ -111,7 +174,10 @@ def plot_problem(
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
-    ax.set_title(problem.name or "problem")
+    title = problem.name or "problem"
+    if getattr(problem, "safety", "segment") == "waypoint":
+        title += "\n(waypoint safety: only the waypoints must lie in the regions)"
+    ax.set_title(title)
     # below the axes: inside, the regions cover every "best" spot and the legend hides them
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.05), ncol=3, fontsize=7,
               framealpha=0.85)
@@ -180,10 +246,112 @@ def plot_trajectory(problem: Problem, plan, title: str | None = None) -> Figure:
     return fig
 
 
-def plot_learning_curves(curves: dict, x: str = "iteration") -> Figure:
+_REWARD_LINTHRESH = 1e-2
+
+
+class _RewardLocator(Locator):
+    """Major ticks of the symlog reward axis: ``1, 2, 5`` times powers of ten (only the powers
+    of ten when those are more than ``max_ticks`` in view, every k-th power when those are more
+    than ``max_decades``); when fewer than ``min_ticks`` of those lie in view (rewards within
+    about one decade, or within the linear part near 0), evenly spaced round numbers instead."""
+
+    def __init__(self, linthresh: float = _REWARD_LINTHRESH, min_ticks: int = 3,
+                 max_ticks: int = 9, max_decades: int = 12):
+        self.linthresh, self.min_ticks, self.max_ticks = linthresh, min_ticks, max_ticks
+        self.max_decades = max_decades
+
+    def __call__(self):
+        vmin, vmax = self.axis.get_view_interval()
+        return self.tick_values(vmin, vmax)
+
+    def tick_values(self, vmin, vmax):
+        vmin, vmax = sorted((float(vmin), float(vmax)))
+        if not (math.isfinite(vmin) and math.isfinite(vmax)) or vmin == vmax:
+            return np.array([vmin]) if math.isfinite(vmin) else np.array([])
+        eps = 1e-9 * max(abs(vmin), abs(vmax), self.linthresh)
+
+        def in_view(t):
+            t = np.asarray(t, float)
+            return np.sort(t[(t >= vmin - eps) & (t <= vmax + eps)])
+
+        if not (-self.linthresh <= vmin and vmax <= self.linthresh):
+            def log_ticks(subs):
+                loc = SymmetricalLogLocator(linthresh=self.linthresh, base=10.0, subs=subs)
+                loc.numticks = 10_000  # no striding there: thinned below
+                return in_view(loc.tick_values(vmin, vmax))
+
+            t = log_ticks((1.0, 2.0, 5.0))
+            if len(t) > self.max_ticks:
+                t1 = log_ticks((1.0,))
+                if len(t1) >= self.min_ticks:
+                    stride = math.ceil(len(t1) / self.max_decades)
+                    t = np.asarray([v for j, v in enumerate(t1) if j % stride == 0 or v == 0])
+            if len(t) >= self.min_ticks:
+                return t
+        return MaxNLocator(nbins=6, steps=[1, 2, 5, 10], min_n_ticks=4).tick_values(vmin, vmax)
+
+
+class _PlainFormatter(Formatter):
+    """Tick labels as plain decimal numbers (-1000, -20, -0.5, -0.02, 0), with the fewest decimals
+    that write every tick in view exactly, no exponent and no trailing zeros."""
+
+    def __init__(self):
+        self.decimals, self._scale = 0, 1.0
+
+    def set_locs(self, locs):
+        lo, hi = self.axis.get_view_interval() if self.axis is not None else (-np.inf, np.inf)
+        lo, hi = min(lo, hi), max(lo, hi)
+        t = np.asarray([v for v in locs if lo <= v <= hi and math.isfinite(v)], float)
+        tol = 1e-9 * max(float(np.max(np.abs(t), initial=0.0)), 1e-12)
+        # the fewest decimals that write every tick in view exactly
+        self.decimals = next(
+            (d for d in range(9) if np.all(np.abs(np.round(t, d) - t) <= tol)), 8
+        )
+        self._scale = float(np.max(np.abs(t), initial=0.0)) or 1.0
+
+    def __call__(self, x, pos=None):
+        if abs(x) <= 1e-12 * self._scale:
+            return "0"
+        text = np.format_float_positional(float(x), precision=self.decimals, unique=True,
+                                          trim="-")
+        if text in ("-0", "0"):  # a value below the precision: show it with its own digits
+            text = np.format_float_positional(float(x), precision=8, unique=True, trim="-")
+        if matplotlib.rcParams["axes.unicode_minus"]:
+            text = text.replace("-", "\N{MINUS SIGN}")
+        return text
+
+
+def _best_seeds(curves: dict, best) -> dict:
+    """The seed drawn bold for each learner, from ``best`` (None, an int or {name: int})."""
+    if best is None:
+        best = 0
+    if isinstance(best, Mapping):
+        unknown = set(best) - set(curves)
+        if unknown:
+            raise ValueError(f"best: no curves for {', '.join(sorted(map(repr, unknown)))}")
+        chosen = {name: best.get(name, 0) for name in curves}
+    else:
+        chosen = dict.fromkeys(curves, best)
+    for name, b in chosen.items():
+        n = len(curves[name])
+        if isinstance(b, bool) or not isinstance(b, (int, np.integer)):
+            raise ValueError(f"best: the seed index of {name!r} must be an int, got {b!r}")
+        if n and not 0 <= b < n:
+            raise ValueError(f"best: seed {b} of {name!r} is outside 0..{n - 1}")
+    return {name: int(b) for name, b in chosen.items()}
+
+
+def plot_learning_curves(curves: dict, x: str = "iteration", best=None) -> Figure:
     """``curves``: learner name -> list (one per seed) of lists of per-iteration rows with
     ``reward``, ``valid``, ``ratio_median`` (and ``iteration``, ``time_s``). ``x``:
-    "iteration" or "time_s"."""
+    "iteration" or "time_s". ``best``: the seed drawn bold and named in the legend (the other
+    seeds faint, unlabelled): an int (the same index for every learner), a dict {name: seed
+    index} (learners left out: seed 0) or None (seed 0). When that seed has no rows, the first
+    seed that has some is drawn bold instead. Raises ``ValueError`` for a bad ``best``.
+
+    The reward panel is on a symlog scale (linear within +-0.01) labelled with plain numbers,
+    at least 3 of them in view even when the rewards lie within one decade."""
+    chosen = _best_seeds(curves, best)
     fig = Figure(figsize=(13.0, 3.8))
     axes = [fig.add_subplot(1, 3, k + 1) for k in range(3)]
     panels = [("reward", "mean episode reward (clipped to [-1000, 0])", "symlog"),
@@ -191,21 +359,35 @@ def plot_learning_curves(curves: dict, x: str = "iteration") -> Figure:
               ("ratio_median", "median objective / best known", "log")]
     for c, (name, seeds) in enumerate(curves.items()):
         colour = _PLAN_COLOURS[c % len(_PLAN_COLOURS)]
+        bold = chosen[name]
+        if bold < len(seeds) and not seeds[bold]:
+            bold = next((s for s, rows in enumerate(seeds) if rows), bold)
         for s, rows in enumerate(seeds):
             if not rows:
                 continue
             xs = [r[x] for r in rows]
             for ax, (key, _, _) in zip(axes, panels):
                 ys = [r[key] for r in rows]
-                ax.plot(xs, ys, color=colour, lw=1.2, alpha=0.9 if s == 0 else 0.45,
-                        label=name if s == 0 else None)
+                if s == bold:
+                    ax.plot(xs, ys, color=colour, lw=2.0, alpha=1.0, zorder=3, label=name)
+                else:
+                    ax.plot(xs, ys, color=colour, lw=0.9, alpha=0.4, zorder=2)
     for ax, (_, title, scale) in zip(axes, panels):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("training iteration" if x == "iteration" else "training time (s)")
         if scale == "symlog":
-            ax.set_yscale("symlog", linthresh=1e-2)
+            ax.set_yscale("symlog", linthresh=_REWARD_LINTHRESH)
+            ax.yaxis.set_major_locator(_RewardLocator())
+            ax.yaxis.set_major_formatter(_PlainFormatter())
         elif scale == "log":
             ax.set_yscale("log")
+            # plain numbers (1.2, 3, 10), not 3×10^0; the 2..9 ticks labelled too when the
+            # panel spans little more than a decade (else they would crowd)
+            lo, hi = ax.get_ylim()
+            plain = FuncFormatter(lambda v, _: f"{v:g}")
+            ax.yaxis.set_major_formatter(plain)
+            ax.yaxis.set_minor_formatter(plain if 0 < lo and hi / lo < 30 else NullFormatter())
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=5))  # a short run's times stay legible
         ax.grid(alpha=0.3)
     axes[1].set_ylim(-0.02, 1.02)
     axes[0].legend(fontsize=8, loc="lower right")

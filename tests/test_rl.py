@@ -407,6 +407,9 @@ def test_interrupted_train_keeps_its_last_checkpoint(tmp_path):
     so, se = proc.communicate(timeout=120)
     assert proc.returncode == 130, se
     assert "checkpoint is kept" in se and "Traceback" not in se
+    # and the learning curve so far beside it
+    assert "learning curve so far" in se
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
     _, meta = TR.load_checkpoint(out, family="simple")
     assert meta["iterations"] >= 2
     assert not [f for f in tmp_path.iterdir() if f.name.endswith(".tmp")]

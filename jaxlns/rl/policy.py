@@ -157,7 +157,10 @@ def solve(problem: Problem, req) -> Plan:
         raise ValueError("method 'policy' needs a checkpoint (policy=..., --policy CKPT)")
     clock = Clock(req.time_limit)
     opts = dict(req.options)
-    samples = int(opts.pop("samples", 256))
+    samples = opts.pop("samples", 256)
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
+        raise ValueError(f"samples must be an integer >= 0, got {samples!r}")
+    samples = int(samples)
     refine = bool(opts.pop("refine", True))
     n_warm = opts.pop("warm", None)
     temps = _temperatures(opts.pop("temperatures", TEMPERATURES))

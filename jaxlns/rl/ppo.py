@@ -20,7 +20,8 @@ optimizer = C.clipped_adam  # one optimizer for policy and value
 def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards):
     adv, ret = C.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
     B = ro.actions.shape[1]
-    mb = max(B // cfg.minibatches, 1)
+    n_mb = min(cfg.minibatches, B)  # fewer episodes than minibatches: one episode each
+    mb = B // n_mb
     opt = optimizer(cfg)
 
     def loss_fn(p, idx):
@@ -42,7 +43,7 @@ def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewa
         return (optax.apply_updates(p, upd), s), (loss, *aux)
 
     def epoch(carry, k):
-        perm = jax.random.permutation(k, B)[: mb * cfg.minibatches].reshape(cfg.minibatches, mb)
+        perm = jax.random.permutation(k, B)[: mb * n_mb].reshape(n_mb, mb)
         return jax.lax.scan(minibatch, carry, perm)
 
     (params, opt_state), (loss, pg, vl, ent, kl) = jax.lax.scan(

@@ -167,6 +167,7 @@ def train(
     cfg: C.TrainConfig,
     *,
     T: int = 50,
+    safety: str = "segment",
     windows: int = 10,
     problems: int = 16,
     steps: int | None = None,
@@ -187,12 +188,20 @@ def train(
     ``checkpoint_every_s`` seconds and at the end; on Ctrl-C the last complete checkpoint
     stays and ``interrupted`` is set (then the KeyboardInterrupt is raised again).
     ``snapshots``: {iteration: path}, a checkpoint written as soon as that many iterations are
-    done (PPO(500) and PPO(1000) of one run)."""
+    done (PPO(500) and PPO(1000) of one run). ``safety``: the training problems' safety mode
+    (SPEC §1; a policy serves problems of its own mode). Iterations run
+    ``cfg.iters_per_chunk`` at a time, or one at a time when ``steps`` is not a multiple of
+    it, so ``steps`` is exact. The KeyboardInterrupt re-raised carries the
+    :class:`TrainResult` so far as its ``result`` attribute (None before the first chunk)."""
     if steps is None and time_limit is None:
         raise ValueError("give steps or time_limit")
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
     t0 = time.perf_counter()
     say = log or (lambda s: None)
-    probs = training_problems(family, problems, T)
+    if steps is not None and steps % cfg.iters_per_chunk:
+        cfg = dataclasses.replace(cfg, iters_per_chunk=1)
+    probs = training_problems(family, problems, T, safety)
     ecfg, env = E.make_env(probs, windows)
     c_star, best_a = quick_best(ecfg, env, probs, seed=seed)
     expert = np.zeros((len(probs), windows), np.int32)
@@ -240,7 +249,7 @@ def train(
         total = steps if steps is not None else None
         bar = tqdm(total=total, desc=f"train {cfg.algo}", unit="it", leave=False,
                    dynamic_ncols=True)
-    result = TrainResult(state, 0, curves, meta)
+    result = None
     last_ckpt = time.perf_counter()
     say(f"setup {time.perf_counter() - t0:.1f} s; compiling")
     it = 0
@@ -250,14 +259,17 @@ def train(
                 break
             if it and time_limit is not None and time.perf_counter() - t0 >= time_limit:
                 break
+            before = time.perf_counter() - t0
             new_state, m = step_fn(state, env, expert_j)
             m = jax.device_get(m)
             state = new_state
             now = time.perf_counter() - t0
-            for k in range(cfg.iters_per_chunk):
+            n = cfg.iters_per_chunk
+            for k in range(n):
                 for sd in range(seeds):
                     row = {name: float(v[sd, k]) for name, v in m.items()}
-                    row.update(iteration=it + k + 1, time_s=now)
+                    # one compiled call runs the chunk: its iterations share its time evenly
+                    row.update(iteration=it + k + 1, time_s=before + (now - before) * (k + 1) / n)
                     curves[sd].append(row)
             it += cfg.iters_per_chunk
             result = TrainResult(state, _best_seed(curves), curves, dict(meta, iterations=it,
@@ -273,10 +285,12 @@ def train(
             if out is not None and time.perf_counter() - last_ckpt >= checkpoint_every_s:
                 save_checkpoint(out, result)
                 last_ckpt = time.perf_counter()
-    except KeyboardInterrupt:
-        result.interrupted = True
-        if out is not None and result.meta.get("iterations"):
-            save_checkpoint(out, result)
+    except KeyboardInterrupt as e:
+        if result is not None:
+            result.interrupted = True
+            if out is not None:
+                save_checkpoint(out, result)
+        e.result = result
         raise
     finally:
         if bar is not None:
@@ -345,9 +359,13 @@ def load_checkpoint(path: str | Path, family: str | None = None,
     if list(meta.get("features", [])) != [E.N_REGION_FEATURES + E.N_DYNAMIC_FEATURES,
                                           E.N_GLOBAL_FEATURES]:
         raise PolicyError(src, "features", "feature layout of another jaxlns version")
+    for field in ("windows", "n_regions"):
+        v = meta.get(field)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise PolicyError(src, field, f"missing or not a positive integer ({v!r})")
     # the parameters must have exactly the shapes of the recorded network
     n_feat, n_glob = meta["features"]
-    N = int(meta.get("n_regions", 8))
+    N = meta["n_regions"]
     # shapes only, no computation (an eager init took ~3.5 s in a fresh process)
     sds = jax.ShapeDtypeStruct
     obs = E.Obs(regions=sds((N, n_feat), jnp.float32), glob=sds((n_glob,), jnp.float32),
