@@ -21,7 +21,8 @@ perfect sample) and ``bound_windowed``, the same with the windowed oracle. Write
 ``bench/results/policy_oracle.json``.
 
     python bench/policy_oracle.py --policy CKPT [--family average] [--T 50]
-                                   [--test-seeds 0 1 ...] [--samples 256] [--tag X]
+                                   [--test-seeds 0 1 ...] [--samples 256] [--windows W]
+                                  [--tag X]
 """
 
 from __future__ import annotations
@@ -101,6 +102,8 @@ def main():
     ap.add_argument("--test-seeds", type=int, nargs="+", default=list(range(8)))
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--time-limit", type=float, default=10.0)
+    ap.add_argument("--windows", type=int, default=None,
+                    help="windows of the windowed oracle (default: the checkpoint's)")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
     rows = []
