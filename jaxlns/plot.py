@@ -25,7 +25,6 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from matplotlib.ticker import (
-    Formatter,
     FuncFormatter,
     Locator,
     MaxNLocator,
@@ -291,34 +290,9 @@ class _RewardLocator(Locator):
         return MaxNLocator(nbins=6, steps=[1, 2, 5, 10], min_n_ticks=4).tick_values(vmin, vmax)
 
 
-class _PlainFormatter(Formatter):
-    """Tick labels as plain decimal numbers (-1000, -20, -0.5, -0.02, 0), with the fewest decimals
-    that write every tick in view exactly, no exponent and no trailing zeros."""
-
-    def __init__(self):
-        self.decimals, self._scale = 0, 1.0
-
-    def set_locs(self, locs):
-        lo, hi = self.axis.get_view_interval() if self.axis is not None else (-np.inf, np.inf)
-        lo, hi = min(lo, hi), max(lo, hi)
-        t = np.asarray([v for v in locs if lo <= v <= hi and math.isfinite(v)], float)
-        tol = 1e-9 * max(float(np.max(np.abs(t), initial=0.0)), 1e-12)
-        # the fewest decimals that write every tick in view exactly
-        self.decimals = next(
-            (d for d in range(9) if np.all(np.abs(np.round(t, d) - t) <= tol)), 8
-        )
-        self._scale = float(np.max(np.abs(t), initial=0.0)) or 1.0
-
-    def __call__(self, x, pos=None):
-        if abs(x) <= 1e-12 * self._scale:
-            return "0"
-        text = np.format_float_positional(float(x), precision=self.decimals, unique=True,
-                                          trim="-")
-        if text in ("-0", "0"):  # a value below the precision: show it with its own digits
-            text = np.format_float_positional(float(x), precision=8, unique=True, trim="-")
-        if matplotlib.rcParams["axes.unicode_minus"]:
-            text = text.replace("-", "\N{MINUS SIGN}")
-        return text
+def _plain_number(v: float, _pos=None) -> str:
+    """A tick label as a plain number (-1000, -42.5, -0.02, 0): no 10^k, no float noise."""
+    return "0" if v == 0 else f"{v:g}"
 
 
 def _best_seeds(curves: dict, best) -> dict:
@@ -378,13 +352,13 @@ def plot_learning_curves(curves: dict, x: str = "iteration", best=None) -> Figur
         if scale == "symlog":
             ax.set_yscale("symlog", linthresh=_REWARD_LINTHRESH)
             ax.yaxis.set_major_locator(_RewardLocator())
-            ax.yaxis.set_major_formatter(_PlainFormatter())
+            ax.yaxis.set_major_formatter(FuncFormatter(_plain_number))
         elif scale == "log":
             ax.set_yscale("log")
             # plain numbers (1.2, 3, 10), not 3×10^0; the 2..9 ticks labelled too when the
             # panel spans little more than a decade (else they would crowd)
             lo, hi = ax.get_ylim()
-            plain = FuncFormatter(lambda v, _: f"{v:g}")
+            plain = FuncFormatter(_plain_number)
             ax.yaxis.set_major_formatter(plain)
             ax.yaxis.set_minor_formatter(plain if 0 < lo and hi / lo < 30 else NullFormatter())
         ax.xaxis.set_major_locator(MaxNLocator(nbins=5))  # a short run's times stay legible

@@ -154,10 +154,9 @@ def test_reward_panel_has_three_readable_tick_labels_in_the_data_range(lo, hi, t
 def test_reward_tick_labels_are_plain_numbers():
     from jaxlns import plot
 
-    fmt = plot._PlainFormatter()
-    labels = [_num(t) for t in fmt.format_ticks([-1000, -200, -20, -2, -0.5, -0.02, 0.0])]
-    assert labels == [-1000, -200, -20, -2, -0.5, -0.02, 0.0]
-    assert fmt.format_ticks([-1000.0, -100.0])[0].replace("\N{MINUS SIGN}", "-") == "-1000"
+    ticks = [-1000, -200, -20, -2, -0.5, -0.02, 0.0, -0.30000000000000004, -0.0]
+    labels = [plot._plain_number(v) for v in ticks]
+    assert labels == ["-1000", "-200", "-20", "-2", "-0.5", "-0.02", "0", "-0.3", "0"]
 
 
 # -------------------------------------------------------------- 3a. invalid plans
