@@ -104,6 +104,9 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
     return Plan("", "qp", status, None, None, regions, None, None, 0.0, stats)
 
 
+_solve_qp.options = frozenset()
+
+
 @register("miqp")
 def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.miqp import MIQPOptions, solve_miqp
@@ -114,6 +117,10 @@ def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
     res = solve_miqp(problem, MIQPOptions(time_limit=req.time_limit, **opts))
     return Plan("", "miqp", res.status, res.objective, res.lower_bound, res.regions, res.x,
                 res.u, 0.0, res.stats)
+
+
+_solve_miqp.options = frozenset(("solver", "formulation", "transitions", "mip_gap", "warm_start",
+                                 "allowed", "isolate", "threads", "solver_params", "verbose"))
 
 
 def solve(
@@ -129,7 +136,9 @@ def solve(
     """Plan with ``method`` (``jaxlns.METHODS`` lists them; default "batched-lns").
 
     ``time_limit`` (s) bounds the run, ``seed`` fixes every random choice, ``regions`` gives an
-    assignment (the QP's, or a warm start), further keyword arguments go to the method.
+    assignment (the QP's, or a warm start), further keyword arguments go to the method; a
+    method that declares its option names (``fn.options``; every built-in one does) warns
+    about others (``UserWarning``: they are ignored), so a misspelt option is not silent.
     """
     method = method or default_method()
     if method not in METHODS:
@@ -143,6 +152,13 @@ def solve(
     # the method's module first (the policy method's imports flax and optax: ~1 s, once per
     # process), so that its clock, which the time limit bounds, and runtime_s start together
     fn = _resolve(method)
+    known = getattr(fn, "options", None)  # the option names a method declares, if it does
+    unknown = sorted(set(options) - set(known)) if known is not None else []
+    if unknown:  # a warning, not an error: a loop over methods may pass one set of options
+        import warnings
+
+        warnings.warn(f"method {method!r} ignores option(s) {', '.join(unknown)} (it knows: "
+                      f"{', '.join(sorted(known)) or 'none'})", stacklevel=2)
     t0 = time.perf_counter()
     req = SolveRequest(float(time_limit), int(seed), regions, policy, progress, dict(options))
     plan = fn(problem, req)

@@ -169,3 +169,24 @@ def test_plot_warns_about_plans_of_other_problems_and_invalid_plans(tmp_path):
     lines = se.strip().splitlines()
     assert any("rh.json" in ln and "average-s5" in ln for ln in lines), se
     assert any("rb.json" in ln and "INVALID" in ln for ln in lines), se
+
+
+def test_unknown_options_are_reported_not_silently_dropped():
+    import dataclasses
+    import warnings
+
+    from jaxlns.miqp import MIQPOptions
+    from jaxlns.solve import METHODS, _resolve
+
+    for m in list(METHODS):
+        assert isinstance(_resolve(m).options, frozenset), m
+    assert _resolve("miqp").options == {f.name for f in dataclasses.fields(MIQPOptions)} - {
+        "time_limit"}
+    assert {"samples", "temperatures", "certify", "warm_first"} <= _resolve("policy").options
+    p = jaxlns.generate("average", seed=4, T=T)
+    with pytest.warns(UserWarning, match="ignores option.*temperatur"):
+        plan = jaxlns.solve(p, "qp", temperatur=4)
+    assert plan.status == "feasible"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert jaxlns.solve(p, "qp").status == "feasible"

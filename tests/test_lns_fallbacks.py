@@ -108,7 +108,8 @@ def test_proven_infeasible_without_solver(make, method):
 @pytest.mark.parametrize("method", ["qp", "batched-lns"])
 def test_waypoint_disconnected_graph_is_not_a_proof(method):
     p = disconnected("waypoint")  # a jump between the two regions is allowed
-    plan = jaxlns.solve(p, method, time_limit=3.0, certify=False)
+    opts = {"certify": False} if method == "batched-lns" else {}  # qp has no certification
+    plan = jaxlns.solve(p, method, time_limit=3.0, **opts)
     assert plan.status == "feasible", plan.stats
     assert jaxlns.check_plan(p, plan).valid
 

@@ -620,3 +620,8 @@ def solve(problem: Problem, req) -> Plan:
                     stats=stats)
     finally:
         bar.close()
+
+
+#: the option names :func:`solve` reads (``jaxlns.solve`` warns about others)
+solve.options = frozenset(("batch", "paths", "per_path", "pool", "rescue_per_path", "warm",
+                           "warm_first", "certify", *_BATCH_OPTION_NAMES))

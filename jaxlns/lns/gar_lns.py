@@ -83,3 +83,6 @@ def solve(problem: Problem, req) -> Plan:
         return Plan("", "gar-lns", "no_solution", stats=stats)
     return Plan("", "gar-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
                 stats=stats)
+
+
+solve.options = frozenset(("window", "sub_time_limit"))  # jaxlns.solve warns about others

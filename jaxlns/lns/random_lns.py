@@ -75,3 +75,6 @@ def solve(problem: Problem, req) -> Plan:
         return Plan("", "random-lns", "no_solution", stats=stats)
     return Plan("", "random-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
                 stats=stats)
+
+
+solve.options = frozenset(("subset_frac", "sub_time_limit"))  # jaxlns.solve warns about others

@@ -200,3 +200,13 @@ def solve(problem: Problem, req) -> Plan:
     warm_stage = next((g for g in st["stages"] if g["stage"] == "warm"), {})
     stats["policy_objective"] = warm_stage.get("incumbent")
     return plan.replace(method="policy", stats=dict(st, **stats, refined=True))
+
+
+def _options() -> frozenset:
+    from jaxlns.lns import batched
+
+    return frozenset(("samples", "temperatures", "refine", "warm")) | batched.solve.options
+
+
+#: its own options and batched-lns's, which it passes on (``jaxlns.solve`` warns about others)
+solve.options = _options()
