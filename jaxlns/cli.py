@@ -146,11 +146,11 @@ def cmd_solve(args) -> int:
             raise BadInput(f"{args.problem}: --{e}") from None
     if method == "policy" and not args.policy:
         raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
-    if args.policy and method != "policy":
-        print(f"jaxlns: warning: --policy is ignored: only method 'policy' uses a checkpoint "
-              f"(the method is {method!r})", file=sys.stderr)
     if args.policy and not Path(args.policy).exists():
         raise BadInput(f"{args.policy}: --policy: no such checkpoint")
+    if args.policy and method != "policy":  # after every bad-input check: one line each
+        print(f"jaxlns: warning: --policy is ignored: only method 'policy' uses a checkpoint "
+              f"(the method is {method!r})", file=sys.stderr)
     _say(args, f"solving {args.problem} with {method} (time limit {args.time_limit:g} s)")
     plan = jaxlns.solve(
         problem, method=method, time_limit=args.time_limit, seed=args.seed, regions=regions,
