@@ -114,6 +114,23 @@ def _draw_plans(ax, problem: Problem, plans: list, labels) -> None:
         i += 1
 
 
+def _spread(anchors, verts, min_frac: float = 0.04) -> list[np.ndarray]:
+    """Label positions: the anchors, each one that falls within ``min_frac`` of the world's
+    extent of an earlier label moved down by that much until it is clear (regions sharing a
+    centre, like the two bars of a cross, would print their numbers on top of each other)."""
+    allv = np.vstack([v for v in verts if len(v)] or [np.zeros((1, 2))])
+    gap = min_frac * float(max(np.ptp(allv, axis=0).max(), 1e-9))
+    out: list[np.ndarray] = []
+    for a in anchors:
+        p = np.asarray(a, float).copy()
+        for _ in range(len(anchors)):
+            if all(np.linalg.norm(p - q) >= gap for q in out):
+                break
+            p[1] -= gap
+        out.append(p)
+    return out
+
+
 def plot_problem(
     problem: Problem,
     plans: Sequence = (),
@@ -142,12 +159,13 @@ def plot_problem(
     # labels and graph edges at vertex centroids: Chebyshev centres of long corridors are
     # arbitrary points of a segment and crowd together
     anchors = [v.mean(axis=0) if len(v) else G.nodes[i]["centre"] for i, v in enumerate(verts)]
+    label_at = _spread(anchors, verts)
     for i, v in enumerate(verts):
         if len(v) >= 3:
             ax.add_patch(
                 Polygon(v, closed=True, fc=_REGION, ec=_REGION, alpha=0.18, lw=1.0, zorder=2)
             )
-        c = anchors[i]
+        c = label_at[i]
         ax.text(c[0], c[1], str(i), ha="center", va="center", fontsize=8, color="navy", zorder=6)
     if show_graph:
         for i, j in G.edges():

@@ -282,3 +282,22 @@ def test_title_states_waypoint_safety(instance, tmp_path):
     fig = plot.plot_problem(wp, [plan])
     assert "INVALID" not in " ".join(_legend_texts(fig.axes[0]))
     plot.save_figure(fig, tmp_path / "waypoint.png")
+
+
+def test_region_labels_sharing_a_centre_do_not_overlap():
+    """cross6: two bars of a cross share their centre; their numbers were printed on top of
+    each other."""
+    from pathlib import Path
+
+    from jaxlns import plot
+    from jaxlns.problem import load_problem
+
+    p = load_problem(Path(__file__).parent / "data" / "cross6-T30.json")
+    fig = plot.plot_problem(p, [])
+    ax = fig.axes[0]
+    pos = {t.get_text(): np.asarray(t.get_position()) for t in ax.texts}
+    assert set(pos) == {str(i) for i in range(p.n_regions)}
+    extent = float(np.ptp(np.vstack([graph.region_vertices(r) for r in p.regions]), 0).max())
+    pts = list(pos.values())
+    closest = min(np.linalg.norm(a - b) for i, a in enumerate(pts) for b in pts[i + 1:])
+    assert closest >= 0.039 * extent, closest
