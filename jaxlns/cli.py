@@ -73,9 +73,23 @@ def _out_path(path: str, flag: str = "--out") -> Path:
         raise BadInput(f"{path}: {flag}: is a directory, expected a file name")
     if not parent.is_dir():
         raise BadInput(f"{path}: {flag}: directory {str(parent)!r} does not exist")
-    if not os.access(parent, os.W_OK):
+    if not _writable(parent):
         raise BadInput(f"{path}: {flag}: directory {str(parent)!r} is not writable")
     return p
+
+
+def _writable(directory: Path) -> bool:
+    """Whether a file can be created in ``directory``: tried, not asked (``os.access`` says
+    yes to root everywhere, even in /proc, and the write would fail after a long run)."""
+    import tempfile
+
+    if not os.access(directory, os.W_OK):
+        return False
+    try:
+        with tempfile.TemporaryFile(dir=directory):
+            return True
+    except OSError:
+        return False
 
 
 def _progress_enabled(args) -> bool:
@@ -354,7 +368,7 @@ def cmd_experiment(args) -> int:
     if not out.parent.is_dir():
         raise BadInput(f"{args.out}: --out: directory {str(out.parent)!r} does not exist")
     where = out if out.is_dir() else out.parent
-    if not os.access(where, os.W_OK):
+    if not _writable(where):
         raise BadInput(f"{args.out}: --out: directory {str(where)!r} is not writable")
     doc = run_report(out, quick=args.quick, progress=_progress_enabled(args),
                      log=lambda m: _say(args, m))

@@ -144,6 +144,20 @@ def test_experiment_into_an_unwritable_directory_is_bad_input(tmp_path, monkeypa
     assert code == 2 and "not writable" in se, se
 
 
+def test_output_in_a_directory_that_refuses_files_is_bad_input_before_training(tmp_path):
+    """/proc refuses new files even to root, whom os.access always says yes to: the check
+    must try, or a long training run fails at its end with exit 3."""
+    import os
+
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("no /proc")
+    code, _, se = cli("train", "--family", "average", "--steps", 1, "--quiet", "--out",
+                      "/proc/jaxlns-x.ckpt")
+    assert code == 2 and "not writable" in se, se
+    code, _, se = cli("experiment", "report", "--quick", "--out", "/proc/jaxlns-rep")
+    assert code == 2 and "not writable" in se, se
+
+
 def test_demo_figure_must_be_png(tmp_path):
     code, _, se = cli("demo", "--quiet", "--out", tmp_path / "demo.jpg")
     assert code == 2 and "PNG" in se and not (tmp_path / "demo.jpg").exists()
