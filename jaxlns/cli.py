@@ -216,7 +216,7 @@ def cmd_compile(args) -> int:
 
 def cmd_plot(args) -> int:
     from jaxlns.plan import load_plan
-    from jaxlns.plot import plot_problem, save_figure
+    from jaxlns.plot import fails_check, plot_problem, save_figure
     from jaxlns.problem import load_problem
 
     out = _out_path(args.out)
@@ -229,22 +229,16 @@ def cmd_plot(args) -> int:
             raise BadInput(
                 f"{r}: x: shape {plan.x.shape} does not fit the problem ({problem.T}, {problem.nx})"
             )
-    from jaxlns.plan import check_plan
-
-    for r, plan in zip(args.results, plans):
+    invalid = [fails_check(problem, plan) for plan in plans]  # checked once, drawn and said
+    for r, plan, bad in zip(args.results, plans, invalid):
         # drawn anyway (the figure is how one looks at a broken plan), but never silently
         if plan.problem and plan.problem != problem.label():
             print(f"jaxlns: warning: {r}: problem: the plan is for {plan.problem!r}, not "
                   f"{problem.label()!r}", file=sys.stderr)
-        if plan.has_trajectory:
-            try:
-                ok = check_plan(problem, plan).valid
-            except Exception:
-                ok = False
-            if not ok:
-                print(f"jaxlns: warning: {r}: the plan fails `jaxlns check` (drawn dashed, "
-                      f"marked INVALID)", file=sys.stderr)
-    fig = plot_problem(problem, plans, show_graph=not args.no_graph)
+        if bad:
+            print(f"jaxlns: warning: {r}: the plan fails `jaxlns check` (drawn dashed, "
+                  f"marked INVALID)", file=sys.stderr)
+    fig = plot_problem(problem, plans, show_graph=not args.no_graph, invalid=invalid)
     save_figure(fig, out)
     print(f"wrote {out}")
     return EXIT_OK

@@ -60,7 +60,7 @@ def _plan_label(plan, k: int, labels) -> str:
     return f"{method} ({obj:.4g})" if obj is not None else str(method)
 
 
-def _plan_invalid(problem: Problem, plan) -> bool:
+def fails_check(problem: Problem, plan) -> bool:
     """Whether ``plan`` is a :class:`jaxlns.plan.Plan` with a trajectory that fails
     :func:`jaxlns.plan.check_plan` (a check that raises counts as failed); other objects, and
     plans without a trajectory, are not checked (False)."""
@@ -84,7 +84,7 @@ def _drawable(x) -> np.ndarray | None:
     return a if a.ndim == 2 and a.shape[0] >= 1 and a.shape[1] >= 2 else None
 
 
-def _draw_plans(ax, problem: Problem, plans: list, labels) -> None:
+def _draw_plans(ax, problem: Problem, plans: list, labels, invalid) -> None:
     xs = [None if getattr(p, "x", None) is None else _drawable(p.x) for p in plans]
     n = sum(x is not None for x in xs)
     step = min(1.0, _LW_SPAN / (n - 1)) if n > 1 else 0.0
@@ -98,18 +98,18 @@ def _draw_plans(ax, problem: Problem, plans: list, labels) -> None:
             text = f"{label}: {status} ({why})" if status else f"{label} ({why})"
             ax.plot([], [], ls="none", marker="none", color=colour, label=text)
             continue
-        invalid = _plan_invalid(problem, plan)
+        bad = invalid[k] if invalid is not None else fails_check(problem, plan)
         under = n - 1 - i  # how many plans are drawn on top of this one
         ax.plot(
             x[:, 0],
             x[:, 1],
-            ls="--" if invalid else "-",
+            ls="--" if bad else "-",
             marker=_PLAN_MARKERS[i % len(_PLAN_MARKERS)],
             ms=2.5 + 1.2 * step * under,
             lw=_LW_THIN + step * under,
             zorder=5 + 0.01 * i,
             color=colour,
-            label=label + " INVALID" if invalid else label,
+            label=label + " INVALID" if bad else label,
         )
         i += 1
 
@@ -137,6 +137,7 @@ def plot_problem(
     ax=None,
     show_graph: bool = True,
     labels: Sequence[str] | None = None,
+    invalid: Sequence[bool] | None = None,
 ) -> Figure:
     """Draw the world of ``problem`` and the trajectories ``plan.x[:, :2]`` of ``plans``
     (objects with ``x`` (T, nx), ``method``, ``objective``). ``labels`` override the legend
@@ -144,7 +145,8 @@ def plot_problem(
 
     - A :class:`jaxlns.plan.Plan` with a trajectory that fails :func:`jaxlns.plan.check_plan`
       (or whose check raises) is drawn dashed, its legend entry ending in " INVALID". Other
-      objects (notebooks' lightweight ones) are drawn unchecked.
+      objects (notebooks' lightweight ones) are drawn unchecked. ``invalid`` (one flag per
+      plan, :func:`fails_check`'s) skips the check for a caller that has made it already.
     - A plan without a trajectory (``x`` None: "no_solution", "infeasible", "error", ...) gets
       a legend entry "<label>: <status> (no trajectory)" with an invisible handle.
     - Plans are drawn in order, each on top of the previous, the first widest and the last
@@ -171,7 +173,7 @@ def plot_problem(
         for i, j in G.edges():
             a, b = anchors[i], anchors[j]
             ax.plot([a[0], b[0]], [a[1], b[1]], ls="--", color="grey", lw=0.8, zorder=3)
-    _draw_plans(ax, problem, list(plans), labels)
+    _draw_plans(ax, problem, list(plans), labels, invalid)
     ax.plot(
         *problem.x0[:2],
         marker="o",
