@@ -119,8 +119,15 @@ def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
                 res.u, 0.0, res.stats)
 
 
-_solve_miqp.options = frozenset(("solver", "formulation", "transitions", "mip_gap", "warm_start",
-                                 "allowed", "isolate", "threads", "solver_params", "verbose"))
+def _miqp_options() -> frozenset:
+    import dataclasses
+
+    from jaxlns.miqp import MIQPOptions  # numpy only: cvxpy is imported when a model is built
+
+    return frozenset(f.name for f in dataclasses.fields(MIQPOptions)) - {"time_limit"}
+
+
+_solve_miqp.options = _miqp_options()  # MIQPOptions' fields, but the limit jaxlns.solve sets
 
 
 def solve(

@@ -155,14 +155,14 @@ def _tolerant_path_length(problem: Problem) -> int | None:
     """Fewest regions of a start→goal walk of the region graph, with overlap and start/goal
     containment relaxed to what a plan passing SPEC §1's check could use; None if none."""
     import itertools
-    from collections import deque
+
+    import networkx as nx
 
     from jaxlns.graph import chebyshev_centre, region_graph, region_vertices
 
     regs = problem.regions
     N = len(regs)
-    G = region_graph(problem)
-    adj = {i: set(G.neighbors(i)) for i in range(N)}
+    G = region_graph(problem)  # a fresh graph: relaxed below by the tolerant overlaps
 
     def near(p, r) -> bool:  # p within the boundary tolerance of a point within r's rows' one
         A, b = np.asarray(r.A, float), np.asarray(r.b, float)
@@ -175,7 +175,7 @@ def _tolerant_path_length(problem: Problem) -> int | None:
         v = region_vertices(r)
         boxes.append((v.min(axis=0), v.max(axis=0)) if len(v) else None)
     for i, j in itertools.combinations(range(N), 2):
-        if j in adj[i]:
+        if G.has_edge(i, j):
             continue
         if boxes[i] is not None and boxes[j] is not None:
             scale = 1.0 + max(np.abs(boxes[i][1]).max(), np.abs(boxes[j][1]).max())
@@ -189,19 +189,12 @@ def _tolerant_path_length(problem: Problem) -> int | None:
         # most 1e-5 / |row|: the Chebyshev LP's radius is then >= -1e-5 / min |row|
         _, radius = chebyshev_centre(A, b)
         if -radius <= _PROOF_TOL / max(float(norms[norms > 0].min()), 1e-300) + 1e-9:
-            adj[i].add(j)
-            adj[j].add(i)
-    dist = {i: 1 for i in starts}
-    queue = deque(starts)
-    while queue:
-        i = queue.popleft()
-        if i in goals:
-            return dist[i]
-        for j in sorted(adj[i]):
-            if j not in dist:
-                dist[j] = dist[i] + 1
-                queue.append(j)
-    return None
+            G.add_edge(i, j)
+    if not starts:
+        return None
+    hops = nx.multi_source_dijkstra_path_length(G, starts, weight=None)  # edges from a start
+    reached = [hops[g] for g in goals if g in hops]
+    return 1 + min(reached) if reached else None
 
 
 def default_assignment(problem: Problem) -> np.ndarray:

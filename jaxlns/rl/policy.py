@@ -106,7 +106,7 @@ def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: in
     temps = _temperatures(temperatures)
     pol = load_policy(policy)
     _compatible(pol, problem, str(policy))
-    n_pad = int(pol.meta.get("n_regions", problem.n_regions))
+    n_pad = pol.meta["n_regions"]  # load_checkpoint has checked it
     ecfg, env = E.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
     return np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
