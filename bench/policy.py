@@ -40,7 +40,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
-from jaxlns.lns.batched import wait_compiled
+from jaxlns.lns.compilation import wait_compiled
 from jaxlns.plot import plot_learning_curves, save_figure
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans

@@ -198,15 +198,15 @@ def cmd_check(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from jaxlns.lns import batched, compile_cache
+    from jaxlns.lns import compilation, compile_cache
     from jaxlns.problem import load_problem
 
     problems = [load_problem(f) for f in args.problems]  # all read before any compiles
     for f, problem in zip(args.problems, problems):
-        key = batched._shape_key(problem, args.batch, {})
+        key = compilation.shape_key(problem, args.batch, {})
         was = compile_cache.is_cached(key)
         t0 = time.perf_counter()
-        if not batched.wait_compiled(problem, args.batch, timeout=3600.0):
+        if not compilation.wait_compiled(problem, args.batch, timeout=3600.0):
             raise RuntimeError(f"{f}: the compilation did not finish in an hour")
         print(f"{f}: T={problem.T}, {problem.n_regions} regions, {problem.safety} safety: "
               f"{'in the cache, loaded' if was else 'compiled'} in "

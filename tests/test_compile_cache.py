@@ -8,14 +8,14 @@ import time
 
 import jaxlns
 from jaxlns.lns import compile_cache as CC
-from jaxlns.lns.batched import _shape_key
+from jaxlns.lns.compilation import shape_key
 from tests._reliability import cli_subprocess
 
 
 def test_worth_compiling_rules(monkeypatch, tmp_path):
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
-    a = _shape_key(jaxlns.generate("simple", seed=0, T=20), 64, {})
-    b = _shape_key(jaxlns.generate("simple", seed=0, T=21), 64, {})
+    a = shape_key(jaxlns.generate("simple", seed=0, T=20), 64, {})
+    b = shape_key(jaxlns.generate("simple", seed=0, T=21), 64, {})
     monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", False)  # a notebook, a benchmark: always
     assert CC.worth_compiling(a, 1.0) and CC.worth_compiling(a, None)
     monkeypatch.setattr(CC, "EXITS_AFTER_SOLVE", True)
@@ -84,18 +84,18 @@ def test_the_compile_command_fills_the_cache_ahead(tmp_path):
 
 
 def test_a_failed_compilation_ends_the_wait(monkeypatch):
-    """A compilation that raises wakes its waiters with the error at once (they waited out
-    the whole timeout, an hour for ``jaxlns compile``, before)."""
+    """A compilation that raises wakes its waiters with the error at once, not after the
+    whole timeout (an hour for ``jaxlns compile``)."""
     import pytest
 
-    from jaxlns.lns import batched
+    from jaxlns.lns import compilation
 
     def broken(self, *a, **k):
         raise FloatingPointError("no compile today")
 
-    monkeypatch.setattr(batched._Search, "_solve", broken)
+    monkeypatch.setattr(compilation, "solve_batch", broken)
     p = jaxlns.generate("simple", seed=3, T=13)  # a shape no other test compiles
     t0 = time.perf_counter()
     with pytest.raises(RuntimeError, match="no compile today"):
-        batched.wait_compiled(p, batch=8, timeout=120.0)
+        compilation.wait_compiled(p, batch=8, timeout=120.0)
     assert time.perf_counter() - t0 < 30

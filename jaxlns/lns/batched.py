@@ -27,18 +27,16 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import threading
 
 import networkx as nx
 import numpy as np
 
 from jaxlns.graph import path_to_assignment, random_path, region_graph, simple_paths
-from jaxlns.lns import compile_cache
+from jaxlns.lns import compilation
 from jaxlns.lns.common import (
     Clock,
     Incumbent,
     Progress,
-    default_assignment,
     infeasible_plan,
     jump_path,
 )
@@ -94,50 +92,13 @@ def _rank(objective: float, c: Candidate) -> tuple:
     return (float(f"{objective:.9g}"), c.path, c.sw)
 
 
-#: shapes the batched solver has been compiled for in this process (see _shape_key), and
-#: those being compiled now (shape -> the event set when done): one compilation per shape
-_COMPILED: set = set()
-_COMPILING: dict = {}
-_FAILED: dict = {}  # shape key -> the error of its last compilation
-_LOCK = threading.Lock()
-
-
-def _shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
-    """What the batched solver's compilation depends on: sizes, safety mode, which bounds
-    exist, the batch and the solver options."""
-    m_max = max(len(r.b) for r in problem.regions)
-    return (problem.T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
-            problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
-
-
-def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
-                  **options) -> bool:
-    """Block until the batched solver is compiled for ``problem``'s shape at ``batch`` (and
-    the batched-solver ``options``), starting that compilation if no search has, whatever
-    the CLI's short-run rule (``jaxlns compile`` and the precompiling child call this);
-    False if ``timeout`` seconds pass first; RuntimeError (at once, not after ``timeout``) if
-    the compilation raises. A search started before then runs on Clarabel while it waits, so
-    benchmarks of warm latency call this first."""
-    import time
-
-    search = _Search(problem, batch, np.random.default_rng(0), options)
-    end = time.monotonic() + timeout
-    while not search.ready.wait(min(0.5, max(0.0, end - time.monotonic()))):
-        err = _FAILED.get(search._key)
-        if err is not None:  # the compilation raised: it will never be ready
-            raise RuntimeError(f"the batched solver did not compile: {err}")
-        if time.monotonic() >= end:
-            return False
-    return True
-
-
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict,
                  time_limit: float | None = None):
-        """``time_limit``: the search's, for the CLI's short-run compile rule; None (no
-        search, only the compilation) always compiles."""
+        """``time_limit``: the search's, for the CLI's short-run compile rule
+        (:func:`jaxlns.lns.compilation.ready`); None always compiles."""
         self.p = problem
         self.K = problem.n_assign
         self.batch = batch
@@ -150,46 +111,7 @@ class _Search:
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
         self.clarabel_qps = 0
-        self._key = _shape_key(problem, batch, self._opts)
-        with _LOCK:
-            if self._key in _COMPILED:  # this process has compiled the shape: no warm-up
-                self.ready = threading.Event()
-                self.ready.set()
-            elif self._key in _COMPILING:  # an earlier search is compiling it: share its wait
-                self.ready = _COMPILING[self._key]
-            elif time_limit is not None \
-                    and not compile_cache.worth_compiling(self._key, time_limit):
-                # a search too short to gain from compiling in a process that exits after
-                # it: Clarabel keeps the CPU, a detached child compiles a shape not cached
-                self.ready = threading.Event()
-                compile_cache.precompile_detached(self._key, problem, batch, self._opts)
-            else:
-                self.ready = _COMPILING[self._key] = threading.Event()
-                _FAILED.pop(self._key, None)
-                # not a daemon: a daemon thread inside XLA at interpreter exit aborts the
-                # process
-                threading.Thread(target=self._compile, daemon=False).start()
-
-    def _solve(self, *args, **kwargs):
-        from jaxlns.qp.batched import solve_fixed_batch  # imports JAX (1.3 s, once)
-
-        return solve_fixed_batch(*args, **kwargs)
-
-    def _compile(self) -> None:
-        try:
-            a = default_assignment(self.p)  # any assignment: the shape is what compiles
-            self._solve(self.p, np.repeat(a[None], self.batch, axis=0), chunk=self.batch,
-                        **self._opts)
-        except Exception as e:  # the batched path is then never used; Clarabel carries on
-            with _LOCK:
-                _COMPILING.pop(self._key, None)  # a later search tries again
-                _FAILED[self._key] = f"{type(e).__name__}: {e}"  # wait_compiled stops waiting
-            return
-        with _LOCK:
-            _COMPILED.add(self._key)
-            _COMPILING.pop(self._key, None)
-        compile_cache.mark_cached(self._key)
-        self.ready.set()
+        self.ready = compilation.ready(problem, batch, self._opts, time_limit)
 
     def _evaluate_one(self, a: np.ndarray):
         from jaxlns.qp.reference import solve_fixed
@@ -236,7 +158,7 @@ class _Search:
             n = len(part)
             if n < self.batch:  # pad: one shape, one compilation
                 part = np.concatenate([part, np.repeat(part[-1:], self.batch - n, axis=0)])
-            res = self._solve(self.p, part, chunk=self.batch, **self._opts)
+            res = compilation.solve_batch(self.p, part, chunk=self.batch, **self._opts)
             self.qps += n
             got = []
             for j in range(n):

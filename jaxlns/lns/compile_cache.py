@@ -1,5 +1,6 @@
-"""When a short-lived process should compile the batched solver, and the compilation that
-carries on after it (host side: files and a child process, no JAX here).
+"""When a short-lived process should compile the batched solver, and the detached child that
+compiles for the next run (host side: files and a child process, no JAX here; the compilation
+itself is :mod:`jaxlns.lns.compilation`).
 
 JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 1.5 s
 when JAX's persistent cache (the CLI keeps one) already holds it. A ``jaxlns solve`` that
@@ -11,8 +12,8 @@ compiles only when the time limit leaves room for it: :data:`MIN_LIMIT_S`, or
 :data:`MIN_LIMIT_CACHED_S` when the shape is known to be cached (a marker written beside JAX's
 cache after each compilation). Otherwise Clarabel has the CPU, and, for a shape not cached
 yet, a detached child at the lowest priority (``nice 19``, one at a time) compiles it for the
-next run. ``JAXLNS_PRECOMPILE=0`` turns the child off; ``JAXLNS_COMPILE=always`` (the
-behaviour before this module) or ``never`` overrides the rule.
+next run. ``JAXLNS_PRECOMPILE=0`` turns the child off; ``JAXLNS_COMPILE=always`` (every
+search compiles at once) or ``never`` overrides the rule.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ MIN_LIMIT_S = 20.0
 MIN_LIMIT_CACHED_S = 7.0
 
 
-def _dir() -> str | None:
+def marker_dir() -> str | None:
     """Where the markers live: beside JAX's persistent cache, None when there is none."""
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     return None if not cache else os.path.normpath(cache) + "-shapes"
@@ -51,13 +52,13 @@ def _name(key: tuple) -> str:
 
 
 def is_cached(key: tuple) -> bool:
-    d = _dir()
+    d = marker_dir()
     return d is not None and os.path.exists(os.path.join(d, _name(key)))
 
 
 def mark_cached(key: tuple) -> None:
     """Record that JAX's persistent cache now holds the compilation of ``key``."""
-    d = _dir()
+    d = marker_dir()
     if d is None:
         return
     try:
@@ -83,7 +84,7 @@ def _lock_path(d: str) -> str:
     return os.path.join(d, "precompile.lock")
 
 
-def _try_lock(d: str):
+def try_lock(d: str):
     """An open file holding the child's lock, or None if another child holds it."""
     import fcntl
 
@@ -102,12 +103,12 @@ def wait_for_child(timeout: float = 600.0) -> bool:
     run does not start beside one); False if ``timeout`` seconds pass first."""
     import time
 
-    d = _dir()
+    d = marker_dir()
     if d is None:
         return True
     deadline = time.monotonic() + timeout
     while True:
-        held = _try_lock(d)
+        held = try_lock(d)
         if held is not None:
             held.close()
             return True
@@ -120,13 +121,13 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
     """Start the detached child that compiles ``problem``'s shape (``key``) into the
     persistent cache, unless that is off, impossible (no cache), done already or another
     child is busy; True if started."""
-    d = _dir()
+    d = marker_dir()
     if d is None or os.environ.get("JAXLNS_PRECOMPILE", "1") == "0" \
             or os.environ.get("JAXLNS_COMPILE") == "never" or is_cached(key):
         return False
     try:
         args = json.dumps({"batch": int(batch), "options": options})
-        held = _try_lock(d)
+        held = try_lock(d)
         if held is None:  # a child is compiling another shape: no second one
             return False
         held.close()
@@ -135,35 +136,9 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
         fd, path = tempfile.mkstemp(prefix="problem-", suffix=".json", dir=d)
         os.close(fd)
         save_problem(problem, path)
-        subprocess.Popen([sys.executable, "-m", "jaxlns.lns.compile_cache", path, args],
+        subprocess.Popen([sys.executable, "-m", "jaxlns.lns.compilation", path, args],
                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
         return True
     except (OSError, TypeError, ValueError, ImportError):  # ImportError: no fcntl (Windows)
         return False
-
-
-def _child(path: str, args: str) -> None:
-    os.nice(19)
-    d = _dir()
-    held = _try_lock(d) if d else None
-    try:
-        if held is None:
-            return
-        from jaxlns.lns.batched import wait_compiled
-        from jaxlns.problem import load_problem
-
-        problem = load_problem(path)
-        a = json.loads(args)
-        wait_compiled(problem, a["batch"], timeout=1800.0, **a["options"])
-    finally:
-        try:
-            os.unlink(path)
-        except OSError:
-            pass
-
-
-if __name__ == "__main__":
-    _child(sys.argv[1], sys.argv[2])
-    sys.stdout.flush()
-    os._exit(0)  # the compilation thread has finished (or failed): nothing left to wait for
