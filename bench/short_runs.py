@@ -1,7 +1,7 @@
 """Short CLI runs on shapes never compiled: does the background compilation pay? ``jaxlns
 solve --method batched-lns --time-limit S`` in a fresh process with an empty persistent cache,
-once with ``JAXLNS_COMPILE=always`` (compile beside Clarabel: the behaviour before session 6)
-and once with the default rule (a short run leaves the compilation to a detached child; the
+once with ``JAXLNS_COMPILE=always`` (compile beside Clarabel whatever the time limit) and
+once with the default rule (a short run leaves the compilation to a detached child; the
 child is off here, so nothing runs beside the next measurement). Alternated per problem.
 
     python bench/short_runs.py [--family hard] [--seeds 0 1 2 3 4 5] [--T 50] [--time-limit 5]
