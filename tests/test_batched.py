@@ -212,7 +212,8 @@ def test_chunking_matches_one_call(instance):
 def test_compaction_stages(instance):
     """B=64 runs the dual iterations in stages of 64 and 16 live sequences: the results
     match Clarabel and the one-at-a-time solve (stage size 1)."""
-    from jaxlns.qp.batched import BatchOptions, _shrink, _stages
+    from jaxlns.qp.batched import BatchOptions
+    from jaxlns.qp.batched.stages import _shrink, _stages
 
     assert _stages(64, 2) == [64, 32, 16] and _stages(1) == [1]
     assert _stages(64, _shrink(BatchOptions(), 64)) == [64, 16]
@@ -284,7 +285,8 @@ def test_base_pass_matches_riccati_pass(T):
     """The blocked LTI pass of the solver equals the general Riccati pass (and its numpy twin)."""
     import jax.numpy as jnp
 
-    from jaxlns.qp.batched import _np_pass, base_pass, lq_pass, prepare
+    from jaxlns.qp.batched import base_pass, lq_pass, prepare
+    from jaxlns.qp.batched.lq import _np_pass
 
     p = _rotated_corridor(T=T)
     data, st = prepare(p)
@@ -314,7 +316,7 @@ def test_window_max_matches_numpy():
     ties, -inf rows and mixed signs (float64 keys)."""
     import jax.numpy as jnp
 
-    from jaxlns.qp.batched import _window_max
+    from jaxlns.qp.batched.ops import _window_max
 
     rng = np.random.default_rng(3)
     v = rng.standard_normal((37, 50)) * 10.0 ** rng.integers(-9, 4, (37, 50))
@@ -390,7 +392,8 @@ def test_reach_screen_is_sound(safety):
     import jax.numpy as jnp
 
     from jaxlns import envs
-    from jaxlns.qp.batched import _reach_screen, prepare
+    from jaxlns.qp.batched import prepare
+    from jaxlns.qp.batched.screen import _reach_screen
 
     caught = 0
     for fam in ("simple", "average", "hard"):
@@ -430,7 +433,7 @@ def test_sweep_inverse_matches_numpy():
     against numpy, on well and badly conditioned SPD matrices with holes in the mask."""
     import jax.numpy as jnp
 
-    from jaxlns.qp.batched import _sweep_inverse
+    from jaxlns.qp.batched.refactor import _sweep_inverse
 
     rng = np.random.default_rng(0)
     k, nb = 12, 6

@@ -1,0 +1,317 @@
+"""The dual active-set method (Goldfarb-Idnani) on the Green's function of the base LQ
+problem: its state (:class:`_Dual`), the exact trajectory of the multipliers
+(:func:`_trajectory`), the search for violated constraints (:func:`_search`), one iteration
+without a trajectory (:func:`_gi_step`), and the cheap iterations of a round on the smallest
+slot tier that fits (:func:`_inner`, :func:`_round`)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxlns.qp.batched.data import SolverData, _ny, _Static
+from jaxlns.qp.batched.lq import base_pass
+from jaxlns.qp.batched.ops import _argmax0, _pin, _window_max
+from jaxlns.qp.batched.regions import _facet_values, _Reg
+
+
+class _Dual(NamedTuple):
+    """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
+
+    A constraint is ``c0 y[i0] + c1 y[i1] <= d`` on ``y`` (T*ny) flattened t-major; its index
+    ``sel`` numbers the facets first (entry, point, facet), then the boxes (time, upper/lower,
+    bounded component). ``cand`` holds the entering candidates of the last search (one per
+    time window, most violated first) that the cheap iterations take in turn."""
+
+    asg: jnp.ndarray  # (n_assign, B) int: the region of every entry
+    sel: jnp.ndarray  # (k, B) constraint in each slot
+    i0: jnp.ndarray  # (k, B)
+    i1: jnp.ndarray
+    c0: jnp.ndarray
+    c1: jnp.ndarray
+    d: jnp.ndarray
+    on: jnp.ndarray  # (k, B) slot in use (tight, or the pending one)
+    pend: jnp.ndarray  # (k, B) the constraint being added (at most one)
+    lam: jnp.ndarray  # (k, B) multipliers, >= 0
+    H: jnp.ndarray  # (k, k, B) inverse of S_JJ = C_J Gpos C_J' on the tight slots, else 0
+    Sp: jnp.ndarray  # (k, B) C_slots Gpos c_p' of the pending constraint p (its own slot: S_pp)
+    gp: jnp.ndarray  # (B,) value c_p y - d_p of the pending constraint at the current point
+    tol: jnp.ndarray  # (B,) violation tolerance (from the last search)
+    cand: jnp.ndarray  # (W, B) candidate constraints of the last search
+    cval: jnp.ndarray  # (W, B) their values then; -inf: none, or already tried
+    done: jnp.ndarray  # (B,) no violated constraint left (optimal)
+    full: jnp.ndarray  # (B,) stopped without an optimum (out of slots, or infeasible)
+    bad: jnp.ndarray  # (B,) proved infeasible (pre-screen or the dual step)
+    steps: jnp.ndarray  # (B,) iterations used
+
+
+class _Final(NamedTuple):
+    """What the final check needs of the dual state (the forces and the flags)."""
+
+    asg: jnp.ndarray
+    i0: jnp.ndarray
+    i1: jnp.ndarray
+    c0: jnp.ndarray
+    c1: jnp.ndarray
+    d: jnp.ndarray
+    lam: jnp.ndarray
+    done: jnp.ndarray
+    full: jnp.ndarray
+    steps: jnp.ndarray
+
+
+def _final(s: _Dual) -> _Final:
+    return _Final(*(getattr(s, f) for f in _Final._fields))
+
+
+def _trajectory(data: SolverData, st: _Static, s: _Dual | _Final):
+    """x (T, nx, B), u (T, nu, B) of the multipliers: one exact linear pass with the forces
+    ``C_J' lam`` (so no error accumulates in the primal iterate)."""
+    T, ny = st.T, _ny(st)
+    nb = s.lam.shape[-1]
+    cols = jnp.arange(nb)[None, :]
+    f = jnp.zeros((T * ny, nb), s.lam.dtype)
+    f = f.at[s.i0, cols].add(s.c0 * s.lam).at[s.i1, cols].add(s.c1 * s.lam)
+    return base_pass(data.base, f.reshape(T, ny, nb))
+
+
+def _values(data: SolverData, st: _Static, reg: _Reg, s: _Dual, x, y):
+    """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
+    (n_b, B), both time-major; -inf at the fixed end points, for absent bounds and for the
+    slots in use. ``reg``: the facets of ``s.asg`` (gathered once per loop, not per search)."""
+    T, nx = st.T, st.nx
+    nb = x.shape[-1]
+    vf = _facet_values(st, reg, x)  # (n, P, m, B)
+    n, P = vf.shape[:2]
+    t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
+    free = (t_pt > 0) & (t_pt < T - 1)
+    vf = jnp.where(free[:, :, None, None], vf, -jnp.inf).reshape(-1, nb)
+    bc = np.array(st.box, int)  # bounded components (static)
+    if st.box:
+        lim = jnp.stack([data.hi[bc], -data.lo[bc]])  # (2, nbc)
+        fixed = ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (bc < nx)[None]
+        yb = y[:, bc]  # (T, nbc, B)
+        vb = jnp.stack([yb, -yb], axis=1) - lim[None, :, :, None]  # (T, 2, nbc, B)
+        vb = jnp.where(fixed[:, None, :, None], -jnp.inf, vb).reshape(-1, nb)
+    else:  # no bounds: one never-violated dummy row
+        vb = jnp.full((1, nb), -jnp.inf, x.dtype)
+    # the slots in use: a scatter into a small mask (the values themselves stay fused into
+    # the reductions that read them)
+    n_f = vf.shape[0]
+    cols = jnp.arange(nb)[None, :]
+    used = jnp.zeros((n_f + vb.shape[0], nb), bool).at[jnp.where(s.on, s.sel, n_f + vb.shape[0]),
+                                                        cols].set(True, mode="drop")
+    vf = jnp.where(used[:n_f], -jnp.inf, vf)
+    vb = jnp.where(used[n_f:], -jnp.inf, vb)
+    return vf, vb
+
+
+def _n_facet_rows(data: SolverData, st: _Static) -> int:
+    return (st.T - 1 if st.n_pts == 2 else st.T) * st.n_pts * data.pa.facets_b.shape[1]
+
+
+def _coefficients(data: SolverData, st: _Static, asg: jnp.ndarray, q: jnp.ndarray, n_f: int):
+    """``(i0, i1, c0, c1, d)`` of constraint ``q`` (B,) int, from the structure."""
+    T, ny = st.T, _ny(st)
+    m = data.pa.facets_b.shape[1]
+    P = st.n_pts
+    cols = jnp.arange(q.shape[0])
+    qf = jnp.clip(q, 0, n_f - 1)
+    e, pt, f = qf // (P * m), (qf // m) % P, qf % m
+    t = e + pt if P == 2 else e
+    r = asg[e, cols]
+    c0f = data.pa.facets_A[r, f, 0]
+    c1f = data.pa.facets_A[r, f, 1]
+    df = data.pa.facets_b[r, f]
+    bc = np.array(st.box or (0,), int)
+    nbc = len(bc)
+    qb = jnp.clip(q - n_f, 0, T * 2 * nbc - 1)
+    tb, side, cb = qb // (2 * nbc), (qb // nbc) % 2, qb % nbc
+    ib = tb * ny + jnp.asarray(bc)[cb]
+    db = jnp.stack([data.hi[bc], -data.lo[bc]])[side, cb]  # (never used without bounds)
+    is_f = q < n_f
+    i0 = jnp.where(is_f, t * ny, ib).astype(jnp.int32)
+    i1 = jnp.where(is_f, t * ny + 1, ib).astype(jnp.int32)
+    c0 = jnp.where(is_f, c0f, 1.0 - 2.0 * side)
+    c1 = jnp.where(is_f, c1f, 0.0)
+    d = jnp.where(is_f, df, db)
+    return i0, i1, c0, c1, d
+
+
+def _schur_col(G: jnp.ndarray, i0, i1, c0, c1, p):
+    """``C_slots Gpos c_p'``: (k, B) for slot arrays (k, B) and constraint ``p`` (B,) arrays."""
+    n = G.shape[0]
+    Gf = G.reshape(-1)
+    a0, a1, b0, b1 = p
+    return (c0 * (b0 * Gf[i0 * n + a0] + b1 * Gf[i0 * n + a1])
+            + c1 * (b0 * Gf[i1 * n + a0] + b1 * Gf[i1 * n + a1]))
+
+
+def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
+    """The exact point of the multipliers and the violated constraints: sequences with nothing
+    violated (and nothing pending) are optimal; the others get the most violated constraint of
+    each time window as candidates, most violated first; the pending value is refreshed."""
+    nb = s.lam.shape[-1]
+    W = s.cand.shape[0]
+    x, u = _trajectory(data, st, s)
+    y = jnp.concatenate([x, u], axis=1)  # (T, ny, B)
+    yf = y.reshape(-1, nb)
+    cols = jnp.arange(nb)
+    vf, vb = _values(data, st, reg, s, x, y)
+    n_f = vf.shape[0]
+    tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
+    live = ~s.done & ~s.full
+    has_pend = jnp.any(s.pend, axis=0)
+    (mf, jf), (mb, jb) = _window_max(vf, W), _window_max(vb, W)
+    val = jnp.maximum(mf, mb)
+    ids = jnp.where(mb > mf, n_f + jb, jf).astype(jnp.int32)
+    cval = jnp.where(val > tol[None], val, -jnp.inf)
+    gmax = jnp.max(val, axis=0)
+    opt = live & ~has_pend & (gmax <= tol)
+    pi = jnp.argmax(s.pend, axis=0)
+    gp = (s.c0[pi, cols] * yf[s.i0[pi, cols], cols] + s.c1[pi, cols] * yf[s.i1[pi, cols], cols]
+          - s.d[pi, cols])
+    return s._replace(done=s.done | opt, tol=tol, cand=ids, cval=cval,
+                      gp=jnp.where(has_pend, gp, s.gp))
+
+
+def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """One Goldfarb-Idnani iteration of every live sequence, without a trajectory.
+
+    Without a pending constraint, the next candidate ``p`` of the last search enters
+    (multiplier 0) if it is still violated: its value ``c_p y - d_p = c_p y* - d_p - S_p' lam``
+    comes from its Schur column ``S_p = C Gpos c_p'``. Its multiplier then rises while the tight
+    set stays tight (direction ``dl = -H S_Jp``); a tight multiplier reaching 0 first is dropped
+    (partial step, ``p`` stays pending), otherwise ``p`` becomes tight (full step). ``H =
+    S_JJ^-1`` is kept by rank-one updates: the bordered inverse when ``p`` is added, the
+    principal-submatrix inverse when ``j`` is dropped. Any violated constraint may enter (the
+    dual objective still rises), so candidates need not be the most violated ones."""
+    k, nb = s.lam.shape
+    W = s.cand.shape[0]
+    cols = jnp.arange(nb)
+    n_f = _n_facet_rows(data, st)
+    live = ~s.done & ~s.full
+    has_pend = jnp.any(s.pend, axis=0)
+    cv, ci = _argmax0(s.cval)  # the most violated untried candidate (at the last search)
+    q = s.cand[ci, cols]
+    want = live & ~has_pend & (cv > -jnp.inf)
+    free = ~s.on
+    full = s.full | (want & ~jnp.any(free, axis=0))
+    want = want & ~full
+    slot = jnp.argmax(free, axis=0)
+    cq = _coefficients(data, st, s.asg, q, n_f)
+    q, want, full, slot, *cq = _pin(q, want, full, slot, *cq)
+    a0, a1, b0, b1, dq = cq
+    S_c = _schur_col(data.Gpos, s.i0, s.i1, s.c0, s.c1, (a0, a1, b0, b1))  # (k, B)
+    S_cc = _schur_col(data.Gpos, a0, a1, b0, b1, (a0, a1, b0, b1))
+    vs = data.vstar
+    g_c = b0 * vs[a0] + b1 * vs[a1] - dq - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0)
+    accept = _pin(want & (g_c > s.tol))
+    cval = jnp.where((jnp.arange(W)[:, None] == ci[None]) & want[None], -jnp.inf, s.cval)
+    onehot = (jnp.arange(k)[:, None] == slot[None]) & accept[None]
+    sel = jnp.where(onehot, q[None], s.sel)
+    i0, i1, c0, c1, d = (jnp.where(onehot, a[None], b)
+                         for a, b in zip(cq, (s.i0, s.i1, s.c0, s.c1, s.d)))
+    on = s.on | onehot
+    pend = s.pend | onehot
+    lam = jnp.where(onehot, 0.0, s.lam)
+    Sp = jnp.where(accept[None], jnp.where(onehot, S_cc[None], S_c), s.Sp)
+    g_p = jnp.where(accept, g_c, s.gp)
+    active = live & (has_pend | accept) & ~full
+    tol = s.tol
+    # the dual step along the pending constraint p
+    pi = jnp.argmax(pend, axis=0)
+    S_pp = Sp[pi, cols]
+    J = on & ~pend
+    S_Jp = jnp.where(J, Sp, 0.0)
+    # a reduce, not an unrolled sum: XLA would fuse that into the k^2 H update (k times over)
+    dl = jnp.where(J, -jnp.sum(s.H * S_Jp[None], axis=1), 0.0)
+    s_pp = S_pp + jnp.sum(S_Jp * dl, axis=0)
+    t_f = jnp.maximum(g_p, 0.0) / jnp.maximum(s_pp, 1e-300)
+    ratio = jnp.where(J & (dl < 0), lam / jnp.where(dl < 0, -dl, 1.0), jnp.inf)
+    t_p = jnp.min(ratio, axis=0)
+    j_blk = jnp.argmin(ratio, axis=0)
+    # p is (numerically) a combination of the tight set and nothing can be dropped: the
+    # constraints are inconsistent, the QP is infeasible (Goldfarb-Idnani's exit)
+    infeas = active & (s_pp <= 1e-9 * S_pp) & ~jnp.isfinite(t_p) & (g_p > tol)
+    bad = s.bad | infeas
+    active = active & ~infeas
+    t = jnp.minimum(t_f, t_p)
+    full_step = t_f <= t_p
+    t, full_step, active, bad = _pin(t, full_step, active, bad)
+    pf = pend.astype(lam.dtype)
+    lam_n = jnp.maximum(lam + t[None] * (dl + pf), 0.0)
+    drop = (jnp.arange(k)[:, None] == j_blk[None]) & (active & ~full_step)[None]
+    lam_n = jnp.where(drop, 0.0, lam_n)
+    a = active[None]
+    lam_n = jnp.where(a, lam_n, lam)
+    g_p = g_p - jnp.sum(Sp * (lam_n - lam), axis=0)
+    # H update: + w w'/s_pp (p becomes tight) or - h_j h_j'/H_jj (j dropped), one rank-one form
+    h_j = jnp.take_along_axis(s.H, j_blk[None, None, :], axis=1)[:, 0]  # (k, B)
+    H_jj = h_j[j_blk, cols]
+    w = jnp.where(full_step[None], dl + pf, h_j)
+    coef = jnp.where(full_step, 1.0 / jnp.maximum(s_pp, 1e-300),
+                     -1.0 / jnp.where(H_jj != 0, H_jj, 1.0))
+    coef = jnp.where(active, coef, 0.0)
+    w, coef, drop = _pin(w, coef, drop)
+    H = s.H + coef[None, None] * w[:, None] * w[None, :]
+    H = jnp.where(drop[:, None] | drop[None, :], 0.0, H)
+    pend_n = pend & ~(full_step & active)[None]
+    return _Dual(
+        asg=s.asg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
+        on=jnp.where(a, on & ~drop, on), pend=jnp.where(a, pend_n, pend),
+        lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cval=cval,
+        done=s.done, full=full | bad, bad=bad, steps=s.steps + active,
+    )
+
+
+_SLOTTED = ("sel", "i0", "i1", "c0", "c1", "d", "on", "pend", "lam", "Sp")
+
+
+#: blocks narrower than this run their cheap iterations on all slots (the tiers' extra
+#: compilation pays off only where the k^2 updates are wide)
+_TIER_LANES = 256
+
+
+def _tiers(k: int) -> tuple[int, ...]:
+    """Slot counts the cheap iterations may run on: thirds of ``k`` (``k`` itself last)."""
+    return tuple(sorted({t for t in (k // 3, (2 * k) // 3) if t >= 8} | {k}))
+
+
+def _inner(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+    """``st.opts.inner`` cheap iterations on the first ``t`` slots only, for the smallest tier
+    ``t`` that no sequence of the block can outgrow in them: a new constraint takes the lowest
+    free slot, so ``inner`` steps after the round starts every used slot is below ``t`` when
+    the highest used one is below ``t - inner``. The rank-one updates of H then cost
+    ``t^2``, not ``k^2`` (most sequences hold a handful of constraints)."""
+    k = s.lam.shape[0]
+    n = st.opts.inner
+
+    def steps(s):
+        return lax.fori_loop(0, n, lambda _, s: _gi_step(data, st, s), s)
+
+    tiers = _tiers(k)
+    if len(tiers) == 1 or s.lam.shape[1] < _TIER_LANES:  # small blocks: not worth compiling
+        return steps(s)
+    top = jnp.max(jnp.where(s.on, jnp.arange(1, k + 1)[:, None], 0))  # highest used slot + 1
+
+    def on_slots(t):
+        def run(s):
+            sub = s._replace(H=s.H[:t, :t], **{f: getattr(s, f)[:t] for f in _SLOTTED})
+            out = steps(sub)
+            return out._replace(H=s.H.at[:t, :t].set(out.H),
+                                **{f: getattr(s, f).at[:t].set(getattr(out, f))
+                                   for f in _SLOTTED})
+        return run
+
+    branches = [on_slots(t) for t in tiers[:-1]] + [steps]
+    which = jnp.sum(top + n > jnp.array(tiers[:-1]))
+    return lax.switch(which, branches, s)
+
+
+def _round(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
+    """One search and ``st.opts.inner`` cheap iterations (``reg``: the facets of ``s.asg``)."""
+    return _inner(data, st, _search(data, st, reg, s))

@@ -1,0 +1,51 @@
+"""Host precomputation for one problem (:func:`prepare`): the base Riccati gains, the
+unconstrained optimum ``vstar``, its Green's function ``Gpos``, the box bounds and the data of
+the screens."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxlns.graph import overlap_matrix
+from jaxlns.problem import Problem
+from jaxlns.qp.arrays import to_arrays
+from jaxlns.qp.batched.data import SolverData, _Static
+from jaxlns.qp.batched.lq import _np_pass, _riccati
+from jaxlns.qp.batched.options import BatchOptions
+from jaxlns.qp.batched.screen import _reach_bounds
+
+
+def prepare(problem: Problem, options: BatchOptions | None = None):
+    """Host precomputation for one problem: ``(SolverData, static)``; reuse it across calls."""
+    opts = options or BatchOptions()
+    pa = to_arrays(problem)
+    T, nx, nu = problem.T, problem.nx, problem.nu
+    ny = nx + nu
+    n_pts = 2 if problem.safety == "segment" else 1
+    base = _riccati(pa, np.zeros((T, ny)))
+    # no state weight: the gains vanish and the device pass is the LTI recursion of base_pass
+    assert not np.any(base.K) and np.allclose(base.Qi[1:], base.G0) and not np.any(base.c0)
+    # Green's function of the unconstrained QP: y = vstar - Gpos f for a force f on y
+    eye = np.eye(T * ny).reshape(T * ny, T, ny).transpose(1, 2, 0)
+    hom = base._replace(c0=0 * base.c0, x0=0 * pa.x0, xf=0 * pa.xf)
+    gx, gu = _np_pass(hom, eye)
+    Gpos = -np.concatenate([gx, gu], axis=1).transpose(0, 1, 2).reshape(T * ny, T * ny)
+    Gpos = 0.5 * (Gpos + Gpos.T)
+    vx, vu = _np_pass(base, np.zeros((T, ny, 1)))
+    vstar = np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1)
+    lo = np.full(ny, -np.inf)
+    hi = np.full(ny, np.inf)
+    if np.isfinite(pa.v_max) and nx > 2:
+        lo[2:nx], hi[2:nx] = -pa.v_max, pa.v_max
+    if np.isfinite(pa.u_max):
+        lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
+    step, box_lo, box_hi, reach_tol = _reach_bounds(pa, T)
+    data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
+                      overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
+                      step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol)
+    data = jax.tree_util.tree_map(jnp.asarray, data)
+    box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
+    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
+                         reach=bool(np.all(np.isfinite(step))))

@@ -1,0 +1,84 @@
+"""One batch on the device (:func:`_solve`, jitted as :func:`_solve_jit`): the screens, the
+dual iterations with their compaction stages, and the exact trajectory of the final
+multipliers with its check and duality gap (:func:`_finish`)."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxlns.qp.batched.active_set import _Dual, _Final, _trajectory
+from jaxlns.qp.batched.check import check_batch
+from jaxlns.qp.batched.data import SolverData, _ny, _Static
+from jaxlns.qp.batched.regions import _gather_regions
+from jaxlns.qp.batched.screen import _reach_screen, _screen
+from jaxlns.qp.batched.stages import _from_blocks, _nblocks, _run, _shrink, _stages, _to_blocks
+
+#: "converged" needs a duality gap below this, relative to 1 + objective
+GAP_TOL = 1e-6
+
+
+class _Best(NamedTuple):
+    x: jnp.ndarray
+    u: jnp.ndarray
+    valid: jnp.ndarray
+    objective: jnp.ndarray
+    violation: jnp.ndarray
+    converged: jnp.ndarray
+    rounds: jnp.ndarray
+    gap: jnp.ndarray
+
+
+def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
+    """The exact trajectory of the final multipliers and the check of SPEC §1."""
+    nb = fin.lam.shape[-1]
+    T, ny = st.T, _ny(st)
+    cols = jnp.arange(nb)[None, :]
+    x, u = _trajectory(data, st, fin)
+    chk = check_batch(data, st, _gather_regions(data.pa, fin.asg), x, u)
+    # duality gap: the trajectory minimises the Lagrangian of the multipliers exactly, so
+    # objective - dual value = sum lam_j (d_j - c_j y) bounds the distance to the QP optimum
+    # (rounding in the rank-one updates of a nearly dependent active set can break the
+    # tightness the iterations assume; then "converged" must not be claimed)
+    yf = jnp.concatenate([x, u], axis=1).reshape(T * ny, nb)
+    g = fin.c0 * yf[fin.i0, cols] + fin.c1 * yf[fin.i1, cols] - fin.d
+    gap = jnp.sum(fin.lam * jnp.abs(g), axis=0)
+    tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
+    conv = fin.done & ~fin.full & chk.valid & tight
+    return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
+                 violation=chk.violation, converged=conv, rounds=fin.steps, gap=gap)
+
+
+def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
+    """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
+    o = st.opts
+    nb = s.shape[1]
+    k = o.k_active
+    bad = _screen(data, st, _gather_regions(data.pa, s[np.array([0, -1])]), s)  # end entries
+    if st.reach:
+        bad = bad | _reach_screen(data, st, s)
+    nblk = _nblocks(st, nb)
+    b = nb // nblk
+    zi = jnp.zeros((nblk, k, b), jnp.int32)
+    zf = jnp.zeros((nblk, k, b), data.vstar.dtype)
+    zb = jnp.zeros((nblk, k, b), bool)
+    z1 = jnp.zeros((nblk, b), data.vstar.dtype)
+    bad = _to_blocks(bad, nblk)
+    s0 = _Dual(asg=_to_blocks(s.astype(jnp.int32), nblk), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf,
+               d=zf, on=zb, pend=zb, lam=zf, H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf,
+               gp=z1, tol=z1, cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
+               cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
+               done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
+               steps=jnp.zeros((nblk, b), jnp.int32))
+    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
+    return _from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _solve_jit(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
+    return _solve(data, st, s)
