@@ -583,6 +583,7 @@ def _one_line(msg: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     import signal
 
+    from jaxlns.options import OptionError
     from jaxlns.problem import ProblemError
 
     _compilation_cache()
@@ -602,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
             # (train and experiment solve many times in one process and compile as the API)
             compile_cache.EXITS_AFTER_SOLVE = True
         return args.func(args)
-    except (BadInput, ProblemError) as e:
+    except (BadInput, ProblemError, OptionError) as e:  # OptionError: a method's bad option
         print(f"jaxlns: error: {_one_line(str(e))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -40,10 +40,21 @@ import dataclasses
 import os
 import signal
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from jaxlns.options import (
+    MethodOptions,
+    assignment,
+    boolean,
+    integer,
+    mapping,
+    number,
+    option,
+    region_mask,
+    text,
+)
 from jaxlns.problem import Problem, problem_from_dict
 
 FORMULATIONS = ("hull", "bigm")
@@ -59,26 +70,34 @@ SOLVER_GAP_SHARE = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
-class MIQPOptions:
-    """Options of :func:`solve_miqp`.
+class MIQPOptions(MethodOptions):
+    """Options of :func:`solve_miqp` and of the ``miqp`` method (all but ``time_limit``, which
+    ``jaxlns.solve`` sets); a bad value raises :class:`jaxlns.options.OptionError`.
 
     ``solver``: "auto" (GUROBI when gurobipy has a licence, else SCIP), "SCIP", "GUROBI" or any
-    MIQP-capable cvxpy solver name. ``warm_start``: an assignment (n_assign,) handed to the
-    solver as a starting incumbent. ``allowed``: (n_assign, N) bool, the regions each entry may
-    take (LNS fixes entries by allowing one region); ``None`` allows all.
+    MIQP-capable cvxpy solver name. ``formulation``: "bigm" or "hull" (module docstring).
+    ``transitions``: add the region-transition constraints (None: in segment mode only).
+    ``time_limit``: seconds (> 0). ``mip_gap``: the relative gap that proves optimality (>= 0).
+    ``warm_start``: an assignment (n_assign,) handed to the solver as a starting incumbent.
+    ``allowed``: (n_assign, N) bool, the regions each entry may take (LNS fixes entries by
+    allowing one region); ``None`` allows all. ``isolate``: solve in a child process.
+    ``threads``: solver threads (>= 1). ``solver_params``: extra solver parameters (a dict).
+    ``verbose``: the solver's log on stdout.
     """
 
-    solver: str = "auto"
-    formulation: str = "bigm"
-    transitions: bool | None = None
-    time_limit: float = 60.0
-    mip_gap: float = 1e-4
-    warm_start: Any = None
-    allowed: Any = None
-    isolate: bool = True
-    threads: int = 1
-    solver_params: dict = dataclasses.field(default_factory=dict)
-    verbose: bool = False
+    METHOD: ClassVar[str] = "miqp"
+
+    solver: str = option("auto", check=text())
+    formulation: str = option("bigm", check=text(*FORMULATIONS))
+    transitions: bool | None = option(None, check=boolean(none=True))
+    time_limit: float = option(60.0, check=number(gt=0))
+    mip_gap: float = option(1e-4, check=number(ge=0))
+    warm_start: Any = option(None, check=assignment(none=True))
+    allowed: Any = option(None, check=region_mask(none=True))
+    isolate: bool = option(True, check=boolean())
+    threads: int = option(1, check=integer(1))
+    solver_params: dict = option(default_factory=dict, check=mapping)
+    verbose: bool = option(False, check=boolean())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -597,9 +616,7 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
     from jaxlns.plan import Plan, check_plan
     from jaxlns.qp.reference import solve_fixed
 
-    options = dataclasses.replace(options or MIQPOptions(), **kw)
-    if options.formulation not in FORMULATIONS:
-        raise ValueError(f"formulation must be one of {FORMULATIONS}, got {options.formulation!r}")
+    options = dataclasses.replace(options or MIQPOptions(), **kw)  # checks the values of kw
     t0 = time.perf_counter()
     # the solver stops early enough to leave time for polishing and the hand-back
     deadline = time.time() + float(options.time_limit) * 0.97 - 0.2

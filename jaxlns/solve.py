@@ -21,7 +21,9 @@ from jaxlns.problem import Problem
 
 @dataclasses.dataclass(frozen=True)
 class SolveRequest:
-    """What every method may read. ``options`` holds method-specific keyword arguments."""
+    """What every method may read. ``options`` holds method-specific keyword arguments (each
+    built-in method reads them into its options dataclass, e.g.
+    :class:`jaxlns.lns.batched.BatchedLNSOptions`)."""
 
     time_limit: float = 60.0
     seed: int = 0
@@ -104,7 +106,7 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
     return Plan("", "qp", status, None, None, regions, None, None, 0.0, stats)
 
 
-_solve_qp.options = frozenset()
+_solve_qp.options = frozenset()  # the QP of one assignment has no options
 
 
 @register("miqp")
@@ -114,17 +116,15 @@ def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
     opts = dict(req.options)
     if req.regions is not None:
         opts.setdefault("warm_start", req.regions)
-    res = solve_miqp(problem, MIQPOptions(time_limit=req.time_limit, **opts))
+    res = solve_miqp(problem, MIQPOptions.from_options(opts, time_limit=req.time_limit))
     return Plan("", "miqp", res.status, res.objective, res.lower_bound, res.regions, res.x,
                 res.u, 0.0, res.stats)
 
 
 def _miqp_options() -> frozenset:
-    import dataclasses
-
     from jaxlns.miqp import MIQPOptions  # numpy only: cvxpy is imported when a model is built
 
-    return frozenset(f.name for f in dataclasses.fields(MIQPOptions)) - {"time_limit"}
+    return MIQPOptions.names() - {"time_limit"}
 
 
 _solve_miqp.options = _miqp_options()  # MIQPOptions' fields, but the limit jaxlns.solve sets
@@ -144,8 +144,10 @@ def solve(
 
     ``time_limit`` (s) bounds the run, ``seed`` fixes every random choice, ``regions`` gives an
     assignment (the QP's, or a warm start), further keyword arguments go to the method; a
-    method that declares its option names (``fn.options``; every built-in one does) warns
-    about others (``UserWarning``: they are ignored), so a misspelt option is not silent.
+    method that declares its option names (``fn.options``; every built-in one does: the fields
+    of its options dataclass) warns about others (``UserWarning``: they are ignored), so a
+    misspelt option is not silent. A declared option with a bad value raises
+    :class:`jaxlns.options.OptionError` (a ``ValueError`` naming the method and the option).
     """
     method = method or default_method()
     if method not in METHODS:

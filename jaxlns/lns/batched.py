@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import TYPE_CHECKING, ClassVar
 
 import networkx as nx
 import numpy as np
@@ -40,8 +41,12 @@ from jaxlns.lns.common import (
     infeasible_plan,
     jump_path,
 )
+from jaxlns.options import MethodOptions, assignments, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
+
+if TYPE_CHECKING:
+    from jaxlns.solve import SolveRequest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,10 +100,11 @@ def _rank(objective: float, c: Candidate) -> tuple:
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
-    def __init__(self, problem: Problem, batch: int, rng: np.random.Generator, options: dict,
-                 time_limit: float | None = None):
-        """``time_limit``: the search's, for the CLI's short-run compile rule
-        (:func:`jaxlns.lns.compilation.ready`); None always compiles."""
+    def __init__(self, problem: Problem, batch: int, rng: np.random.Generator,
+                 solver_options: dict, time_limit: float | None = None):
+        """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
+        search's, for the CLI's short-run compile rule (:func:`jaxlns.lns.compilation.ready`);
+        None always compiles."""
         self.p = problem
         self.K = problem.n_assign
         self.batch = batch
@@ -106,7 +112,7 @@ class _Search:
         self.seen: dict[bytes, float] = {}
         self.qps = 0
         self.G = region_graph(problem)
-        self._opts = {k: v for k, v in options.items() if k in _BATCH_OPTION_NAMES}
+        self._opts = dict(solver_options)
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
@@ -347,38 +353,65 @@ class _Search:
         return out
 
 
-_BATCH_OPTION_NAMES = ("k_active", "rounds", "shard")
+@dataclasses.dataclass(frozen=True)
+class BatchedLNSOptions(MethodOptions):
+    """Options of ``batched-lns`` (keyword arguments of ``jaxlns.solve``); a bad value raises
+    :class:`jaxlns.options.OptionError`.
+
+    batch:     candidates per batched call (the batched solver compiles once per batch size)
+    paths:     shortest and as many random start→goal region paths in the first sample
+    per_path:  switch-time samples per path: its default switch times and ``per_path - 1``
+               random jitters of them
+    pool:      candidates whose neighbourhoods are searched
+    rescue_per_path: switch-time choices per path when nothing near the defaults is feasible
+               (0: no rescue candidates)
+    warm:      assignments to start from, besides ``regions``
+    warm_first: search from the warm starts alone before the global sample
+    certify:   run Clarabel and the warm-started MIQP in the time left
+    k_active, rounds, shard: options of the batched solver
+               (:class:`jaxlns.qp.batched.BatchOptions`); None leaves its default
+    """
+
+    METHOD: ClassVar[str] = "batched-lns"
+
+    batch: int = option(64, check=integer(1))
+    paths: int = option(32, check=integer(1))
+    per_path: int = option(8, check=integer(1))
+    pool: int = option(4, check=integer(1))
+    rescue_per_path: int = option(256, check=integer(0))
+    warm: tuple = option((), check=assignments)
+    warm_first: bool = option(False, check=boolean())
+    certify: bool = option(True, check=boolean())
+    k_active: int | None = option(None, check=integer(1, none=True), solver=True)
+    rounds: int | None = option(None, check=integer(1, none=True), solver=True)
+    shard: bool | None = option(None, check=boolean(none=True), solver=True)
+
+    def solver_options(self) -> dict:
+        """The batched solver's options that are set (keyword arguments of
+        :func:`jaxlns.solve_fixed_batch`; part of the compiled shape's key)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.metadata.get("solver") and getattr(self, f.name) is not None}
 
 
-def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``batch`` (candidates per batched call, default 64), ``paths``
-    (shortest + random paths in the first sample, default 32), ``per_path`` (switch-time
-    samples per path, default 8), ``pool`` (candidates whose neighbourhoods are searched,
-    default 4), ``rescue_per_path`` (switch-time choices per path when nothing near the
-    defaults is feasible, default 256), ``warm`` (assignments to start from, besides
-    ``req.regions``), ``warm_first``
-    (search from the warm starts alone before the global sample, default False), ``certify``
-    (run Clarabel + the warm-started MIQP in the time left, default
-    True), and options of the batched solver.
+def solve(problem: Problem, req: SolveRequest) -> Plan:
+    """``req.options``: the fields of :class:`BatchedLNSOptions`.
 
-    When no candidate of these stages is feasible, switch times far from the defaults are
-    tried (:meth:`_Search.rescue`, for at most half the time left), and then, with
-    ``certify``, the MIQP searches on its own in the time left: "no_solution" means that none
-    was found in the time given, "infeasible" that the MIQP (or, in segment mode, the region
-    graph) proved there is none."""
+    When no candidate of the global sample and its local search is feasible, switch times far
+    from the defaults are tried (:meth:`_Search.rescue`, for at most half the time left), and
+    then, with ``certify``, the MIQP searches on its own in the time left: "no_solution" means
+    that none was found in the time given, "infeasible" that the MIQP (or, in segment mode, the
+    region graph) proved there is none."""
     from jaxlns.qp.reference import solve_fixed
 
+    opts = BatchedLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
-    opts = req.options
     # a cheap test when a short region path exists
     proof = infeasible_plan(problem, "batched-lns", interrupted=False, qps_evaluated=0)
     if proof is not None:  # no assignment can be feasible: nothing to search or compile
         return proof
     rng = np.random.default_rng(req.seed)
-    batch = int(opts.get("batch", 64))
-    pool_n = int(opts.get("pool", 4))
-    certify = bool(opts.get("certify", True))
-    search = _Search(problem, batch, rng, opts, time_limit=req.time_limit)
+    pool_n, certify = opts.pool, opts.certify
+    search = _Search(problem, opts.batch, rng, opts.solver_options(), time_limit=req.time_limit)
     inc = Incumbent(t0=clock.t0)
     best: list[tuple[float, Candidate]] = []
     bar = Progress(req.progress, "batched-lns", req.time_limit)
@@ -402,7 +435,7 @@ def solve(problem: Problem, req) -> Plan:
         bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
 
     # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
-    warm = ([] if req.regions is None else [req.regions]) + list(opts.get("warm", ()))
+    warm = ([] if req.regions is None else [req.regions]) + list(opts.warm)
     warm = [c for c in map(_candidate, warm) if c is not None]
 
     def stages():
@@ -410,16 +443,14 @@ def solve(problem: Problem, req) -> Plan:
         starts with every path's default switch times, then random switch-time jitters of
         every path (to diversify); with ``warm_first``, the warm starts alone come first and
         the global sample is drawn only after their local search."""
-        first = bool(warm) and bool(opts.get("warm_first", False))
+        first = bool(warm) and opts.warm_first
         if first:
             yield "warm", warm
-        defaults, jitters = search.initial(int(opts.get("paths", 32)),
-                                           int(opts.get("per_path", 8)))
+        defaults, jitters = search.initial(opts.paths, opts.per_path)
         yield "global", ([] if first else warm) + defaults
         yield "jitters", jitters
         if not inc.found:  # nothing feasible near the default switch times: look further
-            yield "rescue", search.rescue(int(opts.get("paths", 32)),
-                                          int(opts.get("rescue_per_path", 256)))
+            yield "rescue", search.rescue(opts.paths, opts.rescue_per_path)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification
     search_budget = req.time_limit * (0.7 if certify else 0.95)
@@ -544,6 +575,4 @@ def solve(problem: Problem, req) -> Plan:
         bar.close()
 
 
-#: the option names :func:`solve` reads (``jaxlns.solve`` warns about others)
-solve.options = frozenset(("batch", "paths", "per_path", "pool", "rescue_per_path", "warm",
-                           "warm_first", "certify", *_BATCH_OPTION_NAMES))
+solve.options = BatchedLNSOptions.names()  # the names jaxlns.solve knows (it warns about others)

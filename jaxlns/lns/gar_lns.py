@@ -12,6 +12,9 @@ the sweeps start from a start→goal jump (waypoint mode) and go on from their l
 
 from __future__ import annotations
 
+import dataclasses
+from typing import TYPE_CHECKING, ClassVar
+
 import numpy as np
 
 from jaxlns.graph import path_to_assignment, random_path, region_graph
@@ -23,19 +26,42 @@ from jaxlns.lns.common import (
     fix_and_optimize,
     infeasible_plan,
 )
+from jaxlns.options import MethodOptions, integer, number, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.qp.reference import solve_fixed
 
+if TYPE_CHECKING:
+    from jaxlns.solve import SolveRequest
 
-def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``window`` (Δt, entries per window; default n_assign/5),
-    ``sub_time_limit`` (s per window MIQP, default 10)."""
+
+@dataclasses.dataclass(frozen=True)
+class GarLNSOptions(MethodOptions):
+    """Options of ``gar-lns`` (keyword arguments of ``jaxlns.solve``); a bad value raises
+    :class:`jaxlns.options.OptionError`.
+
+    window:         Δt, assignment entries per window (None: :meth:`window_for`'s default)
+    sub_time_limit: seconds per window MIQP
+    """
+
+    METHOD: ClassVar[str] = "gar-lns"
+
+    window: int | None = option(None, check=integer(1, none=True))
+    sub_time_limit: float = option(10.0, check=number(gt=0))
+
+    def window_for(self, n_assign: int) -> int:
+        """``window``, or by default a fifth of the ``n_assign`` entries (at least 2)."""
+        return self.window if self.window is not None else max(2, int(np.ceil(n_assign / 5)))
+
+
+def solve(problem: Problem, req: SolveRequest) -> Plan:
+    """``req.options``: the fields of :class:`GarLNSOptions`."""
+    opts = GarLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
     rng = np.random.default_rng(req.seed)
     K = problem.n_assign
-    window = int(req.options.get("window", max(2, int(np.ceil(K / 5)))))
-    sub_limit = float(req.options.get("sub_time_limit", 10.0))
+    window = opts.window_for(K)
+    sub_limit = opts.sub_time_limit
     G = region_graph(problem)
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "gar-lns", interrupted=False)
@@ -85,4 +111,4 @@ def solve(problem: Problem, req) -> Plan:
                 stats=stats)
 
 
-solve.options = frozenset(("window", "sub_time_limit"))  # jaxlns.solve warns about others
+solve.options = GarLNSOptions.names()  # the names jaxlns.solve knows (it warns about others)

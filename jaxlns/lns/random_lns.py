@@ -10,6 +10,9 @@ of overlapping regions joins start and goal (a proof); "no_solution" when nothin
 
 from __future__ import annotations
 
+import dataclasses
+from typing import TYPE_CHECKING, ClassVar
+
 import numpy as np
 
 from jaxlns.lns.common import (
@@ -20,17 +23,36 @@ from jaxlns.lns.common import (
     infeasible_plan,
     initial_assignment,
 )
+from jaxlns.options import MethodOptions, number, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
+if TYPE_CHECKING:
+    from jaxlns.solve import SolveRequest
 
-def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``subset_frac`` (share of entries freed per sub-MIQP, default 0.2),
-    ``sub_time_limit`` (s per sub-MIQP, default 10)."""
+
+@dataclasses.dataclass(frozen=True)
+class RandomLNSOptions(MethodOptions):
+    """Options of ``random-lns`` (keyword arguments of ``jaxlns.solve``); a bad value raises
+    :class:`jaxlns.options.OptionError`.
+
+    subset_frac:    share of the assignment entries freed per sub-MIQP (at least one entry)
+    sub_time_limit: seconds per sub-MIQP
+    """
+
+    METHOD: ClassVar[str] = "random-lns"
+
+    subset_frac: float = option(0.2, check=number(gt=0, le=1))
+    sub_time_limit: float = option(10.0, check=number(gt=0))
+
+
+def solve(problem: Problem, req: SolveRequest) -> Plan:
+    """``req.options``: the fields of :class:`RandomLNSOptions`."""
+    opts = RandomLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
     rng = np.random.default_rng(req.seed)
-    frac = float(req.options.get("subset_frac", 0.2))
-    sub_limit = float(req.options.get("sub_time_limit", 10.0))
+    frac = opts.subset_frac
+    sub_limit = opts.sub_time_limit
     K = problem.n_assign
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "random-lns", interrupted=False)
@@ -77,4 +99,4 @@ def solve(problem: Problem, req) -> Plan:
                 stats=stats)
 
 
-solve.options = frozenset(("subset_frac", "sub_time_limit"))  # jaxlns.solve warns about others
+solve.options = RandomLNSOptions.names()  # the names jaxlns.solve knows (it warns about others)

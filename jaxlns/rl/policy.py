@@ -9,19 +9,24 @@ every sample solved, no refinement), which the benchmark uses.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.lns.batched import BatchedLNSOptions
+from jaxlns.lns.batched import solve as batched_lns
+from jaxlns.options import BadValue, MethodOptions, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.rl import common as C
 from jaxlns.rl import env as E
 from jaxlns.rl.train import PolicyError, load_checkpoint
+from jaxlns.solve import SolveRequest
 
 
 class Loaded(NamedTuple):
@@ -141,29 +146,51 @@ def _by_frequency(regions: np.ndarray) -> list[np.ndarray]:
     return [uniq[i] for i in order]
 
 
-def solve(problem: Problem, req) -> Plan:
-    """``req.options``: ``samples`` (default 256), ``temperatures`` (default 1 and 4: see
-    :func:`sample_sequences`), ``refine`` (default True; False returns the best sample),
-    ``warm`` (at most this many distinct samples seed batched-lns, default all), and
-    batched-lns options. Refined, every distinct sample (the greedy one first, then the most
-    often sampled) is a warm start of batched-lns with ``warm_first`` (its local search
-    starts from the best of them; its own global sample comes after): batched-lns evaluates
-    them in its batches, or with Clarabel while its batch compiles in the background, so a
-    fresh process does not wait for the compilation."""
-    from jaxlns.lns import batched
+def _temperatures_option(v) -> tuple[float, ...]:
+    try:
+        return _temperatures(v)
+    except (TypeError, ValueError):
+        raise BadValue("a positive number or a non-empty sequence of them") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyOptions(MethodOptions):
+    """The ``policy`` method's own options (keyword arguments of ``jaxlns.solve``, beside the
+    fields of :class:`jaxlns.lns.batched.BatchedLNSOptions`, which it passes on); a bad value
+    raises :class:`jaxlns.options.OptionError`.
+
+    samples:      sequences sampled from the policy (besides its greedy one)
+    temperatures: sampling temperatures, the samples split evenly over them (see
+                  :func:`sample_sequences`)
+    refine:       refine the samples with batched-lns; False returns the best sample solved
+    warm:         at most this many distinct samples seed batched-lns (None: all)
+    """
+
+    METHOD: ClassVar[str] = "policy"
+
+    samples: int = option(256, check=integer(0))
+    temperatures: tuple[float, ...] = option(TEMPERATURES, check=_temperatures_option)
+    refine: bool = option(True, check=boolean())
+    warm: int | None = option(None, check=integer(1, none=True))
+
+
+def solve(problem: Problem, req: SolveRequest) -> Plan:
+    """``req.options``: the fields of :class:`PolicyOptions` and those of
+    :class:`jaxlns.lns.batched.BatchedLNSOptions` but its ``warm``. Refined, every distinct
+    sample (the greedy one first, then the most often sampled) is a warm start of batched-lns
+    with ``warm_first`` (its local search starts from the best of them; its own global sample
+    comes after): batched-lns evaluates them in its batches, or with Clarabel while its batch
+    compiles in the background, so a fresh process does not wait for the compilation."""
     from jaxlns.lns.common import Clock
 
     if req.policy is None:
         raise ValueError("method 'policy' needs a checkpoint (policy=..., --policy CKPT)")
+    opts = PolicyOptions.from_options(req.options)
+    passed_on = BatchedLNSOptions.names() - PolicyOptions.names()
+    lns = {k: v for k, v in req.options.items() if k in passed_on}  # batched-lns's options
+    BatchedLNSOptions(**lns)  # checked here, before the rollout
     clock = Clock(req.time_limit)
-    opts = dict(req.options)
-    samples = opts.pop("samples", 256)
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
-        raise ValueError(f"samples must be an integer >= 0, got {samples!r}")
-    samples = int(samples)
-    refine = bool(opts.pop("refine", True))
-    n_warm = opts.pop("warm", None)
-    temps = _temperatures(opts.pop("temperatures", TEMPERATURES))
+    samples, refine, n_warm, temps = opts.samples, opts.refine, opts.warm, opts.temperatures
     stats = {"policy": str(req.policy), "samples": samples}
     if not refine:
         s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
@@ -182,17 +209,15 @@ def solve(problem: Problem, req) -> Plan:
             return Plan("", "policy", "no_solution", stats=stats)
         return Plan("", "policy", "feasible", r.objective, None, s.regions[i], r.x, r.u,
                     stats=dict(stats, refined=False))
-    from jaxlns.solve import SolveRequest
-
     t0 = time.perf_counter()
     warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
     stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm))
-    warm = warm if n_warm is None else warm[: max(1, int(n_warm))]
+    warm = warm if n_warm is None else warm[:n_warm]
     offset = clock.elapsed()  # batched-lns's times count from its own start: shift them
     sub = SolveRequest(time_limit=clock.left(), seed=req.seed, regions=req.regions,
                        progress=req.progress,
-                       options=dict({"warm_first": True}, **opts, warm=warm))
-    plan = batched.solve(problem, sub)
+                       options=dict({"warm_first": True}, **lns, warm=warm))
+    plan = batched_lns(problem, sub)
     st = dict(plan.stats)
     st["history"] = [(t + offset, v) for t, v in st.get("history", [])]
     st["stages"] = [dict(g, start_s=g["start_s"] + offset) for g in st.get("stages", [])]
@@ -202,11 +227,5 @@ def solve(problem: Problem, req) -> Plan:
     return plan.replace(method="policy", stats=dict(st, **stats, refined=True))
 
 
-def _options() -> frozenset:
-    from jaxlns.lns import batched
-
-    return frozenset(("samples", "temperatures", "refine", "warm")) | batched.solve.options
-
-
 #: its own options and batched-lns's, which it passes on (``jaxlns.solve`` warns about others)
-solve.options = _options()
+solve.options = PolicyOptions.names() | BatchedLNSOptions.names()
