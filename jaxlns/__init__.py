@@ -30,6 +30,8 @@ __all__ = [
     "solve_fixed_batch",
 ]
 
+# lazy, beside the public names (STYLE: nothing else here): `import jaxlns` takes 0.5 s, with
+# the batched solver (JAX) 2.6-3.4 s on 2 loaded CPU cores
 _LAZY = {
     "solve_fixed_batch": ("jaxlns.qp.batched", "solve_fixed_batch"),
     "generate": ("jaxlns.envs", "generate"),

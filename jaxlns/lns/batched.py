@@ -146,6 +146,8 @@ class _Search:
             arrays.append(a)
         out = []
         i = 0
+        # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel
+        # evaluates hundreds of candidates meanwhile (jaxlns.lns.compile_cache)
         while i < len(fresh) and not self.ready.is_set():  # Clarabel until JAX is compiled
             if i > 0 and stop():
                 return out

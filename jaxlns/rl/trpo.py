@@ -7,12 +7,23 @@ by ``value_epochs`` Adam steps on the mean squared error to the returns."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
 from jaxlns.rl import common as C
+
+
+class _CG(NamedTuple):
+    """Conjugate-gradient state: the iterate, the residual, the direction and ``r·r``."""
+
+    x: jnp.ndarray
+    r: jnp.ndarray
+    p: jnp.ndarray
+    rr: jnp.ndarray
 
 
 def optimizer(cfg: C.TrainConfig) -> optax.GradientTransformation:
@@ -52,15 +63,14 @@ def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewa
     def fvp(v):
         return jax.jvp(jax.grad(kl), (flat0,), (v,))[1] + cfg.cg_damping * v
 
-    def cg_step(_, c):
-        x, r, p, rr = c
-        Ap = fvp(p)
-        alpha = rr / (p @ Ap + 1e-12)
-        x, r = x + alpha * p, r - alpha * Ap
+    def cg_step(_, c: _CG) -> _CG:
+        Ap = fvp(c.p)
+        alpha = c.rr / (c.p @ Ap + 1e-12)
+        x, r = c.x + alpha * c.p, c.r - alpha * Ap
         rr_new = r @ r
-        return x, r, r + (rr_new / (rr + 1e-12)) * p, rr_new
+        return _CG(x=x, r=r, p=r + (rr_new / (c.rr + 1e-12)) * c.p, rr=rr_new)
 
-    x, *_ = jax.lax.fori_loop(0, cfg.cg_iters, cg_step, (jnp.zeros_like(g), g, g, g @ g))
+    x = jax.lax.fori_loop(0, cfg.cg_iters, cg_step, _CG(jnp.zeros_like(g), g, g, g @ g)).x
     shs = x @ fvp(x)
     full = jnp.sqrt(2 * cfg.max_kl / (shs + 1e-12)) * x
     L0 = surrogate(flat0)

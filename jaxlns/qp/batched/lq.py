@@ -74,6 +74,8 @@ def _riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
     return g._replace(Vx=xv, Vu=uv, XVinv=np.linalg.pinv(xv[-1], rcond=1e-13))
 
 
+# a second copy of the pass (STYLE: one way) for the host: 4 ms in numpy for the Green's
+# function against 0.95 s to compile the jitted pass once per shape (bench/qp_layout.py)
 def _np_pass(g: Gains, hy: np.ndarray, terminal: bool = True):
     """numpy twin of :func:`lq_pass` (host precomputation); ``hy``: (T, ny, B)."""
     nx = g.M.shape[0]
@@ -109,7 +111,7 @@ def lq_pass(g: Gains, hy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     hx = hy[:, :nx]
     hu = jnp.einsum("xu,txb->tub", g.N, hx) + hy[:, nx:]
 
-    def back(p, inp):
+    def back(p, inp):  # scan tuples are unpacked by name at once: no reads by index
         hx_t, hu_t, K_t, Qi_t = inp
         qu = hu_t + g.Bd.T @ p
         return hx_t + g.M.T @ p + K_t.T @ qu, -(Qi_t @ qu)
@@ -176,6 +178,8 @@ def _filter(A: jnp.ndarray, a: jnp.ndarray, reverse: bool) -> jnp.ndarray:
     return jnp.swapaxes(r, 0, 1).reshape(nb * L, n, B)[:T]
 
 
+# batch last, not jax.vmap of a one-problem pass (STYLE's qpax habit): 0.68 against 1.57 ms at
+# B = 256, T = 50 (bench/qp_layout.py, 2 CPU cores); every array of the solver follows it
 def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """:func:`lq_pass` for the base gains of :func:`prepare` (weights 0, so ``K = 0``,
     ``Qi = G0 = (2R)^-1``, ``c0 = 0``): ``f`` (T, ny, B) -> x (T, nx, B), u (T, nu, B).

@@ -10,6 +10,8 @@ import jax.numpy as jnp
 from jax import lax
 
 
+# broadcasts, not jnp.einsum / dot: 0.05 against 0.19 ms for M @ v at B = 256, T = 50
+# (bench/qp_layout.py, 2 CPU cores)
 def _mv(A: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
     """``A @ v`` over axis -2 of ``v`` (..., n, B) for a tiny constant ``A`` (m, n), as
     broadcast products (XLA's CPU batched dots are slow for these shapes)."""

@@ -22,14 +22,15 @@ def _sweep_inverse(M: jnp.ndarray, J: jnp.ndarray) -> jnp.ndarray:
     one fused rank-one step per index, each sweeping the index of ``J`` with the largest
     remaining diagonal (symmetric pivoting, as in pivoted Cholesky: the nearly dependent
     active sets this is for need it), as many steps as the largest ``J`` holds. Pure XLA on
-    purpose: the batched LAPACK inverse behind ``jnp.linalg.inv`` went from 1 ms to 120-170 ms
-    (16 matrices of 48 x 48) while other processes loaded the CPU."""
+    purpose: the batched LAPACK inverse behind ``jnp.linalg.inv`` takes 1 ms for 16 matrices of
+    48 x 48 on an idle machine but 120-170 ms while other processes load the CPU; this takes
+    3-7 ms either way (docs/batched-qp.md)."""
     k, nb = M.shape[0], M.shape[-1]
     ar = jnp.arange(k)
     cols = jnp.arange(nb)
     M = jnp.where(J[:, None] & J[None, :], M, 0.0)
 
-    def step(_, c):
+    def step(_, c):  # the carry: a pair unpacked by name at once
         M, left = c
         diag = M[ar, ar]  # (k, B)
         j = jnp.argmax(jnp.where(left, diag, -jnp.inf), axis=0)  # (B,)
@@ -62,7 +63,7 @@ def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
 
     S = (s.c0[:, None] * (s.c0[None] * g(s.i0, s.i0) + s.c1[None] * g(s.i0, s.i1))
          + s.c1[:, None] * (s.c0[None] * g(s.i1, s.i0) + s.c1[None] * g(s.i1, s.i1)))
-    H = _sweep_inverse(S, J)
+    H = _sweep_inverse(S, J)  # hand-written, not jnp.linalg.inv: see its docstring (CPU load)
     x, u = _trajectory(data, st, s)
     yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
     cols = jnp.arange(nb)[None, :]

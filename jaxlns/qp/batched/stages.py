@@ -50,7 +50,7 @@ def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
     for the sequences that have taken ``REFACTOR_STEPS`` steps."""
     reg = _gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
 
-    def cond(c):
+    def cond(c):  # the carry: (round counter, dual state), unpacked by name at once
         i, s = c
         return (i < st.opts.rounds) & (jnp.sum(~s.done & ~s.full) > nxt)
 
