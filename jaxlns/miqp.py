@@ -29,7 +29,7 @@ returned (re-solved) objective and the solver's dual bound; otherwise a valid pl
 "feasible". ``stats`` states ``mip_gap_target``, ``gap_floor`` and ``gap``.
 
 Solver calls run in a child process (``isolate=True``, default) so that a solver crash - SCIP's
-Ipopt path has corrupted the heap on large MIQPs - is reported as ``status="error"`` instead of
+Ipopt path can corrupt the heap on large MIQPs - is reported as ``status="error"`` instead of
 taking the caller down. Every returned trajectory is re-solved as the fixed-assignment QP by
 Clarabel (which can only lower the objective) and passed through :func:`jaxlns.plan.check_plan`.
 """
@@ -58,7 +58,7 @@ from jaxlns.options import (
 from jaxlns.problem import Problem, problem_from_dict
 
 FORMULATIONS = ("hull", "bigm")
-#: SCIP parameters always set. ``nlp/disable``: SCIP's NLP path (Ipopt) corrupted the heap on
+#: SCIP parameters always set. ``nlp/disable``: SCIP's NLP path (Ipopt) corrupts the heap on
 #: 18-region MIQPs (pyscipopt 5.7 and 6.3); the quadratic objective reaches SCIP as a second-order
 #: cone, which SCIP handles by outer approximation without an NLP solver.
 SCIP_SAFE_PARAMS = {"nlp/disable": True}

@@ -32,8 +32,8 @@ EXITS_AFTER_SOLVE = False
 #: 2 cores) time to pay off within the run
 MIN_LIMIT_S = 20.0
 #: the same when the persistent cache holds the shape: importing JAX, tracing and loading
-#: take ~3 s beside Clarabel; at 5 s (3.5 s of search) they had not finished, at 7 s the
-#: search ended as well as Clarabel alone, at 10 s 1 s sooner
+#: take ~3 s beside Clarabel; at 5 s (3.5 s of search) they do not finish, at 7 s the
+#: search ends as well as with Clarabel alone, at 10 s 1 s sooner
 MIN_LIMIT_CACHED_S = 7.0
 
 

@@ -117,7 +117,7 @@ def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
 @functools.lru_cache(maxsize=16)
 def _fixed_parts(problem: Problem):
     """What does not depend on the assignment: the cost, the dynamics and the bounds (kept
-    per problem object, which hashes by identity: the dynamics rows were two thirds of the
+    per problem object, which hashes by identity: the dynamics rows take two thirds of the
     assembly time of a T=50 QP)."""
     T, nx = problem.T, problem.nx
     P = sp.block_diag(

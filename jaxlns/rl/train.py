@@ -52,7 +52,7 @@ class TrainState(NamedTuple):
 def learning_rewards(cfg: C.TrainConfig, rewards: jnp.ndarray) -> jnp.ndarray:
     """What the learner sees. The environment's reward is the report's, in [-1000, 0]; the
     learner gets its symmetric log, ``-log(1 - R)``: the same order, but an infeasible
-    sequence (-6.9) no longer drowns the 1e-2-sized differences between feasible ones."""
+    sequence (-6.9) does not drown the 1e-2-sized differences between feasible ones."""
     return -jnp.log1p(-rewards)
 
 
