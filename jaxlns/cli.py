@@ -8,6 +8,7 @@ line; set JAXLNS_DEBUG=1 for the traceback); 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -193,6 +194,24 @@ def cmd_check(args) -> int:
     for f in report.failures:
         print(f"  - {f}")
     return EXIT_NO_PLAN
+
+
+def cmd_bound(args) -> int:
+    from jaxlns.bound import lower_bound
+    from jaxlns.io import atomic_write_text
+    from jaxlns.problem import load_problem
+
+    out = _out_path(args.out) if args.out else None
+    problem = load_problem(args.problem)
+    _say(args, f"bounding {args.problem}: the hull relaxation on the time-expanded region graph")
+    res = lower_bound(problem)
+    d = res.to_dict()
+    if out is not None:
+        atomic_write_text(out, json.dumps(d, indent=1) + "\n")
+    lb = "none" if d["lower_bound"] is None else f"{d['lower_bound']:.6g}"
+    print(f"lower bound {lb} ({res.status}), {res.vertices} vertices, {res.edges} edges, "
+          f"{res.runtime_s:.2f} s" + (f" -> {out}" if out is not None else ""))
+    return EXIT_OK
 
 
 def cmd_compile(args) -> int:
@@ -408,7 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(full MIQP, SCIP or Gurobi, with a proven lower bound), qp (the QP of one "
                    "fixed assignment, --regions or the shortest graph path), random-lns and "
                    "gar-lns (the report's Algorithms 1-2), policy (a trained policy's "
-                   "proposals refined by batched-lns; needs --policy)")
+                   "proposals refined by batched-lns; needs --policy), bnb (branch-and-bound "
+                   "over the regions of each entry, nodes bounded by batched QPs: a proof of "
+                   "optimality, or the gap)")
     s.add_argument("--time-limit", type=_positive_float("--time-limit"), default=60.0,
                    help="wall-clock limit in seconds (default 60)")
     s.add_argument("--seed", type=_int("--seed", 0), default=0, help="random seed (default 0)")
@@ -428,6 +449,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("problem", help="problem file")
     c.add_argument("result", help="plan file")
     c.set_defaults(func=cmd_check)
+
+    b = sub.add_parser("bound", help="a sound lower bound on a problem's optimum",
+                       description="A lower bound on the MIQP optimum that is sound whatever "
+                       "the solver's accuracy: the convex relaxation on the time-expanded region "
+                       "graph (each entry's regions convexified, joined by flows), solved by "
+                       "Clarabel and evaluated as its exact Lagrangian dual, never below the "
+                       "closed-form minimum energy. Writes jaxlns.bound/1 with --out. Exit 0, "
+                       "2 on bad input.")
+    b.add_argument("problem", help="problem file (jaxlns.problem/1)")
+    b.add_argument("--out", default=None, help="bound file to write (JSON, jaxlns.bound/1)")
+    b.add_argument("--quiet", action="store_true", help="no progress output")
+    b.set_defaults(func=cmd_bound)
 
     k = sub.add_parser("compile", help="compile the batched solver for problems' shapes",
                        description="Compile the batched QP solver for each problem's shape "

@@ -40,6 +40,7 @@ METHODS: dict[str, Method | str] = {
     "gar-lns": "jaxlns.lns.gar_lns:solve",
     "batched-lns": "jaxlns.lns.batched:solve",
     "policy": "jaxlns.rl.policy:solve",
+    "bnb": "jaxlns.bnb:solve",
 }
 
 

@@ -51,7 +51,7 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
         return BatchResult(objective=z, feasible=zb, violation=z,
                            x=np.zeros((0, problem.T, problem.nx)),
                            u=np.zeros((0, problem.T, problem.nu)), converged=zb,
-                           iterations=zi, gap=z)
+                           iterations=zi, gap=z, lower_bound=z)
     data, st = _prepared(problem, opts)
     ndev = jax.local_device_count() if opts.shard else 1
     chunk = max(1, min(opts.chunk, nb))
@@ -73,6 +73,7 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
         objective=best.objective, feasible=best.valid, violation=best.violation,
         x=np.transpose(best.x, (2, 0, 1)), u=np.transpose(best.u, (2, 0, 1)),
         converged=best.converged, iterations=best.rounds, gap=best.gap,
+        lower_bound=best.lower_bound,
     )
 
 

@@ -54,6 +54,9 @@ class BatchResult(NamedTuple):
     iterations: (B,) dual active-set iterations used
     gap:       (B,) duality gap of the returned trajectory and multipliers, an upper bound on
                ``objective - QP optimum`` where feasible
+    lower_bound: (B,) a lower bound on the QP optimum of every assignment, converged or not:
+               the dual function at the final multipliers (``inf`` where a screen proved the
+               assignment infeasible, ``-inf`` where nothing could be claimed)
     """
 
     objective: np.ndarray
@@ -64,3 +67,4 @@ class BatchResult(NamedTuple):
     converged: np.ndarray
     iterations: np.ndarray
     gap: np.ndarray | None = None
+    lower_bound: np.ndarray | None = None

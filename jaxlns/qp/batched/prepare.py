@@ -49,3 +49,19 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
                          reach=bool(np.all(np.isfinite(step))))
+
+
+def with_regions(data: SolverData, st: _Static, facets_A, facets_b, verts, overlap) -> SolverData:
+    """``data`` of the same problem with another list of regions: ``facets_A`` (N, m, 2),
+    ``facets_b`` (N, m) (pad with ``0·p <= 1`` rows), ``verts`` (N, V, 2) (each region's
+    vertices, padded by repeating one), ``overlap`` (N, N) bool (True unless the two regions
+    are known to be disjoint). Dynamics, cost and bounds stay; the screens' boxes are those of
+    the new regions. Arrays of unchanged shapes reuse the compiled solver."""
+    pa = data.pa._replace(facets_A=np.asarray(facets_A, float),
+                          facets_b=np.asarray(facets_b, float), verts=np.asarray(verts, float))
+    pa_np = jax.tree_util.tree_map(np.asarray, pa)
+    step, box_lo, box_hi, reach_tol = _reach_bounds(pa_np, st.T)
+    return data._replace(
+        pa=jax.tree_util.tree_map(jnp.asarray, pa),
+        overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
+        box_hi=jnp.asarray(box_hi), reach_tol=jnp.asarray(reach_tol))

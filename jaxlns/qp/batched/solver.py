@@ -15,12 +15,17 @@ from jax import lax
 from jaxlns.qp.batched.active_set import _Dual, _Final, _trajectory
 from jaxlns.qp.batched.check import check_batch
 from jaxlns.qp.batched.data import SolverData, _ny, _Static
+from jaxlns.qp.batched.ops import _mat
 from jaxlns.qp.batched.regions import _gather_regions
 from jaxlns.qp.batched.screen import _reach_screen, _screen
 from jaxlns.qp.batched.stages import _from_blocks, _nblocks, _run, _shrink, _stages, _to_blocks
 
 #: "converged" needs a duality gap below this, relative to 1 + objective
 GAP_TOL = 1e-6
+#: the dual bound: relative allowance for rounding, and the largest residual of the dynamics
+#: and boundary states (relative to 1 + max|x|) at which the trajectory counts as satisfying them
+DUAL_MARGIN = 1e-9
+DUAL_EQ_TOL = 1e-9
 
 
 class _Best(NamedTuple):
@@ -32,6 +37,7 @@ class _Best(NamedTuple):
     converged: jnp.ndarray
     rounds: jnp.ndarray
     gap: jnp.ndarray
+    lower_bound: jnp.ndarray
 
 
 def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
@@ -50,8 +56,31 @@ def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
     gap = jnp.sum(fin.lam * jnp.abs(g), axis=0)
     tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
     conv = fin.done & ~fin.full & chk.valid & tight
+    lb = _dual_bound(data, st, x, u, chk.objective, jnp.sum(fin.lam * g, axis=0), gap)
     return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
-                 violation=chk.violation, converged=conv, rounds=fin.steps, gap=gap)
+                 violation=chk.violation, converged=conv, rounds=fin.steps, gap=gap,
+                 lower_bound=lb)
+
+
+def _dual_bound(data: SolverData, st: _Static, x, u, objective, lagr, lagr_abs):
+    """A lower bound on the QP optimum from the dual function at the final multipliers, for
+    every sequence (converged or not): the trajectory of the multipliers minimises the
+    Lagrangian ``sum u'Ru + sum lam_j (c_j y - d_j)`` over the dynamics and boundary states
+    exactly, so by weak duality its value is a lower bound (inf where the QP is infeasible and
+    the value grew past every feasible objective is still a bound). Kept only where the
+    trajectory does satisfy the dynamics and boundary states (else -inf: nothing is claimed),
+    less ``DUAL_MARGIN`` of the terms' magnitude for rounding."""
+    pa = data.pa
+    h = 0.5 * pa.dt
+    f = _mat(pa.A, x) + _mat(pa.B, u)
+    res = x[1:] - x[:-1] - h * (f[1:] + f[:-1])
+    scale = 1.0 + jnp.max(jnp.abs(x), axis=(0, 1))
+    dyn = jnp.max(jnp.abs(res), axis=(0, 1)) / scale
+    bnd = jnp.maximum(jnp.max(jnp.abs(x[0] - pa.x0[:, None]), axis=0),
+                      jnp.max(jnp.abs(x[-1] - pa.xf[:, None]), axis=0)) / scale
+    value = objective + lagr
+    ok = jnp.isfinite(value) & (dyn <= DUAL_EQ_TOL) & (bnd <= DUAL_EQ_TOL)
+    return jnp.where(ok, value - DUAL_MARGIN * (1.0 + jnp.abs(objective) + lagr_abs), -jnp.inf)
 
 
 def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
@@ -76,7 +105,9 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
                done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
                steps=jnp.zeros((nblk, b), jnp.int32))
     _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
-    return _from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
+    best = _from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
+    # a screened assignment is infeasible (the screens are sound): no finite bound
+    return best._replace(lower_bound=jnp.where(_from_blocks(bad), jnp.inf, best.lower_bound))
 
 
 @functools.partial(jax.jit, static_argnums=(1,))

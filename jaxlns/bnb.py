@@ -1,0 +1,442 @@
+r"""``--method bnb``: proofs of optimality by branch-and-bound, every node a fixed-assignment QP.
+
+A node restricts each assignment entry ``k`` to a set ``S_k`` of regions (a ``(K, N)`` mask; the
+root allows what :func:`jaxlns.bound.allowed_mask` allows). Its bound is the QP in which the
+points of entry ``k`` lie in the convex hull of ``S_k``'s regions: a relaxation of every
+assignment the node holds, and the per-step hull relaxation of the MIQP restricted to the node
+(equal to the flow relaxation of :mod:`jaxlns.bound` on it). Such a QP is a fixed-assignment
+QP over a *vocabulary* of polytopes (the regions, and the hulls of the sets the search has
+met), so thousands of nodes are bounded at once by the batched JAX solver
+(:func:`jaxlns.qp.batched.solve_fixed_batch`'s engine), whose ``lower_bound`` is the dual
+function at its final multipliers: sound whether or not a node's QP converged.
+
+The relaxed trajectory of a node tells where it cuts a corner: entry ``k`` is *violated* when no
+single region of ``S_k`` holds its points. The node branches on the most violated entry:
+``S_k = {i*}`` (the region that is violated least) or ``S_k \ {i*}``; both children cut the
+corner off. Consecutive entries of segment mode must overlap, which propagates each restriction
+through the mask (arc consistency on the time-expanded region graph). Where no entry is
+violated the relaxed trajectory is feasible for a real assignment, whose exact QP then equals
+the node's bound: it becomes an incumbent candidate. A node is discarded exactly when its bound
+is at least ``(1 - mip_gap)`` times the incumbent, so when no node is left the incumbent is
+optimal to the relative gap ``mip_gap``; stopped by the time limit, the smallest bound of the
+nodes left is the plan's ``lower_bound``. The first incumbent comes from batched-lns.
+
+Nodes are taken best-first (smallest bound; ties: the most restricted), ``batch`` at a time,
+and all children are bounded in one batched call. An assignment whose batched QP neither
+converged nor was screened out gets its bound from Clarabel (:func:`jaxlns.bound.relax` on its
+single-vertex graph: the dual function at Clarabel's multipliers, or along its infeasibility
+certificate), so the search always ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import itertools
+import time
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from jaxlns.options import MethodOptions, boolean, integer, number, option
+from jaxlns.plan import Plan
+from jaxlns.problem import Problem
+
+if TYPE_CHECKING:
+    from jaxlns.solve import SolveRequest
+
+
+@dataclasses.dataclass(frozen=True)
+class BnBOptions(MethodOptions):
+    """Options of ``--method bnb``.
+
+    ``mip_gap``: the relative gap at which the incumbent counts as proven optimal (SPEC §3's
+    solver gap); ``batch``: nodes bounded per batched call; ``incumbent_share``: the share of
+    the time limit batched-lns may take for the first incumbent (it stops earlier when its
+    search converges); ``facet_cap``: most facets of a hull in the vocabulary (a hull with more
+    is relaxed to its bounding box and the facets that cut most off it, still a superset);
+    ``incumbent``: start from batched-lns's plan (False: from the search's own leaves);
+    ``max_nodes``: stop after bounding this many nodes (None: only the time limit)."""
+
+    METHOD: ClassVar[str] = "bnb"
+
+    mip_gap: float = option(1e-4, check=number(gt=0, le=0.5))
+    batch: int = option(64, check=integer(2))
+    incumbent_share: float = option(0.3, check=number(gt=0, le=0.9))
+    facet_cap: int = option(8, check=integer(4))
+    incumbent: bool = option(True, check=boolean())
+    max_nodes: int | None = option(None, check=integer(1, none=True))
+
+
+# ---------------------------------------------------------------------------------------------
+# the vocabulary of polytopes: the regions, then hulls of region sets
+# ---------------------------------------------------------------------------------------------
+class _Vocabulary:
+    """Polytopes the node QPs use: index ``i < N`` is region ``i``; later ones are the convex
+    hulls of region sets, added as the search meets them. The solver data is rebuilt when the
+    list changed; its arrays keep a fixed capacity (padded with copies of region 0) and facet
+    count, so new hulls do not recompile the solver until the capacity doubles."""
+
+    def __init__(self, problem: Problem, facet_cap: int, capacity: int):
+        from jaxlns.graph import overlap_matrix, region_vertices
+
+        self.problem = problem
+        self.N = problem.n_regions
+        self.d = problem.regions[0].A.shape[1]
+        self.m = max(facet_cap, max(len(r.b) for r in problem.regions))
+        self.A: list[np.ndarray] = []
+        self.b: list[np.ndarray] = []
+        self.lo: list[np.ndarray] = []
+        self.hi: list[np.ndarray] = []
+        self.verts = [region_vertices(r) for r in problem.regions]
+        for r, v in zip(problem.regions, self.verts, strict=True):
+            self.A.append(np.asarray(r.A, float))
+            self.b.append(np.asarray(r.b, float))
+            self.lo.append(v.min(axis=0))
+            self.hi.append(v.max(axis=0))
+        self.index_of: dict[bytes, int] = {}
+        self.base_overlap = overlap_matrix(problem)
+        self.capacity = max(capacity, self.N + 1)
+        self._data = None
+        self._built_n = -1
+        span = np.abs(np.vstack(self.verts)).max()
+        self.slack = 1e-7 * (1.0 + span)
+
+    def __len__(self) -> int:
+        return len(self.A)
+
+    def index(self, row: np.ndarray) -> int:
+        """The vocabulary index of the set of regions ``row`` (N,) bool marks."""
+        key = np.packbits(row).tobytes()
+        i = self.index_of.get(key)
+        if i is not None:
+            return i
+        members = np.flatnonzero(row)
+        if len(members) == 1:
+            i = int(members[0])
+        else:
+            i = self._add_hull(members)
+        self.index_of[key] = i
+        return i
+
+    def _add_hull(self, members: np.ndarray) -> int:
+        from scipy.spatial import ConvexHull
+
+        pts = np.vstack([self.verts[i] for i in members])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        hull = ConvexHull(pts)
+        A = hull.equations[:, :-1]
+        b = -hull.equations[:, -1]
+        # merge (near-)duplicate facets, then widen every facet by a hair: rounding in the
+        # hull must never cut a point of a member region off (a superset stays a relaxation)
+        key = np.round(np.c_[A, b] / self.slack).astype(np.int64)
+        _, first = np.unique(key, axis=0, return_index=True)
+        A, b = A[np.sort(first)], b[np.sort(first)]
+        b = b + self.slack
+        if len(b) > self.m:  # keep the bounding box and the facets that cut the most off it
+            eye = np.eye(self.d)
+            box_A = np.vstack([eye, -eye])
+            box_b = np.r_[hi, -lo] + self.slack
+            corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+            cut = (corners @ A.T - b[None, :]).max(axis=0)  # how far a corner lies outside
+            keep = np.argsort(-cut)[: self.m - 2 * self.d]
+            A, b = np.vstack([box_A, A[keep]]), np.r_[box_b, b[keep]]
+        self.A.append(A)
+        self.b.append(b)
+        self.lo.append(lo)
+        self.hi.append(hi)
+        self.verts.append(np.array(list(itertools.product(*zip(lo, hi, strict=True)))))
+        return len(self.A) - 1
+
+    def data(self, base_data, st):
+        """The solver data of the current vocabulary (rebuilt only when it grew)."""
+        from jaxlns.qp.batched.prepare import with_regions
+
+        n = len(self.A)
+        if self._data is not None and n == self._built_n:
+            return self._data
+        while n > self.capacity:
+            self.capacity *= 2
+        C, m, d = self.capacity, self.m, self.d
+        V = max(len(v) for v in self.verts)
+        fA = np.zeros((C, m, d))
+        fb = np.ones((C, m))
+        vv = np.zeros((C, V, d))
+        for i in range(C):
+            j = i if i < n else 0
+            k = len(self.b[j])
+            fA[i, :k] = self.A[j]
+            fb[i, :k] = self.b[j]
+            v = self.verts[j]
+            vv[i, : len(v)] = v
+            vv[i, len(v):] = v[-1]
+        lo = np.array([self.lo[i if i < n else 0] for i in range(C)])
+        hi = np.array([self.hi[i if i < n else 0] for i in range(C)])
+        # hulls: disjoint only when their boxes are; the regions keep their exact overlaps
+        ov = np.all((lo[:, None] <= hi[None, :] + self.slack)
+                    & (lo[None, :] <= hi[:, None] + self.slack), axis=-1)
+        N = self.N
+        ov[:N, :N] = self.base_overlap
+        self._data = with_regions(base_data, st, fA[..., :2] if d == 2 else fA, fb, vv, ov)
+        self._built_n = n
+        return self._data
+
+
+# ---------------------------------------------------------------------------------------------
+# nodes
+# ---------------------------------------------------------------------------------------------
+class _Search:
+    """Masks, their propagation, the batched bounds and the branching choices."""
+
+    def __init__(self, problem: Problem, opts: BnBOptions):
+        from jaxlns.bound import allowed_mask
+        from jaxlns.graph import overlap_matrix
+        from jaxlns.qp.arrays import to_arrays
+        from jaxlns.qp.batched.api import _prepared
+        from jaxlns.qp.batched.options import BatchOptions
+
+        self.problem = problem
+        self.opts = opts
+        self.K, self.N = problem.n_assign, problem.n_regions
+        self.segment = problem.safety == "segment"
+        self.adj = overlap_matrix(problem).astype(np.int32)
+        self.root = self.propagate(allowed_mask(problem))
+        n_rows = len({r.tobytes() for r in self.root})
+        need = self.N + max(64, 4 * n_rows)  # a power of two: problems of one size share it
+        self.vocab = _Vocabulary(problem, opts.facet_cap, 1 << (need - 1).bit_length())
+        self.base_data, self.st = _prepared(problem, BatchOptions())
+        pa = to_arrays(problem)
+        self.fA = np.asarray(pa.facets_A)  # (N, m, 2) for the violations
+        self.fb = np.asarray(pa.facets_b)
+        self.bounds_by_clarabel = 0
+        self.batches = 0
+
+    # -- masks --------------------------------------------------------------------------------
+    def propagate(self, m: np.ndarray) -> np.ndarray:
+        """Arc consistency (segment mode): a region stays at entry k only if an overlapping
+        (or the same) region is allowed at entries k-1 and k+1."""
+        m = m.copy()
+        if not self.segment:
+            return m
+        while True:
+            mi = m.astype(np.int32)
+            keep = m.copy()
+            keep[1:] &= (mi[:-1] @ self.adj) > 0
+            keep[:-1] &= (mi[1:] @ self.adj) > 0
+            if np.array_equal(keep, m):
+                return m
+            m = keep
+
+    def virtual(self, m: np.ndarray) -> np.ndarray:
+        """(K,) vocabulary indices of a mask's entry sets."""
+        return np.array([self.vocab.index(row) for row in m], np.int32)
+
+    # -- bounds -------------------------------------------------------------------------------
+    def evaluate(self, rows: np.ndarray):
+        """Batched QPs of virtual assignments ``rows`` (n, K): (lower_bound, objective,
+        feasible, converged, positions (n, T, d)) as numpy arrays."""
+        import jax.numpy as jnp
+
+        from jaxlns.qp.batched.solver import _solve_jit
+
+        B = self.opts.batch
+        data = self.vocab.data(self.base_data, self.st)
+        outs = []
+        for i in range(0, len(rows), B):
+            part = rows[i: i + B]
+            n = len(part)
+            if n < B:
+                part = np.concatenate([part, np.repeat(part[-1:], B - n, axis=0)])
+            best = _solve_jit(data, self.st, jnp.asarray(part.T))
+            self.batches += 1
+            outs.append((np.asarray(best.lower_bound)[:n], np.asarray(best.objective)[:n],
+                         np.asarray(best.valid)[:n], np.asarray(best.converged)[:n],
+                         np.transpose(np.asarray(best.x)[:, :2, :n], (2, 0, 1))))
+        return tuple(np.concatenate(a) for a in zip(*outs, strict=True))
+
+    def clarabel_bound(self, row: np.ndarray) -> tuple[float, float | None]:
+        """A rigorous bound of one virtual assignment (vocabulary indices) by Clarabel, and its
+        objective if it solved."""
+        from jaxlns.bound import Polytopes, TimeGraph, relax
+
+        K = self.K
+        V = self.vocab
+        g = TimeGraph(tuple(np.array([int(a)]) for a in row),
+                      tuple(np.zeros((1, 2), np.int64) for _ in range(K - 1)))
+        polys = Polytopes(tuple(V.A), tuple(V.b), np.array(V.lo), np.array(V.hi))
+        rel = relax(self.problem, g, polytopes=polys)
+        self.bounds_by_clarabel += 1
+        return rel.lower_bound, (rel.objective if rel.status == "optimal" else None)
+
+    def violations(self, pos: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """(n, K, N): how far the points of entry k lie outside region i (inf where the mask
+        does not allow i)."""
+        vals = np.einsum("btd,imd->btim", pos, self.fA) - self.fb[None, None]
+        pv = vals.max(axis=-1)  # (n, T, N)
+        if self.segment:
+            pv = np.maximum(pv[:, :-1], pv[:, 1:])
+        return np.where(masks, pv, np.inf)
+
+
+@dataclasses.dataclass(order=True)
+class _Node:
+    bound: float
+    depth: int
+    seq: int
+    mask: bytes = dataclasses.field(compare=False)
+    branch: tuple = dataclasses.field(compare=False)  # (entry k, region i*, leaf or None)
+
+
+def solve(problem: Problem, req: SolveRequest) -> Plan:
+    """Branch-and-bound (see the module docstring). ``req.options``: the fields of
+    :class:`BnBOptions`."""
+    from jaxlns import solve as jaxlns_solve
+    from jaxlns.lns.common import infeasible_plan
+    from jaxlns.miqp import gap_proven, relative_gap
+
+    opts = BnBOptions.from_options(req.options)
+    proof = infeasible_plan(problem, "bnb")
+    if proof is not None:
+        return proof
+    t0 = time.perf_counter()
+    deadline = t0 + req.time_limit
+    # 1. the first incumbent
+    best = None
+    if opts.incumbent:
+        inc = jaxlns_solve(problem, "batched-lns", time_limit=max(0.5, opts.incumbent_share
+                                                                  * req.time_limit),
+                           seed=req.seed, regions=req.regions, certify=False)
+        best = inc if inc.status in ("optimal", "feasible") else None
+    t_inc = time.perf_counter() - t0
+    U = best.objective if best is not None else np.inf
+    # 2. the search
+    S = _Search(problem, opts)
+    K, N = S.K, S.N
+    tol = opts.mip_gap
+    seq = itertools.count()
+    heap: list[_Node] = []
+    pruned_min = np.inf  # smallest bound of a discarded node (each >= (1 - tol) U then)
+    nodes = 0
+    improved = 0
+    stopped = False
+
+    def pack(m: np.ndarray) -> bytes:
+        return np.packbits(m).tobytes()
+
+    def unpack(b: bytes) -> np.ndarray:
+        return np.unpackbits(np.frombuffer(b, np.uint8), count=K * N).reshape(K, N).astype(bool)
+
+    def consider(assignment: np.ndarray, objective: float) -> None:
+        nonlocal U, best, improved
+        if objective < U:
+            from jaxlns.qp.reference import solve_fixed
+
+            q = solve_fixed(problem, assignment)  # the plan's trajectory, exactly
+            if q.status == "optimal" and q.objective < U:
+                U = q.objective
+                best = Plan("", "bnb", "feasible", q.objective, None, assignment, q.x, q.u)
+                improved += 1
+
+    def bound_children(masks: list[np.ndarray], depth: list[int], parent: list[float]) -> None:
+        """Bound the masks in batched calls and push those not discarded. A child holds a
+        subset of its parent's assignments: its bound is at least the parent's."""
+        nonlocal pruned_min, nodes
+        if not masks:
+            return
+        M = np.array(masks)
+        rows = np.array([S.virtual(m) for m in M])
+        lb, obj, feas, conv, pos = S.evaluate(rows)
+        nodes += len(M)
+        real = np.all(rows < N, axis=1)
+        viol = S.violations(pos, M)
+        vk = viol.min(axis=2)  # (n, K): violation of each entry's best region
+        for j in range(len(M)):
+            b = max(float(lb[j]), parent[j])
+            if real[j]:  # a real assignment: nothing to branch; its bound closes it
+                if feas[j]:
+                    consider(rows[j], float(obj[j]))
+                if b < U * (1 - tol):  # not discarded yet: a rigorous bound by Clarabel
+                    b2, o2 = S.clarabel_bound(rows[j])
+                    b = max(b, b2)
+                    if o2 is not None:
+                        consider(rows[j], o2)
+                pruned_min = min(pruned_min, b)
+                continue
+            if b < U * (1 - tol) and not conv[j] and lb[j] <= parent[j]:
+                # the batched QP stopped without adding to the parent's bound (mostly an
+                # infeasible node, whose multipliers diverged): Clarabel bounds it
+                b = max(b, S.clarabel_bound(rows[j])[0])
+            if b >= U * (1 - tol):
+                pruned_min = min(pruned_min, b)
+                continue
+            multi = M[j].sum(axis=1) > 1  # entries that can still branch
+            k = int(np.argmax(np.where(multi, vk[j], -np.inf)))
+            leaf = None
+            if vk[j, multi].max() <= 1e-6 * (1.0 + np.abs(pos[j]).max()):
+                # the relaxed trajectory fits a real assignment: evaluate that one first
+                leaf = viol[j].argmin(axis=1).astype(np.int32)
+            branch = (k, int(viol[j, k].argmin()), leaf)
+            heapq.heappush(heap, _Node(b, -depth[j], next(seq), pack(M[j]), branch))
+
+    from jaxlns.lns.common import Progress
+
+    progress = Progress(req.progress, "bnb", req.time_limit)
+    bound_children([S.root], [0], [-np.inf])
+    while heap:
+        if time.perf_counter() >= deadline or (opts.max_nodes is not None
+                                               and nodes >= opts.max_nodes):
+            stopped = True
+            break
+        kids, depth, parent = [], [], []
+        while heap and len(kids) < opts.batch:
+            nd = heapq.heappop(heap)
+            if nd.bound >= U * (1 - tol):
+                pruned_min = min(pruned_min, nd.bound)
+                continue
+            m = unpack(nd.mask)
+            k, istar, leaf = nd.branch
+            if leaf is not None:  # the assignment the relaxed trajectory fits, then the node again
+                one = np.zeros_like(m)
+                one[np.arange(K), leaf] = True
+                kids.append(one)
+                depth.append(-nd.depth + 1)
+                parent.append(nd.bound)
+                heapq.heappush(heap, dataclasses.replace(nd, branch=(k, istar, None)))
+                continue
+            for part in ([istar], [i for i in np.flatnonzero(m[k]) if i != istar]):
+                c = m.copy()
+                c[k] = False
+                c[k, part] = True
+                c = S.propagate(c)
+                if c.any(axis=1).all():  # else no assignment is left: discarded
+                    kids.append(c)
+                    depth.append(-nd.depth + 1)
+                    parent.append(nd.bound)
+        bound_children(kids, depth, parent)
+        progress.update(time.perf_counter() - t0, objective=U, nodes=nodes, open=len(heap))
+    progress.close()
+    open_min = min((h.bound for h in heap), default=np.inf)
+    lower = min(open_min, pruned_min)
+    if best is None:
+        status = "infeasible" if not heap and not stopped and np.isinf(lower) else "no_solution"
+        stats = _stats(S, nodes, improved, t_inc, heap, stopped, opts)
+        return Plan("", "bnb", status, None, None if np.isinf(lower) else float(lower),
+                    stats=stats)
+    lower = min(lower, U)
+    proven = not heap and not stopped and gap_proven(U, lower, tol)
+    stats = _stats(S, nodes, improved, t_inc, heap, stopped, opts)
+    stats.update(gap=relative_gap(U, lower), mip_gap_target=tol,
+                 incumbent=("batched-lns" if improved == 0 else "bnb"))
+    return best.replace(method="bnb", status="optimal" if proven else "feasible",
+                        lower_bound=float(lower), stats=dict(best.stats or {}, **stats))
+
+
+def _stats(S: _Search, nodes: int, improved: int, t_inc: float, heap, stopped: bool,
+           opts: BnBOptions) -> dict:
+    return {"nodes": int(nodes), "open_nodes": len(heap), "batches": S.batches,
+            "vocabulary": len(S.vocab), "bounds_by_clarabel": S.bounds_by_clarabel,
+            "incumbent_s": round(t_inc, 3), "improved": int(improved),
+            "stopped_by_time_limit": bool(stopped), "batch": opts.batch}
+
+
+solve.options = BnBOptions.names()  # the names jaxlns.solve knows (it warns about others)
