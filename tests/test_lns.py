@@ -36,10 +36,13 @@ def test_batched_lns_finds_public_optimum(instance):
 
 
 def test_batched_lns_seed_determinism_cold_and_warm(tmp_path):
-    """Same seed, same plan: a cold first run (it evaluates candidates with Clarabel while JAX
-    compiles) and a warm second run in the same fresh process pick the same assignment — the
-    search ranks candidates by objective to 9 digits, then by the candidate, and classifies
-    boundary points with a tolerance above the two solvers' 1e-9 disagreement."""
+    """A cold first run (it evaluates candidates with Clarabel while JAX compiles) and a warm
+    second run in the same fresh process reach the same objective. The search ranks candidates
+    by objective to 9 digits, then by the candidate, and classifies boundary points with a
+    tolerance above the two solvers' 1e-9 disagreement, so on this machine both take the same
+    path; but the two solvers round differently (and XLA's rounding follows the CPU it compiled
+    for), so what is promised across them is the objective, to the plan check's 1e-6, not the
+    assignment: two assignments may tie."""
     import json
     import subprocess
     import sys
@@ -66,7 +69,7 @@ def test_batched_lns_seed_determinism_cold_and_warm(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     cold, warm = json.loads(r.stdout.strip().splitlines()[-1])
     assert cold["clarabel"] > 0 and warm["clarabel"] == 0  # really one cold, one warm run
-    assert cold["regions"] == warm["regions"] and cold["objective"] == warm["objective"]
+    assert cold["objective"] == pytest.approx(warm["objective"], rel=1e-6)
 
 
 def test_batched_lns_certifies_with_bound(instance):

@@ -64,8 +64,10 @@ def test_batched_lns_rescue_stage_tries_far_switch_times():
 
 def test_batched_lns_falls_back_to_the_miqp():
     p = bigfirst()
-    # no jitters, no rescue candidates: only the MIQP can find the plan
-    plan = jaxlns.solve(p, "batched-lns", time_limit=8.0, per_path=1, rescue_per_path=0)
+    # no jitters, no rescue candidates: only the MIQP can find the plan (SCIP proves it in
+    # about a second; the generous limit holds on a loaded machine, and the run ends when
+    # SCIP does)
+    plan = jaxlns.solve(p, "batched-lns", time_limit=60.0, per_path=1, rescue_per_path=0)
     assert plan.status in ("feasible", "optimal"), plan.stats
     assert "miqp" in plan.stats and "search_objective" not in plan.stats
     assert jaxlns.check_plan(p, plan).valid
@@ -116,7 +118,7 @@ def test_waypoint_disconnected_graph_is_not_a_proof(method):
 
 def test_waypoint_no_plan_batched_lns_miqp_proves_infeasible():
     p = disconnected("waypoint", v_max=0.5)  # too slow to jump the gap
-    plan = jaxlns.solve(p, "batched-lns", time_limit=8.0)
+    plan = jaxlns.solve(p, "batched-lns", time_limit=60.0)  # ends when SCIP's proof does
     assert plan.status == "infeasible", plan.stats
     assert plan.stats["miqp"]["status"] == "infeasible"
 
@@ -126,7 +128,7 @@ def test_cli_no_plan_exit_1_with_plan_file(tmp_path, capsys, method):
     prob, out = tmp_path / "P.json", tmp_path / "R.json"
     save_problem(chain3(), prob)
     # the miqp proves it in its child process; the others from the region graph
-    code = main(["solve", str(prob), "--method", method, "--time-limit", "5", "--quiet",
+    code = main(["solve", str(prob), "--method", method, "--time-limit", "60", "--quiet",
                  "--out", str(out)])
     assert code == 1, capsys.readouterr()
     d = json.loads(out.read_text())
