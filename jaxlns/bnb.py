@@ -33,7 +33,9 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import itertools
+import threading
 import time
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -210,6 +212,7 @@ class _Search:
         self.fb = np.asarray(pa.facets_b)
         self.bounds_by_clarabel = 0
         self.batches = 0
+        self.first_batch_s = 0.0
 
     # -- masks --------------------------------------------------------------------------------
     def propagate(self, m: np.ndarray) -> np.ndarray:
@@ -232,9 +235,9 @@ class _Search:
         return np.array([self.vocab.index(row) for row in m], np.int32)
 
     # -- bounds -------------------------------------------------------------------------------
-    def evaluate(self, rows: np.ndarray):
-        """Batched QPs of virtual assignments ``rows`` (n, K): (lower_bound, objective,
-        feasible, converged, positions (n, T, d)) as numpy arrays."""
+    def run(self, rows: np.ndarray) -> dict:
+        """Batched QPs of virtual assignments ``rows`` (n, K), ``batch`` per call (padded: one
+        compiled shape): numpy arrays, batch first."""
         import jax.numpy as jnp
 
         from jaxlns.qp.batched.solver import _solve_jit
@@ -243,16 +246,47 @@ class _Search:
         data = self.vocab.data(self.base_data, self.st)
         outs = []
         for i in range(0, len(rows), B):
-            part = rows[i: i + B]
+            part = np.asarray(rows[i: i + B], np.int32)
             n = len(part)
             if n < B:
                 part = np.concatenate([part, np.repeat(part[-1:], B - n, axis=0)])
             best = _solve_jit(data, self.st, jnp.asarray(part.T))
             self.batches += 1
-            outs.append((np.asarray(best.lower_bound)[:n], np.asarray(best.objective)[:n],
-                         np.asarray(best.valid)[:n], np.asarray(best.converged)[:n],
-                         np.transpose(np.asarray(best.x)[:, :2, :n], (2, 0, 1))))
-        return tuple(np.concatenate(a) for a in zip(*outs, strict=True))
+            outs.append({k: np.moveaxis(np.asarray(getattr(best, k))[..., :n], -1, 0)
+                         for k in ("lower_bound", "objective", "valid", "converged", "x", "u")})
+        return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+    def evaluate(self, rows: np.ndarray):
+        """:meth:`run`'s (lower_bound, objective, feasible, converged, positions (n, T, d))."""
+        r = self.run(rows)
+        return r["lower_bound"], r["objective"], r["valid"], r["converged"], r["x"][:, :, :2]
+
+    def compile_in_background(self) -> threading.Event:
+        """Compile the node solver for this shape in a thread; the event is set when it is."""
+        done = threading.Event()
+        rows = np.zeros((1, self.K), np.int32)
+
+        def work():
+            try:
+                self.run(rows)
+                self.batches -= 1
+            finally:
+                done.set()
+
+        threading.Thread(target=work, daemon=False).start()
+        return done
+
+    def lns_evaluator(self, ready: threading.Event):
+        """The node solver as batched-lns's evaluator of real assignments (indices < N are the
+        regions): the first incumbent and the proof share one compilation."""
+        from jaxlns.lns.batched import Evaluator
+
+        def solve(part: np.ndarray):
+            r = self.run(part)
+            return SimpleNamespace(objective=r["objective"], feasible=r["valid"], x=r["x"],
+                                   u=r["u"])
+
+        return Evaluator(ready, solve)
 
     def clarabel_bound(self, row: np.ndarray) -> tuple[float, float | None]:
         """A rigorous bound of one virtual assignment (vocabulary indices) by Clarabel, and its
@@ -290,9 +324,9 @@ class _Node:
 def solve(problem: Problem, req: SolveRequest) -> Plan:
     """Branch-and-bound (see the module docstring). ``req.options``: the fields of
     :class:`BnBOptions`."""
-    from jaxlns import solve as jaxlns_solve
     from jaxlns.lns.common import infeasible_plan
     from jaxlns.miqp import gap_proven, relative_gap
+    from jaxlns.plan import check_plan
 
     opts = BnBOptions.from_options(req.options)
     proof = infeasible_plan(problem, "bnb")
@@ -300,17 +334,24 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         return proof
     t0 = time.perf_counter()
     deadline = t0 + req.time_limit
-    # 1. the first incumbent
+    S = _Search(problem, opts)
+    ready = S.compile_in_background()  # the node solver compiles while batched-lns starts
+    # 1. the first incumbent: batched-lns, on Clarabel until the node solver is compiled
     best = None
     if opts.incumbent:
-        inc = jaxlns_solve(problem, "batched-lns", time_limit=max(0.5, opts.incumbent_share
-                                                                  * req.time_limit),
-                           seed=req.seed, regions=req.regions, certify=False)
-        best = inc if inc.status in ("optimal", "feasible") else None
+        from jaxlns.lns.batched import search
+        from jaxlns.solve import SolveRequest
+
+        sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
+                           seed=req.seed, regions=req.regions,
+                           options={"certify": False, "batch": opts.batch})
+        inc = search(problem, sub, evaluator=S.lns_evaluator(ready))
+        if inc.status in ("optimal", "feasible") and check_plan(problem, inc).valid:
+            best = inc
     t_inc = time.perf_counter() - t0
+    ready.wait()
     U = best.objective if best is not None else np.inf
     # 2. the search
-    S = _Search(problem, opts)
     K, N = S.K, S.N
     tol = opts.mip_gap
     seq = itertools.count()
@@ -381,7 +422,9 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.lns.common import Progress
 
     progress = Progress(req.progress, "bnb", req.time_limit)
+    t_first = time.perf_counter()
     bound_children([S.root], [0], [-np.inf])
+    S.first_batch_s = time.perf_counter() - t_first  # compilation included on a new shape
     while heap:
         if time.perf_counter() >= deadline or (opts.max_nodes is not None
                                                and nodes >= opts.max_nodes):
@@ -435,7 +478,8 @@ def _stats(S: _Search, nodes: int, improved: int, t_inc: float, heap, stopped: b
            opts: BnBOptions) -> dict:
     return {"nodes": int(nodes), "open_nodes": len(heap), "batches": S.batches,
             "vocabulary": len(S.vocab), "bounds_by_clarabel": S.bounds_by_clarabel,
-            "incumbent_s": round(t_inc, 3), "improved": int(improved),
+            "incumbent_s": round(t_inc, 3), "first_batch_s": round(S.first_batch_s, 3),
+            "improved": int(improved),
             "stopped_by_time_limit": bool(stopped), "batch": opts.batch}
 
 

@@ -408,6 +408,41 @@ def relax(problem: Problem, graph: TimeGraph | None = None, *, polytopes: Polyto
     return Relaxation(lb if np.isfinite(lb) else -np.inf, np.nan, "error", dt, solver_status=st)
 
 
+def energy_lower_bound(problem: Problem) -> float | None:
+    """The closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`)
+    as a sound bound: only where the Gramian is well conditioned (``cond < 1e8``, so its solve
+    is accurate to far better than the ``1e-7`` taken off), else None."""
+    from jaxlns.miqp import energy_gramian
+
+    wd = energy_gramian(problem)
+    if wd is None:
+        return None
+    W, d = wd
+    if not np.any(d) or np.linalg.cond(W) >= 1e8:
+        return None
+    J = float(d @ np.linalg.solve(W, d))
+    return J * (1 - 1e-7) if np.isfinite(J) and J > 0 else None
+
+
+#: seconds per vertex or edge of the time graph that the relaxation's solve takes at most (on
+#: the 2-core VM of docs/bounds.md: 0.1 s for 1,600, 2-6 s for 29,000)
+RELAX_S_PER_ELEMENT = 2e-4
+
+
+def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | None]:
+    """The best sound bound that fits in ``time_left`` seconds: the relaxation when its
+    estimated time does, never below the minimum energy; ``(value, source)`` with source
+    "relaxation" or "energy", ``(None, None)`` when neither gives one."""
+    eb = energy_lower_bound(problem)
+    if time_left > 0.05:
+        g = region_graph_layers(problem)
+        if RELAX_S_PER_ELEMENT * (g.n_vertices + g.n_edges) <= time_left:
+            rel = relax(problem, g)
+            if np.isfinite(rel.lower_bound) and (eb is None or rel.lower_bound > eb):
+                return float(rel.lower_bound), "relaxation"
+    return (eb, "energy") if eb is not None else (None, None)
+
+
 @dataclasses.dataclass(frozen=True)
 class BoundResult:
     """What ``jaxlns bound`` writes (``jaxlns.bound/1``)."""
@@ -431,14 +466,12 @@ class BoundResult:
 def lower_bound(problem: Problem) -> BoundResult:
     """The relaxation's sound lower bound on the MIQP optimum of ``problem``, never below the
     closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`)."""
-    from jaxlns.miqp import energy_bound
-
     t0 = time.perf_counter()
     g = region_graph_layers(problem)
     rel = relax(problem, g)
     lb = rel.lower_bound
-    eb = energy_bound(problem)
-    if eb is not None and np.isfinite(eb):
-        lb = max(lb, eb * (1 - 1e-9))
+    eb = energy_lower_bound(problem)
+    if eb is not None:
+        lb = max(lb, eb)
     return BoundResult(problem.label(), float(lb), time.perf_counter() - t0, g.n_vertices,
                        g.n_edges, rel.status)

@@ -169,14 +169,10 @@ def big_m(problem: Problem) -> list[np.ndarray]:
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
 
 
-def energy_bound(problem: Problem) -> float | None:
-    """``min sum_t u_t' R u_t`` subject to the trapezoid dynamics and the two boundary states
-    only (no regions, no bounds): a lower bound of the MIQP optimum, in closed form.
-
-    ``x_{T-1} = M^{T-1} x0 + sum_k G_k u_k`` with ``G_k = M^{T-2-k} N + M^{T-1-k} N`` (the terms
-    that exist), so the bound is ``d' W^+ d`` with ``d = xf - M^{T-1} x0`` and the Gramian
-    ``W = sum_k G_k R^-1 G_k'``. None when it is not a finite positive number (overflowing
-    powers of ``M``, or ``d = 0``)."""
+def energy_gramian(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(W, d)`` of the minimum-energy problem of :func:`energy_bound`: the controllability
+    Gramian ``W = sum_k G_k R^-1 G_k'`` and the state error ``d = xf - M^{T-1} x0``; None when
+    they overflow."""
     from jaxlns.problem import discrete_step
 
     T = problem.T
@@ -196,12 +192,30 @@ def energy_bound(problem: Problem) -> float | None:
             for _ in range(T - 1):
                 xT = M @ xT
             d = problem.xf - xT
-            if not (np.all(np.isfinite(W)) and np.all(np.isfinite(d))):
-                return None
-            y = np.linalg.lstsq(W, d, rcond=1e-12)[0]
-            J = float(d @ y)
     except (np.linalg.LinAlgError, ValueError):
         return None
+    if not (np.all(np.isfinite(W)) and np.all(np.isfinite(d))):
+        return None
+    return W, d
+
+
+def energy_bound(problem: Problem) -> float | None:
+    """``min sum_t u_t' R u_t`` subject to the trapezoid dynamics and the two boundary states
+    only (no regions, no bounds): a lower bound of the MIQP optimum, in closed form.
+
+    ``x_{T-1} = M^{T-1} x0 + sum_k G_k u_k`` with ``G_k = M^{T-2-k} N + M^{T-1-k} N`` (the terms
+    that exist), so the bound is ``d' W^+ d`` with ``d = xf - M^{T-1} x0`` and the Gramian
+    ``W = sum_k G_k R^-1 G_k'`` (:func:`energy_gramian`). None when it is not a finite positive
+    number (overflowing powers of ``M``, or ``d = 0``)."""
+    wd = energy_gramian(problem)
+    if wd is None:
+        return None
+    W, d = wd
+    try:
+        y = np.linalg.lstsq(W, d, rcond=1e-12)[0]
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    J = float(d @ y)
     return J if np.isfinite(J) and J > 0 else None
 
 

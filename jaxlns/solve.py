@@ -131,6 +131,26 @@ def _miqp_options() -> frozenset:
 _solve_miqp.options = _miqp_options()  # MIQPOptions' fields, but the limit jaxlns.solve sets
 
 
+def _with_bound(problem: Problem, plan: Plan, time_left: float) -> Plan:
+    """Every plan carries a sound lower bound: the method's (the MIQP's dual bound, bnb's), or
+    :func:`jaxlns.bound.plan_bound` (the relaxation where the time left allows it, else the
+    minimum energy) where that is higher; never above the plan's objective."""
+    from jaxlns.bound import plan_bound
+
+    t = time.perf_counter()
+    lb, source = plan_bound(problem, time_left)
+    if lb is None or (plan.lower_bound is not None and plan.lower_bound >= lb):
+        return plan
+    lb = min(lb, plan.objective)
+    stats = dict(plan.stats, lower_bound_source=source,
+                 lower_bound_s=round(time.perf_counter() - t, 4))
+    if "gap" in stats or plan.lower_bound is None:
+        from jaxlns.miqp import relative_gap
+
+        stats["gap"] = relative_gap(plan.objective, lb)
+    return plan.replace(lower_bound=lb, stats=stats)
+
+
 def solve(
     problem: Problem,
     method: str | None = None,
@@ -179,6 +199,9 @@ def solve(
         if not report.valid:
             stats = dict(plan.stats, error="plan failed the check: " + "; ".join(report.failures))
             plan = plan.replace(status="error", stats=stats)
+    if plan.status == "feasible":  # an optimal plan's bound is its proof already
+        plan = _with_bound(problem, plan, float(time_limit) - (time.perf_counter() - t0))
+        plan = plan.replace(runtime_s=time.perf_counter() - t0)
     if plan.status not in ("optimal", "feasible"):
         keep_regions = plan.regions if plan.status == "infeasible" else None
         plan = plan.replace(objective=None, x=None, u=None, regions=keep_regions)

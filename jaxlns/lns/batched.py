@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from typing import TYPE_CHECKING, ClassVar
+import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import networkx as nx
 import numpy as np
@@ -97,14 +99,25 @@ def _rank(objective: float, c: Candidate) -> tuple:
     return (float(f"{objective:.9g}"), c.path, c.sw)
 
 
+class Evaluator(NamedTuple):
+    """A batched evaluator for the search: ``solve(regions)`` on an int (batch, n_assign) array
+    returns objective, feasible, x, u like :func:`jaxlns.solve_fixed_batch`, once ``ready`` is
+    set (until then the search evaluates with Clarabel)."""
+
+    ready: threading.Event
+    solve: Callable[[np.ndarray], Any]
+
+
 class _Search:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator,
-                 solver_options: dict, time_limit: float | None = None):
+                 solver_options: dict, time_limit: float | None = None,
+                 evaluator: Evaluator | None = None):
         """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
         search's, for the CLI's short-run compile rule (:func:`jaxlns.lns.compilation.ready`);
-        None always compiles."""
+        None always compiles. ``evaluator``: another batched evaluator to use instead (the one
+        bnb compiles), with its own readiness event."""
         self.p = problem
         self.K = problem.n_assign
         self.batch = batch
@@ -117,7 +130,12 @@ class _Search:
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
         self.clarabel_qps = 0
-        self.ready = compilation.ready(problem, batch, self._opts, time_limit)
+        if evaluator is not None:
+            self.ready, self._solve_batch = evaluator.ready, evaluator.solve
+        else:
+            self.ready = compilation.ready(problem, batch, self._opts, time_limit)
+            self._solve_batch = lambda part: compilation.solve_batch(
+                self.p, part, chunk=self.batch, **self._opts)
 
     def _evaluate_one(self, a: np.ndarray):
         from jaxlns.qp.reference import solve_fixed
@@ -166,7 +184,7 @@ class _Search:
             n = len(part)
             if n < self.batch:  # pad: one shape, one compilation
                 part = np.concatenate([part, np.repeat(part[-1:], self.batch - n, axis=0)])
-            res = compilation.solve_batch(self.p, part, chunk=self.batch, **self._opts)
+            res = self._solve_batch(part)
             self.qps += n
             got = []
             for j in range(n):
@@ -396,7 +414,13 @@ class BatchedLNSOptions(MethodOptions):
 
 
 def solve(problem: Problem, req: SolveRequest) -> Plan:
-    """``req.options``: the fields of :class:`BatchedLNSOptions`.
+    """The method: :func:`search` with the batched solver of the problem's own shape."""
+    return search(problem, req)
+
+
+def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = None) -> Plan:
+    """``req.options``: the fields of :class:`BatchedLNSOptions`; ``evaluator``: the batched
+    evaluator to use (default: :func:`jaxlns.solve_fixed_batch` on the problem's shape).
 
     When no candidate of the global sample and its local search is feasible, switch times far
     from the defaults are tried (:meth:`_Search.rescue`, for at most half the time left), and
@@ -413,7 +437,8 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         return proof
     rng = np.random.default_rng(req.seed)
     pool_n, certify = opts.pool, opts.certify
-    search = _Search(problem, opts.batch, rng, opts.solver_options(), time_limit=req.time_limit)
+    finder = _Search(problem, opts.batch, rng, opts.solver_options(), time_limit=req.time_limit,
+                    evaluator=evaluator)
     inc = Incumbent(t0=clock.t0)
     best: list[tuple[float, Candidate]] = []
     bar = Progress(req.progress, "batched-lns", req.time_limit)
@@ -434,7 +459,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         for c in list(traj):
             if all(c != b for _, b in best):
                 del traj[c]
-        bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps)
+        bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps)
 
     # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
     warm = ([] if req.regions is None else [req.regions]) + list(opts.warm)
@@ -448,11 +473,11 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         first = bool(warm) and opts.warm_first
         if first:
             yield "warm", warm
-        defaults, jitters = search.initial(opts.paths, opts.per_path)
+        defaults, jitters = finder.initial(opts.paths, opts.per_path)
         yield "global", ([] if first else warm) + defaults
         yield "jitters", jitters
         if not inc.found:  # nothing feasible near the default switch times: look further
-            yield "rescue", search.rescue(opts.paths, opts.rescue_per_path)
+            yield "rescue", finder.rescue(opts.paths, opts.rescue_per_path)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification
     search_budget = req.time_limit * (0.7 if certify else 0.95)
@@ -485,10 +510,10 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             neigh = []
             for _, c in pool:
                 others = [o for _, o in pool if o != c]
-                neigh += search.slack_moves(c, traj[c])
-                neigh += search.neighbours(c, others, steps[si])
-                neigh += search.perturb(c, steps[si], n=16)
-            search.evaluate(neigh, out_of_time, take)
+                neigh += finder.slack_moves(c, traj[c])
+                neigh += finder.neighbours(c, others, steps[si])
+                neigh += finder.perturb(c, steps[si], n=16)
+            finder.evaluate(neigh, out_of_time, take)
             rounds += 1
             after = {c.path: obj for obj, c in pool_now()}
             if any(after.get(r, np.inf) < v * (1 - 1e-9) for r, v in before.items()) \
@@ -509,20 +534,20 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
                                   and clock.elapsed() < search_budget):
                     break
                 stage_log.append({"stage": name, "start_s": clock.elapsed(), "rounds": rounds,
-                                  "qps": search.qps})
+                                  "qps": finder.qps})
                 stop = out_of_time
                 if name == "rescue":  # until one is found; half the time left for the MIQP
                     end = min(search_budget, clock.elapsed() + 0.5 * clock.left()) \
                         if certify else search_budget
                     stop = lambda end=end: inc.found or clock.elapsed() >= end  # noqa: E731
-                search.evaluate(cands, stop, take)
+                finder.evaluate(cands, stop, take)
                 # the incumbent once the stage's candidates are evaluated, before its search
                 stage_log[-1]["incumbent"] = inc.objective if inc.found else None
                 converged = local_search()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: stop searching, keep the incumbent
             interrupted = True
-        stats = {"interrupted": interrupted, "qps_evaluated": search.qps,
-                 "qps_by_clarabel_while_compiling": search.clarabel_qps, "rounds": rounds,
+        stats = {"interrupted": interrupted, "qps_evaluated": finder.qps,
+                 "qps_by_clarabel_while_compiling": finder.clarabel_qps, "rounds": rounds,
                  "search_converged": converged, "search_s": clock.elapsed(),
                  "stages": stage_log,
                  "history": list(inc.history)}
@@ -537,7 +562,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         if certify and left >= 2.0 and not interrupted:
             from jaxlns.miqp import gap_proven, solve_miqp
 
-            bar.update(clock.elapsed(), best=inc.objective, QPs=search.qps, phase="MIQP")
+            bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps, phase="MIQP")
             try:
                 m = solve_miqp(problem, time_limit=left, warm_start=inc.regions)
             except KeyboardInterrupt:
