@@ -15,6 +15,7 @@ nav:
   - The planners: planners.md
   - The batched QP: batched-qp.md
   - The MIQP: miqp.md
+  - Bounds and proofs: bounds.md
   - Learned policies: policies.md
   - Reliability: reliability.md
   - Testing: testing.md

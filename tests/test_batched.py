@@ -22,6 +22,8 @@ from jaxlns.qp.batched import solve_fixed_batch
 from jaxlns.qp.reference import solve_fixed
 
 REL = 1e-4
+# every test here compares numbers XLA computed: CI reruns them under another instruction set
+pytestmark = pytest.mark.numeric
 
 
 def _compare(problem, S, **options):

@@ -115,6 +115,7 @@ def simple4(instance):
     return instance("simple4-T30")
 
 
+@pytest.mark.numeric
 def test_batch_agrees_with_clarabel(simple4):
     from jaxlns.graph import path_to_assignment, simple_paths
     from jaxlns.qp.reference import solve_fixed

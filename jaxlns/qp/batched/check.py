@@ -22,8 +22,9 @@ class _Check(NamedTuple):
     objective: jnp.ndarray  # (B,)
 
 
-def check_batch(data: SolverData, st: _Static, reg: _Reg, x, u) -> _Check:
-    """The validity rule of SPEC §1 in JAX, per sequence; x: (T, nx, B), u: (T, nu, B)."""
+def equality_errors(data: SolverData, x, u):
+    """Per sequence: the largest trapezoid residual over ``1 + max|x|`` (SPEC §1's scaling),
+    the largest boundary-state error, and that scale; x: (T, nx, B), u: (T, nu, B)."""
     pa = data.pa
     h = 0.5 * pa.dt
     f = _mat(pa.A, x) + _mat(pa.B, u)
@@ -32,6 +33,13 @@ def check_batch(data: SolverData, st: _Static, reg: _Reg, x, u) -> _Check:
     dyn = jnp.max(jnp.abs(res), axis=(0, 1)) / scale
     bnd = jnp.maximum(jnp.max(jnp.abs(x[0] - pa.x0[:, None]), axis=0),
                       jnp.max(jnp.abs(x[-1] - pa.xf[:, None]), axis=0))
+    return dyn, bnd, scale
+
+
+def check_batch(data: SolverData, st: _Static, reg: _Reg, x, u) -> _Check:
+    """The validity rule of SPEC §1 in JAX, per sequence; x: (T, nx, B), u: (T, nu, B)."""
+    pa = data.pa
+    dyn, bnd, _ = equality_errors(data, x, u)
     ub = jnp.max(jnp.abs(u), axis=(0, 1)) - pa.u_max
     vb = jnp.max(jnp.abs(x[:, 2:]), axis=(0, 1)) - pa.v_max if st.nx > 2 else -jnp.inf + 0 * dyn
     rg = jnp.max(_facet_values(st, reg, x), axis=(0, 1, 2))

@@ -13,9 +13,8 @@ import numpy as np
 from jax import lax
 
 from jaxlns.qp.batched.active_set import _Dual, _Final, _trajectory
-from jaxlns.qp.batched.check import check_batch
+from jaxlns.qp.batched.check import check_batch, equality_errors
 from jaxlns.qp.batched.data import SolverData, _ny, _Static
-from jaxlns.qp.batched.ops import _mat
 from jaxlns.qp.batched.regions import _gather_regions
 from jaxlns.qp.batched.screen import _reach_screen, _screen
 from jaxlns.qp.batched.stages import _from_blocks, _nblocks, _run, _shrink, _stages, _to_blocks
@@ -70,14 +69,8 @@ def _dual_bound(data: SolverData, st: _Static, x, u, objective, lagr, lagr_abs):
     the value grew past every feasible objective is still a bound). Kept only where the
     trajectory does satisfy the dynamics and boundary states (else -inf: nothing is claimed),
     less ``DUAL_MARGIN`` of the terms' magnitude for rounding."""
-    pa = data.pa
-    h = 0.5 * pa.dt
-    f = _mat(pa.A, x) + _mat(pa.B, u)
-    res = x[1:] - x[:-1] - h * (f[1:] + f[:-1])
-    scale = 1.0 + jnp.max(jnp.abs(x), axis=(0, 1))
-    dyn = jnp.max(jnp.abs(res), axis=(0, 1)) / scale
-    bnd = jnp.maximum(jnp.max(jnp.abs(x[0] - pa.x0[:, None]), axis=0),
-                      jnp.max(jnp.abs(x[-1] - pa.xf[:, None]), axis=0)) / scale
+    dyn, bnd, scale = equality_errors(data, x, u)
+    bnd = bnd / scale
     value = objective + lagr
     ok = jnp.isfinite(value) & (dyn <= DUAL_EQ_TOL) & (bnd <= DUAL_EQ_TOL)
     return jnp.where(ok, value - DUAL_MARGIN * (1.0 + jnp.abs(objective) + lagr_abs), -jnp.inf)
