@@ -372,22 +372,85 @@ def cmd_train(args) -> int:
     return EXIT_OK
 
 
+def _out_dir(path: str) -> Path:
+    """An output directory: an existing one, or one that can be created, writable."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"{path}: --out: exists and is not a directory")
+    if not out.parent.is_dir():
+        raise BadInput(f"{path}: --out: directory {str(out.parent)!r} does not exist")
+    where = out if out.is_dir() else out.parent
+    if not _writable(where):
+        raise BadInput(f"{path}: --out: directory {str(where)!r} is not writable")
+    return out
+
+
 def cmd_experiment(args) -> int:
     from jaxlns.experiment import run_report
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"{args.out}: --out: exists and is not a directory")
-    if not out.parent.is_dir():
-        raise BadInput(f"{args.out}: --out: directory {str(out.parent)!r} does not exist")
-    where = out if out.is_dir() else out.parent
-    if not _writable(where):
-        raise BadInput(f"{args.out}: --out: directory {str(where)!r} is not writable")
+    out = _out_dir(args.out)
     doc = run_report(out, quick=args.quick, progress=_progress_enabled(args),
                      log=lambda m: _say(args, m))
     print(f"wrote {out / 'report.md'} ({len(doc['tables'])} tables, {len(doc['figures'])} "
           f"figures) in {doc['seconds']:.0f} s")
     return EXIT_OK
+
+
+def cmd_batch(args) -> int:
+    import dataclasses
+
+    from jaxlns import batch as B
+    from jaxlns.solve import METHODS, default_method
+
+    method = args.method or default_method()
+    if method not in METHODS:
+        raise BadInput(f"--method: {method!r} is not available in this build "
+                       f"(available: {', '.join(sorted(METHODS))})")
+    if args.problems and args.manifest:
+        raise BadInput("give problem files or --manifest M.jsonl, not both")
+    if not args.problems and not args.manifest:
+        raise BadInput("no problems: give problem files or --manifest M.jsonl")
+    try:
+        options = json.loads(args.options) if args.options else {}
+    except ValueError as e:
+        raise BadInput(f"--options: not valid JSON ({e})") from None
+    if not isinstance(options, dict):
+        raise BadInput('--options: must be a JSON object, e.g. \'{"certify": false}\'')
+    if args.ray is not None and not B.ray_available():
+        raise BadInput("--ray: Ray is not installed: pip install -e '.[ray]'")
+    if args.gpus_per_task and args.ray is None:
+        raise BadInput("--gpus-per-task: GPUs are given to Ray tasks; add --ray")
+    if args.policy and not Path(args.policy).exists():
+        raise BadInput(f"{args.policy}: --policy: no such checkpoint")
+    if method == "policy" and not args.policy and not args.manifest:
+        raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
+    out = _out_dir(args.out)
+    defaults = B.Entry("", method, args.time_limit, args.seed, None, args.policy, options)
+    try:
+        entries = B.read_manifest(args.manifest, defaults) if args.manifest else \
+            [dataclasses.replace(defaults, problem=f) for f in args.problems]
+    except B.BatchInputError as e:
+        raise BadInput(str(e)) from None
+    if not entries:
+        raise BadInput(f"{args.manifest}: no problems: the manifest has no lines")
+    where = ("a local Ray instance" if args.ray == "" else f"the Ray cluster at {args.ray}") \
+        if args.ray is not None else f"{args.workers or 'one per core'} worker process(es)"
+    _say(args, f"batch: {len(entries)} problems on {where} -> {out}")
+    try:
+        rep = B.run_directory(entries, out, workers=args.workers,
+                              ray=None if args.ray is None else (args.ray or True),
+                              retries=args.retries, gpus_per_task=args.gpus_per_task,
+                              progress=_progress_enabled(args))
+    except B.BatchInputError as e:
+        raise BadInput(str(e)) from None
+    except KeyboardInterrupt:
+        print(f"jaxlns: interrupted: the finished problems' plans and {B.SUMMARY} are kept in "
+              f"{out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    valid = sum(d["status"] in ("optimal", "feasible") for d in rep.lines)
+    print(f"batch: {len(rep.lines)} problems: {rep.solved} solved, {rep.skipped} finished "
+          f"earlier, {valid} with a valid plan, {rep.failed} errors -> {out / B.SUMMARY}")
+    return EXIT_OK if rep.all_valid else EXIT_NO_PLAN
 
 
 # ---------------------------------------------------------------------------------------------
@@ -555,6 +618,48 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", required=True, help="directory to write (created if missing)")
     e.set_defaults(func=cmd_experiment)
 
+    bt = sub.add_parser("batch", help="solve many problems, on a process pool or a Ray "
+                        "cluster",
+                        description="Solve many problems into a folder: DIR/<problem "
+                        "label>.result.json per problem (jaxlns.result/1) and DIR/summary.jsonl "
+                        "(one line per problem: problem, input, file, method, status, "
+                        "objective, lower_bound, runtime_s, error, skipped). Each solve runs "
+                        "in a worker process (--workers) or as a Ray task (--ray). Running the "
+                        "same command again skips the problems with a complete plan for the "
+                        "same method and solves the others; a worker that dies has its task "
+                        "run again; a problem that is bad input or whose solve raises is "
+                        "recorded with its error and the batch goes on. Exit 0 when every "
+                        "problem has a valid plan, 1 when some has none, 2 on bad input for "
+                        "the whole batch, 130 when interrupted (what is finished is kept).")
+    bt.add_argument("problems", nargs="*", help="problem files (or --manifest)")
+    bt.add_argument("--manifest", default=None, help="a JSON-lines file, one problem per line: "
+                    '{"problem": "P.json", "method": ..., "time_limit": ..., "seed": ..., '
+                    '"regions": [...], "policy": ..., "options": {...}} (paths relative to '
+                    "the manifest's folder; what a line leaves out comes from the options "
+                    "here)")
+    bt.add_argument("--method", default=None, help="planning method (default batched-lns; "
+                    "see `jaxlns solve --help`)")
+    bt.add_argument("--time-limit", type=_positive_float("--time-limit"), default=60.0,
+                    help="seconds per problem (default 60)")
+    bt.add_argument("--seed", type=_int("--seed", 0), default=0, help="random seed of every "
+                    "solve (default 0)")
+    bt.add_argument("--policy", default=None, help="policy checkpoint for --method policy")
+    bt.add_argument("--options", default=None, help="the method's options as a JSON object, "
+                    "for every problem, e.g. '{\"certify\": false}'")
+    bt.add_argument("--workers", type=_int("--workers", 1), default=None,
+                    help="worker processes (default: one per core; 1: solve in this "
+                    "process); with --ray alone, the CPUs of the local Ray instance")
+    bt.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="run every solve as a Ray task (one CPU each) on the cluster at "
+                    "ADDRESS (e.g. auto, or HEAD:6379); --ray alone starts a local instance")
+    bt.add_argument("--gpus-per-task", type=_positive_float("--gpus-per-task"), default=0.0,
+                    help="with --ray: GPUs each task asks for (a fraction shares one)")
+    bt.add_argument("--retries", type=_int("--retries", 0), default=2,
+                    help="re-runs of a task whose worker process died (default 2)")
+    bt.add_argument("--quiet", action="store_true", help="no progress output")
+    bt.add_argument("--out", required=True, help="directory to write (created if missing)")
+    bt.set_defaults(func=cmd_batch)
+
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
                        description="Generate the built-in demo problem (average family), plan "
                        "on it with the default method, print the result and write a figure. "
@@ -601,11 +706,12 @@ _EXITS_AFTER_COMMAND = False
 
 
 def _compilation_cache() -> None:
-    """JAX's persistent compilation cache: a second run of the same shape does not compile."""
-    cache = os.environ.get("JAXLNS_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "jaxlns", "jax")
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    """JAX's persistent compilation cache: a second run of the same shape does not compile
+    (``jaxlns batch``'s workers share it)."""
+    from jaxlns.batch import compilation_cache_env
+
+    for k, v in compilation_cache_env().items():
+        os.environ.setdefault(k, v)
 
 
 def _one_line(msg: str) -> str:
