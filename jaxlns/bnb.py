@@ -179,7 +179,7 @@ class _Vocabulary:
                     & (lo[None, :] <= hi[:, None] + self.slack), axis=-1)
         N = self.N
         ov[:N, :N] = self.base_overlap
-        self._data = with_regions(base_data, st, fA[..., :2] if d == 2 else fA, fb, vv, ov)
+        self._data = with_regions(base_data, st, fA, fb, vv, ov)
         self._built_n = n
         return self._data
 
@@ -204,11 +204,12 @@ class _Search:
         self.adj = overlap_matrix(problem).astype(np.int32)
         self.root = self.propagate(allowed_mask(problem))
         n_rows = len({r.tobytes() for r in self.root})
-        need = self.N + max(64, 4 * n_rows)  # a power of two: problems of one size share it
+        need = self.N + max(1024, 16 * n_rows)  # a power of two: problems of one size share it
         self.vocab = _Vocabulary(problem, opts.facet_cap, 1 << (need - 1).bit_length())
         self.base_data, self.st = _prepared(problem, BatchOptions())
         pa = to_arrays(problem)
-        self.fA = np.asarray(pa.facets_A)  # (N, m, 2) for the violations
+        self.fA = np.asarray(pa.facets_A)  # (N, m, d) for the violations
+        self.d = self.fA.shape[-1]
         self.fb = np.asarray(pa.facets_b)
         self.bounds_by_clarabel = 0
         self.batches = 0
@@ -259,7 +260,7 @@ class _Search:
     def evaluate(self, rows: np.ndarray):
         """:meth:`run`'s (lower_bound, objective, feasible, converged, positions (n, T, d))."""
         r = self.run(rows)
-        return r["lower_bound"], r["objective"], r["valid"], r["converged"], r["x"][:, :, :2]
+        return r["lower_bound"], r["objective"], r["valid"], r["converged"], r["x"][:, :, :self.d]
 
     def compile_in_background(self) -> threading.Event:
         """Compile the node solver for this shape in a thread; the event is set when it is."""

@@ -160,12 +160,15 @@ def resolve_solver(name: str) -> str:
 # model
 # ---------------------------------------------------------------------------------------------
 def big_m(problem: Problem) -> list[np.ndarray]:
-    """Per region, per facet: ``max (a p - b)`` over the bounding box of all regions (>= 0)."""
+    """Per region, per facet: ``max (a p - b)`` over the bounding box of all regions (>= 0),
+    the maximum of a linear function over a box: at one of its ``2^d`` corners."""
+    import itertools
+
     from jaxlns.graph import region_vertices
 
     pts = np.vstack([region_vertices(r) for r in problem.regions])
     lo, hi = pts.min(0), pts.max(0)
-    corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+    corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
 
 
@@ -278,7 +281,7 @@ class Model:
         x = np.asarray(x, float) / self.scaling.length
         u = np.asarray(u, float) / self.scaling.length
         vals = [(self.x, x), (self.u, u), (self.z, zv)]
-        p = x[:, :2]
+        p = x[:, : problem.dim]
         groups = [p[: problem.T - 1], p[1:]] if problem.safety == "segment" else [p]
         for pts, copies in zip(groups, self.hull):
             for i, q in enumerate(copies):
@@ -310,8 +313,9 @@ def build_model(problem: Problem, options: MIQPOptions, scaling: Scaling | None 
     ]
     if problem.u_max is not None:
         cons.append(cp.abs(u) <= problem.u_max / ell)
-    if problem.v_max is not None and nx > 2:
-        cons.append(cp.abs(x[:, 2:]) <= problem.v_max / ell)
+    d = problem.dim
+    if problem.v_max is not None and nx > d:  # every non-position state
+        cons.append(cp.abs(x[:, d:]) <= problem.v_max / ell)
     if options.allowed is not None:
         allowed = np.asarray(options.allowed, bool)
         if allowed.shape != (K, N):
@@ -321,7 +325,7 @@ def build_model(problem: Problem, options: MIQPOptions, scaling: Scaling | None 
         if (~allowed).any():
             cons.append(cp.multiply((~allowed).astype(float), z) == 0)
     # the points each assignment entry constrains
-    p = x[:, :2]
+    p = x[:, :d]
     groups = [p[: T - 1], p[1:]] if problem.safety == "segment" else [p]
     hull = []
     if options.formulation == "hull":
@@ -329,7 +333,7 @@ def build_model(problem: Problem, options: MIQPOptions, scaling: Scaling | None 
             copies = []
             hull.append(copies)
             for i, reg in enumerate(problem.regions):
-                q = cp.Variable((K, 2), name=f"q{i}")
+                q = cp.Variable((K, d), name=f"q{i}")
                 copies.append(q)
                 # A_i q_k <= b_i z_ki, for every k at once: (K, m_i)
                 cons.append(q @ reg.A.T
@@ -453,6 +457,12 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
             "limits/absgap": 0.0,
             "parallel/maxnthreads": int(options.threads),
             **SCIP_SAFE_PARAMS,
+            # in this process Ctrl-C belongs to Python (the CLI's handler, or the disposition
+            # the process was started with): SCIP's own handler, installed and restored around
+            # every sub-solve, would take SIGINT even where it is ignored; Python raises
+            # KeyboardInterrupt once SCIP returns (at most a sub-MIQP's limit later). The child
+            # process keeps SCIP's handler: its parent stops it with SIGINT for its incumbent
+            **({} if in_child else {"misc/catchctrlc": False}),
             **options.solver_params,
         }
         inst = _warm_scip_class()(
