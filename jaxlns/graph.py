@@ -18,6 +18,7 @@ waypoint ``sw_j`` is then shared by ``r_j`` and ``r_{j+1}`` and must lie in thei
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 
 import networkx as nx
@@ -36,12 +37,21 @@ _SOURCE, _SINK = "source", "sink"
 # geometry of one region
 # ---------------------------------------------------------------------------------------------
 def region_vertices(region: Region, tol: float = 1e-9) -> np.ndarray:
+    """Vertices of a bounded H-polytope ``{p in R^d : A p <= b}``, (V, d): in 2-D
+    counter-clockwise (:func:`_polygon_vertices`), in 3-D in lexicographic order
+    (:func:`_polytope_vertices`)."""
+    A = np.asarray(region.A, float)
+    b = np.asarray(region.b, float)
+    if A.shape[1] == 2:
+        return _polygon_vertices(A, b, tol)
+    return _polytope_vertices(A, b)
+
+
+def _polygon_vertices(A: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     """Vertices of a bounded 2-D H-polytope, counter-clockwise, (V, 2).
 
     Every pair of facet lines is intersected and the points satisfying all rows (within
     ``tol``, scaled) are kept; fine for the handful of facets a region has."""
-    A = np.asarray(region.A, float)
-    b = np.asarray(region.b, float)
     norms = np.linalg.norm(A, axis=1)
     keep = norms > 0
     A, b, norms = A[keep], b[keep], norms[keep]
@@ -70,6 +80,50 @@ def region_vertices(region: Region, tol: float = 1e-9) -> np.ndarray:
     return pts[order]
 
 
+def _polytope_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Vertices of a bounded H-polytope of any dimension, (V, d), in lexicographic order: the
+    dual convex hull of :class:`scipy.spatial.HalfspaceIntersection` (Qhull) from the Chebyshev
+    centre, an interior point. Vertices closer than 1e-9 (scaled) are merged (Qhull reports a
+    vertex once per facet triple through it). Empty for a set without interior."""
+    from scipy.spatial import HalfspaceIntersection, QhullError
+
+    d = A.shape[1]
+    keep = np.linalg.norm(A, axis=1) > 0
+    A, b = A[keep], b[keep]
+    centre, radius = chebyshev_centre(A, b)
+    if radius <= 0:
+        return np.zeros((0, d))
+    try:
+        hs = HalfspaceIntersection(np.c_[A, -b], centre)
+    except (QhullError, ValueError):
+        return np.zeros((0, d))
+    pts = hs.intersections
+    scale = 1.0 + float(np.max(np.abs(pts), initial=0.0))
+    uniq: list[np.ndarray] = []
+    for p in pts:
+        if all(np.max(np.abs(p - q)) > 1e-9 * scale for q in uniq):
+            uniq.append(p)
+    pts = np.array(uniq)
+    key = np.round(pts / scale, 9)  # the order is not swayed by rounding noise
+    return pts[np.lexsort(key.T[::-1])]
+
+
+def region_measure(vertices: np.ndarray) -> float:
+    """Area (2-D, :func:`polygon_area`) or volume (3-D, the convex hull's) of a region given by
+    its vertices (:func:`region_vertices`), (V, d) -> float."""
+    v = np.asarray(vertices, float)
+    if v.ndim != 2 or v.shape[1] == 2:
+        return polygon_area(v)
+    if len(v) <= v.shape[1]:
+        return 0.0
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(v).volume)
+    except QhullError:  # flat: no volume
+        return 0.0
+
+
 def polygon_area(vertices: np.ndarray) -> float:
     """Shoelace area of a simple polygon given by its vertices in order, (V, 2) -> float."""
     v = np.asarray(vertices, float)
@@ -83,31 +137,32 @@ def chebyshev_centre(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and radius of the largest ball in ``{p : A p <= b}`` (one HiGHS LP).
 
     A negative radius means the set is empty: then the centre minimises the largest
-    normalised violation. ``A``: (m, 2), ``b``: (m,) -> ((2,), float)."""
+    normalised violation. ``A``: (m, d), ``b``: (m,) -> ((d,), float)."""
     A = np.asarray(A, float)
     b = np.asarray(b, float)
+    d = A.shape[1]
     norms = np.linalg.norm(A, axis=1)
     keep = norms > 0
     A, b, norms = A[keep] / norms[keep, None], b[keep] / norms[keep], norms[keep]
     # min s  s.t.  A p - b <= s   (s = -radius)
     res = linprog(
-        c=[0.0, 0.0, 1.0],
+        c=[0.0] * d + [1.0],
         A_ub=np.c_[A, -np.ones(len(b))],
         b_ub=b,
-        bounds=[(None, None), (None, None), (-1e6, None)],
+        bounds=[(None, None)] * d + [(-1e6, None)],
         method="highs",
     )
     if res.status != 0:  # pragma: no cover - bounded regions always solve
         raise RuntimeError(f"Chebyshev LP failed: {res.message}")
-    return np.array(res.x[:2]), float(-res.x[2])
+    return np.array(res.x[:d]), float(-res.x[d])
 
 
 @dataclasses.dataclass(frozen=True)
 class _Geometry:
     overlap: np.ndarray  # (N, N) bool
-    centres: np.ndarray  # (N, 2) Chebyshev centres
+    centres: np.ndarray  # (N, d) Chebyshev centres
     radii: np.ndarray  # (N,)
-    areas: np.ndarray  # (N,)
+    areas: np.ndarray  # (N,) areas (2-D) or volumes (3-D)
     vertices: tuple[np.ndarray, ...]
     pair_centres: dict  # (i, j), i < j, overlapping: Chebyshev centre of the intersection
 
@@ -115,8 +170,19 @@ class _Geometry:
 _cache: dict[str, _Geometry] = {}
 
 
+def _regions_key(problem: Problem) -> str:
+    """What the geometry depends on: the regions alone (queries of one map, new x0/xf each,
+    share it)."""
+    h = hashlib.sha256()
+    for r in problem.regions:
+        h.update(np.ascontiguousarray(r.A, float).tobytes())
+        h.update(np.ascontiguousarray(r.b, float).tobytes())
+        h.update(repr(r.A.shape).encode())
+    return h.hexdigest()
+
+
 def _geometry(problem: Problem) -> _Geometry:
-    key = problem.digest()
+    key = _regions_key(problem)
     g = _cache.get(key)
     if g is not None:
         return g
@@ -124,9 +190,9 @@ def _geometry(problem: Problem) -> _Geometry:
     n = len(regs)
     verts = tuple(region_vertices(r) for r in regs)
     cr = [chebyshev_centre(r.A, r.b) for r in regs]
-    centres = np.array([c for c, _ in cr]).reshape(n, 2)
+    centres = np.array([c for c, _ in cr]).reshape(n, problem.dim)
     radii = np.array([r for _, r in cr])
-    areas = np.array([polygon_area(v) for v in verts])
+    areas = np.array([region_measure(v) for v in verts])
     lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     ov = np.eye(n, dtype=bool)
@@ -158,8 +224,9 @@ def overlap_matrix(problem: Problem) -> np.ndarray:
 
 
 def region_graph(problem: Problem) -> nx.Graph:
-    """Undirected graph with a node per region (attributes ``centre``: (2,) Chebyshev centre,
-    ``radius``, ``area``) and an edge where two regions overlap; no self loops."""
+    """Undirected graph with a node per region (attributes ``centre``: (d,) Chebyshev centre,
+    ``radius``, ``area``: the area in 2-D, the volume in 3-D) and an edge where two regions
+    overlap; no self loops."""
     g = _geometry(problem)
     G = nx.Graph()
     for i in range(problem.n_regions):
@@ -175,13 +242,13 @@ def _containing(problem: Problem, p: np.ndarray) -> list[int]:
 
 
 def start_regions(problem: Problem) -> list[int]:
-    """Indices of the regions holding ``x0[:2]`` (within ``INSIDE_TOL``), ascending."""
-    return _containing(problem, problem.x0[:2])
+    """Indices of the regions holding ``x0[:d]`` (within ``INSIDE_TOL``), ascending."""
+    return _containing(problem, problem.x0[: problem.dim])
 
 
 def goal_regions(problem: Problem) -> list[int]:
-    """Indices of the regions holding ``xf[:2]`` (within ``INSIDE_TOL``), ascending."""
-    return _containing(problem, problem.xf[:2])
+    """Indices of the regions holding ``xf[:d]`` (within ``INSIDE_TOL``), ascending."""
+    return _containing(problem, problem.xf[: problem.dim])
 
 
 def _augmented(problem: Problem, graph: nx.Graph | None) -> nx.Graph:
@@ -231,11 +298,12 @@ def random_path(
 
 
 def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
-    """The route through ``path``: ``x0[:2]``, a Chebyshev centre of each consecutive
-    overlap, ``xf[:2]``; (len(path)+1, 2)."""
+    """The route through ``path``: ``x0[:d]``, a Chebyshev centre of each consecutive
+    overlap, ``xf[:d]``; (len(path)+1, d)."""
     regs = problem.regions
+    d = problem.dim
     known = _geometry(problem).pair_centres  # the overlap LPs already found these centres
-    pts = [np.asarray(problem.x0[:2], float)]
+    pts = [np.asarray(problem.x0[:d], float)]
     for a, b_ in zip(path[:-1], path[1:], strict=True):
         c = known.get((min(a, b_), max(a, b_)))
         if c is None:  # not an overlapping pair: solve its LP here
@@ -243,7 +311,7 @@ def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
             b = np.concatenate([regs[a].b, regs[b_].b])
             c, _ = chebyshev_centre(A, b)
         pts.append(np.array(c, float))
-    pts.append(np.asarray(problem.xf[:2], float))
+    pts.append(np.asarray(problem.xf[:d], float))
     return np.array(pts)
 
 

@@ -193,7 +193,7 @@ def assignment_points(problem: Problem, x: np.ndarray) -> tuple[np.ndarray, np.n
 def region_violation(problem: Problem, regions: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``max (A_s p - b_s)`` over the points each assignment entry constrains, (n_assign,)."""
     i0, i1 = assignment_points(problem, x)
-    p = np.asarray(x, float)[:, :2]
+    p = np.asarray(x, float)[:, : problem.dim]
     out = np.empty(len(regions))
     for k, s in enumerate(regions):
         reg = problem.regions[int(s)]
@@ -243,10 +243,11 @@ def check_plan(problem: Problem, plan: Plan) -> CheckReport:
         m["u_bound"] = float(np.max(np.abs(u)) - problem.u_max)
         if not m["u_bound"] <= TOL_BOUND:
             fails.append(f"|u| exceeds u_max = {problem.u_max:g} by {m['u_bound']:.3g}")
-    if problem.v_max is not None and nx > 2:
-        m["v_bound"] = float(np.max(np.abs(x[:, 2:])) - problem.v_max)
+    d = problem.dim
+    if problem.v_max is not None and nx > d:
+        m["v_bound"] = float(np.max(np.abs(x[:, d:])) - problem.v_max)
         if not m["v_bound"] <= TOL_BOUND:
-            fails.append(f"|x[k>=2]| exceeds v_max = {problem.v_max:g} by {m['v_bound']:.3g}")
+            fails.append(f"|x[k>={d}]| exceeds v_max = {problem.v_max:g} by {m['v_bound']:.3g}")
     with np.errstate(over="ignore", invalid="ignore"):
         viol = region_violation(problem, s, x)
     m["region"] = float(viol.max())

@@ -9,9 +9,11 @@ Dynamics are continuous, ``xdot = A x + B u``, discretised with the trapezoid ru
 
 .. math::  x_{t+1} - x_t = \\tfrac{dt}{2}(A x_{t+1} + B u_{t+1} + A x_t + B u_t),
 
-so the control has ``T`` entries, one per waypoint, like the state. The report writes the state
-as a point of R²; a double integrator needs position *and* velocity, so the state here is
-``x = (px, py, vx, vy)`` by default (any ``nx >= 2`` whose first two entries are the position).
+so the control has ``T`` entries, one per waypoint, like the state. Positions lie in R^d, d = 2
+or 3: the problem's dimension is its regions' column count (all regions alike, SPEC §4.1). The
+report writes the state as a point of R²; a double integrator needs position *and* velocity, so
+the state here is ``x = (p, v)`` of ``2d`` entries by default (any ``nx >= d`` whose first ``d``
+entries are the position).
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ SAFETY_MODES = ("segment", "waypoint")
 INSIDE_TOL = 1e-7
 #: largest magnitude accepted for any number of a problem file
 MAX_ABS = 1e8
+#: position dimensions a problem may have (its regions' column count)
+DIMS = (2, 3)
 
 _KNOWN = (
     "format", "name", "regions", "obstacles", "dynamics", "R", "T", "dt", "x0", "xf",
@@ -48,7 +52,7 @@ class ProblemError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Region:
-    """An H-polytope ``{p in R^2 : A p <= b}``; ``A``: (m, 2), ``b``: (m,)."""
+    """An H-polytope ``{p in R^d : A p <= b}``; ``A``: (m, d), ``b``: (m,)."""
 
     A: np.ndarray
     b: np.ndarray
@@ -57,7 +61,7 @@ class Region:
         return bool(np.all(self.A @ np.asarray(p, float) - self.b <= tol))
 
     def violation(self, p: np.ndarray) -> np.ndarray:
-        """``max_i (A_i p - b_i)`` for points ``p``: (..., 2) -> (...)."""
+        """``max_i (A_i p - b_i)`` for points ``p``: (..., d) -> (...)."""
         return np.max(np.asarray(p, float) @ self.A.T - self.b, axis=-1)
 
 
@@ -98,6 +102,12 @@ class Problem:
     @property
     def n_regions(self) -> int:
         return len(self.regions)
+
+    @property
+    def dim(self) -> int:
+        """The position dimension d (2 or 3): the regions' column count; the state's first
+        ``d`` entries are the position."""
+        return self.regions[0].A.shape[1]
 
     @property
     def n_assign(self) -> int:
@@ -166,11 +176,20 @@ class Problem:
 # ---------------------------------------------------------------------------------------------
 # dynamics
 # ---------------------------------------------------------------------------------------------
-def double_integrator(drag: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """The default 2-D double integrator with drag ``c`` (SPEC §1): returns (A, B)."""
+def double_integrator(drag: float = 0.1, d: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The default d-dimensional double integrator with drag ``c`` (SPEC §1, §4.1): state
+    ``x = (p, v)`` (2d), control ``u`` (d), ``pdot = v``, ``vdot = -c v + u``; returns (A, B).
+
+    For d = 2: ``A = [[0,0,1,0],[0,0,0,1],[0,0,-c,0],[0,0,0,-c]]``, ``B = [[0,0],[0,0],[1,0],
+    [0,1]]``. Every zero is +0.0, so the problem's JSON is the same bytes for every d."""
     c = float(drag)
-    A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [0, 0, -c, 0], [0, 0, 0, -c]], float)
-    B = np.array([[0, 0], [0, 0], [1, 0], [0, 1]], float)
+    if d not in DIMS:
+        raise ValueError(f"d must be one of {DIMS}, got {d!r}")
+    A = np.zeros((2 * d, 2 * d))
+    A[:d, d:] = np.eye(d)
+    A[d:, d:] = np.diag(np.full(d, -c))
+    B = np.zeros((2 * d, d))
+    B[d:] = np.eye(d)
     return A, B
 
 
@@ -274,25 +293,32 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def region_interior(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray | None, bool]:
-    """Chebyshev ball and boundedness of ``{p : A p <= b}`` by LPs (HiGHS through scipy).
+    """Chebyshev ball and boundedness of ``{p in R^d : A p <= b}`` by LPs (HiGHS through
+    scipy); ``A``: (m, d).
 
     Returns ``(radius, centre, bounded)``; ``radius <= 0`` means an empty interior."""
     from scipy.optimize import linprog
 
+    d = A.shape[1]
     norms = np.linalg.norm(A, axis=1)
     # maximise r  s.t.  A p + r |a_i| <= b,  r <= 1e6 (cap keeps the LP bounded)
     res = linprog(
-        c=[0, 0, -1], A_ub=np.c_[A, norms], b_ub=b,
-        bounds=[(None, None), (None, None), (None, 1e6)], method="highs",
+        c=[0] * d + [-1], A_ub=np.c_[A, norms], b_ub=b,
+        bounds=[(None, None)] * d + [(None, 1e6)], method="highs",
     )
     if res.status != 0:
         return -1.0, None, True
-    radius, centre = float(res.x[2]), np.array(res.x[:2])
+    radius, centre = float(res.x[d]), np.array(res.x[:d])
     bounded = True
-    for c in ([1, 0], [-1, 0], [0, 1], [0, -1]):
-        r2 = linprog(c=c, A_ub=A, b_ub=b, bounds=[(None, None)] * 2, method="highs")
-        if r2.status == 3 or (r2.status == 0 and abs(r2.fun) > 10 * MAX_ABS):
-            bounded = False
+    for k in range(d):  # +e_k, -e_k: the directions (1,0), (-1,0), (0,1), (0,-1) in 2-D
+        for sign in (1, -1):
+            c = [0] * d
+            c[k] = sign
+            r2 = linprog(c=c, A_ub=A, b_ub=b, bounds=[(None, None)] * d, method="highs")
+            if r2.status == 3 or (r2.status == 0 and abs(r2.fun) > 10 * MAX_ABS):
+                bounded = False
+                break
+        if not bounded:
             break
     return radius, centre, bounded
 
@@ -350,11 +376,19 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if not isinstance(raw_regions, list) or not raw_regions:
         ck.fail("regions", f"must be a non-empty list, got {_kind(raw_regions)}")
     regions = []
+    dim = None  # the position dimension: regions[0]'s column count, the others alike
     for i, r in enumerate(raw_regions):
         f = f"regions[{i}]"
         if not isinstance(r, dict):
             ck.fail(f, f"must be an object with A and b, got {_kind(r)}")
-        Ai = ck.matrix(r.get("A"), f + ".A", cols=2)
+        Ai = ck.matrix(r.get("A"), f + ".A")
+        if dim is None:
+            dim = Ai.shape[1]
+            if dim not in DIMS:
+                ck.fail(f + ".A", f"has {dim} columns; positions are 2-D or 3-D (2 or 3 "
+                        "columns)")
+        elif Ai.shape[1] != dim:
+            ck.fail(f + ".A", f"has {Ai.shape[1]} columns, regions[0] has {dim}")
         bi = ck.vector(r.get("b"), f + ".b")
         if len(bi) != len(Ai):
             ck.fail(f + ".b", f"has {len(bi)} entries, A has {len(Ai)} rows")
@@ -374,12 +408,16 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     for i, o in enumerate(raw_obs):
         obstacles.append(_readonly(ck.matrix(o, f"obstacles[{i}]", cols=2)))
 
+    if nx < dim:
+        ck.fail("x0", f"has {nx} entries (the state dimension of dynamics.A), fewer than the "
+                f"{dim} position coordinates of the regions: the state starts with the position")
     for field, x in (("x0", x0), ("xf", xf)):
-        if not any(r.contains(x[:2]) for r in regions):
-            ck.fail(field, f"position ({x[0]:g}, {x[1]:g}) lies outside every region")
+        if not any(r.contains(x[:dim]) for r in regions):
+            where = ", ".join(f"{v:g}" for v in x[:dim])
+            ck.fail(field, f"position ({where}) lies outside every region")
     if v_max is not None:
         for field, x in (("x0", x0), ("xf", xf)):
-            if np.any(np.abs(x[2:]) > v_max + 1e-9):
+            if np.any(np.abs(x[dim:]) > v_max + 1e-9):
                 ck.fail(field, f"velocity entries exceed v_max = {v_max:g}")
 
     name = d.get("name")
@@ -426,9 +464,13 @@ def make_problem(
     seed: int | None = None,
 ) -> Problem:
     """Build a validated problem from Python values. ``regions``: list of ``(A, b)`` pairs or
-    :class:`Region`; ``A, B`` default to :func:`double_integrator`, ``R`` to the identity."""
+    :class:`Region`; ``A, B`` default to :func:`double_integrator` in the regions' dimension
+    (the first region's column count), ``R`` to the identity."""
     if A is None or B is None:
-        A, B = double_integrator()
+        r0 = regions[0] if len(regions) else None
+        A0 = r0.A if isinstance(r0, Region) else (r0[0] if r0 is not None else None)
+        d = np.shape(A0)[1] if A0 is not None and np.ndim(A0) == 2 else 2
+        A, B = double_integrator(d=d if d in DIMS else 2)
     A, B = np.asarray(A, float), np.asarray(B, float)
     R = np.eye(B.shape[1]) if R is None else np.asarray(R, float)
     regs = []
@@ -453,10 +495,15 @@ def make_problem(
     return problem_from_dict(d, source=name or "<problem>")
 
 
-def box(xmin: float, ymin: float, xmax: float, ymax: float) -> tuple[np.ndarray, np.ndarray]:
-    """An axis-aligned box as ``(A, b)``."""
-    A = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], float)
-    return A, np.array([xmax, ymax, -xmin, -ymin], float)
+def box(*bounds: float) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned box as ``(A, b)``, rows ``+e_k`` then ``-e_k``: ``box(xmin, ymin, xmax,
+    ymax)`` in 2-D, ``box(xmin, ymin, zmin, xmax, ymax, zmax)`` in 3-D."""
+    if len(bounds) not in (4, 6):
+        raise ValueError(f"box takes 4 (2-D) or 6 (3-D) numbers, got {len(bounds)}")
+    d = len(bounds) // 2
+    lo, hi = np.array(bounds[:d], float), np.array(bounds[d:], float)
+    A = np.vstack([np.eye(d), -np.eye(d) + 0.0])  # + 0.0: no -0.0 entries
+    return A, np.concatenate([hi, -lo]) + 0.0
 
 
 def _reject_constant(name: str):

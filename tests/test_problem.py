@@ -73,7 +73,8 @@ BAD = [
     (lambda d: d.update(safety="corner"), "safety"),
     (lambda d: d.update(regions=[]), "regions"),
     (lambda d: d["regions"][1].update(b=[1, 2, 3]), "regions[1].b"),
-    (lambda d: d["regions"][1].update(A=[[1, 0, 0]]), "regions[1].A[0]"),
+    (lambda d: d["regions"][1].update(A=[[1, 0, 0]]), "regions[1].A"),  # mixed dimensions
+    (lambda d: d["regions"][1].update(A=[[1, 0], [1, 0, 0]]), "regions[1].A[1]"),
     # empty: x <= 0 and -x <= -1
     (lambda d: d["regions"].append({"A": [[1, 0], [-1, 0], [0, 1], [0, -1]], "b": [0, -1, 1, 0]}),
      "regions[4]"),

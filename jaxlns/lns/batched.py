@@ -288,7 +288,7 @@ class _Search:
         regions ``a`` and ``b``, the earliest and latest positions at which every entry between
         them lies in the region it would get. ``x`` stays feasible for each such assignment, so
         each candidate's QP optimum is at most ``c``'s: moves that never go uphill."""
-        p = x[:, :2]
+        p = x[:, : self.p.dim]
         K, path, sw = self.K, c.path, list(c.sw)
         if not sw:
             return []

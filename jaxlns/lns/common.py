@@ -168,8 +168,9 @@ def _tolerant_path_length(problem: Problem) -> int | None:
         A, b = np.asarray(r.A, float), np.asarray(r.b, float)
         return bool(np.all(A @ p - b <= _PROOF_TOL * (1.0 + np.linalg.norm(A, axis=1))))
 
-    starts = [i for i in range(N) if near(problem.x0[:2], regs[i])]
-    goals = {i for i in range(N) if near(problem.xf[:2], regs[i])}
+    d = problem.dim
+    starts = [i for i in range(N) if near(problem.x0[:d], regs[i])]
+    goals = {i for i in range(N) if near(problem.xf[:d], regs[i])}
     boxes = []
     for r in regs:
         v = region_vertices(r)

@@ -4,7 +4,7 @@ For a fixed assignment ``s`` (SPEC §1) the MIQP is the convex QP
 
 .. math::
     \\min_{x,u} \\sum_t u_t^T R u_t \\quad \\text{s.t. trapezoid dynamics},\\ x_0 = x0,\\
-    x_{T-1} = xf,\\ |u| \\le u_{max},\\ |x_{k \\ge 2}| \\le v_{max},\\
+    x_{T-1} = xf,\\ |u| \\le u_{max},\\ |x_{k \\ge d}| \\le v_{max},\\
     A_{s_t} p_t \\le b_{s_t}\\ (\\text{and } A_{s_t} p_{t+1} \\le b_{s_t} \\text{ in segment mode}).
 
 The matrices are built directly (scipy.sparse, variables ``v = [vec(x), vec(u)]``, row-major)
@@ -81,7 +81,7 @@ def _region_rows(problem: Problem, regions: np.ndarray) -> tuple[sp.spmatrix, np
     for k, t in pts:
         reg = problem.regions[int(regions[k])]
         m = len(reg.b)
-        for j in range(2):
+        for j in range(problem.dim):  # the position: the first d state entries
             rows.append(np.arange(r, r + m))
             cols.append(np.full(m, t * nx + j))
             vals.append(reg.A[:, j])
@@ -98,8 +98,9 @@ def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
     T, nx, nu = problem.T, problem.nx, problem.nu
     n = T * (nx + nu)
     idx, lim = [], []
-    if problem.v_max is not None and nx > 2:
-        i = (np.arange(T)[:, None] * nx + np.arange(2, nx)[None, :]).ravel()
+    d = problem.dim
+    if problem.v_max is not None and nx > d:  # v_max bounds every non-position state
+        i = (np.arange(T)[:, None] * nx + np.arange(d, nx)[None, :]).ravel()
         idx.append(i)
         lim.append(np.full(i.size, problem.v_max))
     if problem.u_max is not None:
