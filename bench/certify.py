@@ -43,14 +43,26 @@ def grid_rows() -> dict:
     return {(r["family"], r["seed"], r["T"]): r for r in d["results"]}
 
 
-def cell(fam: str, seed: int, T: int, args, grid: dict) -> dict:
+def cell(fam: str, seed: int, T: int, args, grid: dict, old: dict | None = None) -> dict:
+    """One problem's row; ``old``: a saved row whose SCIP runs are kept (``--redo-bnb``)."""
     p = generate(fam, seed=seed, T=T)
     g = grid.get((fam, seed, T))
     best = g["best_known"] if g else None
     scip300 = g["methods"]["miqp"] if g else None
     b = bound.lower_bound(p)
     t_scip = max(2.0, b.runtime_s)
-    s = solve_miqp(p, time_limit=t_scip)
+    # where SCIP proved the optimum in the grid, its proof is timed again here, in the same
+    # run as bnb (the machine's load is then the same for both)
+    proof = None
+    if old is not None:
+        same, proof = old["scip_same_time"], old.get("scip_proof")
+    else:
+        s = solve_miqp(p, time_limit=t_scip)
+        same = dict(time_limit_s=t_scip, lower_bound=s.lower_bound, status=s.status)
+    if old is None and scip300 is not None and scip300["status"] == "optimal":
+        m = solve_miqp(p, time_limit=300.0)
+        proof = dict(status=m.status, runtime_s=m.runtime_s, lower_bound=m.lower_bound,
+                     objective=m.objective)
     plan = jaxlns.solve(p, "bnb", time_limit=args.bnb_time)
     if best is None or (plan.objective is not None and plan.objective < best):
         best = plan.objective
@@ -58,8 +70,8 @@ def cell(fam: str, seed: int, T: int, args, grid: dict) -> dict:
                best_known=best,
                bound=dict(lower_bound=b.lower_bound, runtime_s=b.runtime_s, status=b.status,
                           vertices=b.vertices, edges=b.edges),
-               scip_same_time=dict(time_limit_s=t_scip, lower_bound=s.lower_bound,
-                                   status=s.status),
+               scip_same_time=same,
+               scip_proof=proof,
                scip_300=None if scip300 is None else dict(
                    lower_bound=scip300["lower_bound"], status=scip300["status"],
                    runtime_s=scip300["runtime_s"]),
@@ -79,16 +91,16 @@ def cell(fam: str, seed: int, T: int, args, grid: dict) -> dict:
 
 def table(rows: list[dict]) -> str:
     out = ["| problem | T | best known | bound (s) | gap | SCIP, same time: gap | SCIP 300 s: "
-           "gap (proof s) | bnb: status, gap | bnb: time (s), nodes (first batch s) |",
+           "gap (proof here) | bnb: status, gap | bnb: time (s), nodes (first batch s) |",
            "|---|---|---|---|---|---|---|---|---|"]
 
     def pct(g):
         return "—" if g is None else f"{100 * g:.1f}%"
 
     for r in rows:
-        s3 = r["scip_300"]
+        s3, sp = r["scip_300"], r.get("scip_proof")
         s3s = "—" if s3 is None else pct(s3["gap"]) + (
-            f" ({s3['runtime_s']:.1f})" if s3["status"] == "optimal" else "")
+            f" (proof {sp['runtime_s']:.1f} s)" if sp and sp["status"] == "optimal" else "")
         bn = r["bnb"]
         out.append(
             f"| {r['problem']} | {r['T']} | {r['best_known']:.5g} | "
@@ -134,6 +146,8 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--bnb-time", type=float, default=300.0)
     ap.add_argument("--tag", default="")
+    ap.add_argument("--redo-bnb", action="store_true",
+                    help="recompute the bound and bnb of saved rows, keeping their SCIP runs")
     args = ap.parse_args()
     cells = OUT / "certify_cells"
     cells.mkdir(parents=True, exist_ok=True)
@@ -143,19 +157,21 @@ def main() -> None:
         for fam in args.families:
             for seed in args.seeds:
                 f = cells / f"{fam}-s{seed}-T{T}.json"
-                if f.exists():
-                    rows.append(json.loads(f.read_text()))
+                old = json.loads(f.read_text()) if f.exists() else None
+                if old is not None and not (args.redo_bnb and not old.get("redone")):
+                    rows.append(old)
                     continue
                 t0 = time.perf_counter()
-                row = cell(fam, seed, T, args, grid)
+                row = cell(fam, seed, T, args, grid, old)
+                row["redone"] = old is not None or args.redo_bnb
                 f.write_text(json.dumps(row, indent=1))
                 rows.append(row)
                 print(f"{fam}-s{seed} T={T}: bnb {row['bnb']['status']} in "
                       f"{row['bnb']['runtime_s']:.1f} s ({time.perf_counter() - t0:.0f} s)",
                       flush=True)
     tag = f"_{args.tag}" if args.tag else ""
-    proved = [r for r in rows if r["scip_300"] and r["scip_300"]["status"] == "optimal"]
-    ratios = [r["scip_300"]["runtime_s"] / r["bnb"]["runtime_s"] for r in proved
+    proved = [r for r in rows if r.get("scip_proof") and r["scip_proof"]["status"] == "optimal"]
+    ratios = [r["scip_proof"]["runtime_s"] / r["bnb"]["runtime_s"] for r in proved
               if r["bnb"]["status"] == "optimal"]
     summary = dict(
         scip_proved=len(proved),

@@ -75,38 +75,75 @@ class BnBOptions(MethodOptions):
 # ---------------------------------------------------------------------------------------------
 class _Vocabulary:
     """Polytopes the node QPs use: index ``i < N`` is region ``i``; later ones are the convex
-    hulls of region sets, added as the search meets them. The solver data is rebuilt when the
-    list changed; its arrays keep a fixed capacity (padded with copies of region 0) and facet
-    count, so new hulls do not recompile the solver until the capacity doubles."""
+    hulls of region sets, added as the search meets them. The padded arrays the solver reads
+    (facets, box corners, overlaps) are kept at a fixed capacity and facet count and updated
+    row by row, so a new hull costs one row and recompiles nothing until the capacity
+    doubles; unused rows repeat region 0."""
 
     def __init__(self, problem: Problem, facet_cap: int, capacity: int):
         from jaxlns.graph import overlap_matrix, region_vertices
 
-        self.problem = problem
         self.N = problem.n_regions
         self.d = problem.regions[0].A.shape[1]
         self.m = max(facet_cap, max(len(r.b) for r in problem.regions))
-        self.A: list[np.ndarray] = []
-        self.b: list[np.ndarray] = []
-        self.lo: list[np.ndarray] = []
-        self.hi: list[np.ndarray] = []
-        self.verts = [region_vertices(r) for r in problem.regions]
-        for r, v in zip(problem.regions, self.verts, strict=True):
-            self.A.append(np.asarray(r.A, float))
-            self.b.append(np.asarray(r.b, float))
-            self.lo.append(v.min(axis=0))
-            self.hi.append(v.max(axis=0))
-        self.index_of: dict[bytes, int] = {}
-        self.base_overlap = overlap_matrix(problem)
-        self.capacity = max(capacity, self.N + 1)
-        self._data = None
-        self._built_n = -1
-        span = np.abs(np.vstack(self.verts)).max()
+        verts = [region_vertices(r) for r in problem.regions]
+        self.verts = list(verts)  # the members' vertices, for hulls of sets
+        self.V = max(max(len(v) for v in verts), 2 ** self.d)
+        span = np.abs(np.vstack(verts)).max()
         self.slack = 1e-7 * (1.0 + span)
+        self.n = 0
+        self.capacity = 0
+        self._grow(max(capacity, self.N + 1))
+        for r, v in zip(problem.regions, verts, strict=True):
+            self._put(np.asarray(r.A, float), np.asarray(r.b, float), v)
+        self.ov[: self.N, : self.N] = overlap_matrix(problem)  # the regions' exact overlaps
+        self.index_of: dict[bytes, int] = {}
+        self._data = None
 
     def __len__(self) -> int:
-        return len(self.A)
+        return self.n
 
+    # -- the padded arrays ------------------------------------------------------------------
+    def _grow(self, capacity: int) -> None:
+        """Arrays of ``capacity`` rows, the old rows kept, the new ones copies of row 0."""
+        m, d, V, old = self.m, self.d, self.V, self.capacity
+        fA, fb = np.zeros((capacity, m, d)), np.ones((capacity, m))
+        vv, lo, hi = np.zeros((capacity, V, d)), np.zeros((capacity, d)), np.zeros((capacity, d))
+        ov = np.ones((capacity, capacity), bool)
+        if old:
+            fA[:old], fb[:old], vv[:old] = self.fA, self.fb, self.vv
+            lo[:old], hi[:old], ov[:old, :old] = self.lo, self.hi, self.ov
+            fA[old:], fb[old:], vv[old:], lo[old:], hi[old:] = (
+                self.fA[0], self.fb[0], self.vv[0], self.lo[0], self.hi[0])
+            ov[old:, :] = ov[0, :][None, :]
+            ov[:, old:] = ov[:, 0][:, None]
+        self.fA, self.fb, self.vv, self.lo, self.hi, self.ov = fA, fb, vv, lo, hi, ov
+        self.capacity = capacity
+        self._data = None
+
+    def _put(self, A: np.ndarray, b: np.ndarray, verts: np.ndarray) -> int:
+        """Write polytope ``A p <= b`` (its vertices or box corners ``verts``) as the next row;
+        a hull's overlaps: disjoint only where the boxes are (the regions' rows are exact)."""
+        if self.n == self.capacity:
+            self._grow(2 * self.capacity)
+        i = self.n
+        k = len(b)
+        self.fA[i], self.fb[i] = 0.0, 1.0
+        self.fA[i, :k], self.fb[i, :k] = A, b
+        self.vv[i, : len(verts)], self.vv[i, len(verts):] = verts, verts[-1]
+        self.lo[i], self.hi[i] = verts.min(axis=0), verts.max(axis=0)
+        meet = np.all((self.lo[i] <= self.hi + self.slack)
+                      & (self.lo <= self.hi[i] + self.slack), axis=-1)
+        self.ov[i, :], self.ov[:, i] = meet, meet
+        if i == 0:  # the padding rows copy row 0
+            self.fA[1:], self.fb[1:], self.vv[1:] = self.fA[0], self.fb[0], self.vv[0]
+            self.lo[1:], self.hi[1:] = self.lo[0], self.hi[0]
+            self.ov[:, :] = True
+        self.n += 1
+        self._data = None
+        return i
+
+    # -- sets ----------------------------------------------------------------------------------
     def index(self, row: np.ndarray) -> int:
         """The vocabulary index of the set of regions ``row`` (N,) bool marks."""
         key = np.packbits(row).tobytes()
@@ -114,10 +151,7 @@ class _Vocabulary:
         if i is not None:
             return i
         members = np.flatnonzero(row)
-        if len(members) == 1:
-            i = int(members[0])
-        else:
-            i = self._add_hull(members)
+        i = int(members[0]) if len(members) == 1 else self._add_hull(members)
         self.index_of[key] = i
         return i
 
@@ -143,44 +177,18 @@ class _Vocabulary:
             cut = (corners @ A.T - b[None, :]).max(axis=0)  # how far a corner lies outside
             keep = np.argsort(-cut)[: self.m - 2 * self.d]
             A, b = np.vstack([box_A, A[keep]]), np.r_[box_b, b[keep]]
-        self.A.append(A)
-        self.b.append(b)
-        self.lo.append(lo)
-        self.hi.append(hi)
-        self.verts.append(np.array(list(itertools.product(*zip(lo, hi, strict=True)))))
-        return len(self.A) - 1
+        return self._put(A, b, np.array(list(itertools.product(*zip(lo, hi, strict=True)))))
+
+    def polytope(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, b)`` of entry ``i`` (its padding rows ``0·p <= 1`` included)."""
+        return self.fA[i], self.fb[i]
 
     def data(self, base_data, st):
-        """The solver data of the current vocabulary (rebuilt only when it grew)."""
+        """The solver data of the current vocabulary (device arrays, rebuilt when it grew)."""
         from jaxlns.qp.batched.prepare import with_regions
 
-        n = len(self.A)
-        if self._data is not None and n == self._built_n:
-            return self._data
-        while n > self.capacity:
-            self.capacity *= 2
-        C, m, d = self.capacity, self.m, self.d
-        V = max(len(v) for v in self.verts)
-        fA = np.zeros((C, m, d))
-        fb = np.ones((C, m))
-        vv = np.zeros((C, V, d))
-        for i in range(C):
-            j = i if i < n else 0
-            k = len(self.b[j])
-            fA[i, :k] = self.A[j]
-            fb[i, :k] = self.b[j]
-            v = self.verts[j]
-            vv[i, : len(v)] = v
-            vv[i, len(v):] = v[-1]
-        lo = np.array([self.lo[i if i < n else 0] for i in range(C)])
-        hi = np.array([self.hi[i if i < n else 0] for i in range(C)])
-        # hulls: disjoint only when their boxes are; the regions keep their exact overlaps
-        ov = np.all((lo[:, None] <= hi[None, :] + self.slack)
-                    & (lo[None, :] <= hi[:, None] + self.slack), axis=-1)
-        N = self.N
-        ov[:N, :N] = self.base_overlap
-        self._data = with_regions(base_data, st, fA, fb, vv, ov)
-        self._built_n = n
+        if self._data is None:
+            self._data = with_regions(base_data, st, self.fA, self.fb, self.vv, self.ov)
         return self._data
 
 
@@ -298,7 +306,8 @@ class _Search:
         V = self.vocab
         g = TimeGraph(tuple(np.array([int(a)]) for a in row),
                       tuple(np.zeros((1, 2), np.int64) for _ in range(K - 1)))
-        polys = Polytopes(tuple(V.A), tuple(V.b), np.array(V.lo), np.array(V.hi))
+        n = len(V)
+        polys = Polytopes(tuple(V.fA[:n]), tuple(V.fb[:n]), V.lo[:n].copy(), V.hi[:n].copy())
         rel = relax(self.problem, g, polytopes=polys)
         self.bounds_by_clarabel += 1
         return rel.lower_bound, (rel.objective if rel.status == "optimal" else None)
