@@ -10,7 +10,12 @@ within 5% of the best known.
 
     python bench/planners.py [--families average hard] [--T 100] [--seeds 0 1]
                              [--time-limit 30] [--miqp-time 300] [--part all|methods|miqp|none]
-                             [--tag TAG] [--quick]
+                             [--tag TAG] [--quick] [--workers N] [--ray [ADDRESS]]
+
+``--workers N`` / ``--ray``: the solves of the grid run side by side (jaxlns.batch.run_tasks),
+each timed while the others share the machine; the warm latency is then measured here,
+beside the workers, after the shape is loaded from the compilation cache. The published
+tables run one solve at a time (``--workers 1``, the default).
 
 Each part of each cell (the jaxlns methods; the MIQP) is saved under
 bench/results/planners_cells/ as it finishes, so a long grid resumes where it stopped and the
@@ -31,7 +36,9 @@ from pathlib import Path
 import numpy as np
 
 import jaxlns
+from jaxlns.batch import Task, compilation_cache_env, run_tasks
 from jaxlns.envs import generate
+from jaxlns.lns.compilation import wait_compiled
 from jaxlns.plot import plot_problem, save_figure
 
 HERE = Path(__file__).parent
@@ -56,23 +63,27 @@ def _row(plan, history_key):
                 history=plan.stats.get(history_key, []))
 
 
-def run_part(p, part, args):
-    """One part of a cell: ``methods`` (the jaxlns planners, then the warm latency of
-    batched-lns) or ``miqp`` (SCIP alone). Returns ``{method: row}`` and ``{method: plan}``."""
-    rows, plans = {}, {}
+def part_tasks(p, part, args):
+    """The solves of one part of a cell: ``methods`` (the jaxlns planners) or ``miqp`` (SCIP
+    alone)."""
     if part == "miqp":
-        m = jaxlns.solve(p, method="miqp", time_limit=args.miqp_time)
-        rows["miqp"], plans["miqp"] = _row(m, "incumbents"), m
-        print(f"  {'miqp':12s} {m.status:11s} {m.objective} {m.runtime_s:.1f} s", flush=True)
-        return rows, plans
-    for method in METHODS:
-        pl = jaxlns.solve(p, method=method, time_limit=args.time_limit, seed=0)
-        rows[method], plans[method] = _row(pl, "history"), pl
-        print(f"  {method:12s} {pl.status:11s} {pl.objective} {pl.runtime_s:.1f} s", flush=True)
-    # The warm latency needs the best known, which needs the MIQP; keep the raw run here and
-    # score it when the cell is merged.
-    rows["batched-lns"]["warm"] = warm_latency(p)
-    return rows, plans
+        return [Task(p, "miqp", args.miqp_time)]
+    return [Task(p, method, args.time_limit, seed=0) for method in METHODS]
+
+
+def finish_part(p, part, plans):
+    """Rows of one part from its plans; for ``methods``, then the warm latency of
+    batched-lns. Returns ``{method: row}`` and ``{method: plan}``."""
+    names = ["miqp"] if part == "miqp" else list(METHODS)
+    rows = {}
+    for name, pl in zip(names, plans):
+        rows[name] = _row(pl, "incumbents" if name == "miqp" else "history")
+        print(f"  {name:12s} {pl.status:11s} {pl.objective} {pl.runtime_s:.1f} s", flush=True)
+    if part == "methods":
+        # The warm latency needs the best known, which needs the MIQP; keep the raw run here
+        # and score it when the cell is merged.
+        rows["batched-lns"]["warm"] = warm_latency(p)
+    return rows, dict(zip(names, plans))
 
 
 def merge(rows):
@@ -92,6 +103,7 @@ def merge(rows):
 def warm_latency(p):
     """A further solve of the same problem (its shape compiled): its history, scored against
     the best known once the cell is complete (the time to a plan within 5% of it)."""
+    wait_compiled(p)  # here already, unless the first solve ran in a worker process
     t0 = time.perf_counter()
     pl = jaxlns.solve(p, method="batched-lns", time_limit=30.0, certify=False)
     return dict(total_s=time.perf_counter() - t0, objective=pl.objective,
@@ -114,23 +126,40 @@ def cell_file(cells, name, T, what):
 
 def run_cells(cells, parts, args):
     """Runs every missing part of every cell; each part is saved as it finishes, so an
-    interrupted run resumes where it stopped (``--force`` reruns)."""
+    interrupted run resumes where it stopped (``--force`` reruns). The solves run on
+    ``--workers`` processes or ``--ray`` (jaxlns.batch.run_tasks)."""
     folder = cells_dir(args.tag)
     folder.mkdir(parents=True, exist_ok=True)
+    todo = []  # (problem, T, part) not saved yet
     for fam, T, seed in cells:
         p = generate(fam, seed, T=T)
-        for part in parts:
-            f = cell_file(folder, p.name, T, part)
-            if f.exists() and not args.force:
-                continue
-            print(f"{p.name} T={T} ({p.n_regions} regions): {part}", flush=True)
-            rows, plans = run_part(p, part, args)
-            for method, pl in plans.items():
-                if pl.x is not None:
-                    pl.save(cell_file(folder, p.name, T, f"{method}.plan"))
-            meta = dict(time_limit_s=args.time_limit, miqp_time_s=args.miqp_time,
-                        date=time.strftime("%Y-%m-%d %H:%M"), machine=MACHINE)
-            f.write_text(json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
+        todo += [(p, T, part) for part in parts
+                 if args.force or not cell_file(folder, p.name, T, part).exists()]
+    tasks, owner = [], []  # the solves, and the part each belongs to
+    for j, (p, _, part) in enumerate(todo):
+        for task in part_tasks(p, part, args):
+            tasks.append(task)
+            owner.append(j)
+    got: dict[int, dict[int, object]] = {}
+
+    def save_part(i, plan):
+        j = owner[i]
+        got.setdefault(j, {})[i] = plan
+        if len(got[j]) < owner.count(j):
+            return
+        p, T, part = todo[j]
+        print(f"{p.name} T={T} ({p.n_regions} regions): {part}", flush=True)
+        rows, plans = finish_part(p, part, [got[j][k] for k in sorted(got[j])])
+        for method, pl in plans.items():
+            if pl.x is not None:
+                pl.save(cell_file(folder, p.name, T, f"{method}.plan"))
+        meta = dict(time_limit_s=args.time_limit, miqp_time_s=args.miqp_time,
+                    date=time.strftime("%Y-%m-%d %H:%M"), machine=MACHINE,
+                    workers=args.workers, ray=args.ray)
+        cell_file(folder, p.name, T, part).write_text(
+            json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
+
+    run_tasks(tasks, workers=args.workers, ray=args.ray, on_result=save_part)
 
 
 def collect(cells, tag):
@@ -238,11 +267,19 @@ def main():
     ap.add_argument("--tag", default="", help="suffix of the result files (planners_TAG.*)")
     ap.add_argument("--quick", action="store_true", help="simple+average, T=50, 1 seed, "
                     "10 s per method, MIQP 60 s")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes for the solves "
+                    "(default 1: one after another, each timed alone)")
+    ap.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
+                    help="the solves as Ray tasks (one CPU each) on the cluster at ADDRESS; "
+                    "alone: a local Ray instance")
     args = ap.parse_args()
     if args.quick:
         args.families, args.T, args.seeds = ["simple", "average"], [50], [0]
         args.time_limit, args.miqp_time = 10.0, 60.0
     OUT.mkdir(exist_ok=True)
+    if args.workers != 1 or args.ray:  # the workers and the warm latency share one cache
+        for k, v in compilation_cache_env().items():
+            os.environ.setdefault(k, v)
     cells = [(fam, T, seed) for fam in args.families for T in args.T for seed in args.seeds]
     parts = {"all": ["methods", "miqp"], "methods": ["methods"], "miqp": ["miqp"],
              "none": []}[args.part]

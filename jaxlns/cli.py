@@ -104,6 +104,31 @@ def _say(args, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def _add_pool_options(parser: argparse.ArgumentParser, what: str, workers: int | None,
+                      note: str = "") -> None:
+    """--workers and --ray: where ``what`` runs (:func:`jaxlns.batch.run_tasks`)."""
+    default = "one per core" if workers is None else workers
+    parser.add_argument("--workers", type=_int("--workers", 1), default=workers,
+                        help=f"worker processes for {what} (default {default}; 1: in this "
+                        f"process{note}); with --ray alone, the CPUs of the local Ray instance")
+    parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                        help=f"run {what} as Ray tasks (one CPU each) on the cluster at ADDRESS "
+                        "(e.g. auto, or HEAD:6379); --ray alone starts a local instance; "
+                        "needs pip install -e '.[ray]'")
+
+
+def _ray(args) -> str | bool | None:
+    """The ``ray`` argument of :func:`jaxlns.batch.run_tasks` from --ray; bad input when Ray
+    is not installed."""
+    from jaxlns.batch import ray_available
+
+    if args.ray is None:
+        return None
+    if not ray_available():
+        raise BadInput("--ray: Ray is not installed: pip install -e '.[ray]'")
+    return args.ray or True
+
+
 # ---------------------------------------------------------------------------------------------
 # commands
 # ---------------------------------------------------------------------------------------------
@@ -318,6 +343,7 @@ def cmd_train(args) -> int:
         raise BadInput(f"{args.init}: --init: no such checkpoint")
     if args.windows > args.T - 1:
         raise BadInput(f"--windows: at most T-1 = {args.T - 1} windows, got {args.windows}")
+    ray = _ray(args)
     from jaxlns.plot import plot_learning_curves, save_figure
     from jaxlns.rl.common import TrainConfig
     from jaxlns.rl.networks import NetConfig
@@ -342,7 +368,7 @@ def cmd_train(args) -> int:
                     seeds=args.seeds, out=out, init_from=args.init,
                     expert_time=args.expert_time, progress=_progress_enabled(args),
                     checkpoint_every_s=args.checkpoint_every,
-                    log=lambda m: _say(args, m))
+                    log=lambda m: _say(args, m), workers=args.workers, ray=ray)
     except KeyboardInterrupt as e:
         kept = out.exists()
         part = getattr(e, "result", None)
@@ -390,7 +416,7 @@ def cmd_experiment(args) -> int:
 
     out = _out_dir(args.out)
     doc = run_report(out, quick=args.quick, progress=_progress_enabled(args),
-                     log=lambda m: _say(args, m))
+                     log=lambda m: _say(args, m), workers=args.workers, ray=_ray(args))
     print(f"wrote {out / 'report.md'} ({len(doc['tables'])} tables, {len(doc['figures'])} "
           f"figures) in {doc['seconds']:.0f} s")
     return EXIT_OK
@@ -416,9 +442,8 @@ def cmd_batch(args) -> int:
         raise BadInput(f"--options: not valid JSON ({e})") from None
     if not isinstance(options, dict):
         raise BadInput('--options: must be a JSON object, e.g. \'{"certify": false}\'')
-    if args.ray is not None and not B.ray_available():
-        raise BadInput("--ray: Ray is not installed: pip install -e '.[ray]'")
-    if args.gpus_per_task and args.ray is None:
+    ray = _ray(args)
+    if args.gpus_per_task and ray is None:
         raise BadInput("--gpus-per-task: GPUs are given to Ray tasks; add --ray")
     if args.policy and not Path(args.policy).exists():
         raise BadInput(f"{args.policy}: --policy: no such checkpoint")
@@ -437,8 +462,7 @@ def cmd_batch(args) -> int:
         if args.ray is not None else f"{args.workers or 'one per core'} worker process(es)"
     _say(args, f"batch: {len(entries)} problems on {where} -> {out}")
     try:
-        rep = B.run_directory(entries, out, workers=args.workers,
-                              ray=None if args.ray is None else (args.ray or True),
+        rep = B.run_directory(entries, out, workers=args.workers, ray=ray,
                               retries=args.retries, gpus_per_task=args.gpus_per_task,
                               progress=_progress_enabled(args))
     except B.BatchInputError as e:
@@ -597,6 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(e.g. an imitation policy, then PPO)")
     t.add_argument("--expert-time", type=_positive_float("--expert-time"), default=2.0,
                    help="imitation: batched-lns seconds per training problem (default 2)")
+    _add_pool_options(t, "imitation's batched-lns experts", 1)
     t.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"),
                    default=30.0, help="seconds between checkpoints (default 30)")
     t.add_argument("--curve", default=None, help="learning-curve PNG (default: --out with .png)")
@@ -614,6 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "the report is written, 2 on bad input, 130 when interrupted.")
     e.add_argument("name", choices=("report",), help="which experiment (report)")
     e.add_argument("--quick", action="store_true", help="small budgets (T=30, short limits)")
+    _add_pool_options(e, "the four method solves of each environment", 1,
+                      note=", one after another; side by side they share the cores their "
+                      "runtimes are measured on")
     e.add_argument("--quiet", action="store_true", help="no progress output")
     e.add_argument("--out", required=True, help="directory to write (created if missing)")
     e.set_defaults(func=cmd_experiment)
@@ -646,12 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--policy", default=None, help="policy checkpoint for --method policy")
     bt.add_argument("--options", default=None, help="the method's options as a JSON object, "
                     "for every problem, e.g. '{\"certify\": false}'")
-    bt.add_argument("--workers", type=_int("--workers", 1), default=None,
-                    help="worker processes (default: one per core; 1: solve in this "
-                    "process); with --ray alone, the CPUs of the local Ray instance")
-    bt.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                    help="run every solve as a Ray task (one CPU each) on the cluster at "
-                    "ADDRESS (e.g. auto, or HEAD:6379); --ray alone starts a local instance")
+    _add_pool_options(bt, "the solves", None)
     bt.add_argument("--gpus-per-task", type=_positive_float("--gpus-per-task"), default=0.0,
                     help="with --ray: GPUs each task asks for (a fraction shares one)")
     bt.add_argument("--retries", type=_int("--retries", 0), default=2,

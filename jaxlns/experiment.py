@@ -54,11 +54,16 @@ QUICK = Budget(T=30, miqp_time=10.0, lns_time=4.0, rl_T=30, rl_problems=4, rl_ep
 
 
 def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
-               log: Callable[[str], None] = print, budget: Budget | None = None) -> dict:
+               log: Callable[[str], None] = print, budget: Budget | None = None,
+               workers: int = 1, ray: str | bool | None = None) -> dict:
     """Run every experiment, write ``report.md``, ``report.json`` and the figures into
-    ``out_dir``; returns the JSON document. ``budget`` overrides FULL / QUICK."""
+    ``out_dir``; returns the JSON document. ``budget`` overrides FULL / QUICK. ``workers`` /
+    ``ray``: where the four method solves of each environment (MIQP, GAR LNS, random-lns,
+    batched-lns) run (:func:`jaxlns.batch.run_tasks`); beside each other they share the
+    cores, which their runtimes then show (1, the default: one after another, here)."""
     import jaxlns
     from jaxlns import plot
+    from jaxlns.batch import Task, run_tasks
     from jaxlns.envs import generate
     from jaxlns.problem import box, make_problem
     from jaxlns.rl.common import TrainConfig
@@ -115,14 +120,15 @@ def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
                                  train_s=train_s, plan_s=plan_s, runtime_s=train_s + plan_s))
                 plans[name] = plan
 
-            add("MIQP (SCIP)", jaxlns.solve(p, "miqp", time_limit=cfg.miqp_time))
-            done(f"{fam}: MIQP")
-            add("GAR LNS", jaxlns.solve(p, "gar-lns", time_limit=cfg.lns_time))
-            done(f"{fam}: GAR LNS")
-            add("random-lns", jaxlns.solve(p, "random-lns", time_limit=cfg.lns_time))
-            done(f"{fam}: random-lns")
-            add("batched-lns", jaxlns.solve(p, "batched-lns", time_limit=cfg.lns_time))
-            done(f"{fam}: batched-lns")
+            solves = {"MIQP (SCIP)": ("miqp", cfg.miqp_time, "MIQP"),
+                      "GAR LNS": ("gar-lns", cfg.lns_time, "GAR LNS"),
+                      "random-lns": ("random-lns", cfg.lns_time, "random-lns"),
+                      "batched-lns": ("batched-lns", cfg.lns_time, "batched-lns")}
+            steps_of = [f"{fam}: {step}" for _, _, step in solves.values()]
+            got = run_tasks([Task(p, m, t) for m, t, _ in solves.values()], workers=workers,
+                            ray=ray, on_result=lambda i, _, s=steps_of: done(s[i]))
+            for name, plan in zip(solves, got):
+                add(name, plan)
             ck = {}
             for algo, iters in (("trpo", (cfg.trpo_iters,)), ("ppo", cfg.ppo_iters)):
                 snaps = {k: out / f"policy_{fam}_{algo}{k}.ckpt" for k in iters}

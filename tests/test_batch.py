@@ -8,6 +8,7 @@ solve that sleeps), keep the file fast."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import signal
@@ -306,6 +307,13 @@ def test_unwritable_out_and_missing_ray_are_bad_input(tmp_path, capsys, problems
                       ("/proc/jaxlns-batch", "is not writable")):
         code, _, err = run(capsys, "batch", problems[0], "--out", out)
         assert code == 2 and err.count("\n") == 1 and says in err, err
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    with open(busy / ".batch.lock", "a") as held:  # another batch writes there
+        fcntl.flock(held, fcntl.LOCK_EX)
+        code, _, err = run(capsys, "batch", problems[0], "--out", busy)
+    assert code == 2 and "another jaxlns batch is writing this folder" in err, err
+    assert sorted(f.name for f in busy.iterdir()) == [".batch.lock"]
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     code, _, err = run(capsys, "batch", problems[0], "--ray", "--out", tmp_path / "out")
     assert code == 2 and err.count("\n") == 1 and "pip install -e '.[ray]'" in err, err

@@ -181,6 +181,8 @@ def train(
     checkpoint_every_s: float = 30.0,
     snapshots: dict | None = None,
     log: Callable[[str], None] | None = None,
+    workers: int = 1,
+    ray: str | bool | None = None,
 ) -> TrainResult:
     """Train ``seeds`` policies at once on ``problems`` training problems of ``family`` for
     ``steps`` iterations or ``time_limit`` seconds (whichever comes first; one of them is
@@ -192,7 +194,9 @@ def train(
     (SPEC §1; a policy serves problems of its own mode). Iterations run
     ``cfg.iters_per_chunk`` at a time, or one at a time when ``steps`` is not a multiple of
     it, so ``steps`` is exact. The KeyboardInterrupt re-raised carries the
-    :class:`TrainResult` so far as its ``result`` attribute (None before the first chunk)."""
+    :class:`TrainResult` so far as its ``result`` attribute (None before the first chunk).
+    ``workers`` / ``ray``: where imitation's batched-lns experts are solved
+    (:func:`jaxlns.batch.run_many`; 1, the default: one after another, here)."""
     if steps is None and time_limit is None:
         raise ValueError("give steps or time_limit")
     if steps is not None and steps < 1:
@@ -206,12 +210,12 @@ def train(
     c_star, best_a = quick_best(ecfg, env, probs, seed=seed)
     expert = np.zeros((len(probs), windows), np.int32)
     if cfg.algo == "imitation":
-        import jaxlns
+        from jaxlns.batch import run_many
 
         say(f"imitation: batched-lns experts, {expert_time:g} s per training problem")
-        for i, p in enumerate(probs):
-            plan = jaxlns.solve(p, "batched-lns", time_limit=expert_time, seed=seed,
-                                certify=False)
+        plans = run_many(probs, "batched-lns", time_limit=expert_time, seed=seed,
+                         options={"certify": False}, workers=workers, ray=ray)
+        for i, plan in enumerate(plans):
             a = best_a[i]
             if plan.objective is not None and plan.objective < c_star[i]:
                 c_star[i], a = plan.objective, np.asarray(plan.regions)
