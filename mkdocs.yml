@@ -17,6 +17,7 @@ nav:
   - The MIQP: miqp.md
   - Bounds and proofs: bounds.md
   - Learned policies: policies.md
+  - Many problems at once: batch.md
   - Reliability: reliability.md
   - Testing: testing.md
   - Reproducing the report: reproducing.md
