@@ -20,7 +20,9 @@ finished by then.
 Workers share JAX's persistent compilation cache (:func:`compilation_cache_env`): a shape one
 worker compiled is loaded, not compiled again, by the others. A worker keeps the shapes it
 compiled for its later tasks (the pool does not recycle workers: ``max_tasks_per_child`` would
-trade that for a cache load per task).
+trade that for a cache load per task). The pool's workers are stopped as soon as the last task
+is done: a compilation still running in one then is dropped (the next run compiles that shape
+again), as a ``jaxlns solve`` that exits drops it.
 
 :func:`run_directory` is ``jaxlns batch``: problem files in, one ``jaxlns.result/1`` file per
 problem and ``summary.jsonl`` out, resumable; :func:`read_manifest` reads its manifest. JAX
@@ -290,10 +292,11 @@ def _run_pool(tasks: Sequence[Task], n: int, retries: int,
                 else:
                     suspects.add(i)
                     pending.appendleft(i)
-    except BaseException:  # Ctrl-C, or on_result failed: stop every worker now
-        _kill_workers(pool)
-        raise
     finally:
+        # every task is done (or Ctrl-C, or on_result failed): stop the workers now. A worker
+        # left to exit by itself would wait for a compilation still running in it (minutes
+        # on a loaded machine); it is dropped, as ``jaxlns solve`` drops one when it exits
+        _kill_workers(pool)
         pool.shutdown(wait=True, cancel_futures=True)
 
 
