@@ -94,7 +94,7 @@ def main():
               flush=True)
         results.append(res)
     meta = dict(machine=machine(), date=time.strftime("%Y-%m-%d"),
-                command="python bench/batch.py " + " ".join(sys.argv[1:]),
+                command=" ".join(["python bench/batch.py", *sys.argv[1:]]),
                 method=args.method, time_limit_s=args.time_limit,
                 cache="fresh and empty per configuration")
     OUT.mkdir(exist_ok=True)

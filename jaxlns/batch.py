@@ -60,9 +60,11 @@ class BatchInputError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Task:
     """One solve: ``jaxlns.solve(problem, method, time_limit, seed, regions, policy,
-    **options)``."""
+    **options)``. :func:`run_tasks` takes a :class:`~jaxlns.problem.Problem`; a batch's task
+    (:func:`read_manifest`, :func:`run_directory`) names the problem's file, read when the
+    batch runs."""
 
-    problem: Problem
+    problem: Problem | str
     method: str
     time_limit: float = 60.0
     seed: int = 0
@@ -389,30 +391,16 @@ def _run_ray(tasks: Sequence[Task], address: str | bool, workers: int | None, re
 # ---------------------------------------------------------------------------------------------
 # jaxlns batch: a folder of results
 # ---------------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Entry:
-    """One problem of a batch: its file and how to solve it (a manifest line, or a problem
-    file named on the command line with the batch's settings)."""
-
-    problem: str
-    method: str
-    time_limit: float = 60.0
-    seed: int = 0
-    regions: tuple[int, ...] | None = None
-    policy: str | None = None
-    options: dict = dataclasses.field(default_factory=dict)
-
-
 #: what a manifest line may hold besides "problem"
 LINE_KEYS = ("method", "time_limit", "seed", "regions", "policy", "options")
 
 
-def read_manifest(path: str | Path, defaults: Entry) -> list[Entry]:
-    """The entries of a manifest: one JSON object per line (blank lines skipped) with
-    ``"problem"`` (a path, relative to the manifest's folder) and optionally ``"method"``,
-    ``"time_limit"``, ``"seed"``, ``"regions"``, ``"policy"`` (a path, relative likewise) and
-    ``"options"`` (merged over ``defaults.options``); what a line leaves out comes from
-    ``defaults``. A bad line raises :class:`BatchInputError` naming it."""
+def read_manifest(path: str | Path, defaults: Task) -> list[Task]:
+    """The tasks of a manifest, each naming its problem file. One JSON object per line (blank
+    lines skipped) with ``"problem"`` (a path, relative to the manifest's folder) and
+    optionally ``"method"``, ``"time_limit"``, ``"seed"``, ``"regions"``, ``"policy"`` (a path,
+    relative likewise) and ``"options"`` (merged over ``defaults.options``); what a line leaves
+    out comes from ``defaults``. A bad line raises :class:`BatchInputError` naming it."""
     from jaxlns.solve import METHODS
 
     path = Path(path)
@@ -468,7 +456,7 @@ def read_manifest(path: str | Path, defaults: Entry) -> list[Entry]:
             raise bad("options", "must be a JSON object of the method's options")
         if "policy" in d:
             policy = str(here / policy)
-        out.append(Entry(str(here / d["problem"]), method, float(limit), seed, regions, policy,
+        out.append(Task(str(here / d["problem"]), method, float(limit), seed, regions, policy,
                          {**defaults.options, **options}))
     return out
 
@@ -523,7 +511,7 @@ def _finished(path: Path, label: str, method: str, problem: Problem) -> Plan | N
     return plan
 
 
-def summary_line(entry: Entry, label: str | None, file: str | None, plan: Plan | None,
+def summary_line(entry: Task, label: str | None, file: str | None, plan: Plan | None,
                  error: str | None = None, skipped: bool = False) -> dict:
     """One line of ``summary.jsonl``."""
     if plan is not None and plan.status == "error":
@@ -579,16 +567,16 @@ def _remove_partial(out: Path) -> None:
                 pass
 
 
-def run_directory(entries: Sequence[Entry], out: str | Path, *, workers: int | None = None,
+def run_directory(entries: Sequence[Task], out: str | Path, *, workers: int | None = None,
                   ray: str | bool | None = None, retries: int = RETRIES,
                   gpus_per_task: float = 0.0, progress: bool = False) -> BatchReport:
-    """``jaxlns batch``: solve every entry into ``out`` (created if missing), one
-    ``<label>.result.json`` per problem (:func:`result_names`) and ``summary.jsonl``, both
-    written atomically. Entries whose result file holds a complete answer for the same
-    method are skipped (resumed); missing, ``"error"`` or unreadable ones are solved again.
-    An entry whose problem file is bad input, or whose solve raises, is recorded with its
-    error and the batch goes on. On KeyboardInterrupt the summary of what is finished is
-    written, then it is raised again."""
+    """``jaxlns batch``: solve every task (its problem a file) into ``out`` (created if
+    missing): one ``<label>.result.json`` per problem (:func:`result_names`) and
+    ``summary.jsonl``, both written atomically. A task whose result file holds a complete
+    answer for the same method is skipped (resumed); missing, ``"error"`` or unreadable ones
+    are solved again. A task whose problem file is bad input, or whose solve raises, is
+    recorded with its error and the batch goes on. On KeyboardInterrupt the summary of what is
+    finished is written, then it is raised again."""
     from jaxlns.io import atomic_write_text
     from jaxlns.problem import ProblemError, load_problem
 
@@ -634,9 +622,7 @@ def run_directory(entries: Sequence[Entry], out: str | Path, *, workers: int | N
             lines[k] = summary_line(entries[k], labels[k], names[k], plan)
             write_summary()
 
-        tasks = [Task(problems[k], entries[k].method, entries[k].time_limit, entries[k].seed,
-                      entries[k].regions, entries[k].policy, dict(entries[k].options))
-                 for k in todo]
+        tasks = [dataclasses.replace(entries[k], problem=problems[k]) for k in todo]
         try:
             run_tasks(tasks, workers=workers, ray=ray, retries=retries,
                       gpus_per_task=gpus_per_task, progress=progress, on_result=finished)

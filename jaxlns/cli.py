@@ -450,7 +450,7 @@ def cmd_batch(args) -> int:
     if method == "policy" and not args.policy and not args.manifest:
         raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
     out = _out_dir(args.out)
-    defaults = B.Entry("", method, args.time_limit, args.seed, None, args.policy, options)
+    defaults = B.Task("", method, args.time_limit, args.seed, None, args.policy, options)
     try:
         entries = B.read_manifest(args.manifest, defaults) if args.manifest else \
             [dataclasses.replace(defaults, problem=f) for f in args.problems]
