@@ -79,8 +79,8 @@ def cell(fam: str, seed: int, T: int, args, grid: dict, old: dict | None = None)
                         lower_bound=plan.lower_bound, runtime_s=plan.runtime_s,
                         **{k: plan.stats.get(k) for k in (
                             "nodes", "open_nodes", "batches", "vocabulary",
-                            "bounds_by_clarabel", "incumbent_s", "first_batch_s", "improved",
-                            "stopped_by_time_limit")}))
+                            "bounds_by_clarabel", "incumbent_s", "compile_s", "compile_wait_s",
+                            "improved", "stopped_by_time_limit")}))
     for key in ("bound", "scip_same_time", "scip_300", "bnb"):
         r = row[key]
         if r is not None:
@@ -91,8 +91,9 @@ def cell(fam: str, seed: int, T: int, args, grid: dict, old: dict | None = None)
 
 def table(rows: list[dict]) -> str:
     out = ["| problem | T | best known | bound (s) | gap | SCIP, same time: gap | SCIP 300 s: "
-           "gap (proof here) | bnb: status, gap | bnb: time (s), nodes (first batch s) |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "gap (proof here) | bnb: status, gap | bnb: time (s), nodes | of which waiting for "
+           "the compilation (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
 
     def pct(g):
         return "—" if g is None else f"{100 * g:.1f}%"
@@ -106,8 +107,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['problem']} | {r['T']} | {r['best_known']:.5g} | "
             f"{r['bound']['lower_bound']:.4g} ({r['bound']['runtime_s']:.2f}) | "
             f"{pct(r['bound']['gap'])} | {pct(r['scip_same_time']['gap'])} | {s3s} | "
-            f"{bn['status']}, {pct(bn['gap'])} | {bn['runtime_s']:.1f}, {bn['nodes']} "
-            f"({bn['first_batch_s']}) |")
+            f"{bn['status']}, {pct(bn['gap'])} | {bn['runtime_s']:.1f}, {bn['nodes']} | "
+            f"{bn['compile_wait_s']:.1f} |")
     return "\n".join(out)
 
 
@@ -147,7 +148,7 @@ def main() -> None:
     ap.add_argument("--bnb-time", type=float, default=300.0)
     ap.add_argument("--tag", default="")
     ap.add_argument("--redo-bnb", action="store_true",
-                    help="recompute the bound and bnb of saved rows, keeping their SCIP runs")
+                    help="recompute the bound and bnb of every saved row, keeping its SCIP runs")
     args = ap.parse_args()
     cells = OUT / "certify_cells"
     cells.mkdir(parents=True, exist_ok=True)
@@ -158,12 +159,11 @@ def main() -> None:
             for seed in args.seeds:
                 f = cells / f"{fam}-s{seed}-T{T}.json"
                 old = json.loads(f.read_text()) if f.exists() else None
-                if old is not None and not (args.redo_bnb and not old.get("redone")):
+                if old is not None and not args.redo_bnb:
                     rows.append(old)
                     continue
                 t0 = time.perf_counter()
                 row = cell(fam, seed, T, args, grid, old)
-                row["redone"] = old is not None or args.redo_bnb
                 f.write_text(json.dumps(row, indent=1))
                 rows.append(row)
                 print(f"{fam}-s{seed} T={T}: bnb {row['bnb']['status']} in "

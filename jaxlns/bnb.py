@@ -221,7 +221,7 @@ class _Search:
         self.fb = np.asarray(pa.facets_b)
         self.bounds_by_clarabel = 0
         self.batches = 0
-        self.first_batch_s = 0.0
+        self.compile_s = 0.0  # the node solver's first call: its compilation on a new shape
 
     # -- masks --------------------------------------------------------------------------------
     def propagate(self, m: np.ndarray) -> np.ndarray:
@@ -276,10 +276,12 @@ class _Search:
         rows = np.zeros((1, self.K), np.int32)
 
         def work():
+            t = time.perf_counter()
             try:
                 self.run(rows)
                 self.batches -= 1
             finally:
+                self.compile_s = time.perf_counter() - t
                 done.set()
 
         threading.Thread(target=work, daemon=False).start()
@@ -359,7 +361,9 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         if inc.status in ("optimal", "feasible") and check_plan(problem, inc).valid:
             best = inc
     t_inc = time.perf_counter() - t0
+    t_wait = time.perf_counter()
     ready.wait()
+    t_wait = time.perf_counter() - t_wait  # the compilation outlasting the first incumbent
     U = best.objective if best is not None else np.inf
     # 2. the search
     K, N = S.K, S.N
@@ -432,9 +436,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.lns.common import Progress
 
     progress = Progress(req.progress, "bnb", req.time_limit)
-    t_first = time.perf_counter()
     bound_children([S.root], [0], [-np.inf])
-    S.first_batch_s = time.perf_counter() - t_first  # compilation included on a new shape
     while heap:
         if time.perf_counter() >= deadline or (opts.max_nodes is not None
                                                and nodes >= opts.max_nodes):
@@ -472,23 +474,24 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     lower = min(open_min, pruned_min)
     if best is None:
         status = "infeasible" if not heap and not stopped and np.isinf(lower) else "no_solution"
-        stats = _stats(S, nodes, improved, t_inc, heap, stopped, opts)
+        stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)
         return Plan("", "bnb", status, None, None if np.isinf(lower) else float(lower),
                     stats=stats)
     lower = min(lower, U)
     proven = not heap and not stopped and gap_proven(U, lower, tol)
-    stats = _stats(S, nodes, improved, t_inc, heap, stopped, opts)
+    stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)
     stats.update(gap=relative_gap(U, lower), mip_gap_target=tol,
                  incumbent=("batched-lns" if improved == 0 else "bnb"))
     return best.replace(method="bnb", status="optimal" if proven else "feasible",
                         lower_bound=float(lower), stats=dict(best.stats or {}, **stats))
 
 
-def _stats(S: _Search, nodes: int, improved: int, t_inc: float, heap, stopped: bool,
-           opts: BnBOptions) -> dict:
+def _stats(S: _Search, nodes: int, improved: int, t_inc: float, t_wait: float, heap,
+           stopped: bool, opts: BnBOptions) -> dict:
     return {"nodes": int(nodes), "open_nodes": len(heap), "batches": S.batches,
             "vocabulary": len(S.vocab), "bounds_by_clarabel": S.bounds_by_clarabel,
-            "incumbent_s": round(t_inc, 3), "first_batch_s": round(S.first_batch_s, 3),
+            "incumbent_s": round(t_inc, 3), "compile_s": round(S.compile_s, 3),
+            "compile_wait_s": round(t_wait, 3),
             "improved": int(improved),
             "stopped_by_time_limit": bool(stopped), "batch": opts.batch}
 
