@@ -130,6 +130,10 @@ def figure(rows: list[dict], path: Path) -> None:
     ax.bar(x - w, gaps("bound"), w, label="relaxation bound (jaxlns bound)", color="#bbbbbb")
     ax.bar(x, gaps("scip_300"), w, label="SCIP, 300 s", color="#4477aa")
     ax.bar(x + w, gaps("bnb"), w, label="bnb", color="#cc3311")
+    for off, key, color in ((0, "scip_300", "#4477aa"), (w, "bnb", "#cc3311")):
+        done = [i for i, g in enumerate(gaps(key)) if g <= 0.01]
+        ax.plot(x[done] + off, np.full(len(done), 2.5), "v", color=color, ms=5,
+                label=f"{'SCIP' if key == 'scip_300' else 'bnb'}: proven optimal")
     ax.set_xticks(x, names, rotation=70, ha="right", fontsize=7)
     ax.set_ylabel("gap to the best known plan (%)")
     ax.set_ylim(0, 105)
@@ -170,14 +174,26 @@ def main() -> None:
                       f"{row['bnb']['runtime_s']:.1f} s ({time.perf_counter() - t0:.0f} s)",
                       flush=True)
     tag = f"_{args.tag}" if args.tag else ""
-    proved = [r for r in rows if r.get("scip_proof") and r["scip_proof"]["status"] == "optimal"]
-    ratios = [r["scip_proof"]["runtime_s"] / r["bnb"]["runtime_s"] for r in proved
-              if r["bnb"]["status"] == "optimal"]
+    def med(xs):
+        return float(np.median(xs)) if xs else None
+
+    def optimal(r, key):
+        return r.get(key) is not None and r[key]["status"] == "optimal"
+
+    # SCIP's proofs timed in this run (same load as bnb), and in the grid's run
+    here = [r for r in rows if optimal(r, "scip_proof")]
+    grid_proved = [r for r in rows if optimal(r, "scip_300")]
     summary = dict(
-        scip_proved=len(proved),
-        bnb_proved_of_those=sum(r["bnb"]["status"] == "optimal" for r in proved),
-        bnb_proved=sum(r["bnb"]["status"] == "optimal" for r in rows),
-        median_speedup_vs_scip=float(np.median(ratios)) if ratios else None,
+        scip_proved_in_grid=len(grid_proved),
+        bnb_proved_of_those=sum(optimal(r, "bnb") for r in grid_proved),
+        scip_proved_here=len(here),
+        median_speedup_vs_scip_here=med([r["scip_proof"]["runtime_s"] / r["bnb"]["runtime_s"]
+                                         for r in here if optimal(r, "bnb")]),
+        median_speedup_vs_scip_grid=med([r["scip_300"]["runtime_s"] / r["bnb"]["runtime_s"]
+                                         for r in grid_proved if optimal(r, "bnb")]),
+        bnb_proved=sum(optimal(r, "bnb") for r in rows),
+        bnb_proved_where_scip_did_not=sum(optimal(r, "bnb") and not optimal(r, "scip_300")
+                                          for r in rows),
         bound_max_s=max(r["bound"]["runtime_s"] for r in rows),
     )
     meta = dict(machine=MACHINE, date=time.strftime("%Y-%m-%d"), bnb_time_s=args.bnb_time,
