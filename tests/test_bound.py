@@ -134,3 +134,16 @@ def test_cli_bound(tmp_path, instance, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.json" in err[0]
     assert not (tmp_path / "C.json").exists()
+
+
+@pytest.mark.parametrize("method,kw", [("qp", {}), ("random-lns", {"time_limit": 3.0})])
+def test_every_feasible_plan_carries_a_sound_bound(instance, method, kw):
+    """jaxlns.solve adds the relaxation's bound (where the time left allows) or the minimum
+    energy to a plan whose method has none: never above the proven optimum nor the objective."""
+    p = instance("simple4-T30")
+    plan = jaxlns.solve(p, method, **kw)
+    assert plan.status == "feasible"
+    assert plan.lower_bound is not None and plan.stats["lower_bound_source"] in (
+        "relaxation", "energy")
+    assert plan.lower_bound <= KNOWN_OPTIMA["simple4-T30"] * (1 + 1e-9) <= plan.objective
+    assert plan.gap is not None and 0 <= plan.gap < 1

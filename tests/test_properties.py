@@ -362,10 +362,11 @@ def test_same_seed_same_plan(method, kw, simple4):
     a, b = (json.loads(r.to_json()) for r in runs)
     for d in (a, b):
         d.pop("runtime_s")
+        # timings (every "*_s" key) and what depends on the wall clock: the history's times
+        # and the QPs Clarabel evaluated while JAX compiled
         d["stats"] = {k: v for k, v in d["stats"].items()
-                      if k not in ("history", "search_s", "solve_s",
-                                   # wall-clock dependent: Clarabel runs while JAX compiles
-                                   "qps_by_clarabel_while_compiling")}
+                      if not k.endswith("_s")
+                      and k not in ("history", "qps_by_clarabel_while_compiling")}
         for stage in d["stats"].get("stages", []):
             stage.pop("start_s")  # wall clock
     assert a == b
