@@ -12,6 +12,7 @@ theme:
 nav:
   - Home: index.md
   - The model: model.md
+  - Three dimensions: 3d.md
   - The planners: planners.md
   - The batched QP: batched-qp.md
   - The MIQP: miqp.md

@@ -11,6 +11,7 @@ within 5% of the best known.
     python bench/planners.py [--families average hard] [--T 100] [--seeds 0 1]
                              [--time-limit 30] [--miqp-time 300] [--part all|methods|miqp|none]
                              [--tag TAG] [--quick] [--workers N] [--ray [ADDRESS]]
+                             [--methods gar-lns batched-lns] [--warm-time S]
 
 ``--workers N`` / ``--ray``: the solves of the grid run side by side (jaxlns.batch.run_tasks),
 each timed while the others share the machine; the warm latency is then measured here,
@@ -68,21 +69,21 @@ def part_tasks(p, part, args):
     alone)."""
     if part == "miqp":
         return [Task(p, "miqp", args.miqp_time)]
-    return [Task(p, method, args.time_limit, seed=0) for method in METHODS]
+    return [Task(p, method, args.time_limit, seed=0) for method in args.methods]
 
 
-def finish_part(p, part, plans):
+def finish_part(p, part, plans, args):
     """Rows of one part from its plans; for ``methods``, then the warm latency of
     batched-lns. Returns ``{method: row}`` and ``{method: plan}``."""
-    names = ["miqp"] if part == "miqp" else list(METHODS)
+    names = ["miqp"] if part == "miqp" else list(args.methods)
     rows = {}
     for name, pl in zip(names, plans):
         rows[name] = _row(pl, "incumbents" if name == "miqp" else "history")
         print(f"  {name:12s} {pl.status:11s} {pl.objective} {pl.runtime_s:.1f} s", flush=True)
-    if part == "methods":
+    if part == "methods" and "batched-lns" in rows and args.warm_time > 0:
         # The warm latency needs the best known, which needs the MIQP; keep the raw run here
         # and score it when the cell is merged.
-        rows["batched-lns"]["warm"] = warm_latency(p)
+        rows["batched-lns"]["warm"] = warm_latency(p, args.warm_time)
     return rows, dict(zip(names, plans))
 
 
@@ -100,12 +101,13 @@ def merge(rows):
     return best
 
 
-def warm_latency(p):
-    """A further solve of the same problem (its shape compiled): its history, scored against
-    the best known once the cell is complete (the time to a plan within 5% of it)."""
+def warm_latency(p, limit=30.0):
+    """A further solve of the same problem (its shape compiled), for at most ``limit`` s: its
+    history, scored against the best known once the cell is complete (the time to a plan
+    within 5% of it)."""
     wait_compiled(p)  # here already, unless the first solve ran in a worker process
     t0 = time.perf_counter()
-    pl = jaxlns.solve(p, method="batched-lns", time_limit=30.0, certify=False)
+    pl = jaxlns.solve(p, method="batched-lns", time_limit=limit, certify=False)
     return dict(total_s=time.perf_counter() - t0, objective=pl.objective,
                 history=pl.stats.get("history", []))
 
@@ -149,20 +151,20 @@ def run_cells(cells, parts, args):
             return
         p, T, part = todo[j]
         print(f"{p.name} T={T} ({p.n_regions} regions): {part}", flush=True)
-        rows, plans = finish_part(p, part, [got[j][k] for k in sorted(got[j])])
+        rows, plans = finish_part(p, part, [got[j][k] for k in sorted(got[j])], args)
         for method, pl in plans.items():
             if pl.x is not None:
                 pl.save(cell_file(folder, p.name, T, f"{method}.plan"))
         meta = dict(time_limit_s=args.time_limit, miqp_time_s=args.miqp_time,
                     date=time.strftime("%Y-%m-%d %H:%M"), machine=MACHINE,
-                    workers=args.workers, ray=args.ray)
+                    workers=args.workers, ray=args.ray, load_avg=os.getloadavg())
         cell_file(folder, p.name, T, part).write_text(
             json.dumps(dict(meta=meta, rows=rows), indent=1, default=float))
 
     run_tasks(tasks, workers=args.workers, ray=args.ray, on_result=save_part)
 
 
-def collect(cells, tag):
+def collect(cells, tag, methods=METHODS):
     """Merges the saved parts of each cell; a cell lacking a part is reported as missing."""
     folder = cells_dir(tag)
     results, missing = [], []
@@ -185,7 +187,7 @@ def collect(cells, tag):
             r["warm_latency"] = score_warm(warm, best)
         results.append(r)
         plans, labels = [], []
-        for method in ("miqp",) + METHODS:
+        for method in ("miqp", *methods):
             f = cell_file(folder, p.name, T, f"{method}.plan")
             if f.exists():
                 plans.append(jaxlns.load_plan(f))
@@ -229,7 +231,7 @@ def report(results, missing, args):
     lines += ["", "Methods per cell: how often each found the best known (ratio <= 1.001) "
               "and its median ratio.", "", "| method | best known | median ratio |",
               "|---|---|---|"]
-    for name in ("miqp",) + METHODS:
+    for name in ("miqp", *args.methods):
         ratios = [r["methods"][name]["ratio"] for r in results]
         finite = [x if x is not None else np.inf for x in ratios]
         wins = sum(x <= 1.001 for x in finite)
@@ -267,6 +269,10 @@ def main():
     ap.add_argument("--tag", default="", help="suffix of the result files (planners_TAG.*)")
     ap.add_argument("--quick", action="store_true", help="simple+average, T=50, 1 seed, "
                     "10 s per method, MIQP 60 s")
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+                    help="the jaxlns planners of the grid (default all three)")
+    ap.add_argument("--warm-time", type=float, default=30.0, help="time limit of the warm "
+                    "batched-lns solve of each cell (0: none)")
     ap.add_argument("--workers", type=int, default=1, help="worker processes for the solves "
                     "(default 1: one after another, each timed alone)")
     ap.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
@@ -284,7 +290,7 @@ def main():
     parts = {"all": ["methods", "miqp"], "methods": ["methods"], "miqp": ["miqp"],
              "none": []}[args.part]
     run_cells(cells, parts, args)
-    report(*collect(cells, args.tag), args)
+    report(*collect(cells, args.tag, args.methods), args)
 
 
 if __name__ == "__main__":

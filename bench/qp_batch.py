@@ -1,10 +1,12 @@
 """Throughput of the batched JAX fixed-assignment QP solver against Clarabel (issue 3).
 
 QPs per second for T in {50, 100, 200, 400} and B in {1, 64, 1024, 4096} on the ``average``
-family (seed 0), region paths from the overlap graph with default and random switch times.
+family (seed 0; ``--family`` another, e.g. ``building3d`` or ``forest3d`` for positions in R³),
+region paths from the overlap graph with default and random switch times.
 Compilation is timed apart (first call at each shape); the Clarabel baseline solves a sample of
 the same QPs one by one from prebuilt matrices (``build_qp`` once, ``solve_built`` timed).
-Writes bench/results/qp_batch.json and qp_batch.png. ``--quick``: T in {50, 200}, B in {1, 64};
+Writes bench/results/qp_batch.json and qp_batch.png (``qp_batch_<family>.*`` for another
+family). ``--quick``: T in {50, 200}, B in {1, 64};
 ``--T``/``--B`` pick other cells, ``--reps`` timed repetitions (the fastest is reported).
 """
 
@@ -44,17 +46,23 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--clarabel-sample", type=int, default=100)
-    ap.add_argument("--out", default=str(OUT / "qp_batch.json"))
+    ap.add_argument("--family", default="average", help="problem family (seed 0)")
+    ap.add_argument("--out", default=None, help="result file (default "
+                    "bench/results/qp_batch.json, qp_batch_<family>.json for another family)")
     ap.add_argument("--T", type=int, nargs="+", default=None, help="horizons (overrides)")
     ap.add_argument("--B", type=int, nargs="+", default=None, help="batch sizes (overrides)")
     ap.add_argument("--reps", type=int, default=None, help="timed repetitions per cell "
                     "(default 3 for B <= 64, else 1); the best is reported")
     a = ap.parse_args()
+    if a.out is None:
+        a.out = str(OUT / ("qp_batch.json" if a.family == "average"
+                           else f"qp_batch_{a.family}.json"))
+    load_start = os.getloadavg()  # the machine may be shared: said beside the numbers
     Ts = a.T or ([50, 200] if a.quick else [50, 100, 200, 400])
     Bs = a.B or ([1, 64] if a.quick else [1, 64, 1024, 4096])
     rows = []
     for T in Ts:
-        p = envs.generate("average", 0, T=T)
+        p = envs.generate(a.family, 0, T=T)
         rng = np.random.default_rng(T)
         S_all = assignments(p, max(Bs), rng)
         # Clarabel baseline on a sample of the same QPs
@@ -74,7 +82,8 @@ def main():
                 r = solve_fixed_batch(p, S)
                 times.append(time.perf_counter() - t0)
             t = min(times)
-            row = dict(T=T, B=B, seconds=t, times=times, qps=B / t, compile_s=max(t_first - t, 0.0),
+            row = dict(T=T, B=B, d=p.dim, regions=p.n_regions, seconds=t, times=times,
+                       qps=B / t, compile_s=max(t_first - t, 0.0),
                        clarabel_qps=cl_rate, ratio=(B / t) / cl_rate,
                        feasible=float(r.feasible.mean()), converged=float(r.converged.mean()),
                        max_iterations=int(r.iterations.max()),
@@ -85,7 +94,9 @@ def main():
                   f"feasible {row['feasible']:.2f} converged {row['converged']:.2f}  "
                   f"rss {row['peak_rss_gb']:.2f} GB", flush=True)
     meta = dict(machine=os.uname().nodename, cpus=os.cpu_count(), devices=str(jax.devices()),
-                jax=jax.__version__, family="average", seed=0, quick=a.quick)
+                jax=jax.__version__, family=a.family, seed=0, quick=a.quick,
+                date=time.strftime("%Y-%m-%d %H:%M"), load_avg_start=load_start,
+                load_avg_end=os.getloadavg())
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
     import matplotlib

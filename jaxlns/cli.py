@@ -290,21 +290,23 @@ def cmd_plot(args) -> int:
 
 def cmd_demo(args) -> int:
     import jaxlns
-    from jaxlns.envs import generate
+    from jaxlns.envs import FAMILIES, generate
     from jaxlns.plot import plot_problem, save_figure
     from jaxlns.solve import default_method
 
     out = _out_path(args.out)
     if out.suffix.lower() != ".png":
         raise BadInput(f"{args.out}: --out: the figure is written as PNG; name it *.png")
+    if args.family not in FAMILIES:
+        raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")
     try:
-        problem = generate("average", seed=args.seed, T=args.T)
+        problem = generate(args.family, seed=args.seed, T=args.T)
     except (ValueError, RuntimeError) as e:
         raise BadInput(f"demo: {e}") from None
     method = default_method()
     print(
         f"demo problem {problem.name}: {problem.n_regions} convex safe regions, T={problem.T} "
-        f"waypoints, double integrator with drag"
+        f"waypoints, {problem.dim}-D double integrator with drag"
     )
     print(f"planning with {method}, time limit {args.time_limit:g} s ...")
     plan = jaxlns.solve(problem, method=method, time_limit=args.time_limit, seed=args.seed,
@@ -494,7 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write a seeded problem of one family (same family, seed "
                        "and T give the same file, byte for byte).")
     g.add_argument("--family", required=True, help="simple (3-4 regions, one route), average "
-                   "(6-10 regions, several routes) or hard (12-30 regions, narrow passages)")
+                   "(6-10 regions, several routes), hard (12-30 regions, narrow passages), or "
+                   "3-D: building3d (storeys, rooms, doors, shafts) or forest3d (trunks and "
+                   "branches), 12-30 box regions each")
     g.add_argument("--seed", required=True, type=_int("--seed", 0), help="random seed (>= 0)")
     g.add_argument("--T", type=_int("--T", 2), default=100, help="number of waypoints "
                    "(default 100; the generated families need T >= 5)")
@@ -684,9 +688,12 @@ def build_parser() -> argparse.ArgumentParser:
     bt.set_defaults(func=cmd_batch)
 
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
-                       description="Generate the built-in demo problem (average family), plan "
-                       "on it with the default method, print the result and write a figure. "
-                       "Exit 0 with a valid plan, 1 when none was found, 2 on bad input.")
+                       description="Generate the built-in demo problem (average family, or "
+                       "--family), plan on it with the default method, print the result and "
+                       "write a figure (a 3-D family: two views side by side). Exit 0 with a "
+                       "valid plan, 1 when none was found, 2 on bad input.")
+    d.add_argument("--family", default="average", help="family of the problem (default "
+                   "average; any of generate's, e.g. building3d)")
     d.add_argument("--seed", type=_int("--seed", 0), default=0, help="problem seed (default 0)")
     d.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints (default 50, at "
                    "least 5)")

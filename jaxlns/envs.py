@@ -1,4 +1,5 @@
-"""Seeded generators of planning problems: the ``simple``, ``average`` and ``hard`` families.
+"""Seeded generators of planning problems: the 2-D ``simple``, ``average`` and ``hard``
+families and the 3-D ``building3d`` and ``forest3d`` (:mod:`jaxlns.envs3d`).
 
 Each family draws a 2-D world of obstacles whose free space is covered by overlapping convex safe
 regions, like the report's Figure 2, and wraps it in the default problem of SPEC §1: the double
@@ -12,6 +13,10 @@ horizon of 20 s (``dt = 20 / (T - 1)``).
   general convex regions grown around seed points (a one-step IRIS: one separating line per
   obstacle), with narrow passages and routes of very different cost, (1,1) → (11,11).
 
+- ``building3d``, ``forest3d``: 3-D worlds of boxes (:mod:`jaxlns.envs3d`), 12–30 box regions,
+  the 3-D double integrator of the same drag and bounds; their obstacle boxes are kept in the
+  extra field ``obstacle_boxes``.
+
 ``generate(family, seed)`` is a pure function of its arguments: it draws everything from
 ``np.random.default_rng(seed)`` and rounds every coordinate, so ``problem.to_json()`` is the same
 bytes in every process. Every problem it returns is feasible: a fixed-assignment QP along a
@@ -20,13 +25,15 @@ region path was solved to optimality by :func:`jaxlns.qp.reference.solve_fixed`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from jaxlns import graph
+from jaxlns import envs3d, graph
 from jaxlns.problem import SAFETY_MODES, Problem, ProblemError, make_problem
 from jaxlns.qp.reference import solve_fixed
 
-FAMILIES = ("simple", "average", "hard")
+FAMILIES = ("simple", "average", "hard", *envs3d.FAMILIES)
 #: total horizon of every generated problem, seconds
 HORIZON = 20.0
 DRAG = 0.1
@@ -37,7 +44,8 @@ V_MAX = 10.0
 #: for simple and average, all but a few for hard); T = 5 works for every seed tried
 MIN_T = 5
 MAX_T = 100_000
-_REGION_COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30)}
+_REGION_COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30),
+                  "building3d": (12, 30), "forest3d": (12, 30)}
 _MAX_WORLDS = 25  # worlds drawn before giving up
 _PATHS_TRIED = 4  # shortest paths tried per world, then as many random ones
 
@@ -431,6 +439,8 @@ def _draw_world(family: str, rng: np.random.Generator):
     if family == "average":
         boxes, obstacles, s, g = _average_world(rng)
         return [_box(*bx) for bx in boxes], obstacles, s, g
+    if family in envs3d.FAMILIES:
+        return envs3d.draw_world(family, rng)
     return _hard_world(rng)
 
 
@@ -487,11 +497,14 @@ def generate(family: str, seed: int, T: int = 100, safety: str = "segment") -> P
         regions, obstacles, start, goal = _draw_world(family, rng)
         if not lo <= len(regions) <= hi:
             continue
+        boxes = None
+        if family in envs3d.FAMILIES:  # obstacle boxes, not the polygons of "obstacles"
+            boxes, obstacles = [[float(v) for v in b] for b in obstacles], []
         try:
             problem = make_problem(
                 regions,
-                x0=[*start, 0.0, 0.0],
-                xf=[*goal, 0.0, 0.0],
+                x0=[*start, *[0.0] * len(start)],  # at rest
+                xf=[*goal, *[0.0] * len(goal)],
                 T=T,
                 dt=HORIZON / (T - 1),
                 u_max=U_MAX,
@@ -506,6 +519,8 @@ def generate(family: str, seed: int, T: int = 100, safety: str = "segment") -> P
             if e.field not in ("x0", "xf"):
                 raise
             continue  # the start or the goal lies outside every drawn region: draw again
+        if boxes is not None:  # an unknown field, kept as read (plain finite JSON: no check)
+            problem = dataclasses.replace(problem, extra={"obstacle_boxes": boxes})
         starts, goals = graph.start_regions(problem), graph.goal_regions(problem)
         if set(starts) & set(goals):
             continue

@@ -4,7 +4,11 @@ Figures are built as bare :class:`matplotlib.figure.Figure` objects, never throu
 importing this module changes no global backend and PNGs are rendered by Agg.
 
 - :func:`plot_problem`: the world (obstacles red, safe regions blue with their indices, the
-  region graph as grey dashed lines between centres, start and goal) and each plan's path.
+  region graph as grey dashed lines between centres, start and goal) and each plan's path. A
+  3-D problem is drawn twice, from two viewing angles side by side: its regions as translucent
+  polytopes (their vertices by :func:`jaxlns.graph.region_vertices`, faces by
+  :class:`scipy.spatial.ConvexHull`), the obstacle boxes of its ``obstacle_boxes`` field, each
+  path as a line with its waypoints.
 - :func:`plot_graph`: the region graph drawn as an abstract graph (the report's Figure 2b).
 - :func:`plot_environment`: both side by side (Figure 2a + 2b).
 - :func:`plot_learning_curves`: reward, valid-plan rate and objective ratio per training
@@ -138,6 +142,7 @@ def plot_problem(
     show_graph: bool = True,
     labels: Sequence[str] | None = None,
     invalid: Sequence[bool] | None = None,
+    views: Sequence[tuple[float, float]] = ((22.0, -62.0), (40.0, 32.0)),
 ) -> Figure:
     """Draw the world of ``problem`` and the trajectories ``plan.x[:, :2]`` of ``plans``
     (objects with ``x`` (T, nx), ``method``, ``objective``). ``labels`` override the legend
@@ -152,7 +157,11 @@ def plot_problem(
     - Plans are drawn in order, each on top of the previous, the first widest and the last
       thinnest (``lw`` 1.5), each with its own marker: coinciding plans all stay visible.
     - In waypoint safety mode the title says that only the waypoints must lie in the regions
-      (segments between waypoints may cross obstacles)."""
+      (segments between waypoints may cross obstacles).
+    - A 3-D problem (``problem.dim == 3``) is drawn once per ``(elevation, azimuth)`` of
+      ``views``, side by side, or into ``ax`` (a 3-D axes) from ``views[0]``."""
+    if problem.dim == 3:
+        return _plot_problem_3d(problem, list(plans), ax, show_graph, labels, invalid, views)
     fig, ax = _new_axes(ax)
     for poly in problem.obstacles:
         ax.add_patch(Polygon(poly, closed=True, fc=_OBSTACLE, ec="none", alpha=0.85, zorder=1))
@@ -203,12 +212,146 @@ def plot_problem(
     return fig
 
 
+# ---------------------------------------------------------------------------------------------
+# 3-D
+# ---------------------------------------------------------------------------------------------
+_OBSTACLE_3D = "#8c564b"
+
+
+def _faces(vertices: np.ndarray) -> list[np.ndarray]:
+    """The facets of the convex hull of ``vertices`` (V, 3) as polygons, vertices in order
+    around each (the hull's triangles merged by plane, so a box has 6 faces, not 12)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(vertices)
+    except (QhullError, ValueError):
+        return []
+    scale = 1e-7 * (1.0 + float(np.abs(vertices).max()))
+    planes: dict[tuple, set] = {}
+    for eq, simplex in zip(hull.equations, hull.simplices):
+        key = tuple(np.round(eq / scale).astype(np.int64) // 1000)
+        planes.setdefault(key, set()).update(int(i) for i in simplex)
+    faces = []
+    for idx in planes.values():
+        pts = vertices[sorted(idx)]
+        c = pts.mean(axis=0)
+        n = np.cross(pts[1] - pts[0], pts[2] - pts[0]) if len(pts) >= 3 else np.zeros(3)
+        if np.linalg.norm(n) == 0:
+            continue
+        e1 = (pts[0] - c) / max(np.linalg.norm(pts[0] - c), 1e-300)
+        e2 = np.cross(n / np.linalg.norm(n), e1)
+        order = np.argsort(np.arctan2((pts - c) @ e2, (pts - c) @ e1), kind="stable")
+        faces.append(pts[order])
+    return faces
+
+
+def _box_vertices(b) -> np.ndarray:
+    lo, hi = np.asarray(b[:3], float), np.asarray(b[3:], float)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])])
+
+
+def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: bool,
+             verts: list[np.ndarray], G) -> None:
+    from matplotlib.colors import to_rgba
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    ax.computed_zorder = False  # drawn in zorder: the paths stay on top of the faces
+    boxes = problem.extra.get("obstacle_boxes") or []
+    # floors faint, so that they hide nothing; posts and beams solid. A floor is a layer of
+    # boxes of one z interval (a slab, in pieces around its holes) whose area is wide for its
+    # thickness: sqrt(area) > 10 x thickness
+    area: dict[tuple, float] = {}
+    for b in boxes:
+        area[(b[2], b[5])] = area.get((b[2], b[5]), 0.0) + (b[3] - b[0]) * (b[4] - b[1])
+    for b in boxes:
+        flat = np.sqrt(area[(b[2], b[5])]) > 10 * (b[5] - b[2])
+        ax.add_collection3d(Poly3DCollection(
+            _faces(_box_vertices(b)), facecolor=to_rgba(_OBSTACLE_3D, 0.08 if flat else 0.55),
+            edgecolor="none", zorder=1))
+    for i, v in enumerate(verts):
+        faces = _faces(v)
+        if faces:
+            ax.add_collection3d(Poly3DCollection(
+                faces, facecolor=to_rgba(_REGION, 0.035), edgecolor=to_rgba(_REGION, 0.4),
+                linewidths=0.4, zorder=2))
+        c = v.mean(axis=0) if len(v) else G.nodes[i]["centre"]
+        ax.text(c[0], c[1], c[2], str(i), fontsize=6, color="navy", ha="center", va="center",
+                zorder=4)
+    if show_graph:
+        for i, j in G.edges():
+            a, b = verts[i].mean(axis=0), verts[j].mean(axis=0)
+            ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], ls=":", color="grey", lw=0.6,
+                    zorder=3)
+    xs = [None if getattr(p, "x", None) is None else _drawable(p.x) for p in plans]
+    i = 0
+    for k, (plan, x) in enumerate(zip(plans, xs)):
+        colour = _PLAN_COLOURS[k % len(_PLAN_COLOURS)]
+        label = _plan_label(plan, k, labels)
+        if x is None or x.shape[1] < 3:
+            status = getattr(plan, "status", None)
+            text = f"{label}: {status} (no trajectory)" if status else f"{label} (no trajectory)"
+            ax.plot([], [], [], ls="none", color=colour, label=text)
+            continue
+        bad = invalid[k] if invalid is not None else fails_check(problem, plan)
+        ax.plot(x[:, 0], x[:, 1], x[:, 2], ls="--" if bad else "-", lw=2.0, color=colour,
+                marker=_PLAN_MARKERS[i % len(_PLAN_MARKERS)], ms=2.8, zorder=5,
+                label=label + " INVALID" if bad else label)
+        i += 1
+    ax.plot(*[[v] for v in problem.x0[:3]], marker="o", ms=9, color="limegreen", mec="k",
+            ls="none", label="start", zorder=7)
+    ax.plot(*[[v] for v in problem.xf[:3]], marker="*", ms=14, color="gold", mec="k",
+            ls="none", label="goal", zorder=7)
+    allv = np.vstack([v for v in verts if len(v)])
+    lo, hi = allv.min(axis=0), allv.max(axis=0)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
+    ax.set_xlabel("x", fontsize=8, labelpad=-6)
+    ax.set_ylabel("y", fontsize=8, labelpad=-6)
+    ax.set_zlabel("z", fontsize=8, labelpad=-6)
+    ax.tick_params(labelsize=6, pad=-2)
+
+
+def _plot_problem_3d(problem, plans, ax, show_graph, labels, invalid, views) -> Figure:
+    """:func:`plot_problem` of a 3-D problem: one panel per view, or ``ax`` alone."""
+    G = graph.region_graph(problem)
+    verts = [graph.region_vertices(r) for r in problem.regions]
+    if invalid is None:  # checked once for every panel
+        invalid = [fails_check(problem, p) for p in plans]
+    if ax is not None:
+        axes, fig = [ax], ax.figure
+    else:
+        fig = Figure(figsize=(6.2 * len(views), 6.2))
+        axes = [fig.add_subplot(1, len(views), k + 1, projection="3d")
+                for k in range(len(views))]
+    for a, (elev, azim) in zip(axes, views):
+        _draw_3d(a, problem, plans, labels, invalid, show_graph, verts, G)
+        a.view_init(elev=elev, azim=azim)
+    title = problem.name or "problem"
+    if getattr(problem, "safety", "segment") == "waypoint":
+        title += " (waypoint safety: only the waypoints must lie in the regions)"
+    handles, names = axes[0].get_legend_handles_labels()
+    if ax is None:
+        fig.suptitle(title, fontsize=11, y=0.97)
+        fig.legend(handles, names, loc="lower center", ncol=min(len(names), 5), fontsize=8,
+                   framealpha=0.85)
+        fig.subplots_adjust(left=0.0, right=1.0, bottom=0.08, top=0.95, wspace=0.0)
+    else:
+        ax.set_title(title, fontsize=10)
+        ax.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=3,
+                  fontsize=7)
+    return fig
+
+
 def plot_graph(problem: Problem, ax=None) -> Figure:
     """The region graph as an abstract graph: a node per region (start regions green, goal
     regions gold), an edge per overlap; nodes placed by a seeded spring layout."""
     fig, ax = _new_axes(ax)
     G = graph.region_graph(problem)
-    init = {i: G.nodes[i]["centre"] for i in G.nodes}
+    init = {i: G.nodes[i]["centre"][:2] for i in G.nodes}  # x, y (of 3-D centres too)
     pos = nx.spring_layout(G, pos=init, seed=0, iterations=50) if len(G) > 1 else init
     starts, goals = set(graph.start_regions(problem)), set(graph.goal_regions(problem))
     colours = [
@@ -223,9 +366,11 @@ def plot_graph(problem: Problem, ax=None) -> Figure:
 
 
 def plot_environment(problem: Problem) -> Figure:
-    """Two panels: the world with its regions (Figure 2a) and the region graph (Figure 2b)."""
+    """Two panels: the world with its regions (Figure 2a; a 3-D world from one view) and the
+    region graph (Figure 2b)."""
     fig = Figure(figsize=(12.0, 6.0))
-    a, b = fig.subplots(1, 2)
+    a = fig.add_subplot(1, 2, 1, projection="3d" if problem.dim == 3 else None)
+    b = fig.add_subplot(1, 2, 2)
     plot_problem(problem, ax=a, show_graph=False)
     plot_graph(problem, ax=b)
     fig.tight_layout()
@@ -245,8 +390,9 @@ def plot_trajectory(problem: Problem, plan, title: str | None = None) -> Figure:
     a.set_aspect("equal")
     a.set_title("path", fontsize=10)
     a.legend(fontsize=7)
-    if problem.nx >= 4:
-        b.plot(t, np.linalg.norm(x[:, 2:4], axis=1), color=_PLAN_COLOURS[1])
+    d = problem.dim
+    if problem.nx >= 2 * d:  # the velocity of the double integrator: entries d .. 2d-1
+        b.plot(t, np.linalg.norm(x[:, d:2 * d], axis=1), color=_PLAN_COLOURS[1])
         if problem.v_max is not None:
             b.axhline(problem.v_max, ls="--", color="grey", lw=0.8, label="v_max")
             b.legend(fontsize=7)

@@ -1,16 +1,22 @@
 """Positions in R³ (SPEC §4.1): the problem reader, the plan check, the region graph, the
-reference QP and the MIQP against brute force, a 2-D problem embedded in 3-D, bad 3-D input.
+reference QP and the MIQP against brute force, a 2-D problem embedded in 3-D, bad 3-D input,
+the batched QP against Clarabel, batched-lns and bnb against brute force, 2-D results
+unchanged.
 
-Kept fast: tiny problems (T <= 7), brute-force truths computed once per module."""
+Kept fast: tiny problems (T <= 7), brute-force truths computed once per module, one batch
+shape per safety mode (B = 64, batched-lns's batch, so the search reuses the compilation)."""
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
+import os
 
 import numpy as np
 import pytest
 
+import jaxlns
 from jaxlns import graph
 from jaxlns.cli import main
 from jaxlns.miqp import solve_miqp
@@ -24,6 +30,7 @@ from jaxlns.problem import (
     problem_from_dict,
 )
 from jaxlns.qp.reference import solve_fixed
+from tests.conftest import DATA
 from tests.test_miqp import tiny as tiny2d
 
 SQ2 = np.sqrt(2.0)
@@ -240,3 +247,180 @@ def test_2d_problem_embedded_in_3d_has_the_2d_optimum():
     q2, q3 = solve_fixed(p2, r2.regions), solve_fixed(p3, r2.regions)
     assert q3.objective == pytest.approx(q2.objective, rel=1e-6)
     assert np.max(np.abs(q3.x[:, 2])) < 1e-6 and np.max(np.abs(q3.u[:, 2])) < 1e-6
+
+
+# ---------------------------------------------------------------------------------------------
+# the batched QP, batched-lns and bnb in 3-D
+# ---------------------------------------------------------------------------------------------
+def _agree(p, S, r):
+    for i, s in enumerate(S):
+        q = solve_fixed(p, s)
+        assert bool(r.feasible[i]) == (q.status == "optimal"), (i, q.status)
+        if q.status == "optimal":
+            assert r.objective[i] == pytest.approx(q.objective, rel=1e-5, abs=1e-7), i
+            assert r.lower_bound[i] <= q.objective * (1 + 1e-7) + 1e-9
+            plan = Plan(p.label(), "qp", "feasible", float(r.objective[i]), regions=s,
+                        x=r.x[i], u=r.u[i])
+            assert check_plan(p, plan).valid, i
+
+
+@pytest.mark.numeric
+@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+def test_batched_qp_agrees_with_clarabel_3d(truth, safety):
+    from jaxlns.qp.batched import solve_fixed_batch
+
+    p = truth[safety][0]
+    S = graph.random_assignments(p, np.random.default_rng(3), 63)
+    S = np.vstack([S, truth[safety][2]])  # B = 64, the brute-force optimum last
+    r = solve_fixed_batch(p, S)
+    assert 0 < r.feasible.sum() < len(S)
+    _agree(p, S, r)
+    assert r.objective[-1] == pytest.approx(truth[safety][1], rel=1e-6)
+
+
+@pytest.mark.numeric
+def test_reach_screen_in_3d(truth):
+    """With |v| <= 2, a switch into the shaft at the first waypoint is out of reach (x from 1
+    to 4.5 in one step of 1 s): screened, no iteration; a sequence that reaches it in time
+    iterates."""
+    from jaxlns.qp.batched import solve_fixed_batch
+
+    p = truth["segment"][0].replace(v_max=2.0)  # the shapes of the other tests
+    S = np.tile([0, 0, 0, 1, 1, 1], (64, 1))
+    S[0] = [0, 1, 1, 1, 1, 1]
+    r = solve_fixed_batch(p, S)
+    assert not r.feasible[0] and r.iterations[0] == 0 and r.lower_bound[0] == np.inf
+    assert solve_fixed(p, S[0]).status == "infeasible"
+    assert r.iterations[1] > 0
+
+
+@pytest.mark.numeric
+def test_batched_lns_and_bnb_prove_the_3d_optimum(truth):
+    p, best, _ = truth["segment"]
+    for method in ("bnb", "batched-lns"):
+        plan = jaxlns.solve(p, method=method, time_limit=120, seed=0)
+        assert plan.status == "optimal", method
+        assert plan.objective == pytest.approx(best, rel=1e-6), method
+        assert plan.lower_bound <= best * (1 + 1e-6) and check_plan(p, plan).valid
+
+
+def test_bound_in_3d(truth):
+    from jaxlns.bound import lower_bound
+
+    p, best, _ = truth["segment"]
+    b = lower_bound(p)
+    assert b.status == "optimal" and 0 < b.lower_bound <= best * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("method", ["random-lns", "gar-lns"])
+def test_lns_planners_in_3d(truth, method):
+    p, best, _ = truth["segment"]
+    plan = jaxlns.solve(p, method=method, time_limit=1.5, seed=0)
+    assert plan.status in ("optimal", "feasible") and check_plan(p, plan).valid
+    assert plan.objective >= best * (1 - 1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2-D results are those of the 2-D code: stored numbers
+# ---------------------------------------------------------------------------------------------
+def _digest(a) -> str:
+    return hashlib.sha256(np.ascontiguousarray(np.asarray(a, float)).tobytes()).hexdigest()
+
+
+def _isa() -> list:
+    try:
+        flags = open("/proc/cpuinfo").read().split("flags")[1].split("\n")[0].split()
+    except (OSError, IndexError):
+        flags = []
+    return [f for f in ("avx512f", "avx2", "fma") if f in flags]
+
+
+def _fingerprint() -> dict:
+    import jax
+    import scipy
+
+    return dict(jax=jax.__version__, scipy=scipy.__version__, isa=_isa(),
+                xla_flags=os.environ.get("XLA_FLAGS", ""))
+
+
+@pytest.mark.numeric
+def test_2d_results_unchanged():
+    """``solve_fixed_batch`` and ``jaxlns.solve(..., "qp")`` on 2-D problems (segment and
+    waypoint mode) give the numbers stored in tests/data/results_2d.json, which the 2-D code
+    gave before positions had d dimensions: bit for bit where JAX, scipy and the instruction
+    set are those that stored them (XLA's rounding depends on them), else to the certified
+    duality gap (1e-6 relative)."""
+    from jaxlns.problem import load_problem
+    from jaxlns.qp.batched import solve_fixed_batch
+
+    stored = json.loads((DATA / "results_2d.json").read_text())
+    exact = stored["fingerprint"] == _fingerprint()
+    for name in ("simple4-T30", "cross6-T30-waypoint"):
+        want = stored["results"][name]
+        p = load_problem(DATA / f"{name}.json")
+        assert p.digest() == want["problem"]
+        S = np.array(want["assignments"])
+        r = solve_fixed_batch(p, S)
+        q = jaxlns.solve(p, method="qp")
+        assert r.feasible.tolist() == want["feasible"]
+        assert list(map(int, q.regions)) == want["qp_regions"]
+        if exact:
+            assert [float(v) for v in r.objective] == want["objective"]
+            assert [float(v) for v in r.lower_bound] == want["lower_bound"]
+            assert r.iterations.tolist() == want["iterations"]
+            assert (_digest(r.x), _digest(r.u)) == (want["x"], want["u"])
+            assert q.objective == want["qp_objective"]
+            assert (_digest(q.x), _digest(q.u)) == (want["qp_x"], want["qp_u"])
+        else:  # another CPU or build: the same QP optima, to the solver's certified gap
+            np.testing.assert_allclose(r.objective, want["objective"], rtol=1e-6)
+            assert q.objective == pytest.approx(want["qp_objective"], rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# the 3-D families and their figures
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def families():
+    """Each 3-D family at seed 0, T = 20 (tests/test_envs.py's copy), with a batched-lns plan
+    (on Clarabel: the search does not wait for a compilation of these shapes)."""
+    from jaxlns.envs3d import FAMILIES
+    from tests.test_envs import gen
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("JAXLNS_COMPILE", "never")
+    out = {}
+    try:
+        for fam in FAMILIES:
+            p = gen(fam, 0)
+            out[fam] = (p, jaxlns.solve(p, method="batched-lns", time_limit=3, seed=0,
+                                        certify=False))
+    finally:
+        mp.undo()
+    return out
+
+
+def test_3d_families_plan(families):
+    """batched-lns plans each 3-D family (its shapes, dynamics and boxes: tests/test_envs.py);
+    the plan passes the check of SPEC §1."""
+    for fam, (p, plan) in families.items():
+        assert p.dim == 3 and p.nx == 6 and 12 <= p.n_regions <= 30, fam
+        assert plan.status in ("optimal", "feasible"), (fam, plan.status)
+        assert check_plan(p, plan).valid
+        assert len(set(int(s) for s in plan.regions)) >= 3, fam  # start, goal and a way between
+
+
+def test_plot_and_demo_in_3d(families, tmp_path, capsys):
+    p, plan = families["building3d"]
+    fp, fr, fig = tmp_path / "p.json", tmp_path / "r.json", tmp_path / "f.png"
+    fp.write_text(p.to_json())
+    plan.save(fr)
+    assert main(["plot", str(fp), str(fr), "--out", str(fig)]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from matplotlib.image import imread
+
+    img = imread(fig)
+    assert img.shape[1] > 1.8 * img.shape[0]  # two views side by side
+    capsys.readouterr()
+    assert main(["demo", "--family", "tower", "--out", str(fig)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--family" in err[0] and "building3d" in err[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -9,33 +10,42 @@ import sys
 import numpy as np
 import pytest
 
-from jaxlns import envs, graph
+from jaxlns import envs, envs3d, graph
 from jaxlns.problem import problem_from_dict
 from jaxlns.qp.reference import solve_fixed
 
-COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30)}
+COUNTS = {"simple": (3, 4), "average": (6, 10), "hard": (12, 30), "building3d": (12, 30),
+          "forest3d": (12, 30)}
+
+
+FAMILIES_2D = tuple(f for f in envs.FAMILIES if f not in envs3d.FAMILIES)
+
+
+@functools.cache
+def gen(family: str, seed: int, T: int = 20, safety: str = "segment"):
+    """``envs.generate``, once per argument tuple in this test process (problems are frozen;
+    a 3-D world takes about a second, most of it the reader's LPs)."""
+    return envs.generate(family, seed, T=T, safety=safety)
 
 
 @pytest.mark.parametrize("family", envs.FAMILIES)
 def test_deterministic_and_seed_dependent(family):
-    a = envs.generate(family, 3, T=30).to_json()
-    b = envs.generate(family, 3, T=30).to_json()
-    c = envs.generate(family, 4, T=30).to_json()
-    assert a == b
-    assert a != c
+    a = envs.generate(family, 0, T=20).to_json()
+    assert a == gen(family, 0).to_json()
+    assert a != gen(family, 1).to_json()
 
 
 def test_deterministic_across_processes():
     code = (
         "from jaxlns import envs; import hashlib;"
-        "print(hashlib.sha256(''.join(envs.generate(f, 7, T=20).to_json() "
+        "print(hashlib.sha256(''.join(envs.generate(f, 0, T=20).to_json() "
         "for f in envs.FAMILIES).encode()).hexdigest())"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     import hashlib
 
     here = hashlib.sha256(
-        "".join(envs.generate(f, 7, T=20).to_json() for f in envs.FAMILIES).encode()
+        "".join(gen(f, 0).to_json() for f in envs.FAMILIES).encode()
     ).hexdigest()
     assert out.stdout.strip() == here
 
@@ -43,18 +53,20 @@ def test_deterministic_across_processes():
 @pytest.mark.parametrize("family", envs.FAMILIES)
 def test_shape_of_family(family):
     lo, hi = COUNTS[family]
-    for seed in range(6):
-        p = envs.generate(family, seed, T=20)
+    for seed in range(3 if family in envs3d.FAMILIES else 6):
+        p = gen(family, seed)
         assert lo <= p.n_regions <= hi, (seed, p.n_regions)
         assert p.name == f"{family}-s{seed}" and p.family == family and p.seed == seed
         assert p.T == 20 and p.dt == pytest.approx(20 / 19)
         assert p.u_max == 20.0 and p.v_max == 10.0
-        np.testing.assert_array_equal(p.R, np.eye(2))
-        assert p.A[2, 2] == pytest.approx(-0.1) and p.A[0, 2] == 1.0
-        np.testing.assert_array_equal(p.x0[2:], 0.0)
-        np.testing.assert_array_equal(p.xf[2:], 0.0)
-        assert np.linalg.norm(p.xf[:2] - p.x0[:2]) >= 8.0
-        assert len(p.obstacles) >= 1
+        d = p.dim  # 2, or 3 for the 3-D families
+        assert d == (3 if family.endswith("3d") else 2) and p.nx == 2 * d
+        np.testing.assert_array_equal(p.R, np.eye(d))
+        assert p.A[d, d] == pytest.approx(-0.1) and p.A[0, d] == 1.0
+        np.testing.assert_array_equal(p.x0[d:], 0.0)
+        np.testing.assert_array_equal(p.xf[d:], 0.0)
+        assert np.linalg.norm(p.xf[:d] - p.x0[:d]) >= (4.0 if d == 3 else 8.0)
+        assert len(p.obstacles if d == 2 else p.extra["obstacle_boxes"]) >= 1
         # round trip through the validating reader: every region bounded, non-empty
         q = problem_from_dict(json.loads(p.to_json()))
         assert q.to_json() == p.to_json()
@@ -93,8 +105,9 @@ def test_world_does_not_depend_on_T_or_safety():
 @pytest.mark.parametrize("family", envs.FAMILIES)
 @pytest.mark.parametrize("safety", ["segment", "waypoint"])
 def test_feasible_at_small_T(family, safety):
-    for seed in range(4):
-        p = envs.generate(family, seed, T=15, safety=safety)
+    # the 3-D worlds (a second each) at one seed and a smaller T
+    for seed, T in ([(0, 10)] if family in envs3d.FAMILIES else [(s, 15) for s in range(4)]):
+        p = envs.generate(family, seed, T=T, safety=safety)
         ok = False
         for path in graph.simple_paths(p, max_paths=6):
             if len(path) > p.n_assign:
@@ -119,7 +132,7 @@ def test_fast_at_T100():
     import time
 
     t0 = time.perf_counter()
-    for family in envs.FAMILIES:
+    for family in FAMILIES_2D:
         envs.generate(family, 11, T=100)
     assert time.perf_counter() - t0 < 6.0  # ~0.5 s in all on one core
 
@@ -149,3 +162,35 @@ def test_redraws_a_world_whose_goal_is_uncovered():
         p = envs.generate("average", 1613, T=T)
         assert start_regions(p) and goal_regions(p)
         assert p.to_dict() == envs.generate("average", 1613, T=T).to_dict()
+
+
+@pytest.mark.parametrize("family", envs3d.FAMILIES)
+def test_3d_worlds_are_boxes_clear_of_the_obstacles(family):
+    """The 3-D families' regions are boxes (rows +x, +y, +z, -x, -y, -z) that never enter an
+    obstacle box; the region graph's overlap LPs find exactly the pairs of boxes that meet
+    (interval arithmetic); start and goal lie in free space; the forest's boxes cover its
+    free space (samples outside the obstacles, under the highest region)."""
+    rows = np.vstack([np.eye(3), -np.eye(3)]).tolist()
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        p = gen(family, seed)
+        assert all(r.A.tolist() == rows for r in p.regions)
+        R = np.array([np.r_[-r.b[3:], r.b[:3]] for r in p.regions])  # (lo, hi) of each box
+        O = np.array(p.extra["obstacle_boxes"])
+        assert O.shape[1] == 6 and np.all(O[:, 3:] > O[:, :3])
+        depth = np.minimum(R[:, None, 3:], O[None, :, 3:]) - np.maximum(R[:, None, :3],
+                                                                        O[None, :, :3])
+        assert not np.any(np.all(depth > 1e-9, axis=-1)), seed  # no shared volume
+        meet = np.all(np.minimum(R[:, None, 3:], R[None, :, 3:])
+                      >= np.maximum(R[:, None, :3], R[None, :, :3]) - 1e-9, axis=-1)
+        want = {(i, j) for i in range(len(R)) for j in range(i + 1, len(R)) if meet[i, j]}
+        assert {tuple(sorted(e)) for e in graph.region_graph(p).edges()} == want, seed
+        for q in (p.x0[:3], p.xf[:3]):
+            assert not np.any(np.all((q >= O[:, :3]) & (q <= O[:, 3:]), axis=1))
+        if family == "forest3d":
+            pts = rng.uniform(0, 1, (4000, 3)) * R[:, 3:].max(axis=0)
+            free = ~np.any(np.all((pts[:, None] >= O[:, :3]) & (pts[:, None] <= O[:, 3:]),
+                                  axis=-1), axis=1)
+            inside = np.any(np.all((pts[:, None] >= R[:, :3]) & (pts[:, None] <= R[:, 3:]),
+                                   axis=-1), axis=1)
+            assert inside[free].mean() > 0.95, seed

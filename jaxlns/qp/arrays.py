@@ -2,9 +2,10 @@
 
 :func:`to_arrays` is the one place where the numpy problem becomes fixed-shape arrays: region
 facets padded to a common count ``m_max`` with always-true rows ``0·p <= 1``, the vertices of
-each region in counter-clockwise order (padded by repeating the last vertex, so padded edges
-have zero length), the trapezoid step ``x_{t+1} = M x_t + N (u_t + u_{t+1})`` and the bounds
-(``inf`` when the problem has none). Everything downstream is pure and jit-friendly.
+each region (2-D: counter-clockwise; padded by repeating the last vertex, so padded edges have
+zero length) to :func:`vertex_rows` rows, the trapezoid step ``x_{t+1} = M x_t + N (u_t +
+u_{t+1})`` and the bounds (``inf`` when the problem has none). Everything downstream is pure
+and jit-friendly.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from jaxlns.problem import Problem, discrete_step
 class ProblemArrays(NamedTuple):
     """Fixed-shape numpy arrays of one problem (a pytree of leaves; ``T``, sizes are shapes).
 
-    facets_A: (N, m_max, 2)   region facets, padded with zero rows
+    facets_A: (N, m_max, d)   region facets, padded with zero rows (d: the position dimension)
     facets_b: (N, m_max)      right-hand sides, padded with ones (0·p <= 1 always holds)
-    verts:    (N, m_max, 2)   polygon vertices, counter-clockwise, padded by repetition
+    verts:    (N, V, d)       region vertices (2-D: counter-clockwise), padded by repetition;
+                              V = vertex_rows(m_max, d)
     M, N:     (nx, nx), (nx, nu)  trapezoid step ``x_{t+1} = M x_t + N (u_t + u_{t+1})``
     A, B:     continuous dynamics, for the residual of SPEC §1
     R:        (nu, nu)
@@ -45,13 +47,21 @@ class ProblemArrays(NamedTuple):
     dt: np.ndarray
 
 
+def vertex_rows(m_max: int, d: int) -> int:
+    """Rows of :attr:`ProblemArrays.verts` for regions of at most ``m_max`` facets in R^d: a
+    polygon has at most ``m`` vertices, a 3-polytope at most ``2m - 4`` (Euler: ``V - E + F =
+    2`` with ``E >= 3V/2``). A function of the shapes alone, so problems of one shape share
+    one compilation."""
+    return m_max if d == 2 else max(m_max, 2 * m_max - 4)
+
+
 def to_arrays(problem: Problem) -> ProblemArrays:
     """Pad and stack the problem's regions and dynamics; see :class:`ProblemArrays`."""
     m_max = max(len(r.b) for r in problem.regions)
-    n = problem.n_regions
-    fa = np.zeros((n, m_max, 2))
+    n, d = problem.n_regions, problem.dim
+    fa = np.zeros((n, m_max, d))
     fb = np.ones((n, m_max))
-    verts = np.zeros((n, m_max, 2))
+    verts = np.zeros((n, vertex_rows(m_max, d), d))
     for i, r in enumerate(problem.regions):
         m = len(r.b)
         fa[i, :m] = r.A

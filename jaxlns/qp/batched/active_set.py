@@ -8,30 +8,31 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
 from jaxlns.qp.batched.data import SolverData, _ny, _Static
 from jaxlns.qp.batched.lq import base_pass
-from jaxlns.qp.batched.ops import _argmax0, _pin, _window_max
+from jaxlns.qp.batched.ops import _argmax0, _lin, _pin, _window_max
 from jaxlns.qp.batched.regions import _facet_values, _Reg
 
 
 class _Dual(NamedTuple):
     """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
 
-    A constraint is ``c0 y[i0] + c1 y[i1] <= d`` on ``y`` (T*ny) flattened t-major; its index
-    ``sel`` numbers the facets first (entry, point, facet), then the boxes (time, upper/lower,
-    bounded component). ``cand`` holds the entering candidates of the last search (one per
-    time window, most violated first) that the cheap iterations take in turn."""
+    A constraint is ``sum_j c_j y[i_j] <= d`` on ``y`` (T*ny) flattened t-major, with one term
+    per position axis (``idx``, ``coef``: d arrays each; a facet reads the d coordinates of
+    one point, a box its one component with the other coefficients 0); its index ``sel``
+    numbers the facets first (entry, point, facet), then the boxes (time, upper/lower, bounded
+    component). ``cand`` holds the entering candidates of the last search (one per time
+    window, most violated first) that the cheap iterations take in turn."""
 
     asg: jnp.ndarray  # (n_assign, B) int: the region of every entry
     sel: jnp.ndarray  # (k, B) constraint in each slot
-    i0: jnp.ndarray  # (k, B)
-    i1: jnp.ndarray
-    c0: jnp.ndarray
-    c1: jnp.ndarray
+    idx: tuple[jnp.ndarray, ...]  # d of (k, B): the components i_j of each term
+    coef: tuple[jnp.ndarray, ...]  # d of (k, B): the coefficients c_j
     d: jnp.ndarray
     on: jnp.ndarray  # (k, B) slot in use (tight, or the pending one)
     pend: jnp.ndarray  # (k, B) the constraint being added (at most one)
@@ -52,10 +53,8 @@ class _Final(NamedTuple):
     """What the final check needs of the dual state (the forces and the flags)."""
 
     asg: jnp.ndarray
-    i0: jnp.ndarray
-    i1: jnp.ndarray
-    c0: jnp.ndarray
-    c1: jnp.ndarray
+    idx: tuple[jnp.ndarray, ...]
+    coef: tuple[jnp.ndarray, ...]
     d: jnp.ndarray
     lam: jnp.ndarray
     done: jnp.ndarray
@@ -74,7 +73,8 @@ def _trajectory(data: SolverData, st: _Static, s: _Dual | _Final):
     nb = s.lam.shape[-1]
     cols = jnp.arange(nb)[None, :]
     f = jnp.zeros((T * ny, nb), s.lam.dtype)
-    f = f.at[s.i0, cols].add(s.c0 * s.lam).at[s.i1, cols].add(s.c1 * s.lam)
+    for i, c in zip(s.idx, s.coef):
+        f = f.at[i, cols].add(c * s.lam)
     return base_pass(data.base, f.reshape(T, ny, nb))
 
 
@@ -114,17 +114,18 @@ def _n_facet_rows(data: SolverData, st: _Static) -> int:
 
 
 def _coefficients(data: SolverData, st: _Static, asg: jnp.ndarray, q: jnp.ndarray, n_f: int):
-    """``(i0, i1, c0, c1, d)`` of constraint ``q`` (B,) int, from the structure."""
+    """``(i_0, …, i_{d-1}, c_0, …, c_{d-1}, d)`` of constraint ``q`` (B,) int, from the
+    structure: one flat tuple (its arrays are pinned one by one)."""
     T, ny = st.T, _ny(st)
     m = data.pa.facets_b.shape[1]
+    K = data.pa.facets_A.shape[-1]
     P = st.n_pts
     cols = jnp.arange(q.shape[0])
     qf = jnp.clip(q, 0, n_f - 1)
     e, pt, f = qf // (P * m), (qf // m) % P, qf % m
     t = e + pt if P == 2 else e
     r = asg[e, cols]
-    c0f = data.pa.facets_A[r, f, 0]
-    c1f = data.pa.facets_A[r, f, 1]
+    cfs = [data.pa.facets_A[r, f, j] for j in range(K)]
     df = data.pa.facets_b[r, f]
     bc = np.array(st.box or (0,), int)
     nbc = len(bc)
@@ -133,21 +134,22 @@ def _coefficients(data: SolverData, st: _Static, asg: jnp.ndarray, q: jnp.ndarra
     ib = tb * ny + jnp.asarray(bc)[cb]
     db = jnp.stack([data.hi[bc], -data.lo[bc]])[side, cb]  # (never used without bounds)
     is_f = q < n_f
-    i0 = jnp.where(is_f, t * ny, ib).astype(jnp.int32)
-    i1 = jnp.where(is_f, t * ny + 1, ib).astype(jnp.int32)
-    c0 = jnp.where(is_f, c0f, 1.0 - 2.0 * side)
-    c1 = jnp.where(is_f, c1f, 0.0)
+    idx = tuple(jnp.where(is_f, t * ny + j if j else t * ny, ib).astype(jnp.int32)
+                for j in range(K))
+    coef = tuple(jnp.where(is_f, cf, 1.0 - 2.0 * side if j == 0 else 0.0)
+                 for j, cf in enumerate(cfs))
     d = jnp.where(is_f, df, db)
-    return i0, i1, c0, c1, d
+    return (*idx, *coef, d)
 
 
-def _schur_col(G: jnp.ndarray, i0, i1, c0, c1, p):
-    """``C_slots Gpos c_p'``: (k, B) for slot arrays (k, B) and constraint ``p`` (B,) arrays."""
+def _schur_col(G: jnp.ndarray, idx, coef, p):
+    """``C_slots Gpos c_p'``: (k, B) for the slots' terms ``idx``, ``coef`` (d of (k, B)) and
+    constraint ``p = (idx_p, coef_p)`` (d of (B,) each)."""
     n = G.shape[0]
     Gf = G.reshape(-1)
-    a0, a1, b0, b1 = p
-    return (c0 * (b0 * Gf[i0 * n + a0] + b1 * Gf[i0 * n + a1])
-            + c1 * (b0 * Gf[i1 * n + a0] + b1 * Gf[i1 * n + a1]))
+    ia, ca = p
+    return _lin((c, _lin((b, Gf[i * n + a]) for a, b in zip(ia, ca)))
+                for i, c in zip(idx, coef))
 
 
 def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
@@ -172,7 +174,7 @@ def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
     gmax = jnp.max(val, axis=0)
     opt = live & ~has_pend & (gmax <= tol)
     pi = jnp.argmax(s.pend, axis=0)
-    gp = (s.c0[pi, cols] * yf[s.i0[pi, cols], cols] + s.c1[pi, cols] * yf[s.i1[pi, cols], cols]
+    gp = (_lin((c[pi, cols], yf[i[pi, cols], cols]) for i, c in zip(s.idx, s.coef))
           - s.d[pi, cols])
     return s._replace(done=s.done | opt, tol=tol, cand=ids, cval=cval,
                       gp=jnp.where(has_pend, gp, s.gp))
@@ -202,19 +204,21 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     full = s.full | (want & ~jnp.any(free, axis=0))
     want = want & ~full
     slot = jnp.argmax(free, axis=0)
+    K = len(s.idx)
     cq = _coefficients(data, st, s.asg, q, n_f)
     q, want, full, slot, *cq = _pin(q, want, full, slot, *cq)
-    a0, a1, b0, b1, dq = cq
-    S_c = _schur_col(data.Gpos, s.i0, s.i1, s.c0, s.c1, (a0, a1, b0, b1))  # (k, B)
-    S_cc = _schur_col(data.Gpos, a0, a1, b0, b1, (a0, a1, b0, b1))
+    ia, ca, dq = tuple(cq[:K]), tuple(cq[K:2 * K]), cq[2 * K]
+    S_c = _schur_col(data.Gpos, s.idx, s.coef, (ia, ca))  # (k, B)
+    S_cc = _schur_col(data.Gpos, ia, ca, (ia, ca))
     vs = data.vstar
-    g_c = b0 * vs[a0] + b1 * vs[a1] - dq - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0)
+    g_c = (_lin((b, vs[a]) for a, b in zip(ia, ca)) - dq
+           - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0))
     accept = _pin(want & (g_c > s.tol))
     cval = jnp.where((jnp.arange(W)[:, None] == ci[None]) & want[None], -jnp.inf, s.cval)
     onehot = (jnp.arange(k)[:, None] == slot[None]) & accept[None]
     sel = jnp.where(onehot, q[None], s.sel)
-    i0, i1, c0, c1, d = (jnp.where(onehot, a[None], b)
-                         for a, b in zip(cq, (s.i0, s.i1, s.c0, s.c1, s.d)))
+    terms = [jnp.where(onehot, a[None], b) for a, b in zip(cq, (*s.idx, *s.coef, s.d))]
+    slot_idx, slot_coef, d = tuple(terms[:K]), tuple(terms[K:2 * K]), terms[2 * K]
     on = s.on | onehot
     pend = s.pend | onehot
     lam = jnp.where(onehot, 0.0, s.lam)
@@ -261,14 +265,14 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     H = jnp.where(drop[:, None] | drop[None, :], 0.0, H)
     pend_n = pend & ~(full_step & active)[None]
     return _Dual(
-        asg=s.asg, sel=sel, i0=i0, i1=i1, c0=c0, c1=c1, d=d,
+        asg=s.asg, sel=sel, idx=slot_idx, coef=slot_coef, d=d,
         on=jnp.where(a, on & ~drop, on), pend=jnp.where(a, pend_n, pend),
         lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cval=cval,
         done=s.done, full=full | bad, bad=bad, steps=s.steps + active,
     )
 
 
-_SLOTTED = ("sel", "i0", "i1", "c0", "c1", "d", "on", "pend", "lam", "Sp")
+_SLOTTED = ("sel", "idx", "coef", "d", "on", "pend", "lam", "Sp")
 
 
 #: blocks narrower than this run their cheap iterations on all slots (the tiers' extra
@@ -300,11 +304,13 @@ def _inner(data: SolverData, st: _Static, s: _Dual) -> _Dual:
 
     def on_slots(t):
         def run(s):
-            sub = s._replace(H=s.H[:t, :t], **{f: getattr(s, f)[:t] for f in _SLOTTED})
+            tm = jax.tree_util.tree_map  # the slotted fields: arrays, or tuples of them
+            sub = s._replace(H=s.H[:t, :t],
+                             **{f: tm(lambda a: a[:t], getattr(s, f)) for f in _SLOTTED})
             out = steps(sub)
             return out._replace(H=s.H.at[:t, :t].set(out.H),
-                                **{f: getattr(s, f).at[:t].set(getattr(out, f))
-                                   for f in _SLOTTED})
+                                **{f: tm(lambda a, b: a.at[:t].set(b), getattr(s, f),
+                                         getattr(out, f)) for f in _SLOTTED})
         return run
 
     branches = [on_slots(t) for t in tiers[:-1]] + [steps]

@@ -41,7 +41,8 @@ def check_batch(data: SolverData, st: _Static, reg: _Reg, x, u) -> _Check:
     pa = data.pa
     dyn, bnd, _ = equality_errors(data, x, u)
     ub = jnp.max(jnp.abs(u), axis=(0, 1)) - pa.u_max
-    vb = jnp.max(jnp.abs(x[:, 2:]), axis=(0, 1)) - pa.v_max if st.nx > 2 else -jnp.inf + 0 * dyn
+    d = pa.facets_A.shape[-1]  # v_max bounds the states past the position
+    vb = jnp.max(jnp.abs(x[:, d:]), axis=(0, 1)) - pa.v_max if st.nx > d else -jnp.inf + 0 * dyn
     rg = jnp.max(_facet_values(st, reg, x), axis=(0, 1, 2))
     c = CHECK_MARGIN
     finite = jnp.all(jnp.isfinite(x), axis=(0, 1)) & jnp.all(jnp.isfinite(u), axis=(0, 1))

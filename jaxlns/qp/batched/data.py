@@ -23,9 +23,9 @@ class SolverData(NamedTuple):
     lo: jnp.ndarray  # (ny,) box bounds of y_t
     hi: jnp.ndarray
     overlap: jnp.ndarray  # (N, N) bool, regions i and j intersect
-    box_lo: jnp.ndarray  # (N, 2) bounding boxes of the regions (padded by a margin)
+    box_lo: jnp.ndarray  # (N, d) bounding boxes of the regions (padded by a margin)
     box_hi: jnp.ndarray
-    step: jnp.ndarray  # (2,) bound on |p_{t+1} - p_t| per axis (0 where no reach screen)
+    step: jnp.ndarray  # (d,) bound on |p_{t+1} - p_t| per axis (0 where no reach screen)
     reach_tol: jnp.ndarray  # () slack of the reach test's L_t <= H_t (rounding in t * step)
 
 

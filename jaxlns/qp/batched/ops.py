@@ -24,6 +24,18 @@ def _mat(M: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
     return sum(M[None, :, j, None] * x[:, j][:, None] for j in range(M.shape[1]))
 
 
+def _lin(terms):
+    """``c_0 v_0 + c_1 v_1 + ...`` over the pairs ``(c_k, v_k)`` of ``terms``, summed left to
+    right: the linear forms of the position coordinates (one term per axis) and of the
+    constraint terms, unrolled over their static count."""
+    it = iter(terms)
+    c, v = next(it)
+    acc = c * v
+    for c, v in it:
+        acc = acc + c * v
+    return acc
+
+
 def _argmax0(v: jnp.ndarray):
     """``(max, first argmax)`` over axis 0: two plain reductions (XLA's CPU argmax over a
     major axis is several times slower)."""

@@ -37,8 +37,9 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     vstar = np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1)
     lo = np.full(ny, -np.inf)
     hi = np.full(ny, np.inf)
-    if np.isfinite(pa.v_max) and nx > 2:
-        lo[2:nx], hi[2:nx] = -pa.v_max, pa.v_max
+    d = problem.dim
+    if np.isfinite(pa.v_max) and nx > d:  # every non-position state
+        lo[d:nx], hi[d:nx] = -pa.v_max, pa.v_max
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
     step, box_lo, box_hi, reach_tol = _reach_bounds(pa, T)
@@ -52,8 +53,8 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
 
 
 def with_regions(data: SolverData, st: _Static, facets_A, facets_b, verts, overlap) -> SolverData:
-    """``data`` of the same problem with another list of regions: ``facets_A`` (N, m, 2),
-    ``facets_b`` (N, m) (pad with ``0·p <= 1`` rows), ``verts`` (N, V, 2) (each region's
+    """``data`` of the same problem with another list of regions: ``facets_A`` (N, m, d),
+    ``facets_b`` (N, m) (pad with ``0·p <= 1`` rows), ``verts`` (N, V, d) (each region's
     vertices, padded by repeating one), ``overlap`` (N, N) bool (True unless the two regions
     are known to be disjoint). Dynamics, cost and bounds stay; the screens' boxes are those of
     the new regions. Arrays of unchanged shapes reuse the compiled solver."""

@@ -10,6 +10,7 @@ from jax import lax
 
 from jaxlns.qp.batched.active_set import _Dual, _trajectory
 from jaxlns.qp.batched.data import SolverData, _Static
+from jaxlns.qp.batched.ops import _lin
 
 #: the refactorization touches only sequences that have taken this many steps (fewer rank-one
 #: updates have not accumulated rounding worth the cost, or the perturbation)
@@ -61,13 +62,13 @@ def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     def g(ia, ib):  # Gpos[ia_a, ib_b] for slot arrays (k, B): (k, k, B)
         return Gf[ia[:, None] * n + ib[None]]
 
-    S = (s.c0[:, None] * (s.c0[None] * g(s.i0, s.i0) + s.c1[None] * g(s.i0, s.i1))
-         + s.c1[:, None] * (s.c0[None] * g(s.i1, s.i0) + s.c1[None] * g(s.i1, s.i1)))
+    terms = list(zip(s.idx, s.coef))  # S_ab = sum_jl c_aj c_bl Gpos[i_aj, i_bl]
+    S = _lin((ca[:, None], _lin((cb[None], g(ia, ib)) for ib, cb in terms)) for ia, ca in terms)
     H = _sweep_inverse(S, J)  # hand-written, not jnp.linalg.inv: see its docstring (CPU load)
     x, u = _trajectory(data, st, s)
     yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
     cols = jnp.arange(nb)[None, :]
-    gJ = jnp.where(J, s.c0 * yf[s.i0, cols] + s.c1 * yf[s.i1, cols] - s.d, 0.0)
+    gJ = jnp.where(J, _lin((c, yf[i, cols]) for i, c in zip(s.idx, s.coef)) - s.d, 0.0)
     lam = jnp.where(J, jnp.maximum(s.lam + jnp.sum(H * gJ[None], axis=1), 0.0), s.lam)
     on = (~s.done & ~s.full & (s.steps >= REFACTOR_STEPS))[None]  # live, long-running
     return s._replace(H=jnp.where(on[None], H, s.H), lam=jnp.where(on, lam, s.lam))

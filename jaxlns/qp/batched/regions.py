@@ -9,13 +9,14 @@ import jax.numpy as jnp
 
 from jaxlns.qp.arrays import ProblemArrays
 from jaxlns.qp.batched.data import _Static
+from jaxlns.qp.batched.ops import _lin
 
 
 class _Reg(NamedTuple):
-    """Facets of the assigned region of every entry: ``A0 p_x + A1 p_y <= b``, (n, m, B)."""
+    """Facets of the assigned region of every entry: ``sum_k A[k] p_k <= b`` over the ``d``
+    position axes; each ``A[k]`` and ``b`` (n, m, B)."""
 
-    A0: jnp.ndarray
-    A1: jnp.ndarray
+    A: tuple[jnp.ndarray, ...]
     b: jnp.ndarray
 
 
@@ -25,7 +26,8 @@ def _gather_regions(pa: ProblemArrays, s: jnp.ndarray) -> _Reg:
     def g(a):  # (N, m) -> (n, m, B)
         return jnp.transpose(a[s], (0, 2, 1))
 
-    return _Reg(A0=g(pa.facets_A[:, :, 0]), A1=g(pa.facets_A[:, :, 1]), b=g(pa.facets_b))
+    d = pa.facets_A.shape[-1]
+    return _Reg(A=tuple(g(pa.facets_A[:, :, k]) for k in range(d)), b=g(pa.facets_b))
 
 
 def _copies(st: _Static, p: jnp.ndarray) -> jnp.ndarray:
@@ -37,6 +39,5 @@ def _copies(st: _Static, p: jnp.ndarray) -> jnp.ndarray:
 
 def _facet_values(st: _Static, reg: _Reg, x: jnp.ndarray) -> jnp.ndarray:
     """``A_i p - b_i`` at every (entry, point, facet): (n_assign, P, m, B)."""
-    px, py = _copies(st, x[:, 0]), _copies(st, x[:, 1])
-    return (reg.A0[:, None] * px[:, :, None] + reg.A1[:, None] * py[:, :, None]
-            - reg.b[:, None])
+    ps = [_copies(st, x[:, k]) for k in range(len(reg.A))]
+    return _lin((a[:, None], p[:, :, None]) for a, p in zip(reg.A, ps)) - reg.b[:, None]

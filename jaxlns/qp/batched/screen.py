@@ -11,6 +11,7 @@ from jax import lax
 
 from jaxlns.qp.arrays import ProblemArrays
 from jaxlns.qp.batched.data import SolverData, _Static
+from jaxlns.qp.batched.ops import _lin
 from jaxlns.qp.batched.regions import _Reg
 
 
@@ -22,17 +23,19 @@ def _reach_bounds(pa: ProblemArrays, T: int):
     The trapezoid rule gives ``p_{t+1} - p_t = dt/2 (pdot_t + pdot_{t+1})``. Where the rows of
     ``pdot = A x + B u`` for the position read only non-position states, which ``v_max`` bounds
     (the boundary states may exceed it), ``|pdot_k| <= sum_j |A_kj| vm``, so each step moves
-    at most ``dt`` times that. Otherwise the bound is ``inf`` and the screen is off."""
+    at most ``dt`` times that. Otherwise the bound is ``inf`` and the screen is off. Each of
+    the ``d`` position axes gets its own bound."""
     A, B = np.asarray(pa.A, float), np.asarray(pa.B, float)
     nx = A.shape[0]
-    scale = 1.0 + max(np.abs(pa.verts).max(), np.abs(pa.x0[:2]).max(), np.abs(pa.xf[:2]).max())
+    d = pa.verts.shape[-1]
+    scale = 1.0 + max(np.abs(pa.verts).max(), np.abs(pa.x0[:d]).max(), np.abs(pa.xf[:d]).max())
     eps = 1e-7 * scale
     box_lo, box_hi = pa.verts.min(axis=1) - eps, pa.verts.max(axis=1) + eps
-    step = np.full(2, np.inf)
-    if np.isfinite(pa.v_max) and nx > 2:
-        vm = max(float(pa.v_max), np.abs(pa.x0[2:]).max(), np.abs(pa.xf[2:]).max())
-        pure = ~np.any(A[:2, :2], axis=1) & ~np.any(B[:2], axis=1)
-        rate = np.abs(A[:2, 2:]).sum(axis=1) * vm
+    step = np.full(d, np.inf)
+    if np.isfinite(pa.v_max) and nx > d:
+        vm = max(float(pa.v_max), np.abs(pa.x0[d:]).max(), np.abs(pa.xf[d:]).max())
+        pure = ~np.any(A[:d, :d], axis=1) & ~np.any(B[:d], axis=1)
+        rate = np.abs(A[:d, d:]).sum(axis=1) * vm
         step = np.where(pure, float(pa.dt) * rate * (1 + 1e-9) + eps, np.inf)
     span = 1.0 + np.abs(box_lo).max() + np.abs(box_hi).max() + T * np.where(
         np.isfinite(step), step, 0.0).max()
@@ -44,8 +47,8 @@ def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.nda
     region, or (segment mode) consecutive regions that do not overlap."""
     pa = data.pa
     tol = 1e-7 * (1.0 + jnp.max(jnp.abs(pa.x0)) + jnp.max(jnp.abs(pa.xf)))
-    v0 = jnp.max(reg.A0[0] * pa.x0[0] + reg.A1[0] * pa.x0[1] - reg.b[0], axis=0)
-    vf = jnp.max(reg.A0[-1] * pa.xf[0] + reg.A1[-1] * pa.xf[1] - reg.b[-1], axis=0)
+    v0 = jnp.max(_lin((a[0], pa.x0[k]) for k, a in enumerate(reg.A)) - reg.b[0], axis=0)
+    vf = jnp.max(_lin((a[-1], pa.xf[k]) for k, a in enumerate(reg.A)) - reg.b[-1], axis=0)
     bad = (v0 > tol) | (vf > tol)
     if st.n_pts == 2:
         bad = bad | jnp.any(~data.overlap[s[:-1], s[1:]], axis=0)
@@ -58,19 +61,21 @@ def _reach_screen(data: SolverData, st: _Static, s: jnp.ndarray) -> jnp.ndarray:
     the ends) and move at most ``step`` per axis and waypoint. Per axis that relaxation is
     exact by interval propagation, ``L_t = max(L_{t-1} - step, a_t)``, ``H_t = min(H_{t-1} +
     step, b_t)``, i.e. ``L_t = cummax_s (a_s + s step) - t step``; the path exists iff
-    ``L_t <= H_t`` for every t. It catches switch times that leave no time to reach a region
-    (most infeasible sequences, which otherwise iterate until they run out of slots)."""
+    ``L_t <= H_t`` for every t, on each of the d axes. It catches switch times that leave no
+    time to reach a region (most infeasible sequences, which otherwise iterate until they run
+    out of slots)."""
     pa = data.pa
     T = st.T
-    lo, hi = data.box_lo[s], data.box_hi[s]  # (n_assign, B, 2)
+    d = data.box_lo.shape[-1]
+    lo, hi = data.box_lo[s], data.box_hi[s]  # (n_assign, B, d)
     if st.n_pts == 2:  # p_t is in the regions of segments t-1 and t
         a = jnp.maximum(jnp.concatenate([lo[:1], lo]), jnp.concatenate([lo, lo[-1:]]))
         b = jnp.minimum(jnp.concatenate([hi[:1], hi]), jnp.concatenate([hi, hi[-1:]]))
     else:
         a, b = lo, hi
-    a = a.at[0].set(jnp.maximum(a[0], pa.x0[:2])).at[-1].set(jnp.maximum(a[-1], pa.xf[:2]))
-    b = b.at[0].set(jnp.minimum(b[0], pa.x0[:2])).at[-1].set(jnp.minimum(b[-1], pa.xf[:2]))
-    ts = (jnp.arange(T, dtype=a.dtype)[:, None, None] * data.step)  # (T, 1, 2)
+    a = a.at[0].set(jnp.maximum(a[0], pa.x0[:d])).at[-1].set(jnp.maximum(a[-1], pa.xf[:d]))
+    b = b.at[0].set(jnp.minimum(b[0], pa.x0[:d])).at[-1].set(jnp.minimum(b[-1], pa.xf[:d]))
+    ts = (jnp.arange(T, dtype=a.dtype)[:, None, None] * data.step)  # (T, 1, d)
     L = lax.cummax(a + ts, axis=0) - ts
     H = lax.cummin(b - ts, axis=0) + ts
     return jnp.any(L > H + data.reach_tol, axis=(0, 2))

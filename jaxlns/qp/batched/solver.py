@@ -15,6 +15,7 @@ from jax import lax
 from jaxlns.qp.batched.active_set import _Dual, _Final, _trajectory
 from jaxlns.qp.batched.check import check_batch, equality_errors
 from jaxlns.qp.batched.data import SolverData, _ny, _Static
+from jaxlns.qp.batched.ops import _lin
 from jaxlns.qp.batched.regions import _gather_regions
 from jaxlns.qp.batched.screen import _reach_screen, _screen
 from jaxlns.qp.batched.stages import _from_blocks, _nblocks, _run, _shrink, _stages, _to_blocks
@@ -51,7 +52,7 @@ def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
     # (rounding in the rank-one updates of a nearly dependent active set can break the
     # tightness the iterations assume; then "converged" must not be claimed)
     yf = jnp.concatenate([x, u], axis=1).reshape(T * ny, nb)
-    g = fin.c0 * yf[fin.i0, cols] + fin.c1 * yf[fin.i1, cols] - fin.d
+    g = _lin((c, yf[i, cols]) for i, c in zip(fin.idx, fin.coef)) - fin.d
     gap = jnp.sum(fin.lam * jnp.abs(g), axis=0)
     tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
     conv = fin.done & ~fin.full & chk.valid & tight
@@ -91,7 +92,8 @@ def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
     zb = jnp.zeros((nblk, k, b), bool)
     z1 = jnp.zeros((nblk, b), data.vstar.dtype)
     bad = _to_blocks(bad, nblk)
-    s0 = _Dual(asg=_to_blocks(s.astype(jnp.int32), nblk), sel=zi, i0=zi, i1=zi, c0=zf, c1=zf,
+    K = data.pa.facets_A.shape[-1]  # one term per position axis
+    s0 = _Dual(asg=_to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K, coef=(zf,) * K,
                d=zf, on=zb, pend=zb, lam=zf, H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf,
                gp=z1, tol=z1, cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
                cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
