@@ -4,6 +4,7 @@
     problem = jaxlns.load_problem("p.json")          # or jaxlns.generate("average", seed=3)
     plan = jaxlns.solve(problem, method="batched-lns", time_limit=10.0)
     batch = jaxlns.solve_fixed_batch(problem, regions)   # (B, n_assign) int
+    jaxlns.compile(problem)   # every shape batched-lns and the policy method run, ahead
 
 The JAX parts (``solve_fixed_batch``) are imported on first use, so that host-only work
 (loading, checking, the MIQP in its child process) does not pay for importing JAX.
@@ -21,6 +22,7 @@ __all__ = [
     "Problem",
     "ProblemError",
     "check_plan",
+    "compile",
     "generate",
     "load_plan",
     "load_problem",
@@ -35,6 +37,7 @@ __all__ = [
 _LAZY = {
     "solve_fixed_batch": ("jaxlns.qp.batched", "solve_fixed_batch"),
     "generate": ("jaxlns.envs", "generate"),
+    "compile": ("jaxlns.lns.compilation", "compile_problem"),
 }
 
 

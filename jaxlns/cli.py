@@ -326,9 +326,21 @@ def cmd_demo(args) -> int:
     return EXIT_OK if plan.status in ("optimal", "feasible") else EXIT_NO_PLAN
 
 
+#: the family-only options of ``jaxlns train`` and their defaults
+_FAMILY_TRAIN = {"T": 50, "safety": "segment", "windows": 10, "problems": 16,
+                 "expert_time": 2.0}
+
+
 def cmd_train(args) -> int:
     from jaxlns.envs import FAMILIES
 
+    if args.map is not None:
+        return _train_map(args)
+    for k, v in _FAMILY_TRAIN.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.episodes is None:
+        args.episodes = 32
     if args.family not in FAMILIES:
         raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")
     if args.steps is None and args.time_limit is None:
@@ -397,6 +409,81 @@ def cmd_train(args) -> int:
           f"{res.meta['train_time_s']:.0f} s; last iterations (best seed {res.best_seed}): "
           f"reward {mean('reward'):.4g}, valid {mean('valid'):.2f}, median ratio "
           f"{mean('ratio_median'):.3f} -> {out}, learning curve {curve}")
+    return EXIT_OK
+
+
+def _train_map(args) -> int:
+    """``jaxlns train --map P.json``: a policy for the queries of one map."""
+    from jaxlns.problem import load_problem
+
+    for k in (*_FAMILY_TRAIN, "steps"):
+        if getattr(args, k) is not None:
+            flag = "--" + k.replace("_", "-")
+            raise BadInput(f"{flag}: applies to --family training (a map has its own T, safety "
+                           f"mode and queries; --map trains for --time-limit seconds)")
+    if args.seeds != 1:
+        raise BadInput("--seeds: --map trains one seed")
+    limit = 600.0 if args.time_limit is None else args.time_limit
+    out = _out_path(args.out)
+    curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
+    if curve.suffix.lower() != ".png":
+        raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
+    if curve.resolve() == out.resolve():
+        raise BadInput(f"{args.out}: --out: the learning curve would overwrite the checkpoint "
+                       f"(--curve defaults to --out with .png): name the checkpoint *.ckpt or "
+                       f"give --curve")
+    if args.init and not Path(args.init).exists():
+        raise BadInput(f"{args.init}: --init: no such checkpoint")
+    problem = load_problem(args.map)
+    ray = _ray(args)
+    from jaxlns.plot import plot_learning_curves, save_figure
+    from jaxlns.rl.common import TrainConfig
+    from jaxlns.rl.map_train import train_map
+    from jaxlns.rl.networks import NetConfig
+
+    try:
+        cfg = TrainConfig(algo=args.algo, episodes=args.episodes or 8, lr=args.lr,
+                          net=NetConfig(kind=args.net, hidden=args.hidden, layers=args.layers))
+    except ValueError as e:
+        raise BadInput(f"train: {e}") from None
+    init = None
+    if args.init:
+        from jaxlns.rl.map_policy import load_map_checkpoint
+
+        pol = load_map_checkpoint(args.init)
+        pol.check(problem)
+        if pol.cfg.net != cfg.net:
+            raise BadInput(f"{args.init}: --init: network {pol.cfg.net} does not match "
+                           f"--net/--hidden/--layers ({cfg.net})")
+        init = {"params": pol.params, "norm": pol.norm}
+    _say(args, f"training {args.algo} on the map of {args.map} ({problem.n_regions} regions, "
+         f"T={problem.T}) for {limit:g} s, labelling included; checkpoint {out}")
+    try:
+        res = train_map(problem, cfg, time_limit=limit, queries=args.queries,
+                        label_time=args.label_time, seed=args.seed, out=out, init=init,
+                        workers=args.workers, ray=ray, progress=_progress_enabled(args),
+                        checkpoint_every_s=args.checkpoint_every, log=lambda m: _say(args, m))
+    except KeyboardInterrupt as e:
+        part = getattr(e, "result", None)
+        if part is not None and part.curves:
+            save_figure(plot_learning_curves({args.algo: [part.curves]}, x="time_s"), curve)
+        print("jaxlns: interrupted: " + (f"the last checkpoint is kept in {out}" if out.exists()
+              else "no checkpoint was written yet")
+              + (f", the learning curve so far in {curve}" if part is not None and part.curves
+                 else ""), file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except RuntimeError as e:
+        import jax
+
+        if isinstance(e, jax.errors.JaxRuntimeError):  # XLA failed (memory, ...): internal
+            raise
+        raise BadInput(f"train: {e}") from None
+    save_figure(plot_learning_curves({args.algo: [res.curves]}, x="time_s"), curve)
+    last = res.curves[-1]
+    print(f"trained {args.algo} on the map: {res.meta['labels']} labelled queries "
+          f"({res.meta['label_time_s']:.0f} s), {res.meta['iterations']} iterations in "
+          f"{res.meta['train_time_s']:.0f} s; last: sampled valid {last['valid']:.2f}, median "
+          f"ratio to the labels {last['ratio_median']:.3f} -> {out}, learning curve {curve}")
     return EXIT_OK
 
 
@@ -582,7 +669,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "imitation)",
                        description="Train a policy that proposes region sequences for problems "
                        "of one family (the report's §3.5-3.7) on generated training problems "
-                       "(seeds from 100000 on, so smaller seeds stay unseen). Writes a "
+                       "(seeds from 100000 on, so smaller seeds stay unseen), or (--map) for "
+                       "the start/goal queries of one map (labelled by batched-lns). Writes a "
                        "checkpoint (for `jaxlns solve --method policy --policy CKPT`) every "
                        "--checkpoint-every seconds and at the end, and a learning-curve PNG. "
                        "Training stops after --steps iterations or --time-limit seconds, "
@@ -591,26 +679,40 @@ def build_parser() -> argparse.ArgumentParser:
                        "compiled chunk of iterations always runs, so a limit shorter than the "
                        "set-up is overrun. Exit 0 with a checkpoint, 2 on bad input, 130 on "
                        "Ctrl-C (the last checkpoint and the curve so far are kept).")
-    t.add_argument("--family", required=True, help="simple, average or hard")
+    what = t.add_mutually_exclusive_group(required=True)
+    what.add_argument("--family", help="simple, average or hard: a policy for the problems of "
+                      "one family (the window MDP)")
+    what.add_argument("--map", metavar="PROBLEM.json", help="a policy for one map: the "
+                      "problem file without x0/xf (regions, dynamics, T, bounds, safety); it "
+                      "answers new start/goal queries of that map (the route MDP)")
     t.add_argument("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
                    help="learner (default ppo); imitation clones batched-lns plans of the "
-                   "training problems")
+                   "training problems; with --map the other learners start from imitation "
+                   "(half the training time)")
     t.add_argument("--steps", type=_int("--steps", 1), default=None,
-                   help="training iterations (each: every problem x --episodes episodes)")
+                   help="training iterations (each: every problem x --episodes episodes; "
+                   "--family only)")
     t.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None,
                    help="seconds of training, set-up included (default 600 when --steps is "
-                   "not given)")
-    t.add_argument("--T", type=_int("--T", 5), default=50, help="waypoints of the training "
-                   "problems (default 50; the generated families need T >= 5)")
-    t.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
+                   "not given; with --map labelling included)")
+    t.add_argument("--T", type=_int("--T", 5), default=None, help="waypoints of the training "
+                   "problems (default 50; the generated families need T >= 5; --family only)")
+    t.add_argument("--safety", choices=("segment", "waypoint"), default=None,
                    help="safety mode of the training problems (SPEC §1; default segment): a "
-                   "policy plans problems of its own mode only")
-    t.add_argument("--windows", type=_int("--windows", 1), default=10,
-                   help="windows (decisions) per episode (default 10)")
-    t.add_argument("--problems", type=_int("--problems", 1), default=16,
-                   help="training problems (default 16)")
-    t.add_argument("--episodes", type=_int("--episodes", 1), default=32,
-                   help="episodes per problem and iteration (default 32)")
+                   "policy plans problems of its own mode only (--family only)")
+    t.add_argument("--windows", type=_int("--windows", 1), default=None,
+                   help="windows (decisions) per episode (default 10; --family only)")
+    t.add_argument("--problems", type=_int("--problems", 1), default=None,
+                   help="training problems (default 16; --family only)")
+    t.add_argument("--queries", type=_int("--queries", 1), default=4000,
+                   help="--map: at most this many training queries (rest-to-rest start/goal "
+                   "pairs drawn uniformly over the regions) are labelled by batched-lns, for "
+                   "at most half the time limit (default 4000)")
+    t.add_argument("--label-time", type=_positive_float("--label-time"), default=3.0,
+                   help="--map: batched-lns seconds per training query at most (default 3; it "
+                   "stops when its search converges)")
+    t.add_argument("--episodes", type=_int("--episodes", 1), default=None,
+                   help="episodes per problem (query) and iteration (default 32; 8 with --map)")
     t.add_argument("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "
                    "passing over the region graph, any region count (default); mlp: flat")
     t.add_argument("--hidden", type=_int("--hidden", 1), default=32, help="hidden width "
@@ -623,9 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "at once (vmapped); the checkpoint keeps the best (default 1)")
     t.add_argument("--init", default=None, help="start from this checkpoint's parameters "
                    "(e.g. an imitation policy, then PPO)")
-    t.add_argument("--expert-time", type=_positive_float("--expert-time"), default=2.0,
-                   help="imitation: batched-lns seconds per training problem (default 2)")
-    _add_pool_options(t, "imitation's batched-lns experts", 1)
+    t.add_argument("--expert-time", type=_positive_float("--expert-time"), default=None,
+                   help="imitation: batched-lns seconds per training problem (default 2; "
+                   "--family only)")
+    _add_pool_options(t, "imitation's batched-lns experts (--map: the labels)", 1)
     t.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"),
                    default=30.0, help="seconds between checkpoints (default 30)")
     t.add_argument("--curve", default=None, help="learning-curve PNG (default: --out with .png)")

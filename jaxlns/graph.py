@@ -251,6 +251,12 @@ def goal_regions(problem: Problem) -> list[int]:
     return _containing(problem, problem.xf[: problem.dim])
 
 
+def augmented_graph(problem: Problem, graph: nx.Graph | None = None) -> nx.Graph:
+    """The region graph (``graph``, or the problem's) plus a super-source joined to every
+    start region and a super-sink joined to every goal region (a copy)."""
+    return _augmented(problem, graph)
+
+
 def _augmented(problem: Problem, graph: nx.Graph | None) -> nx.Graph:
     """The region graph plus a super-source joined to every start region and a super-sink
     joined to every goal region."""
@@ -282,11 +288,14 @@ def simple_paths(
 
 
 def random_path(
-    problem: Problem, rng: np.random.Generator, graph: nx.Graph | None = None
+    problem: Problem, rng: np.random.Generator, graph: nx.Graph | None = None,
+    augmented: nx.Graph | None = None,
 ) -> list[int] | None:
     """A random simple start→goal region path: the shortest path under i.i.d. exponential
-    edge weights drawn from ``rng``. None when start and goal are disconnected."""
-    G = _augmented(problem, graph)
+    edge weights drawn from ``rng``. None when start and goal are disconnected.
+    ``augmented``: :func:`augmented_graph` of the problem, built once for many draws (its
+    edge weights are overwritten)."""
+    G = _augmented(problem, graph) if augmented is None else augmented
     if not nx.has_path(G, _SOURCE, _SINK):
         return None
     edges = sorted(G.edges(), key=lambda e: (str(e[0]), str(e[1])))

@@ -172,6 +172,33 @@ def big_m(problem: Problem) -> list[np.ndarray]:
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
 
 
+_GRAMIANS: dict = {}
+
+
+def _gramian(problem: Problem, M: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """``W = sum_k G_k R^-1 G_k'`` of :func:`energy_gramian`: the same for every pair of
+    boundary states, so kept per dynamics, cost and horizon (0.5 ms a plan at T = 50)."""
+    T = problem.T
+    key = (M.tobytes(), N.tobytes(), np.asarray(problem.R, float).tobytes(), M.shape, N.shape,
+           T)
+    W = _GRAMIANS.get(key)
+    if W is None:
+        P = np.empty((T - 1, problem.nx, problem.nu))  # P[j] = M^j N
+        P[0] = N
+        for j in range(1, T - 1):
+            P[j] = M @ P[j - 1]
+        rev = P[::-1]
+        G = np.zeros((T, problem.nx, problem.nu))
+        G[: T - 1] += rev
+        G[1:] += rev
+        W = np.einsum("kia,ab,kjb->ij", G, np.linalg.inv(problem.R), G)
+        W.setflags(write=False)
+        if len(_GRAMIANS) > 16:
+            _GRAMIANS.clear()
+        _GRAMIANS[key] = W
+    return W
+
+
 def energy_gramian(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     """``(W, d)`` of the minimum-energy problem of :func:`energy_bound`: the controllability
     Gramian ``W = sum_k G_k R^-1 G_k'`` and the state error ``d = xf - M^{T-1} x0``; None when
@@ -182,15 +209,7 @@ def energy_gramian(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     try:
         with np.errstate(all="ignore"):
             M, N = discrete_step(problem)
-            P = np.empty((T - 1, problem.nx, problem.nu))  # P[j] = M^j N
-            P[0] = N
-            for j in range(1, T - 1):
-                P[j] = M @ P[j - 1]
-            rev = P[::-1]
-            G = np.zeros((T, problem.nx, problem.nu))
-            G[: T - 1] += rev
-            G[1:] += rev
-            W = np.einsum("kia,ab,kjb->ij", G, np.linalg.inv(problem.R), G)
+            W = _gramian(problem, M, N)
             xT = problem.x0.copy()
             for _ in range(T - 1):
                 xT = M @ xT

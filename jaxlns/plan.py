@@ -194,10 +194,12 @@ def region_violation(problem: Problem, regions: np.ndarray, x: np.ndarray) -> np
     """``max (A_s p - b_s)`` over the points each assignment entry constrains, (n_assign,)."""
     i0, i1 = assignment_points(problem, x)
     p = np.asarray(x, float)[:, : problem.dim]
-    out = np.empty(len(regions))
-    for k, s in enumerate(regions):
-        reg = problem.regions[int(s)]
-        out[k] = max(reg.violation(p[i0[k]]), reg.violation(p[i1[k]]))
+    s = np.asarray(regions, int)
+    out = np.empty(len(s))
+    for r in np.unique(s):  # one product per region used (a loop per entry: 1 ms at T=50)
+        k = np.flatnonzero(s == r)
+        reg = problem.regions[int(r)]
+        out[k] = np.maximum(reg.violation(p[i0[k]]), reg.violation(p[i1[k]]))
     return out
 
 

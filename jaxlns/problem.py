@@ -462,10 +462,12 @@ def make_problem(
     name: str | None = None,
     family: str | None = None,
     seed: int | None = None,
+    extra: dict | None = None,
 ) -> Problem:
     """Build a validated problem from Python values. ``regions``: list of ``(A, b)`` pairs or
     :class:`Region`; ``A, B`` default to :func:`double_integrator` in the regions' dimension
-    (the first region's column count), ``R`` to the identity."""
+    (the first region's column count), ``R`` to the identity; ``extra``: further fields, kept
+    as unknown fields are (JSON values)."""
     if A is None or B is None:
         r0 = regions[0] if len(regions) else None
         A0 = r0.A if isinstance(r0, Region) else (r0[0] if r0 is not None else None)
@@ -492,6 +494,7 @@ def make_problem(
         d["family"] = family
     if seed is not None:
         d["seed"] = seed
+    d.update(extra or {})
     return problem_from_dict(d, source=name or "<problem>")
 
 

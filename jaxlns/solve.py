@@ -28,7 +28,7 @@ class SolveRequest:
     time_limit: float = 60.0
     seed: int = 0
     regions: np.ndarray | None = None
-    policy: str | None = None
+    policy: Any = None  # a checkpoint's path or a loaded policy (jaxlns.rl.load_policy)
     progress: bool = False
     options: dict = dataclasses.field(default_factory=dict)
 
@@ -157,14 +157,16 @@ def solve(
     time_limit: float = 60.0,
     seed: int = 0,
     regions: Any = None,
-    policy: str | None = None,
+    policy: Any = None,
     progress: bool = False,
     **options: Any,
 ) -> Plan:
     """Plan with ``method`` (``jaxlns.METHODS`` lists them; default "batched-lns").
 
     ``time_limit`` (s) bounds the run, ``seed`` fixes every random choice, ``regions`` gives an
-    assignment (the QP's, or a warm start), further keyword arguments go to the method; a
+    assignment (the QP's, or a warm start), ``policy`` the policy method's checkpoint (a path,
+    or a policy :func:`jaxlns.rl.load_policy` returned: a process that plans many queries
+    loads it once), further keyword arguments go to the method; a
     method that declares its option names (``fn.options``; every built-in one does: the fields
     of its options dataclass) warns about others (``UserWarning``: they are ignored), so a
     misspelt option is not silent. A declared option with a bad value raises

@@ -166,9 +166,9 @@ def test_trpo_step_respects_the_trust_region(bank):
     rw = TR.learning_rewards(cfg, ro.rewards)
     opt = trpo.optimizer(cfg).init(params["value"])
     new, _, info = jax.jit(lambda p, o: trpo.update(cfg, p, o, norm, ro, None, rw))(params, opt)
-    lp0, _, lg0 = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
-    lp1, _, lg1 = C.log_probs(cfg, new, norm, ro.obs, ro.actions)
-    l0, l1 = jax.nn.log_softmax(lg0), jax.nn.log_softmax(lg1)
+    lp0, _, d0 = C.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    lp1, _, d1 = C.log_probs(cfg, new, norm, ro.obs, ro.actions)
+    l0, l1 = jax.nn.log_softmax(d0.logits[0]), jax.nn.log_softmax(d1.logits[0])
     kl = float(jnp.mean(jnp.sum(jnp.where(ro.obs.mask, jnp.exp(l0) * (l0 - l1), 0.0), -1)))
     assert kl <= cfg.max_kl * (1 + 1e-6)
     assert kl == pytest.approx(float(info["kl"]), rel=1e-4, abs=1e-9)  # float32 networks

@@ -13,12 +13,14 @@ entry of each region after the first). The search:
    region. Repeats until a round brings no improvement with every move size tried.
    When no candidate is feasible yet (a horizon with little slack), the next stage follows
    anyway, and last a **rescue** stage: many switch times per path, far from the defaults.
-3. **Certification.** The best assignment is re-solved exactly by Clarabel; then the MIQP
-   (SCIP, in a child process), warm-started from it, runs in the time left and reports its dual
-   bound as ``lower_bound``. A better MIQP incumbent replaces the plan; a proven optimum makes
-   the status "optimal". When the search found nothing, the MIQP searches alone in the time
-   left and may prove the problem infeasible; in segment mode a region graph in which no short
-   enough path joins start and goal proves it before any search.
+3. **Certification.** The best assignment is re-solved exactly by Clarabel (when 0.1 s are
+   left); then the MIQP (SCIP, in a child process), warm-started from it, runs in the time
+   left (when at least 2 s are; a limit too short for that gives the search all of it) and
+   reports its dual bound as ``lower_bound``. A better MIQP incumbent replaces the plan; a
+   proven optimum makes the status "optimal". When the search found nothing, the MIQP
+   searches alone in the time left and may prove the problem infeasible; in segment mode a
+   region graph in which no short enough path joins start and goal proves it before any
+   search.
 
 Every batch has the same size (padded), so the batched solver compiles once per problem shape.
 """
@@ -34,7 +36,13 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 import networkx as nx
 import numpy as np
 
-from jaxlns.graph import path_to_assignment, random_path, region_graph, simple_paths
+from jaxlns.graph import (
+    augmented_graph,
+    path_to_assignment,
+    random_path,
+    region_graph,
+    simple_paths,
+)
 from jaxlns.lns import compilation
 from jaxlns.lns.common import (
     Clock,
@@ -49,6 +57,13 @@ from jaxlns.problem import Problem
 
 if TYPE_CHECKING:
     from jaxlns.solve import SolveRequest
+
+
+#: the MIQP's certification runs when at least this many seconds are left after the search
+MIQP_MIN_S = 2.0
+_LEFT_MARGIN_S = 0.3  # kept back from the MIQP's limit (its child's start-up and exit)
+#: the incumbent is re-solved by Clarabel when this many seconds are left (30-40 ms at T=100)
+CLARABEL_MIN_S = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +112,58 @@ def _rank(objective: float, c: Candidate) -> tuple:
     ties and near-ties are broken the same way whichever evaluated them: same seed, same
     plan, cold or warm."""
     return (float(f"{objective:.9g}"), c.path, c.sw)
+
+
+def switch_windows(problem: Problem, c: Candidate, x: np.ndarray) -> tuple[list, list]:
+    """``(early, late)``: for each switch of ``c`` between regions ``a`` and ``b``, the
+    earliest and latest positions at which every entry between the switch and that position
+    lies, on the trajectory ``x`` (T, nx), in the region it would get. ``x`` stays feasible for
+    any switch time in ``[early, late]`` (one switch moved, the others kept)."""
+    p = x[:, : problem.dim]
+    K, path, sw = problem.n_assign, c.path, list(c.sw)
+    # 1e-6: optimal points sit on region boundaries (active facets); Clarabel and the
+    # batched solver put them there to ~1e-9 either side, and both must classify them alike
+    inside = {r: np.all(p @ problem.regions[r].A.T - problem.regions[r].b <= 1e-6, axis=1)
+              for r in set(path)}
+    if problem.safety == "segment":
+        ok = {r: v[:-1] & v[1:] for r, v in inside.items()}
+    else:
+        ok = inside
+    early, late = [], []
+    for j in range(len(sw)):
+        a, b = path[j], path[j + 1]
+        lo = (sw[j - 1] if j > 0 else 0) + 1
+        hi = (sw[j + 1] if j + 1 < len(sw) else K) - 1
+        e = sw[j]
+        while e - 1 >= lo and ok[b][e - 1]:
+            e -= 1
+        late_j = sw[j]
+        while late_j + 1 <= hi and ok[a][late_j]:
+            late_j += 1
+        early.append(e)
+        late.append(late_j)
+    return early, late
+
+
+def slack_moves(problem: Problem, c: Candidate, x: np.ndarray) -> list[Candidate]:
+    """Switch times the trajectory ``x`` of ``c`` already allows (:func:`switch_windows`): each
+    switch moved to the earliest, latest or middle position of its window, and all of them
+    together. ``x`` stays feasible for each such assignment, so each candidate's QP optimum is
+    at most ``c``'s: moves that never go uphill."""
+    path, sw = c.path, list(c.sw)
+    if not sw:
+        return []
+    early, late = switch_windows(problem, c, x)
+    out = []
+    for j in range(len(sw)):
+        for v in {early[j], late[j], (early[j] + late[j]) // 2}:
+            if v != sw[j]:
+                s2 = sw.copy()
+                s2[j] = v
+                out.append(Candidate(path, tuple(s2)))
+    for combo in (early, late, [(e + lt) // 2 for e, lt in zip(early, late)]):
+        out.append(Candidate(path, tuple(combo)))
+    return out
 
 
 class Evaluator(NamedTuple):
@@ -202,8 +269,9 @@ class _Search:
         """The ``n_paths`` shortest start→goal region paths and up to ``n_paths`` random ones,
         those that fit ``K`` entries."""
         paths = [tuple(p) for p in simple_paths(self.p, max_paths=n_paths)]
+        aug = augmented_graph(self.p, self.G)  # once: a copy per draw took 2 ms of 2.5
         for _ in range(n_paths):
-            rp = random_path(self.p, self.rng, graph=self.G)
+            rp = random_path(self.p, self.rng, augmented=aug)
             if rp is not None and tuple(rp) not in paths:
                 paths.append(tuple(rp))
         return [p for p in paths if len(p) <= self.K]
@@ -284,45 +352,8 @@ class _Search:
         return [n for n in out if _valid_sw(n.sw, K) and len(set(n.path)) == len(n.path)]
 
     def slack_moves(self, c: Candidate, x: np.ndarray) -> list[Candidate]:
-        """Switch times the trajectory ``x`` of ``c`` already allows: for each switch between
-        regions ``a`` and ``b``, the earliest and latest positions at which every entry between
-        them lies in the region it would get. ``x`` stays feasible for each such assignment, so
-        each candidate's QP optimum is at most ``c``'s: moves that never go uphill."""
-        p = x[:, : self.p.dim]
-        K, path, sw = self.K, c.path, list(c.sw)
-        if not sw:
-            return []
-        # 1e-6: optimal points sit on region boundaries (active facets); Clarabel and the
-        # batched solver put them there to ~1e-9 either side, and both must classify them alike
-        inside = {r: np.all(p @ self.p.regions[r].A.T - self.p.regions[r].b <= 1e-6, axis=1)
-                  for r in set(path)}
-        if self.p.safety == "segment":
-            ok = {r: v[:-1] & v[1:] for r, v in inside.items()}
-        else:
-            ok = inside
-        early, late = [], []
-        for j in range(len(sw)):
-            a, b = path[j], path[j + 1]
-            lo = (sw[j - 1] if j > 0 else 0) + 1
-            hi = (sw[j + 1] if j + 1 < len(sw) else K) - 1
-            e = sw[j]
-            while e - 1 >= lo and ok[b][e - 1]:
-                e -= 1
-            late_j = sw[j]
-            while late_j + 1 <= hi and ok[a][late_j]:
-                late_j += 1
-            early.append(e)
-            late.append(late_j)
-        out = []
-        for j in range(len(sw)):
-            for v in {early[j], late[j], (early[j] + late[j]) // 2}:
-                if v != sw[j]:
-                    s2 = sw.copy()
-                    s2[j] = v
-                    out.append(Candidate(path, tuple(s2)))
-        for combo in (early, late, [(e + lt) // 2 for e, lt in zip(early, late)]):
-            out.append(Candidate(path, tuple(combo)))
-        return out
+        """:func:`slack_moves` of ``c`` and its trajectory ``x``."""
+        return slack_moves(self.p, c, x)
 
     def perturb(self, c: Candidate, step: int, n: int) -> list[Candidate]:
         """``n`` random moves of all switch times at once, each by up to ``step``."""
@@ -479,8 +510,10 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         if not inc.found:  # nothing feasible near the default switch times: look further
             yield "rescue", finder.rescue(opts.paths, opts.rescue_per_path)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
-    # leaving the rest to the MIQP's certification
-    search_budget = req.time_limit * (0.7 if certify else 0.95)
+    # leaving the rest to the MIQP's certification where that rest is long enough for it;
+    # else at 95% (certification still runs when the search converges early enough)
+    reserve = certify and 0.3 * req.time_limit - _LEFT_MARGIN_S >= MIQP_MIN_S
+    search_budget = req.time_limit * (0.7 if reserve else 0.95)
     rounds, converged, interrupted = 0, False, False
     stage_log: list[dict] = []  # when each stage began (stats["stages"])
 
@@ -552,14 +585,15 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
                  "stages": stage_log,
                  "history": list(inc.history)}
         if inc.found:
-            exact = solve_fixed(problem, inc.regions)
-            if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
-                inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
+            if clock.left() >= CLARABEL_MIN_S:  # else the batched solver's (checked) plan
+                exact = solve_fixed(problem, inc.regions)
+                if exact.status == "optimal" and exact.objective <= inc.objective * (1 + 1e-9):
+                    inc.objective, inc.x, inc.u = exact.objective, exact.x, exact.u
             stats["search_objective"] = inc.objective
         # else the MIQP, not warm-started, searches in the time left
         status, lower, m = "feasible", None, None
-        left = clock.left() - 0.3
-        if certify and left >= 2.0 and not interrupted:
+        left = clock.left() - _LEFT_MARGIN_S
+        if certify and left >= MIQP_MIN_S and not interrupted:
             from jaxlns.miqp import gap_proven, solve_miqp
 
             bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps, phase="MIQP")

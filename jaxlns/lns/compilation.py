@@ -34,11 +34,13 @@ _LOCK = threading.Lock()
 
 
 def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
-    """What the batched solver's compilation depends on: sizes, safety mode, which bounds
-    exist, the batch and the solver options ``opts`` (fields of ``BatchOptions``)."""
+    """What the batched solver's compilation depends on: sizes (the position dimension
+    among them), safety mode, which bounds exist, the batch and the solver options ``opts``
+    (fields of ``BatchOptions``)."""
     m_max = max(len(r.b) for r in problem.regions)
     return (problem.T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
-            problem.u_max is None, problem.v_max is None, batch, tuple(sorted(opts.items())))
+            problem.dim, problem.u_max is None, problem.v_max is None, batch,
+            tuple(sorted(opts.items())))
 
 
 def solve_batch(problem: Problem, regions: np.ndarray, **options):
@@ -116,6 +118,37 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
         if time.monotonic() >= end:
             return False
     return True
+
+
+def compile_problem(problem: Problem, policy=None, timeout: float = 1800.0) -> dict:
+    """Compile, in this process and before any timing matters, every shape that batched-lns
+    and the policy method run on ``problem``'s shape (``jaxlns compile`` is the command's
+    twin): the batched solver at batched-lns's batch (64) and at every batch size of a map
+    policy's fast path (:data:`jaxlns.rl.map.LADDER`); with ``policy`` (a checkpoint's path
+    or a loaded policy), its own: a map policy's beam search and timings
+    (:meth:`jaxlns.rl.map_policy.MapPolicy.compile`), a family policy's sampling rollout.
+    Returns ``{"batches": [...], "seconds": s}``; a later search of this shape compiles
+    nothing (:func:`ready` is set at once)."""
+    import time
+
+    from jaxlns.rl.map import LADDER
+
+    t0 = time.perf_counter()
+    batches = sorted({64, *LADDER})
+    for b in batches:
+        if not wait_compiled(problem, b, timeout=timeout):
+            raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
+    if policy is not None:
+        from jaxlns.rl.map_policy import MapPolicy
+        from jaxlns.rl.policy import load_policy, sample_sequences
+
+        pol = load_policy(policy)
+        if isinstance(pol, MapPolicy):
+            pol.check(problem)
+            pol.compile()
+        else:
+            sample_sequences(problem, pol, 256)
+    return {"batches": batches, "seconds": time.perf_counter() - t0}
 
 
 def _child(path: str, args: str) -> None:

@@ -1,6 +1,13 @@
-"""What every learner shares: the training configuration, the rollout of the policy in the
-environment (one ``lax.scan`` over the windows, every problem and episode at once), GAE, and the
-log-probabilities the policy-gradient losses need. Pure functions on named pytrees."""
+"""What every learner shares: the training configuration, the rollout of the policy in an
+environment (one ``lax.scan`` over the decisions, every problem and episode at once), GAE, and
+the log-probabilities, entropies and KL divergences the policy-gradient losses need. Pure
+functions on named pytrees.
+
+Two MDPs share this plumbing, picked by the environment's config: the window MDP of the report
+(:class:`jaxlns.rl.env.EnvConfig`, one region per window) and a map's route MDP
+(:class:`jaxlns.rl.route.RouteConfig`, a region and a switch time per region change). Each
+policy is a :class:`Factored` categorical distribution (one component for the window MDP, two
+for the route MDP), so REINFORCE, PPO, TRPO and imitation serve both unchanged."""
 
 from __future__ import annotations
 
@@ -12,7 +19,8 @@ import jax.numpy as jnp
 import optax
 
 from jaxlns.rl import env as E
-from jaxlns.rl.networks import NetConfig, Norm, PolicyNet, ValueNet, normalize
+from jaxlns.rl import route as R
+from jaxlns.rl.networks import NEG, NetConfig, Norm, PolicyNet, RoutePolicyNet, ValueNet, normalize
 
 ALGOS = ("reinforce", "ppo", "trpo", "imitation")
 
@@ -52,15 +60,64 @@ class TrainConfig:
 
 
 class Rollout(NamedTuple):
-    """One iteration's experience, time-major: (W, B, ...) with B = problems × episodes."""
+    """One iteration's experience, time-major: (W, B, ...) with W decisions per episode and
+    B = problems × episodes."""
 
-    obs: E.Obs
-    actions: jnp.ndarray  # (W, B) int32
+    obs: E.Obs  # or route.RouteObs
+    actions: jnp.ndarray  # (W, B) int32 (window MDP), (W, B, 2) (route MDP: region, switch)
     logp: jnp.ndarray  # (W, B) log-probability under the acting policy
     values: jnp.ndarray  # (W, B)
-    rewards: jnp.ndarray  # (W, B): zero but at the last window
-    windows: jnp.ndarray  # (P, E, W) the sequences built
+    rewards: jnp.ndarray  # (W, B): zero but at the last decision
+    windows: jnp.ndarray  # (P, E, W) window regions, or (P, E, n_assign) route assignments
     outcome: E.Outcome  # (P, E)
+
+
+class Factored(NamedTuple):
+    """A policy's distribution at a batch of states, evaluated at given actions: a product of
+    categorical components (each ``(..., n_c)`` logits, masked entries at
+    :data:`jaxlns.rl.networks.NEG`), the action's index in each, and whether the component
+    is part of the action (the route MDP's switch time is not, at the first decision or at
+    STOP). Later components may be conditioned on earlier ones: each ``logits`` entry is the
+    one for the action's own earlier choices."""
+
+    logits: tuple
+    index: tuple
+    active: tuple
+
+
+def _component_lsm(logits):
+    return jax.nn.log_softmax(logits)
+
+
+def factored_log_prob(d: Factored) -> jnp.ndarray:
+    """log π(a|s), (...)."""
+    out = 0.0
+    for lg, i, on in zip(d.logits, d.index, d.active):
+        lp = jnp.take_along_axis(_component_lsm(lg), i[..., None], -1)[..., 0]
+        out = out + jnp.where(on, lp, 0.0)
+    return out
+
+
+def factored_entropy(d: Factored) -> jnp.ndarray:
+    """The entropy of each active component, summed (the later components' at the action's
+    earlier choices: an unbiased sample of the conditional entropy), (...)."""
+    out = 0.0
+    for lg, on in zip(d.logits, d.active):
+        lsm = _component_lsm(lg)
+        h = -jnp.sum(jnp.where(lg > NEG / 2, jnp.exp(lsm) * lsm, 0.0), -1)
+        out = out + jnp.where(on, h, 0.0)
+    return out
+
+
+def factored_kl(old: Factored, new: Factored) -> jnp.ndarray:
+    """KL(old || new) of each active component, summed (a sample of the KL of the joint at
+    the old policy's actions), (...)."""
+    out = 0.0
+    for lo, ln, on in zip(old.logits, new.logits, old.active):
+        a, b = _component_lsm(lo), _component_lsm(ln)
+        k = jnp.sum(jnp.where(lo > NEG / 2, jnp.exp(a) * (a - b), 0.0), -1)
+        out = out + jnp.where(on, k, 0.0)
+    return out
 
 
 def _apply_pe(fn, params, obs):
@@ -90,16 +147,9 @@ def _per_episode(env: E.EnvParams, f, xs):
     return jax.vmap(lambda p, x: jax.vmap(lambda xi: f(p, xi))(x))(env, xs)
 
 
-def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: E.EnvParams,
-            key: jax.Array, episodes: int, greedy: bool = False,
-            evaluate: bool = True, temperature=1.0, values: bool = True) -> Rollout:
-    """Run the policy for ``episodes`` episodes on every problem of ``env`` (leading axis P);
-    ``evaluate=False`` leaves out the QPs (``outcome`` and ``rewards`` are then None).
-    ``temperature`` (a scalar or one per episode, shape ``(episodes,)``) > 1 samples from
-    ``softmax(logits / temperature)`` (more diverse sequences; ``logp`` stays the policy's own),
-    0 takes the argmax; training rollouts use 1. ``values=False`` skips the value network
-    (``values`` are then zeros): sampling plans needs only the policy."""
-    P = env.feats.shape[0]
+def _window_step(cfg: TrainConfig, ecfg: E.EnvConfig, params, norm, env, states, key, tau,
+                 greedy: bool, values: bool):
+    """One decision of every (problem, episode) of the window MDP: (obs, action, logp, value)."""
 
     def act(p, s):
         obs = E.observe(ecfg, p, s)
@@ -107,31 +157,145 @@ def rollout(cfg: TrainConfig, ecfg: E.EnvConfig, params: dict, norm: Norm, env: 
         v = value(cfg, params, norm, obs) if values else jnp.zeros((), jnp.float64)
         return obs, logits, v
 
-    state0 = _per_episode(env, lambda p, i: E.reset(ecfg, p),
-                          jnp.broadcast_to(jnp.arange(episodes), (P, episodes)))
-
-    tau = jnp.broadcast_to(jnp.asarray(temperature, jnp.float32), (episodes,))
     hot_div = jnp.where(tau > 0, tau, 1.0)[:, None]  # 0: argmax (the divisor is unused)
+    obs, logits, vals = _per_episode(env, act, states)
+    a = jnp.argmax(logits, -1)
+    if not greedy:
+        a = jnp.where(tau > 0, jax.random.categorical(key, logits / hot_div), a)
+    logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
+    return obs, a.astype(jnp.int32), logp, vals
 
-    def body(carry, k):
-        states = carry
-        obs, logits, vals = _per_episode(env, act, states)
-        a = jnp.argmax(logits, -1)
-        if not greedy:
-            a = jnp.where(tau > 0, jax.random.categorical(k, logits / hot_div), a)
-        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), a[..., None], -1)[..., 0]
-        states = jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
-        return states, (obs, a.astype(jnp.int32), logp, vals)
 
-    states, (obs, a, logp, vals) = jax.lax.scan(body, state0, jax.random.split(key, ecfg.W))
-    W, B = ecfg.W, P * episodes
+class _WindowMDP:
+    """The window MDP's side of :func:`rollout` (jaxlns.rl.route.RouteMDP is the route's)."""
+
+    @staticmethod
+    def n_steps(ecfg: E.EnvConfig) -> int:
+        return ecfg.W
+
+    @staticmethod
+    def reset(ecfg: E.EnvConfig, env: E.EnvParams, episodes: int):
+        P = env.feats.shape[0]
+        return _per_episode(env, lambda p, i: E.reset(ecfg, p),
+                            jnp.broadcast_to(jnp.arange(episodes), (P, episodes)))
+
+    step_all = staticmethod(_window_step)
+
+    @staticmethod
+    def advance(ecfg: E.EnvConfig, env: E.EnvParams, states, a):
+        return jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
+
+    @staticmethod
+    def finish(ecfg: E.EnvConfig, env: E.EnvParams, states, evaluate: bool):
+        """``(sequences (P, E, ...), outcome or None)``."""
+        out = jax.vmap(lambda p, w: E.evaluate(ecfg, p, w))(env, states.windows) \
+            if evaluate else None
+        return states.windows, out
+
+
+def _route_policy(cfg: TrainConfig, params: dict, obs_n, region):
+    """Region/STOP logits, and the switch-time logits of ``region``, for one normalised
+    route observation."""
+    net = RoutePolicyNet(cfg.net, obs_n.entries.shape[0])
+    logits, ctx = net.apply(params["policy"], obs_n, method=RoutePolicyNet.encode)
+    if region is None:
+        return logits, ctx, net
+    rr = jnp.minimum(region, logits.shape[0] - 2)
+    sw = net.apply(params["policy"], ctx[rr], obs_n.heur[rr], obs_n.sw_lo, obs_n.sw_hi[rr],
+                   method=RoutePolicyNet.switch)
+    return logits, sw
+
+
+def _route_step(cfg: TrainConfig, rcfg: R.RouteConfig, params, norm, env: R.RouteEnv, states,
+                key, tau, greedy: bool, values: bool):
+    """One decision of every (query, episode) of the route MDP: sample the region (or STOP),
+    then its switch time given it."""
+    sh = env.shared
+
+    def one(q, s, k, t):
+        obs = R.observe(rcfg, sh, q, s)
+        nobs = normalize(norm, obs)
+        logits, ctx, net = _route_policy(cfg, params, nobs, None)
+        k1, k2 = jax.random.split(k)
+        hot = (t > 0) & (not greedy)
+        div = jnp.where(t > 0, t, 1.0)
+        r = jnp.where(hot, jax.random.categorical(k1, logits / div), jnp.argmax(logits))
+        rr = jnp.minimum(r, rcfg.N - 1)
+        swl = net.apply(params["policy"], ctx[rr], nobs.heur[rr], nobs.sw_lo, nobs.sw_hi[rr],
+                        method=RoutePolicyNet.switch)
+        sw = jnp.where(hot, jax.random.categorical(k2, swl / div), jnp.argmax(swl))
+        on = obs.switching & (r < rcfg.N)
+        lp = jax.nn.log_softmax(logits)[r] + jnp.where(on, jax.nn.log_softmax(swl)[sw], 0.0)
+        v = value(cfg, params, norm, obs) if values else jnp.zeros((), jnp.float64)
+        return obs, jnp.stack([r, sw]).astype(jnp.int32), lp, v
+
+    P, E_ = states.t.shape
+    keys = jax.random.split(key, P * E_).reshape(P, E_, -1)
+    return jax.vmap(lambda q, s, k: jax.vmap(lambda si, ki, ti: one(q, si, ki, ti))(s, k, tau))(
+        env.query, states, keys)
+
+
+class _RouteMDP:
+    """The route MDP's side of :func:`rollout`."""
+
+    @staticmethod
+    def n_steps(rcfg: R.RouteConfig) -> int:
+        return rcfg.L
+
+    @staticmethod
+    def reset(rcfg: R.RouteConfig, env: R.RouteEnv, episodes: int):
+        return jax.vmap(lambda q: jax.vmap(lambda _: R.reset(rcfg, q))(jnp.arange(episodes)))(
+            env.query)
+
+    step_all = staticmethod(_route_step)
+
+    @staticmethod
+    def advance(rcfg: R.RouteConfig, env: R.RouteEnv, states, a):
+        return jax.vmap(jax.vmap(lambda s, ai: R.step(rcfg, env.shared, s, ai)))(states, a)
+
+    @staticmethod
+    def finish(rcfg: R.RouteConfig, env: R.RouteEnv, states, evaluate: bool):
+        asg = jax.vmap(jax.vmap(lambda s: R.to_assignment(rcfg, s)))(states)
+        out = jax.vmap(lambda q, a: R.evaluate(rcfg, env.shared, q, a))(env.query, asg) \
+            if evaluate else None
+        return asg, out
+
+
+def _mdp(ecfg):
+    """The MDP side of :func:`rollout` for an environment config."""
+    return _RouteMDP if isinstance(ecfg, R.RouteConfig) else _WindowMDP
+
+
+def rollout(cfg: TrainConfig, ecfg, params: dict, norm: Norm, env,
+            key: jax.Array, episodes: int, greedy: bool = False,
+            evaluate: bool = True, temperature=1.0, values: bool = True) -> Rollout:
+    """Run the policy for ``episodes`` episodes on every problem of ``env`` (the window MDP's
+    :class:`~jaxlns.rl.env.EnvParams`, leading axis P, or a map's
+    :class:`~jaxlns.rl.route.RouteEnv`, P queries); ``evaluate=False`` leaves out the QPs
+    (``outcome`` and ``rewards`` are then None). ``temperature`` (a scalar or one per episode,
+    shape ``(episodes,)``) > 1 samples from ``softmax(logits / temperature)`` (more diverse
+    sequences; ``logp`` stays the policy's own), 0 takes the argmax; training rollouts use 1.
+    ``values=False`` skips the value network (``values`` are then zeros): sampling plans needs
+    only the policy."""
+    mdp = _mdp(ecfg)
+    tau = jnp.broadcast_to(jnp.asarray(temperature, jnp.float32), (episodes,))
+    state0 = mdp.reset(ecfg, env, episodes)
+
+    def body(states, k):
+        obs, a, logp, vals = mdp.step_all(cfg, ecfg, params, norm, env, states, k, tau,
+                                          greedy, values)
+        return mdp.advance(ecfg, env, states, a), (obs, a, logp, vals)
+
+    W = mdp.n_steps(ecfg)
+    states, (obs, a, logp, vals) = jax.lax.scan(body, state0, jax.random.split(key, W))
+    B = logp.shape[1] * logp.shape[2]
     flat = lambda x: x.reshape((W, B) + x.shape[3:])  # noqa: E731
-    outcome = rewards = None
+    seqs, outcome = mdp.finish(ecfg, env, states, evaluate)
+    rewards = None
     if evaluate:
-        outcome = jax.vmap(lambda p, w: E.evaluate(ecfg, p, w))(env, states.windows)
         rewards = jnp.zeros((W, B), outcome.reward.dtype).at[-1].set(outcome.reward.reshape(-1))
     return Rollout(obs=jax.tree_util.tree_map(flat, obs), actions=flat(a), logp=flat(logp),
-                   values=flat(vals), rewards=rewards, windows=states.windows, outcome=outcome)
+                   values=flat(vals), rewards=rewards, windows=seqs, outcome=outcome)
 
 
 def gae(rewards: jnp.ndarray, values: jnp.ndarray, gamma: float, lam: float):
@@ -159,17 +323,29 @@ def returns_to_go(rewards: jnp.ndarray, gamma: float) -> jnp.ndarray:
     return out
 
 
-def log_probs(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs, actions):
-    """(log π(a|s), entropy, logits) over flat leading axes (W, B)."""
+def _route_dist(cfg: TrainConfig, params: dict, norm: Norm, obs: R.RouteObs, action):
+    logits, sw = _route_policy(cfg, params, normalize(norm, obs), action[0])
+    on = obs.switching & (action[0] < logits.shape[0] - 1)
+    return Factored((logits, sw), (action[0], action[1]), (jnp.ones((), bool), on))
+
+
+def dist(cfg: TrainConfig, params: dict, norm: Norm, obs, actions) -> Factored:
+    """The policy's :class:`Factored` distribution at ``obs`` (flat leading axes (W, B)),
+    evaluated at ``actions``."""
+    if isinstance(obs, R.RouteObs):
+        return jax.vmap(jax.vmap(lambda o, a: _route_dist(cfg, params, norm, o, a)))(obs,
+                                                                                    actions)
     logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)
-    lsm = jax.nn.log_softmax(logits)
-    lp = jnp.take_along_axis(lsm, actions[..., None], -1)[..., 0]
-    p = jnp.exp(lsm)
-    ent = -jnp.sum(jnp.where(obs.mask, p * lsm, 0.0), -1)
-    return lp, ent, logits
+    return Factored((logits,), (actions,), (jnp.ones(actions.shape, bool),))
 
 
-def values_of(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs):
+def log_probs(cfg: TrainConfig, params: dict, norm: Norm, obs, actions):
+    """(log π(a|s), entropy, :class:`Factored` distribution) over flat leading axes (W, B)."""
+    d = dist(cfg, params, norm, obs, actions)
+    return factored_log_prob(d), factored_entropy(d), d
+
+
+def values_of(cfg: TrainConfig, params: dict, norm: Norm, obs):
     return jax.vmap(jax.vmap(lambda o: value(cfg, params, norm, o)))(obs)
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from jaxlns.graph import goal_regions, region_graph, region_vertices, start_regions
 from jaxlns.problem import Problem
 from jaxlns.qp import batched as qpb
+from jaxlns.qp.arrays import vertex_rows
 from jaxlns.qp.batched.data import _Static
 from jaxlns.qp.batched.solver import _solve
 
@@ -109,7 +110,11 @@ def window_bounds(n_assign: int, W: int) -> tuple[int, ...]:
 def region_features(problem: Problem) -> np.ndarray:
     """(n_regions, N_REGION_FEATURES): centre, bounding box, log-area, start/goal membership,
     offsets to the start and goal, hop distance to the goal and degree — positions scaled to
-    the environment's bounding box, so families of different size share one network."""
+    the environment's bounding box, so families of different size share one network.
+
+    In 3-D the same 13 columns hold: centre (x, y, z), the bounding box's sides (x, y, z),
+    log-volume, start/goal membership, the distances from the centre to the start and to the
+    goal, hop distance and degree (the first two columns are the centre's x and y in both)."""
     G = region_graph(problem)
     verts = [region_vertices(r) for r in problem.regions]
     allv = np.vstack(verts)
@@ -123,13 +128,19 @@ def region_features(problem: Problem) -> np.ndarray:
     dist = hop_distance_to_goal(problem, G)
     n = problem.n_regions
     out = np.zeros((n, N_REGION_FEATURES))
-    x0, xf = pos(problem.x0[:2]), pos(problem.xf[:2])
+    d = problem.dim
+    x0, xf = pos(problem.x0[:d]), pos(problem.xf[:d])
     for i in range(n):
         c = pos(G.nodes[i]["centre"])
         blo, bhi = pos(verts[i].min(0)), pos(verts[i].max(0))
-        out[i] = [*c, *blo, *bhi, np.log(max(G.nodes[i]["area"], 1e-12) / scale**2),
-                  float(i in starts), float(i in goals), *(c - x0)[:1], *(c - xf)[:1],
-                  min(dist[i], 50) / 10.0, G.degree[i] / 10.0]
+        if d == 2:
+            out[i] = [*c, *blo, *bhi, np.log(max(G.nodes[i]["area"], 1e-12) / scale**2),
+                      float(i in starts), float(i in goals), *(c - x0)[:1], *(c - xf)[:1],
+                      min(dist[i], 50) / 10.0, G.degree[i] / 10.0]
+        else:  # the same 13 columns: sides for the box, distances for the offsets
+            out[i] = [*c, *(bhi - blo), np.log(max(G.nodes[i]["area"], 1e-12) / scale**3),
+                      float(i in starts), float(i in goals), np.linalg.norm(c - x0),
+                      np.linalg.norm(c - xf), min(dist[i], 50) / 10.0, G.degree[i] / 10.0]
     return out
 
 
@@ -149,16 +160,17 @@ def _pad_solver(data: qpb.SolverData, N: int, m: int) -> qpb.SolverData:
     pa = data.pa
     n, m0 = pa.facets_b.shape
 
-    def pad(a, fill_rows):
+    def pad(a, fill_rows, rows=m - m0):
         a = np.asarray(a)
-        if m > m0:  # facets: always-true rows (0·p <= 1), vertices: repeat the last
-            extra = np.repeat(a[:, -1:], m - m0, axis=1) if fill_rows is None else \
-                np.full((n, m - m0) + a.shape[2:], fill_rows)
+        if rows > 0:  # facets: always-true rows (0·p <= 1), vertices: repeat the last
+            extra = np.repeat(a[:, -1:], rows, axis=1) if fill_rows is None else \
+                np.full((n, rows) + a.shape[2:], fill_rows)
             a = np.concatenate([a, extra], axis=1)
         return _pad_regions(a, N)
 
+    v0 = pa.verts.shape[1]  # vertex rows for m facets (m in 2-D): stackable across problems
     pa = pa._replace(facets_A=pad(pa.facets_A, 0.0), facets_b=pad(pa.facets_b, 1.0),
-                     verts=pad(pa.verts, None))
+                     verts=pad(pa.verts, None, vertex_rows(m, pa.verts.shape[-1]) - v0))
     ov = np.zeros((N, N), bool)
     ov[:n, :n] = np.asarray(data.overlap)
     return jax.tree_util.tree_map(jnp.asarray, data._replace(
@@ -217,7 +229,8 @@ def make_env(problems: list[Problem], windows: int, c_star=None, n_regions: int 
         dist[:n] = hop_distance_to_goal(p)
         verts = np.vstack([region_vertices(r) for r in p.regions])
         lo, scale = verts.min(0), max(float(np.max(verts.max(0) - verts.min(0))), 1e-9)
-        glob = np.r_[(p.x0[:2] - lo) / scale, (p.xf[:2] - lo) / scale]
+        # x and y of the start and goal (in 3-D too: the region features carry the distances)
+        glob = np.r_[(p.x0[:2] - lo[:2]) / scale, (p.xf[:2] - lo[:2]) / scale]
         cs = np.inf if c_star is None else float(c_star[i])
         rows.append(EnvParams(feats=feats, valid=valid, adj=adj, start=start,
                               dist_goal=dist.astype(np.int32), glob=glob, c_star=np.array(cs),

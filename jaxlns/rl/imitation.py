@@ -1,10 +1,17 @@
-"""Supervised imitation of expert assignments (batched-lns or MIQP plans) as a warm start:
-the expert's assignment is cut into the environment's windows (:func:`expert_windows`, the
-region held longest in each window, repaired to satisfy the action filter), and the policy is
-trained by cross-entropy on the expert's action at every window of the expert's own sequence
-(teacher forcing)."""
+"""Supervised imitation of expert assignments (batched-lns or MIQP plans) as a warm start,
+by cross-entropy on the expert's action at every step of the expert's own sequence (teacher
+forcing).
+
+Window MDP: the expert's assignment is cut into the environment's windows
+(:func:`expert_windows`, the region held longest in each window, repaired to satisfy the
+action filter). Route MDP (a map's): the expert's actions are its assignment's own regions and
+switch times (:func:`jaxlns.rl.route.expert_actions`: the action space expresses every label
+exactly); the switch time's target is the range of switch times the label's trajectory allows
+(each as cheap as the label's own), so its likelihood is the policy's mass on that range."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +20,7 @@ import optax
 
 from jaxlns.rl import common as C
 from jaxlns.rl import env as E
+from jaxlns.rl import route as R
 
 optimizer = C.clipped_adam  # one optimizer for policy and value
 
@@ -46,27 +54,72 @@ def expert_windows(ecfg: E.EnvConfig, params: E.EnvParams, assignment) -> np.nda
     return np.array(out, np.int32)
 
 
-def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards,
-           env: E.EnvParams, ecfg: E.EnvConfig, expert: jnp.ndarray):
-    """``expert``: (P, W) window regions. ``ro`` is only used for its metrics."""
-    del key, rewards, ro
+def teacher_obs(ecfg, env, expert):
+    """The observations along the experts' own sequences, time-major (W, P, ...)."""
+    if isinstance(ecfg, R.RouteConfig):
+        def states_of(q, acts):
+            def body(s, a):
+                return R.step(ecfg, env.shared, s, a), R.observe(ecfg, env.shared, q, s)
 
-    def states_of(p, w):
-        def body(s, a):
-            return E.step(ecfg, s, a), E.observe(ecfg, p, s)
+            return jax.lax.scan(body, R.reset(ecfg, q), acts)[1]
 
-        _, obs = jax.lax.scan(body, E.reset(ecfg, p), w)
-        return obs  # (W, ...)
+        obs = jax.vmap(states_of)(env.query, expert.actions)
+    else:
+        def states_of(p, w):
+            def body(s, a):
+                return E.step(ecfg, s, a), E.observe(ecfg, p, s)
 
-    obs = jax.vmap(states_of)(env, expert)  # (P, W, ...)
-    obs = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), obs)  # (W, P, ...)
+            return jax.lax.scan(body, E.reset(ecfg, p), w)[1]
+
+        obs = jax.vmap(states_of)(env, expert)  # (P, W, ...)
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), obs)
+
+
+def log_likelihood(cfg: C.TrainConfig, params, norm, obs, expert):
+    """``(log-likelihood (W, P), counted (W, P) bool, entropy (W, P))`` of the experts'
+    actions at the teacher-forced observations ``obs`` (:func:`teacher_obs`)."""
+    if isinstance(obs, R.RouteObs):
+        acts = jnp.swapaxes(expert.actions, 0, 1)  # (W, P, 2)
+        d = C.dist(cfg, params, norm, obs, acts)
+        lsm_r = jax.nn.log_softmax(d.logits[0])
+        lp_r = jnp.take_along_axis(lsm_r, acts[..., :1], -1)[..., 0]
+        lo, hi = expert.lo.T[..., None], expert.hi.T[..., None]
+        s = jnp.arange(d.logits[1].shape[-1])
+        lsm_s = jax.nn.log_softmax(d.logits[1])
+        inside = (s >= lo) & (s <= hi)
+        lp_s = jax.nn.logsumexp(jnp.where(inside, lsm_s, -jnp.inf), -1)
+        lp = lp_r + jnp.where(d.active[1], lp_s, 0.0)
+        # the steps up to the expert's STOP (later ones are no-ops)
+        counted = jnp.take_along_axis(obs.mask, acts[..., :1], -1)[..., 0] & \
+            (obs.switching | (obs.cur < 0))
+        return lp, counted & jnp.isfinite(lp), C.factored_entropy(d)
     acts = expert.T
     allowed = jnp.take_along_axis(obs.mask, acts[..., None], -1)[..., 0]
+    lp, ent, _ = C.log_probs(cfg, params, norm, obs, acts)
+    return lp, allowed, ent
+
+
+class RouteExpert(NamedTuple):
+    """The route MDP's experts: actions (P, L, 2) and the switch-time target ranges
+    ``[lo, hi]`` (P, L) (:func:`jaxlns.rl.route.expert_actions`)."""
+
+    actions: jnp.ndarray
+    lo: jnp.ndarray
+    hi: jnp.ndarray
+
+
+def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards,
+           env, ecfg, expert):
+    """``expert``: (P, W) window regions (window MDP) or a :class:`RouteExpert` (route MDP).
+    ``ro`` is only used for its metrics."""
+    del key, rewards, ro
+    obs = teacher_obs(ecfg, env, expert)
     opt = optimizer(cfg)
 
     def loss_fn(p):
-        lp, ent, _ = C.log_probs(cfg, p, norm, obs, acts)
-        return -jnp.sum(jnp.where(allowed, lp, 0.0)) / jnp.maximum(allowed.sum(), 1), ent.mean()
+        lp, counted, ent = log_likelihood(cfg, p, norm, obs, expert)
+        return -jnp.sum(jnp.where(counted, lp, 0.0)) / jnp.maximum(counted.sum(), 1), \
+            ent.mean()
 
     for_epochs = max(cfg.epochs, 1)
 

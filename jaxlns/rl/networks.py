@@ -7,6 +7,12 @@ the neighbours' codes, plus the mean over all regions); the policy's logit of a 
 linear read-out of its code, so one network serves problems with any number of regions.
 ``mlp``: the flattened padded observation through an MLP (fixed region count).
 The value network has the same body and reads out from the pooled region codes.
+
+A map's route MDP (:mod:`jaxlns.rl.route`) has a factored action: :class:`RoutePolicyNet`
+gives the logits of the next region and of STOP (the body's read-out, as above) and, for a
+chosen region, those of its switch time: every entry is scored by a small MLP of its offset
+from the geometric estimate (``obs.heur``) and of the allowed range, added to a context code of
+the region, the current region and the global features.
 """
 
 from __future__ import annotations
@@ -89,6 +95,60 @@ class ValueNet(nn.Module):
         return nn.Dense(1)(x)[0]
 
 
+class RoutePolicyNet(nn.Module):
+    """The route MDP's policy: :meth:`encode` an observation into masked region/STOP logits
+    (N + 1,) and a context per region (N, hidden); :meth:`switch` the masked switch-time
+    logits (K,) of one region from its context."""
+
+    cfg: NetConfig
+    K: int
+
+    def setup(self):
+        h = self.cfg.hidden
+        self.body = _Body(self.cfg)
+        self.region_out = nn.Dense(1, kernel_init=nn.initializers.normal(0.01))
+        self.glob_in = nn.Dense(h)
+        self.stop_hidden = nn.Dense(h)
+        self.stop_out = nn.Dense(1, kernel_init=nn.initializers.normal(0.01))
+        self.ctx = nn.Dense(h)
+        self.phi = nn.Dense(h)
+        self.sw_hidden = nn.Dense(h)
+        self.sw_out = nn.Dense(1, kernel_init=nn.initializers.normal(0.01))
+
+    def encode(self, obs) -> tuple[jnp.ndarray, jnp.ndarray]:
+        z = self.body(obs)
+        n = z.shape[0]
+        cur = jnp.maximum(obs.cur, 0)
+        z_cur = jnp.where(obs.cur >= 0, z[cur], 0.0)
+        pool = jnp.mean(z, 0)
+        g = nn.tanh(self.glob_in(obs.glob))
+        stop = self.stop_out(nn.tanh(self.stop_hidden(jnp.concatenate([z_cur, pool, g]))))
+        logits = jnp.concatenate([self.region_out(z)[:, 0], stop])
+        ctx = self.ctx(jnp.concatenate([z, jnp.broadcast_to(z_cur, z.shape),
+                                        jnp.broadcast_to(g, (n, g.shape[0]))], axis=1))
+        return jnp.where(obs.mask, logits, NEG), ctx
+
+    def switch(self, ctx_r, heur_r, lo, hi_r) -> jnp.ndarray:
+        """(K,) logits of the switch time into a region with context ``ctx_r`` (hidden,),
+        geometric estimate ``heur_r`` and allowed range ``[lo, hi_r]``."""
+        K = self.K
+        s = jnp.arange(K, dtype=jnp.float32)
+        off = s - heur_r
+        near = jnp.clip(off / 2.0, -8.0, 8.0)
+        phi = jnp.stack([near, near**2 / 8.0, jnp.clip(off / (K / 10.0), -5.0, 5.0), s / K,
+                         (s - lo) / K, (hi_r - s) / K], axis=1)
+        x = nn.tanh(self.phi(phi) + ctx_r)
+        x = nn.tanh(self.sw_hidden(x))
+        prior = -0.5 * (off / (K / 10.0)) ** 2  # broad, around the estimate: a start for RL
+        logits = self.sw_out(x)[:, 0] + prior
+        ok = (s >= lo) & (s <= hi_r)
+        return jnp.where(ok, logits, NEG)
+
+    def __call__(self, obs):
+        logits, ctx = self.encode(obs)
+        return logits, self.switch(ctx[0], obs.heur[0], obs.sw_lo, obs.sw_hi[0])
+
+
 # ---------------------------------------------------------------------------------------------
 # observation normalisation (running mean / variance, Chan et al. parallel update)
 # ---------------------------------------------------------------------------------------------
@@ -139,7 +199,9 @@ def normalize(norm: Norm, obs: Obs) -> Obs:
                         glob=jnp.clip(g, -10, 10).astype(jnp.float32))
 
 
-def init_params(cfg: NetConfig, key: jax.Array, obs: Obs) -> dict:
-    """``{"policy": …, "value": …}`` for one (unbatched) observation's shapes."""
+def init_params(cfg: NetConfig, key: jax.Array, obs: Obs, K: int | None = None) -> dict:
+    """``{"policy": …, "value": …}`` for one (unbatched) observation's shapes; ``K`` (the
+    assignment's entries) for a route observation."""
     kp, kv = jax.random.split(key)
-    return {"policy": PolicyNet(cfg).init(kp, obs), "value": ValueNet(cfg).init(kv, obs)}
+    pol = PolicyNet(cfg) if K is None else RoutePolicyNet(cfg, K)
+    return {"policy": pol.init(kp, obs), "value": ValueNet(cfg).init(kv, obs)}

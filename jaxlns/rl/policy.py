@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from pathlib import Path
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -46,14 +47,36 @@ def _load(path: str, mtime: float) -> Loaded:
     return Loaded(ck["params"], Norm(**ck["norm"]), meta, cfg)
 
 
-def load_policy(path: str) -> Loaded:
+@functools.lru_cache(maxsize=4)
+def _load_any(path: str, mtime: float):
+    from jaxlns.rl.map_policy import is_map_checkpoint, load_map_checkpoint
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read()
+    except OSError as e:
+        raise PolicyError(path, "file", e.strerror or str(e)) from None
+    if is_map_checkpoint(head):
+        return load_map_checkpoint(path)
+    return _load(path, mtime)
+
+
+def load_policy(path):
+    """The policy of a checkpoint written by ``jaxlns train``: a family policy
+    (:class:`Loaded`) or a map policy (:class:`jaxlns.rl.map_policy.MapPolicy`, from
+    ``jaxlns train --map``); read once per file version and process. A loaded policy is
+    returned as it is. Raises :class:`PolicyError` for a file that is not a checkpoint."""
     import os
 
+    from jaxlns.rl.map_policy import MapPolicy
+
+    if isinstance(path, (Loaded, MapPolicy)):
+        return path
     try:
         mtime = os.path.getmtime(path)
     except OSError as e:
         raise PolicyError(str(path), "file", e.strerror or str(e)) from None
-    return _load(str(path), mtime)
+    return _load_any(str(path), mtime)
 
 
 def _compatible(pol: Loaded, problem: Problem, source: str) -> None:
@@ -176,7 +199,15 @@ class PolicyOptions(MethodOptions):
 
 def solve(problem: Problem, req: SolveRequest) -> Plan:
     """``req.options``: the fields of :class:`PolicyOptions` and those of
-    :class:`jaxlns.lns.batched.BatchedLNSOptions` but its ``warm``. Refined, every distinct
+    :class:`jaxlns.lns.batched.BatchedLNSOptions` but its ``warm``; ``req.policy``: a
+    checkpoint's path or a policy :func:`load_policy` returned.
+
+    A map policy (``jaxlns train --map``) answers a query of its map by its fast path
+    (:meth:`jaxlns.rl.map_policy.MapPolicy.plan`: its best proposals in one batched QP call
+    sized to the time left; with ``refine`` and time to spare, batched-lns continues from
+    them); a query on another map raises :class:`PolicyError` naming the field.
+
+    A family policy's samples: refined, every distinct
     sample (the greedy one first, then the most often sampled) is a warm start of batched-lns
     with ``warm_first`` (its local search starts from the best of them; its own global sample
     comes after): batched-lns evaluates them in its batches, or with Clarabel while its batch
@@ -191,7 +222,15 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     BatchedLNSOptions(**lns)  # checked here, before the rollout
     clock = Clock(req.time_limit)
     samples, refine, n_warm, temps = opts.samples, opts.refine, opts.warm, opts.temperatures
-    stats = {"policy": str(req.policy), "samples": samples}
+    from jaxlns.rl.map_policy import MapPolicy
+
+    pol = load_policy(req.policy)
+    if isinstance(pol, MapPolicy):  # a map's policy: its fast path (samples ignored)
+        pol.check(problem)
+        return pol.plan(problem, req.time_limit, clock=clock, refine=refine, seed=req.seed,
+                        progress=req.progress, lns_options=lns)
+    stats = {"policy": str(req.policy) if isinstance(req.policy, (str, Path)) else "<loaded>",
+             "samples": samples}
     if not refine:
         s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
         i = int(np.argmin(s.objective))

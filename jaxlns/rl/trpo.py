@@ -31,32 +31,23 @@ def optimizer(cfg: C.TrainConfig) -> optax.GradientTransformation:
     return optax.adam(cfg.value_lr)
 
 
-def _kl(lsm_old, lsm_new, mask):
-    p = jnp.exp(lsm_old)
-    return jnp.mean(jnp.sum(jnp.where(mask, p * (lsm_old - lsm_new), 0.0), -1))
-
-
 def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards):
     del key
     adv, ret = C.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
     adv = C.normalise_adv(adv)
     flat0, unravel = ravel_pytree(params["policy"])
-    mask = ro.obs.mask
 
-    def lsm(flat):
-        p = dict(params, policy=unravel(flat))
-        _, _, logits = C.log_probs(cfg, p, norm, ro.obs, ro.actions)
-        return jax.nn.log_softmax(logits)
+    def dist(flat):
+        return C.dist(cfg, dict(params, policy=unravel(flat)), norm, ro.obs, ro.actions)
 
-    lsm_old = jax.lax.stop_gradient(lsm(flat0))
-    lp_old = jnp.take_along_axis(lsm_old, ro.actions[..., None], -1)[..., 0]
+    d_old = jax.lax.stop_gradient(dist(flat0))
+    lp_old = C.factored_log_prob(d_old)
 
     def surrogate(flat):
-        lp = jnp.take_along_axis(lsm(flat), ro.actions[..., None], -1)[..., 0]
-        return jnp.mean(jnp.exp(lp - lp_old) * adv)
+        return jnp.mean(jnp.exp(C.factored_log_prob(dist(flat)) - lp_old) * adv)
 
     def kl(flat):
-        return _kl(lsm_old, lsm(flat), mask)
+        return jnp.mean(C.factored_kl(d_old, dist(flat)))
 
     g = jax.grad(surrogate)(flat0)
 

@@ -93,14 +93,47 @@ def make_batch_evaluator(problem: Problem, **options):
 
 
 _CACHE: dict = {}
+#: map key (everything but x0/xf) and options -> [data, static, boundary basis or None]
+_MAPS: dict = {}
+
+
+def _map_key(problem: Problem) -> str:
+    """What :func:`prepare` depends on but the boundary states."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for r in problem.regions:
+        h.update(np.ascontiguousarray(r.A, float).tobytes())
+        h.update(np.ascontiguousarray(r.b, float).tobytes())
+    for a in (problem.A, problem.B, problem.R):
+        h.update(np.ascontiguousarray(a, float).tobytes())
+    h.update(repr((problem.T, problem.dt, problem.u_max, problem.v_max, problem.safety,
+                   problem.A.shape, problem.B.shape)).encode())
+    return h.hexdigest()
 
 
 def _prepared(problem: Problem, opts: BatchOptions):
+    """:func:`prepare` of ``problem``, once per problem object; a second problem of the same
+    map (new x0/xf only: the queries of a map policy, batched-lns on each) reuses the first's
+    with its own boundary states (:func:`~jaxlns.qp.batched.prepare.with_boundary`: 1 ms
+    instead of 30-50 ms at T = 100)."""
+    from jaxlns.qp.batched.prepare import boundary_basis, with_boundary
+
     key = (id(problem), opts)
     hit = _CACHE.get(key)
     if hit is not None and hit[0] is problem:
         return hit[1], hit[2]
-    data, st = prepare(problem, opts)
+    mk = (_map_key(problem), opts)
+    base = _MAPS.get(mk)
+    if base is None:
+        data, st = prepare(problem, opts)
+        if len(_MAPS) > 8:
+            _MAPS.clear()
+        _MAPS[mk] = [data, st, None]
+    else:
+        if base[2] is None:  # a second query of this map: worth the basis (2 nx passes)
+            base[2] = boundary_basis(base[0])
+        data, st = with_boundary(base[0], base[2], problem.x0, problem.xf), base[1]
     if len(_CACHE) > 8:
         _CACHE.clear()
     _CACHE[key] = (problem, data, st)

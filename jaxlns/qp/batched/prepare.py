@@ -4,13 +4,15 @@ the screens."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.graph import overlap_matrix
 from jaxlns.problem import Problem
-from jaxlns.qp.arrays import to_arrays
+from jaxlns.qp.arrays import ProblemArrays, to_arrays
 from jaxlns.qp.batched.data import SolverData, _Static
 from jaxlns.qp.batched.lq import _np_pass, _riccati
 from jaxlns.qp.batched.options import BatchOptions
@@ -66,3 +68,52 @@ def with_regions(data: SolverData, st: _Static, facets_A, facets_b, verts, overl
         pa=jax.tree_util.tree_map(jnp.asarray, pa),
         overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
         box_hi=jnp.asarray(box_hi), reach_tol=jnp.asarray(reach_tol))
+
+
+
+class BoundaryBasis(NamedTuple):
+    """What :func:`with_boundary` needs: ``vstar = V0 @ x0 + Vf @ xf`` (each (T*ny, nx)) and
+    the problem's arrays on the host (for the screens' reach bounds)."""
+
+    V0: np.ndarray
+    Vf: np.ndarray
+    pa: ProblemArrays
+    T: int
+
+
+def boundary_basis(data: SolverData) -> BoundaryBasis:
+    """The unconstrained optimum is linear in the boundary states (the base LQ problem has no
+    linear term: ``c0 = 0``): its basis, one numpy pass per boundary entry. With
+    :func:`with_boundary`, the queries of one map (same regions, dynamics and horizon, new
+    ``x0``/``xf``) reuse one :func:`prepare`."""
+    g = jax.tree_util.tree_map(np.asarray, data.base)
+    nx = g.M.shape[0]
+    T = g.K.shape[0]
+    ny = nx + g.N.shape[1]
+    cols = []
+    for side in ("x0", "xf"):
+        for i in range(nx):
+            e = np.zeros(nx)
+            e[i] = 1.0
+            z = np.zeros(nx)
+            gi = g._replace(x0=e if side == "x0" else z, xf=e if side == "xf" else z)
+            vx, vu = _np_pass(gi, np.zeros((T, ny, 1)))
+            cols.append(np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1))
+    V = np.stack(cols, axis=1)
+    return BoundaryBasis(V[:, :nx], V[:, nx:], jax.tree_util.tree_map(np.asarray, data.pa), T)
+
+
+def with_boundary(data: SolverData, basis: BoundaryBasis, x0, xf) -> SolverData:
+    """``data`` of the same problem with other boundary states ``x0``, ``xf`` (nx,): the
+    unconstrained optimum from ``basis`` (:func:`boundary_basis`), the screens' reach bounds
+    recomputed; everything else (gains, Green's function, regions) is shared, so the result
+    equals :func:`prepare` of the problem with those boundary states, and arrays of unchanged
+    shapes reuse the compiled solver."""
+    x0, xf = np.asarray(x0, float), np.asarray(xf, float)
+    step, box_lo, box_hi, reach_tol = _reach_bounds(basis.pa._replace(x0=x0, xf=xf), basis.T)
+    # the swapped leaves stay numpy: the jitted solver takes them in its dispatch (an eager
+    # device_put each took 0.05 ms)
+    return data._replace(
+        pa=data.pa._replace(x0=x0, xf=xf), base=data.base._replace(x0=x0, xf=xf),
+        vstar=basis.V0 @ x0 + basis.Vf @ xf, box_lo=box_lo, box_hi=box_hi,
+        step=np.where(np.isfinite(step), step, 0.0), reach_tol=np.asarray(reach_tol, float))

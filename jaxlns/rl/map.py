@@ -1,0 +1,351 @@
+"""One map, many queries: the host side of map policies.
+
+A **map** is a problem without its boundary states: regions, dynamics, cost, ``T``, ``dt``,
+bounds and safety mode. A **query** is the map with a start ``x0`` and a goal ``xf``
+(:func:`query`). :func:`map_fingerprint` identifies a map (a checkpoint records it, and a
+query on another map is refused naming the field that differs, :func:`map_mismatch`);
+:func:`sample_queries` draws rest-to-rest queries uniformly over the union of the regions.
+
+:class:`MapGeometry` holds what every query of a map shares (the region graph, hop
+distances, the overlap points and the geometric distances between them) and turns a query
+into its features in a few hundred microseconds (:meth:`MapGeometry.features`).
+:class:`MapSolver` is the batched QP solver of the map: one :func:`jaxlns.qp.batched.prepare`
+for every query (:func:`jaxlns.qp.batched.prepare.with_boundary`), a ladder of batch sizes
+compiled ahead, and the measured time of each, so that a caller can fit its batch to the time
+it has (:meth:`MapSolver.fit`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from typing import NamedTuple
+
+import networkx as nx
+import numpy as np
+
+from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
+
+#: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
+QUERY_FIELDS = ("x0", "xf")
+_NOT_MAP = ("format", "name", *QUERY_FIELDS)
+#: batch sizes of the map's fast path (each compiled once per map shape)
+LADDER = (8, 16, 32, 64)
+
+
+def dim(problem: Problem) -> int:
+    """The position dimension d: the regions' column count."""
+    return int(problem.regions[0].A.shape[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# maps and queries
+# ---------------------------------------------------------------------------------------------
+def map_dict(problem: Problem) -> dict:
+    """The problem's ``jaxlns.problem/1`` document without ``x0``, ``xf`` and ``name``."""
+    return {k: v for k, v in problem.to_dict().items() if k not in _NOT_MAP}
+
+
+def _canonical(d: dict) -> bytes:
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def map_fingerprint(problem: Problem) -> str:
+    """sha256 (hex) of the canonical JSON of :func:`map_dict`: equal for every query of one
+    map, different for another map (other regions, dynamics, ``T``, bounds, safety mode)."""
+    return hashlib.sha256(_canonical(map_dict(problem))).hexdigest()
+
+
+def map_mismatch(recorded: dict, problem: Problem) -> str | None:
+    """The first field (in file order) in which ``problem``'s map differs from the map
+    document ``recorded``; None when they are the same map."""
+    mine = map_dict(problem)
+    for k in list(recorded) + [k for k in mine if k not in recorded]:
+        a, b = recorded.get(k), mine.get(k)
+        if a is None and b is None:
+            continue
+        if a is None or b is None or _canonical({"v": a}) != _canonical({"v": b}):
+            return k
+    return None
+
+
+def query(problem: Problem, x0, xf, name: str | None = None) -> Problem:
+    """The query of ``problem``'s map from ``x0`` to ``xf`` (full states, (nx,)): the problem
+    with new boundary states, built without re-validating the map (its regions' LPs take
+    0.05-0.2 s). Raises :class:`ProblemError` when a state has the wrong size, is not finite,
+    or its position lies in no region."""
+    out = {}
+    for field, v in (("x0", x0), ("xf", xf)):
+        a = np.array(v, float).reshape(-1)
+        if a.shape != (problem.nx,) or not np.all(np.isfinite(a)):
+            raise ProblemError(name or "<query>", field,
+                               f"must be {problem.nx} finite numbers, got shape {a.shape}")
+        p = a[: dim(problem)]
+        if not any(r.contains(p, INSIDE_TOL) for r in problem.regions):
+            raise ProblemError(name or "<query>", field, "position lies in no region")
+        a.setflags(write=False)
+        out[field] = a
+    return dataclasses.replace(problem, x0=out["x0"], xf=out["xf"], name=name,
+                               file_sha256=None)
+
+
+def rest_state(problem: Problem, position) -> np.ndarray:
+    """The state (nx,) at ``position`` (d,) with every other entry zero (at rest)."""
+    x = np.zeros(problem.nx)
+    x[: dim(problem)] = position
+    return x
+
+
+def union_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box ``(lo, hi)`` of the union of the regions."""
+    from jaxlns.graph import region_vertices
+
+    v = np.vstack([region_vertices(r) for r in problem.regions])
+    return v.min(axis=0), v.max(axis=0)
+
+
+def sample_points(problem: Problem, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` points (n, d) uniform over the union of the regions: uniform in its bounding box,
+    kept when inside some region (rejection sampling; a point in an overlap counts once, so
+    the density is uniform over the union)."""
+    lo, hi = union_box(problem)
+    A = [np.asarray(r.A, float) for r in problem.regions]
+    b = [np.asarray(r.b, float) for r in problem.regions]
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        pts = rng.uniform(lo, hi, size=(max(64, 2 * (n - len(out))), len(lo)))
+        inside = np.zeros(len(pts), bool)
+        for Ai, bi in zip(A, b):
+            inside |= np.all(pts @ Ai.T - bi <= 0.0, axis=1)
+        out += list(pts[inside])
+    return np.array(out[:n])
+
+
+def sample_queries(problem: Problem, n: int, seed: int = 0,
+                   prefix: str | None = None) -> list[Problem]:
+    """``n`` rest-to-rest queries of ``problem``'s map (zero velocity at both ends), start and
+    goal drawn independently and uniformly over the union of the regions
+    (:func:`sample_points`), seeded; pairs the region graph proves infeasible
+    (:func:`jaxlns.lns.common.infeasibility_proof`: no path of overlapping regions short
+    enough) are drawn again. Named ``{prefix}-q{i}`` when ``prefix`` is given."""
+    from jaxlns.lns.common import infeasibility_proof
+
+    rng = np.random.default_rng(seed)
+    out: list[Problem] = []
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 100 * n + 1000:
+            raise ValueError("the map has too few feasible start/goal pairs to sample from")
+        a, b = sample_points(problem, rng, 2)
+        q = query(problem, rest_state(problem, a), rest_state(problem, b),
+                  name=None if prefix is None else f"{prefix}-q{len(out)}")
+        if infeasibility_proof(q) is None:
+            out.append(q)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# what the queries of one map share
+# ---------------------------------------------------------------------------------------------
+#: hop distance of a region from which no goal region is reachable
+FAR = 10_000
+
+
+def N_STATIC(d: int) -> int:  # noqa: N802 (a size, like the env's N_REGION_FEATURES)
+    """Static features of a region: centre, bounding box (low, high corners), log-measure,
+    degree, Chebyshev radius."""
+    return 3 * d + 3
+
+
+class QueryFeatures(NamedTuple):
+    """One query's features on its map (host arrays; N regions).
+
+    start, goal: (N,) bool, the regions holding x0's / xf's position
+    hop:     (N,) int, fewest overlap hops to a goal region (FAR when none)
+    rest:    (N, N) geometric length of the shortest route from the overlap point of
+             ``(a, b)`` to the goal continuing in ``b`` (inf where a and b do not overlap)
+    first:   (N, N) distance from x0 to the overlap point of ``(a, b)`` (for a start region a)
+    to_goal: (N,) distance from each region's centre to the goal position, scaled
+    from_start: (N,) the same from the start
+    """
+
+    start: np.ndarray
+    goal: np.ndarray
+    hop: np.ndarray
+    rest: np.ndarray
+    first: np.ndarray
+    to_goal: np.ndarray
+    from_start: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MapGeometry:
+    """Host precomputation for one map (built once, :meth:`of`): the overlap graph, hops
+    between every pair of regions, the overlap points (Chebyshev centres of the pairwise
+    intersections) and the geometric shortest routes between them.
+
+    A route through regions ``r_0 … r_k`` passes the overlap points ``o(r_j, r_{j+1})``; its
+    geometric length is that of the polyline ``x0 → o(r_0, r_1) → … → xf``. ``link`` is the
+    directed line graph: node ``(a, b)`` (at ``o(a, b)``, now in ``b``) leads to ``(b, c)`` at
+    the cost ``|o(a, b) - o(b, c)|``; ``link_dist`` its all-pairs shortest lengths."""
+
+    problem: Problem
+    n: int
+    d: int
+    K: int
+    adj: np.ndarray  # (N, N) bool, overlap, diagonal False
+    hops: np.ndarray  # (N, N) int, fewest overlap hops (FAR when disconnected)
+    points: np.ndarray  # (N, N, d) overlap points (0 where no overlap)
+    facets_A: np.ndarray  # (N, m, d) padded
+    facets_b: np.ndarray  # (N, m)
+    centres: np.ndarray  # (N, d)
+    lo: np.ndarray  # (d,) union bounding box
+    scale: float
+    links: tuple[tuple[int, int], ...]  # directed overlap pairs
+    link_dist: np.ndarray  # (E, E) shortest geometric lengths along the line graph
+    static: np.ndarray  # (N, F) static region features
+
+    @staticmethod
+    def of(problem: Problem) -> MapGeometry:
+        from jaxlns.graph import _geometry, region_graph
+
+        geo = _geometry(problem)
+        G = region_graph(problem)
+        n, d = problem.n_regions, dim(problem)
+        adj = np.asarray(geo.overlap, bool).copy()
+        np.fill_diagonal(adj, False)
+        hops = np.full((n, n), FAR, int)
+        for a, row in nx.all_pairs_shortest_path_length(G):
+            for b, h in row.items():
+                hops[a, b] = h
+        points = np.zeros((n, n, d))
+        for (i, j), c in geo.pair_centres.items():
+            points[i, j] = points[j, i] = c
+        m = max(len(r.b) for r in problem.regions)
+        fa, fb = np.zeros((n, m, d)), np.ones((n, m))
+        for i, r in enumerate(problem.regions):
+            fa[i, : len(r.b)], fb[i, : len(r.b)] = r.A, r.b
+        lo, hi = union_box(problem)
+        scale = float(max(np.max(hi - lo), 1e-9))
+        links = tuple((int(a), int(b)) for a, b in zip(*np.nonzero(adj)))
+        index = {e: k for k, e in enumerate(links)}
+        L = nx.DiGraph()
+        L.add_nodes_from(range(len(links)))
+        for k, (a, b) in enumerate(links):
+            for c in np.flatnonzero(adj[b]):
+                if c != a:
+                    L.add_edge(k, index[(b, int(c))],
+                               w=float(np.linalg.norm(points[a, b] - points[b, c])))
+        dist = np.full((len(links), len(links)), np.inf)
+        for k, row in nx.all_pairs_dijkstra_path_length(L, weight="w"):
+            for j, v in row.items():
+                dist[k, j] = v
+        verts = geo.vertices
+        static = np.zeros((n, N_STATIC(d)))
+        for i in range(n):
+            v = verts[i] if len(verts[i]) else geo.centres[i][None]
+            static[i] = np.r_[(v.mean(axis=0) - lo) / scale, (v.min(axis=0) - lo) / scale,
+                              (v.max(axis=0) - lo) / scale,
+                              np.log(max(geo.areas[i], 1e-12) / scale**d) / 5.0,
+                              G.degree[i] / 5.0, float(geo.radii[i]) / scale]
+        return MapGeometry(problem=problem, n=n, d=d, K=problem.n_assign, adj=adj, hops=hops,
+                           points=points, facets_A=fa, facets_b=fb,
+                           centres=np.asarray(geo.centres, float), lo=lo, scale=scale,
+                           links=links, link_dist=dist, static=static)
+
+    def inside(self, p) -> np.ndarray:
+        """(N,) bool: the regions holding the position ``p`` (within INSIDE_TOL)."""
+        v = np.einsum("nmd,d->nm", self.facets_A, np.asarray(p, float)) - self.facets_b
+        return np.all(v <= INSIDE_TOL, axis=1)
+
+    def features(self, x0, xf) -> QueryFeatures:
+        """The query's features (see :class:`QueryFeatures`)."""
+        d = self.d
+        p0, pf = np.asarray(x0, float)[:d], np.asarray(xf, float)[:d]
+        start, goal = self.inside(p0), self.inside(pf)
+        gi = np.flatnonzero(goal)
+        hop = self.hops[:, gi].min(axis=1) if len(gi) else np.full(self.n, FAR)
+        rest = np.full((self.n, self.n), np.inf)
+        if self.links:
+            la = np.array([a for a, _ in self.links])
+            lb = np.array([b for _, b in self.links])
+            pts = self.points[la, lb]  # (E, d)
+            end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)  # stop in b
+            total = np.min(self.link_dist + end[None, :], axis=1)
+            rest[la, lb] = np.minimum(total, end)
+        first = np.linalg.norm(self.points - p0, axis=2)
+        to_goal = np.linalg.norm(self.centres - pf, axis=1) / self.scale
+        from_start = np.linalg.norm(self.centres - p0, axis=1) / self.scale
+        return QueryFeatures(start=start, goal=goal, hop=hop.astype(np.int32), rest=rest,
+                             first=first, to_goal=to_goal, from_start=from_start)
+
+
+# ---------------------------------------------------------------------------------------------
+# the map's batched QP solver
+# ---------------------------------------------------------------------------------------------
+class MapSolver:
+    """The batched QP solver for every query of one map: :func:`jaxlns.qp.batched.prepare`
+    once, each query's boundary states swapped in
+    (:func:`~jaxlns.qp.batched.prepare.with_boundary`),
+    and the jitted batch of :func:`jaxlns.solve_fixed_batch` at the batch sizes ``ladder``
+    (shared with it: batched-lns's batch of 64 is the same compilation).
+
+    :meth:`compile` compiles every batch size (once per shape and process, through
+    :mod:`jaxlns.lns.compilation`) and times each warm; :meth:`fit` picks the largest batch
+    whose time fits a budget; :meth:`solve` runs one batch and keeps the time it took."""
+
+    def __init__(self, problem: Problem, ladder: tuple[int, ...] | None = None):
+        from jaxlns.qp.batched import prepare
+        from jaxlns.qp.batched.options import BatchOptions
+        from jaxlns.qp.batched.prepare import boundary_basis
+
+        self.problem = problem
+        self.ladder = tuple(sorted(LADDER if ladder is None else ladder))
+        self.data, self.st = prepare(problem, BatchOptions())
+        self.basis = boundary_basis(self.data)
+        self.seconds: dict[int, float] = {}  # batch size -> recent warm time of one call
+
+    def compile(self, timeout: float = 1800.0) -> None:
+        """Compile every batch size of the ladder (in this thread; a shape this process has
+        compiled is not compiled again) and time each: the median of three warm calls."""
+        from jaxlns.lns.common import default_assignment
+        from jaxlns.lns.compilation import wait_compiled
+
+        a = default_assignment(self.problem)
+        for k in self.ladder:
+            wait_compiled(self.problem, k, timeout=timeout)
+            regions = np.repeat(a[None], k, axis=0)
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                self.solve(self.problem.x0, self.problem.xf, regions, record=False)
+                times.append(time.perf_counter() - t)
+            self.seconds[k] = float(np.median(times))
+
+    def fit(self, budget: float) -> int | None:
+        """The largest compiled batch size whose measured time is within ``budget`` seconds;
+        None when even the smallest is not."""
+        fits = [k for k in self.ladder if k in self.seconds and self.seconds[k] <= budget]
+        return max(fits) if fits else None
+
+    def solve(self, x0, xf, regions: np.ndarray, record: bool = True):
+        """Solve the QPs of ``regions`` (k, n_assign), k a ladder size, for the query
+        ``x0 → xf``: ``(objective (k,) inf where infeasible, x (T, nx, k), u (T, nu, k))`` as
+        numpy arrays. ``record`` folds the call's time into the batch's estimate."""
+        import jax.numpy as jnp
+
+        from jaxlns.qp.batched.prepare import with_boundary
+        from jaxlns.qp.batched.solver import _solve_jit
+
+        t = time.perf_counter()
+        k = len(regions)
+        data = with_boundary(self.data, self.basis, x0, xf)
+        best = _solve_jit(data, self.st, jnp.asarray(np.asarray(regions, np.int32).T))
+        obj = np.where(np.asarray(best.valid), np.asarray(best.objective), np.inf)
+        x, u = np.asarray(best.x), np.asarray(best.u)
+        if record and k in self.seconds:  # an estimate that follows the machine's load
+            self.seconds[k] = 0.7 * self.seconds[k] + 0.3 * (time.perf_counter() - t)
+        return obj, x, u

@@ -1,0 +1,443 @@
+"""A policy trained on one map (:class:`MapPolicy`) and its fast queries.
+
+:meth:`MapPolicy.plan` answers a query of its map: the policy's best routes by a beam search
+over the route MDP's factored actions (:func:`beam`: the likeliest region at each step, each
+region's likeliest switch time and its two runners-up), then around each route small moves of
+its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the trajectory
+crosses the overlap of two regions, so a switch time near the label's is often exact), as many
+as the time left allows (the batch size fitted to it, :meth:`jaxlns.rl.map.MapSolver.fit`), all
+solved by ONE batched QP call; with time for a second call, the switch times the best
+trajectory already allows (batched-lns's never-uphill slack moves); with more time still,
+batched-lns continues from the best proposals. A plan is returned only when the batched
+solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it again); with none in time the
+answer is ``no_solution``.
+
+Checkpoints: one msgpack file, ``jaxlns.map-policy/1`` (:func:`save_map_checkpoint`), holding
+the parameters, observation statistics and a JSON header with the map itself (so the policy
+needs no other file) and its fingerprint.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxlns.plan import Plan
+from jaxlns.problem import FORMAT, Problem, problem_from_dict
+from jaxlns.rl import common as C
+from jaxlns.rl import route as R
+from jaxlns.rl.map import MapGeometry, MapSolver, map_fingerprint, map_mismatch
+from jaxlns.rl.networks import NetConfig, Norm, RoutePolicyNet, init_params, normalize
+from jaxlns.rl.train import PolicyError
+
+MAP_FORMAT = "jaxlns.map-policy/1"
+#: beam width of the route search
+WIDTH = 6
+#: seconds a plan's check and lower bound take after the method returns (jaxlns.solve), at
+#: least; measured per map by :meth:`MapPolicy.compile`
+FINISH_S = 0.0005
+#: time left after the fast path from which batched-lns continues from its proposals
+REFINE_AFTER_S = 0.25
+
+
+class Beam(NamedTuple):
+    """The beam search's routes, best first (host arrays; ``width`` of them).
+
+    route: (width, L) regions (-1 unused); sw: (width, L) switch times (sw[:, 0] = 0, K
+    unused); alt: (width, L, 2) the two runner-up switch times of each decision; score:
+    (width,) log-probability of the route's regions (-inf: no route); assignment: (width, K)"""
+
+    route: np.ndarray
+    sw: np.ndarray
+    alt: np.ndarray
+    score: np.ndarray
+    assignment: np.ndarray
+
+
+def _gather(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 6))
+def beam(cfg: C.TrainConfig, rcfg: R.RouteConfig, params, norm, sh: R.RouteShared,
+         q: R.RouteParams, width: int):
+    """Beam search over the route MDP for query ``q``: at each step every beam's regions
+    (and STOP) extend it, scored by the sum of the regions' log-probabilities, the best
+    ``width`` kept, each new region with its likeliest switch time. Returns the fields of
+    :class:`Beam` (device arrays)."""
+    net = RoutePolicyNet(cfg.net, rcfg.K)
+    s0 = R.reset(rcfg, q)
+    states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (width,) + a.shape), s0)
+    score = jnp.full((width,), -jnp.inf).at[0].set(0.0)
+    alt = jnp.full((width, rcfg.L, 2), -1, jnp.int32)
+    n1 = rcfg.N + 1
+
+    def one(s):
+        obs = R.observe(rcfg, sh, q, s)
+        nobs = normalize(norm, obs)
+        logits, ctx = net.apply(params["policy"], nobs, method=RoutePolicyNet.encode)
+        return nobs, jax.nn.log_softmax(logits), ctx
+
+    def body(carry, t):
+        states, score, alt = carry
+        nobs, lsm, ctx = jax.vmap(one)(states)
+        cand = jnp.where(lsm > -1e8, score[:, None] + lsm, -jnp.inf).reshape(-1)
+        top, idx = jax.lax.top_k(cand, width)
+        parent, r = idx // n1, idx % n1
+        rr = jnp.minimum(r, rcfg.N - 1)
+        swl = jax.vmap(lambda c, h, lo, hi: net.apply(
+            params["policy"], c, h, lo, hi, method=RoutePolicyNet.switch))(
+            ctx[parent, rr], nobs.heur[parent, rr], nobs.sw_lo[parent], nobs.sw_hi[parent, rr])
+        _, best3 = jax.lax.top_k(swl, 3)
+        sw = best3[:, 0]
+        ps = _gather(states, parent)
+        new = jax.vmap(lambda s, a: R.step(rcfg, sh, s, a))(ps, jnp.stack([r, sw], 1))
+        alt = alt[parent].at[:, t].set(jnp.where((r < rcfg.N)[:, None] & (t > 0),
+                                                 best3[:, 1:], -1))
+        return (new, top, alt), None
+
+    (states, score, alt), _ = jax.lax.scan(body, (states, score, alt), jnp.arange(rcfg.L))
+    asg = jax.vmap(lambda s: R.to_assignment(rcfg, s))(states)
+    return states.route, states.sw, alt, score, asg
+
+
+@functools.lru_cache(maxsize=64)
+def _offsets(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The move patterns of :func:`switch_moves` for ``k`` switches, in order: ``(kind (P,),
+    offset (P, k))`` — kind 0 adds the offset, kind 1 / 2 puts the first / second runner-up at
+    the switch marked 1 in the offset."""
+    eye = np.eye(k, dtype=int)
+    rows, kinds = [np.zeros((1, k), int)], [0]
+
+    def add(block, kind=0):
+        rows.append(block)
+        kinds.extend([kind] * len(block))
+
+    add(eye, 1)
+    add(-eye)
+    add(eye)
+    add(eye, 2)
+    add(-2 * eye)
+    add(2 * eye)
+    add(np.array([[d] * k for d in (-1, 1, -2, 2)]))
+    pairs = [np.eye(k, dtype=int)[j] * d1 + np.eye(k, dtype=int)[j + 1] * d2
+             for j in range(k - 1) for d1 in (-1, 1) for d2 in (-1, 1)]
+    if pairs:
+        add(np.array(pairs))
+    for d in (-3, 3, -4, 4):
+        add(d * eye)
+    return np.array(kinds), np.concatenate(rows)
+
+
+def switch_moves(sw: np.ndarray, alt: np.ndarray, K: int) -> np.ndarray:
+    """Switch-time vectors near ``sw`` (a route's real switches, (k,)), the likeliest first:
+    ``sw`` itself, each switch replaced by its runner-up, each moved by ±1, replaced by its
+    second runner-up, moved by ±2, all moved together by ±1, ±2, pairs of neighbours moved by
+    ±1, then each by ±3 and ±4; only strictly increasing vectors within 1..K-1. (M, k)."""
+    k = len(sw)
+    if k == 0:
+        return np.zeros((1, 0), int)
+    kinds, off = _offsets(k)
+    moves = np.asarray(sw, int)[None, :] + np.where(kinds[:, None] == 0, off, 0)
+    for kind, col in ((1, 0), (2, 1)):
+        rows = np.flatnonzero(kinds == kind)
+        j = np.argmax(off[rows], axis=1)
+        moves[rows, j] = np.asarray(alt, int)[j, col]
+    ok = np.all(moves >= 1, axis=1) & np.all(moves <= K - 1, axis=1)
+    if k > 1:
+        ok &= np.all(np.diff(moves, axis=1) > 0, axis=1)
+    return _first_of_each(moves[ok])
+
+
+_HASH = np.random.default_rng(0).integers(1, 2**62, size=4096)
+
+
+def _first_of_each(rows: np.ndarray) -> np.ndarray:
+    """``rows`` (M, n) int without repeats, first occurrences in order (rows told apart by a
+    random 64-bit projection: np.unique's row comparison took 0.2 ms a call)."""
+    if len(rows) < 2:
+        return rows
+    h = rows.astype(np.int64) @ _HASH[: rows.shape[1]]
+    _, first = np.unique(h, return_index=True)
+    return rows[np.sort(first)]
+
+
+def candidates(b: Beam, k: int, K: int) -> np.ndarray:
+    """``(m, K)`` assignments, m <= k, to solve: each route's switch moves
+    (:func:`switch_moves`), the routes interleaved by likelihood (a route's ``i``-th move
+    ranks by its log-probability less ``0.5 i``), each assignment once."""
+    prio, rows = [], []
+    for i in np.flatnonzero(np.isfinite(b.score) & (b.score > -1e8)):
+        n_r = int(np.sum(b.route[i] >= 0))
+        moves = switch_moves(b.sw[i, 1:n_r], b.alt[i, 1:n_r], K)[:k]
+        # entry t in route region j: j = number of switches <= t
+        j = (moves[:, None, :] <= np.arange(K)[None, :, None]).sum(axis=2)
+        rows.append(b.route[i, :n_r][j])
+        prio.append(b.score[i] - 0.5 * np.arange(len(moves)))
+    if not rows:
+        return np.zeros((0, K), int)
+    a, pr = np.concatenate(rows), np.concatenate(prio)
+    return _first_of_each(a[np.argsort(-pr, kind="stable")])[:k].astype(int)
+
+
+class MapPolicy:
+    """A policy trained on one map: ``jaxlns.rl.load_policy(CKPT)`` returns one for a map
+    checkpoint; ``jaxlns.solve(query, "policy", policy=pol, time_limit=0.02)`` plans with it
+    (:meth:`plan`). The map's geometry is built at load; the batched QP solver and the beam
+    search compile on first use or ahead, by :meth:`compile` (``jaxlns.compile(problem,
+    policy=pol)``)."""
+
+    def __init__(self, params: dict, norm: Norm, cfg: C.TrainConfig, meta: dict,
+                 source: str = "<policy>"):
+        self.params, self.norm, self.cfg, self.meta, self.source = params, norm, cfg, meta, \
+            source
+        self.map = meta["map"]
+        self.fingerprint = meta["fingerprint"]
+        anchor = meta["anchor"]
+        self.problem: Problem = problem_from_dict(dict(self.map, format=FORMAT, **anchor),
+                                                  source=source)
+        self.geo = MapGeometry.of(self.problem)
+        self._solver: MapSolver | None = None
+        self.rcfg = R.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]), d=self.geo.d)
+        self.shared = R.shared_of(self.geo, None)
+        self.seconds = {"beam": None, "finish": FINISH_S}
+
+    # -- set-up ------------------------------------------------------------------------------
+    @property
+    def solver(self) -> MapSolver:
+        if self._solver is None:
+            self._solver = MapSolver(self.problem)
+        return self._solver
+
+    def check(self, problem: Problem) -> None:
+        """Raise :class:`PolicyError` naming the field when ``problem`` is not a query of the
+        policy's map."""
+        if map_fingerprint(problem) == self.fingerprint:
+            return
+        field = map_mismatch(self.map, problem) or "map"
+        raise PolicyError(self.source, "map", f"the policy was trained on another map: the "
+                          f"problem's {field!r} differs (a map policy answers queries of its "
+                          f"own map: new x0/xf only)")
+
+    def compile(self) -> None:
+        """Compile and time everything the fast path runs: the beam search, the batched QP
+        solver at every ladder size, the plan's check and bound."""
+        from jaxlns.bound import plan_bound
+        from jaxlns.lns.common import default_assignment
+        from jaxlns.plan import check_plan
+
+        self.solver.compile()
+        q = self.problem
+        times = []
+        for _ in range(4):
+            t = time.perf_counter()
+            self.propose(q)
+            times.append(time.perf_counter() - t)
+        self.seconds["beam"] = float(np.median(times[1:]))
+        a = default_assignment(q)
+        obj, x, u = self.solver.solve(q.x0, q.xf, np.repeat(a[None], self.solver.ladder[0], 0),
+                                      record=False)
+        if np.isfinite(obj[0]):
+            plan = Plan("", "policy", "feasible", float(obj[0]), None, a, x[..., 0], u[..., 0])
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                check_plan(q, plan)
+                plan_bound(q, 0.0)
+                times.append(time.perf_counter() - t)
+            self.seconds["finish"] = max(FINISH_S, 1.5 * float(np.median(times)))
+
+    # -- proposals ---------------------------------------------------------------------------
+    def propose(self, problem: Problem, width: int = WIDTH) -> Beam:
+        """The beam search's routes for ``problem`` (a query of the map)."""
+        p = R.params_of(self.geo, problem.x0, problem.xf)
+        # numpy leaves straight into the jitted search: one transfer in its dispatch, not an
+        # eager device_put per leaf (1.2 ms of 2.8 on 2 CPU cores)
+        out = beam(self.cfg, self.rcfg, self.params, self.norm, self.shared, p, int(width))
+        return Beam(*(np.asarray(v) for v in out))
+
+    def plan(self, problem: Problem, time_limit: float, *, clock=None, refine: bool = True,
+             seed: int = 0, progress: bool = False, lns_options: dict | None = None,
+             width: int = WIDTH) -> Plan:
+        """The fast path (see the module's docstring); ``clock`` counts from the caller's
+        start (default: now)."""
+        from jaxlns.lns.common import Clock
+
+        clock = clock or Clock(time_limit)
+        stats: dict = {"policy": self.source, "map_policy": True}
+        b = self.propose(problem, width)
+        stats["beam_s"] = clock.elapsed()
+        finish = self.seconds["finish"]
+        solver = self.solver
+        k = solver.fit(clock.left() - finish - 0.0005)
+        if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
+            stats["reason"] = ("the fast path is not compiled (jaxlns.compile(problem, "
+                               "policy=...))" if not solver.seconds else
+                               "no batch of the ladder fits the time left")
+            if refine and clock.left() >= REFINE_AFTER_S:
+                stats["history"] = []
+                return self._refine(problem, clock, None, b, stats, seed, progress,
+                                    lns_options)
+            return Plan("", "policy", "no_solution", stats=stats)
+        cands = candidates(b, k, self.rcfg.K)
+        stats.update(batch=k, candidates=len(cands), routes=int(np.sum(np.isfinite(b.score))))
+        if not len(cands):
+            return Plan("", "policy", "no_solution", stats=dict(stats, reason="no route"))
+        best = self._solve(problem, cands, k)
+        stats["first_batch_s"] = clock.elapsed()
+        stats["history"] = [(clock.elapsed(), best[0])] if best is not None else []
+        # a second call: the switch times the best trajectory already allows
+        k2 = solver.fit(clock.left() - finish - 0.001)
+        if best is not None and k2 is not None:
+            more = self._slack(problem, best, cands, k2)
+            if len(more):
+                again = self._solve(problem, more, k2)
+                stats["second_batch"] = k2
+                if again is not None and again[0] < best[0]:
+                    best = again
+                    stats["history"].append((clock.elapsed(), best[0]))
+        stats["proposal_objective"] = None if best is None else best[0]
+        if refine and clock.left() >= REFINE_AFTER_S:
+            return self._refine(problem, clock, best, b, stats, seed, progress, lns_options)
+        if best is None:
+            return Plan("", "policy", "no_solution", stats=dict(stats, reason="no proposal "
+                                                                 "passed the check"))
+        obj, a, x, u = best
+        return Plan("", "policy", "feasible", obj, None, a, x, u, stats=stats)
+
+    def _solve(self, problem: Problem, cands: np.ndarray, k: int):
+        """The best valid candidate of one batched call: (objective, assignment, x, u)."""
+        pad = np.concatenate([cands, np.repeat(cands[-1:], k - len(cands), 0)])
+        obj, x, u = self.solver.solve(problem.x0, problem.xf, pad)
+        obj = obj[: len(cands)]
+        j = int(np.argmin(obj))
+        if not np.isfinite(obj[j]):
+            return None
+        return float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy()
+
+    def _slack(self, problem: Problem, best, tried: np.ndarray, k: int) -> np.ndarray:
+        from jaxlns.lns.batched import _candidate, assignment, slack_moves
+
+        c = _candidate(best[1])
+        if c is None:
+            return np.zeros((0, self.rcfg.K), int)
+        seen = {a.astype(np.int16).tobytes() for a in tried}
+        out = []
+        for m in slack_moves(problem, c, best[2]):
+            a = assignment(problem, m)
+            key = a.astype(np.int16).tobytes()
+            if key not in seen:
+                seen.add(key)
+                out.append(a)
+        return np.array(out[:k], int) if out else np.zeros((0, self.rcfg.K), int)
+
+    def _refine(self, problem, clock, best, b: Beam, stats, seed, progress, lns_options):
+        """batched-lns from the proposals, in the time left."""
+        from jaxlns.lns.batched import solve as batched_lns
+        from jaxlns.solve import SolveRequest
+
+        warm = ([best[1]] if best is not None else []) + \
+            [a for a, s in zip(b.assignment, b.score) if np.isfinite(s)]
+        offset = clock.elapsed()
+        sub = SolveRequest(time_limit=clock.left(), seed=seed, progress=progress,
+                           options=dict({"warm_first": True}, **(lns_options or {}),
+                                        warm=warm))
+        plan = batched_lns(problem, sub)
+        st = dict(plan.stats)
+        st["history"] = stats["history"] + [(t + offset, v) for t, v in st.get("history", [])]
+        st["stages"] = [dict(g, start_s=g["start_s"] + offset) for g in st.get("stages", [])]
+        plan = plan.replace(stats=dict(st, **{k: v for k, v in stats.items()
+                                              if k != "history"}, refined=True))
+        if best is not None and (plan.objective is None or best[0] < plan.objective):
+            obj, a, x, u = best
+            return Plan("", "policy", "feasible", obj, None, a, x, u,
+                        stats=dict(plan.stats, kept="proposal"))
+        return plan.replace(method="policy")
+
+
+# ---------------------------------------------------------------------------------------------
+# checkpoints
+# ---------------------------------------------------------------------------------------------
+def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict) -> None:
+    """One msgpack file: the JSON header ``meta`` (format, map, fingerprint, network, …), the
+    parameters and the observation statistics, written atomically."""
+    from flax import serialization
+
+    from jaxlns.io import atomic_write_bytes
+
+    blob = {"meta": json.dumps(dict(meta, format=MAP_FORMAT), allow_nan=True),
+            "params": serialization.to_state_dict(jax.tree_util.tree_map(np.asarray, params)),
+            "norm": {k: np.asarray(v) for k, v in norm._asdict().items()}}
+    atomic_write_bytes(path, serialization.msgpack_serialize(blob))
+
+
+def is_map_checkpoint(raw: bytes) -> bool:
+    from flax import serialization
+
+    try:
+        return json.loads(serialization.msgpack_restore(raw)["meta"]).get("format") == MAP_FORMAT
+    except Exception:
+        return False
+
+
+def load_map_checkpoint(path) -> MapPolicy:
+    """The :class:`MapPolicy` of a ``jaxlns.map-policy/1`` file; :class:`PolicyError`
+    (``file: field: what``) for a file that is not one or whose parameters do not fit the
+    network its header records."""
+    from flax import serialization
+
+    src = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise PolicyError(src, "file", e.strerror or str(e)) from None
+    try:
+        blob = serialization.msgpack_restore(raw)
+        meta = json.loads(blob["meta"])
+    except Exception:
+        raise PolicyError(src, "format", f"not a jaxlns policy checkpoint (expected "
+                          f"{MAP_FORMAT})") from None
+    if not isinstance(meta, dict) or meta.get("format") != MAP_FORMAT:
+        raise PolicyError(src, "format", f"expected {MAP_FORMAT}")
+    for field in ("map", "anchor", "fingerprint", "L", "net"):
+        if field not in meta:
+            raise PolicyError(src, field, "missing")
+    try:
+        net = NetConfig(**meta["net"])
+    except Exception:
+        raise PolicyError(src, "net", "network shape missing or malformed") from None
+    cfg = C.TrainConfig(algo=meta.get("algo", "imitation"), net=net)
+    try:
+        pol = MapPolicy({}, None, cfg, meta, source=src)
+    except Exception as e:
+        raise PolicyError(src, "map", f"the recorded map does not load ({e})") from None
+    if map_fingerprint(pol.problem) != meta["fingerprint"]:
+        raise PolicyError(src, "fingerprint", "does not match the recorded map")
+    q = jax.tree_util.tree_map(jnp.asarray, R.params_of(pol.geo, pol.problem.x0,
+                                                        pol.problem.xf))
+    obs = R.observe(pol.rcfg, pol.shared, q, R.reset(pol.rcfg, q))
+    if list(meta.get("features", [])) != [obs.regions.shape[-1], obs.glob.shape[-1]]:
+        raise PolicyError(src, "features", "feature layout of another jaxlns version")
+    want = jax.eval_shape(functools.partial(init_params, net, K=pol.rcfg.K),
+                          jax.ShapeDtypeStruct((2,), jnp.uint32), obs)
+    got = blob.get("params")
+    shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
+    try:
+        same = shapes(serialization.to_state_dict(want)) == shapes(got)
+    except Exception:
+        same = False
+    if not same:
+        raise PolicyError(src, "params", f"parameters do not fit the recorded network {net}")
+    pol.params = jax.tree_util.tree_map(jnp.asarray, serialization.from_state_dict(want, got))
+    try:
+        pol.norm = Norm(**{k: jnp.asarray(v) for k, v in blob["norm"].items()})
+    except Exception:
+        raise PolicyError(src, "norm", "observation statistics missing or malformed") from None
+    return pol

@@ -1,0 +1,453 @@
+"""Map policies (jaxlns.rl.map, route, map_train, map_policy): the map's fingerprint, query
+sampling, the route MDP's factored mask against networkx, labels it expresses exactly, the
+boundary-state swap against prepare, imitation and the RL learners on the route MDP, the fast
+path's mechanism (batch fitted to the time left, one batched call, never an invalid plan),
+jaxlns.compile, and the command line.
+
+One small map (a ring of four boxes, T = 12), one short training run and one rollout
+compilation serve the module; the fast path's ladder is (8, 64) here (64: batched-lns's batch),
+so that the module compiles few shapes."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import subprocess
+import sys
+
+import jax
+import networkx as nx
+import numpy as np
+import pytest
+
+import jaxlns
+from jaxlns.problem import box, make_problem
+from jaxlns.rl import common as C
+from jaxlns.rl import map as M
+from jaxlns.rl import route as R
+from jaxlns.rl.networks import NetConfig, init_params, norm_init
+from jaxlns.rl.train import PolicyError
+
+T = 12
+NET = NetConfig(hidden=16, layers=1)
+#: ``jaxlns train --map`` options that build the ``trained`` fixture's configuration
+CLI_TRAIN = ("--algo", "imitation", "--time-limit", 1, "--queries", 8, "--label-time", 0.5,
+             "--hidden", 16, "--layers", 1, "--lr", 3e-3, "--episodes", 4)
+
+
+def ring(T: int = T, shift: float = 0.0):
+    """Four boxes in a ring (two routes between opposite corners)."""
+    regions = [box(0, 0, 3, 1), box(2, 0, 3, 3 + shift), box(0, 2, 3, 3), box(0, 0, 1, 3)]
+    return make_problem(regions, x0=[0.5, 0.5, 0, 0], xf=[2.5, 2.5, 0, 0], T=T, dt=0.4,
+                        u_max=20.0, v_max=10.0, name="ring")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def small_ladder():
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(M, "LADDER", (8, 64))
+        yield
+
+
+@pytest.fixture(scope="module")
+def world():
+    p = ring()
+    geo = M.MapGeometry.of(p)
+    return p, geo
+
+
+@pytest.fixture(scope="module")
+def trained(world, tmp_path_factory):
+    """8 training queries labelled by batched-lns and a short imitation run on them (its
+    checkpoint): what ``jaxlns train --map`` runs with ``CLI_TRAIN`` (the same compiled
+    shapes)."""
+    from jaxlns.rl.map_train import train_map
+
+    p, _ = world
+    out = tmp_path_factory.mktemp("map") / "ring.ckpt"
+    cfg = C.TrainConfig(algo="imitation", lr=3e-3, episodes=4, net=NET)
+    res = train_map(p, cfg, time_limit=1.0, queries=8, label_time=0.5, out=out)
+    return res.labels, res, out
+
+
+@pytest.fixture(scope="module")
+def policy(trained):
+    from jaxlns.rl.policy import load_policy
+
+    pol = load_policy(str(trained[2]))
+    jaxlns.compile(pol.problem, policy=pol)
+    return pol
+
+
+# -- the map and its queries ------------------------------------------------------------------
+def test_fingerprint_is_the_map_without_the_query(world):
+    p, _ = world
+    q = M.query(p, [2.5, 0.5, 0, 0], [0.5, 2.5, 0, 0])
+    assert M.map_fingerprint(q) == M.map_fingerprint(p)
+    assert M.map_fingerprint(p.replace(name="other")) == M.map_fingerprint(p)
+    other = ring(shift=0.5)
+    assert M.map_fingerprint(other) != M.map_fingerprint(p)
+    assert M.map_mismatch(M.map_dict(p), other) == "regions"
+    assert M.map_mismatch(M.map_dict(p), p.replace(T=T + 1)) == "T"
+    assert M.map_mismatch(M.map_dict(p), q) is None
+    with pytest.raises(jaxlns.ProblemError, match="xf"):
+        M.query(p, [0.5, 0.5, 0, 0], [5.0, 5.0, 0, 0])  # in no region
+
+
+def test_query_sampling_uniform_rest_to_rest_seeded(world):
+    p, geo = world
+    a = M.sample_queries(p, 40, seed=3)
+    b = M.sample_queries(p, 40, seed=3)
+    c = M.sample_queries(p, 40, seed=4)
+    assert [q.x0.tolist() + q.xf.tolist() for q in a] == [q.x0.tolist() + q.xf.tolist()
+                                                          for q in b]
+    assert a[0].x0.tolist() != c[0].x0.tolist()
+    for q in a:
+        assert np.all(q.x0[2:] == 0) and np.all(q.xf[2:] == 0)
+        assert geo.inside(q.x0[:2]).any() and geo.inside(q.xf[:2]).any()
+        assert M.map_fingerprint(q) == M.map_fingerprint(p)
+    # uniform over the union: the ring's four arms hold 3, 2, 2 and 1 unit of area outside
+    # the corners they share; the fraction of points in box 0 (area 3 of 8) is about 3/8
+    pts = M.sample_points(p, np.random.default_rng(0), 4000)
+    assert abs(np.mean([p.regions[0].contains(x) for x in pts]) - 3 / 8) < 0.03
+
+
+# -- the route MDP ----------------------------------------------------------------------------
+def _walk_mask(rcfg, sh, q):
+    """Every (route, switch times) the factored mask allows, by walking it."""
+    q = jax.tree_util.tree_map(jax.numpy.asarray, q)  # a jitted closure's constants
+    masks = jax.jit(lambda s: R.masks(rcfg, sh, q, s))
+    step = jax.jit(lambda s, a: R.step(rcfg, sh, s, a))
+    out = set()
+
+    def walk(s, route, sw):
+        mask, lo, hi = (np.asarray(v) for v in masks(s))
+        if mask[rcfg.STOP] and not bool(s.done):
+            out.add((tuple(route), tuple(sw)))
+        for r in np.flatnonzero(mask[: rcfg.N]):
+            times = [0] if not route else range(int(lo), int(hi[r]) + 1)
+            for t in times:
+                walk(step(s, np.array([r, t])), route + [int(r)], sw + ([t] if route else []))
+
+    walk(R.reset(rcfg, q), [], [])
+    return out
+
+
+def test_factored_mask_allows_exactly_the_walks_that_reach_the_goal(world):
+    """The mask allows exactly the walks of the overlap graph (no region twice in a row) from a
+    start region to a goal region in at most L - 1 regions, with strictly increasing switch
+    times in 1..K-1: enumerated independently with networkx."""
+    p, geo = world
+    K, L = 6, 5
+    p6 = ring(T=K + 1)
+    geo6 = M.MapGeometry.of(p6)
+    rcfg = R.RouteConfig(N=geo6.n, K=K, L=L, d=2)
+    sh = R.shared_of(geo6)
+    G = nx.Graph(geo6.adj)
+    for x0, xf in [([0.5, 0.5], [2.5, 2.5]), ([2.5, 0.5], [2.5, 0.5]), ([0.5, 2.5], [2.9, 1.5])]:
+        q = jax.tree_util.tree_map(np.asarray, R.params_of(geo6, [*x0, 0, 0], [*xf, 0, 0]))
+        starts = np.flatnonzero(q.start)
+        goals = set(np.flatnonzero(q.goal).tolist())
+        want = set()
+        for n in range(1, L):
+            for route in itertools.product(range(geo6.n), repeat=n):
+                if route[0] not in starts or route[-1] not in goals:
+                    continue
+                if any(not G.has_edge(a, b) for a, b in zip(route, route[1:])):
+                    continue
+                for sw in itertools.combinations(range(1, K), n - 1):
+                    want.add((route, sw))
+        got = _walk_mask(rcfg, sh, q)
+        assert got == want and want, (x0, xf, len(got), len(want))
+
+
+def test_labels_are_expressed_exactly(world, trained):
+    """The expert actions of every label rebuild the label's assignment, each allowed by the
+    mask, and the switch-time target range holds the label's own switch time."""
+    p, geo = world
+    labels, res, _ = trained
+    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2)
+    sh = R.shared_of(geo)
+    for lab in labels:
+        acts, lo, hi = R.expert_actions(rcfg, geo, lab.regions, lab.x)
+        q = jax.tree_util.tree_map(np.asarray, R.params_of(geo, lab.query.x0, lab.query.xf))
+        s = R.reset(rcfg, q)
+        for t, a in enumerate(acts):
+            mask, mlo, mhi = R.masks(rcfg, sh, q, s)
+            assert bool(mask[a[0]]), (t, a)
+            if a[0] < rcfg.N and t > 0:
+                assert mlo <= a[1] <= mhi[a[0]] and lo[t] <= a[1] <= hi[t]
+            s = R.step(rcfg, sh, s, a)
+        assert bool(s.done)
+        np.testing.assert_array_equal(np.asarray(R.to_assignment(rcfg, s)), lab.regions)
+
+
+@pytest.mark.numeric
+def test_boundary_swap_equals_prepare(world):
+    """The map's solver data with a query's boundary states equals prepare() of the query, and
+    the route MDP's QP rewards equal Clarabel's objectives."""
+    from jaxlns.qp.batched import prepare
+    from jaxlns.qp.batched.prepare import boundary_basis, with_boundary
+    from jaxlns.qp.reference import solve_fixed
+
+    p, geo = world
+    data, _ = prepare(p)
+    basis = boundary_basis(data)
+    for q in M.sample_queries(p, 3, seed=9):
+        want, _ = prepare(q)
+        got = with_boundary(data, basis, q.x0, q.xf)
+        for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
+    solver = M.MapSolver(p, ladder=(8,))
+    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=5, d=2, solver=solver.st)
+    sh = R.shared_of(geo, solver)
+    q = M.sample_queries(p, 1, seed=11)[0]
+    qp = jax.tree_util.tree_map(np.asarray, R.params_of(geo, q.x0, q.xf, 1.0))
+    route = [int(np.flatnonzero(qp.start)[0])]
+    while not qp.goal[route[-1]]:
+        route.append(int(np.flatnonzero(geo.adj[route[-1]] & (geo.hops[:, np.flatnonzero(
+            qp.goal)].min(1) < geo.hops[route[-1], np.flatnonzero(qp.goal)].min()))[0]))
+    from jaxlns.graph import path_to_assignment
+
+    a = path_to_assignment(q, route)
+    out = R.evaluate(rcfg, sh, qp, np.repeat(a[None], 8, 0))  # the ladder's shape
+    ref = solve_fixed(q, a)
+    assert bool(out.feasible[0]) and ref.status == "optimal"
+    assert float(out.objective[0]) == pytest.approx(ref.objective, rel=1e-6)
+
+
+# -- learning ---------------------------------------------------------------------------------
+def test_imitation_learns_the_labels_routes(world, trained):
+    """After the short imitation run the beam's best route is the label's on most training
+    queries, and the learning curve is finite."""
+    from jaxlns.rl.map_policy import load_map_checkpoint
+
+    labels, res, out = trained
+    assert res.meta["labels"] == len(labels) and res.meta["fingerprint"] == \
+        M.map_fingerprint(world[0])
+    assert all(np.isfinite(r["loss"]) for r in res.curves)
+    pol = load_map_checkpoint(out)
+    hit = 0
+    for lab in labels:
+        b = pol.propose(lab.query)
+        route = b.route[0][b.route[0] >= 0]
+        cut = np.flatnonzero(np.diff(lab.regions)) + 1
+        hit += list(route) == list(np.r_[lab.regions[0], lab.regions[cut]])
+    assert hit >= 0.6 * len(labels), (hit, len(labels))
+
+
+@pytest.fixture(scope="module")
+def route_rl(world, trained):
+    """Six labelled queries as a route environment with QP rewards, a fresh network and one
+    jitted rollout (4 episodes each) shared by the learners."""
+    p, geo = world
+    labels, res, _ = trained
+    cfg = C.TrainConfig(algo="ppo", episodes=4, lr=3e-3, epochs=1, minibatches=1, net=NET)
+    solver = M.MapSolver(p, ladder=(8,))
+    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2, solver=solver.st)
+    sh = R.shared_of(geo, solver)
+    env = R.RouteEnv(sh, R.stack([R.params_of(geo, lab.query.x0, lab.query.xf, lab.objective)
+                                  for lab in labels[:6]]))
+    q0 = jax.tree_util.tree_map(lambda a: a[0], env.query)
+    obs0 = R.observe(rcfg, sh, q0, R.reset(rcfg, q0))
+    params = init_params(cfg.net, jax.random.PRNGKey(0), obs0, K=rcfg.K)
+    norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
+    ro_fn = jax.jit(lambda prm, key: C.rollout(cfg, rcfg, prm, norm, env, key, cfg.episodes))
+    return cfg, params, norm, ro_fn
+
+
+@pytest.mark.parametrize("algo", ["reinforce", "ppo", "trpo"])
+def test_policy_gradient_learners_run_on_the_route_mdp(world, route_rl, algo):
+    """A few iterations of each learner on the route MDP (from scratch): finite losses, the
+    sampled sequences stay valid assignments, and the update changes the policy."""
+    import dataclasses
+
+    from jaxlns.rl import ppo, reinforce, trpo
+    from jaxlns.rl.train import learning_rewards
+
+    _, geo = world
+    cfg0, params, norm, ro_fn = route_rl
+    cfg = dataclasses.replace(cfg0, algo=algo)
+    learner = {"reinforce": reinforce, "ppo": ppo, "trpo": trpo}[algo]
+    opt = learner.optimizer(cfg).init(params["value"] if algo == "trpo" else params)
+    upd = jax.jit(lambda prm, o, ro, k, rw: learner.update(cfg, prm, o, norm, ro, k, rw))
+    lp_fn = jax.jit(lambda prm, ro: C.log_probs(cfg, prm, norm, ro.obs, ro.actions)[0])
+
+    key = jax.random.PRNGKey(1)
+    first = params
+    for _ in range(3):
+        key, k1, k2 = jax.random.split(key, 3)
+        ro = ro_fn(params, k1)
+        params, opt, info = upd(params, opt, ro, k2, learning_rewards(cfg, ro.rewards))
+        assert all(np.isfinite(float(v)) for v in info.values()), info
+        a = np.asarray(ro.windows)
+        assert a.min() >= 0 and a.max() < geo.n
+        assert np.all(np.isfinite(np.asarray(lp_fn(first, ro))))
+    moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b))
+                                                      .max()), first["policy"],
+                                   params["policy"])
+    assert max(jax.tree_util.tree_leaves(moved)) > 0
+
+
+# -- the fast path ----------------------------------------------------------------------------
+def test_fast_path_plans_are_valid_and_near_batched_lns(policy):
+    pol = policy
+    for q in M.sample_queries(pol.problem, 4, seed=5):
+        plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.1, certify=False)
+        ref = jaxlns.solve(q, "batched-lns", time_limit=1.0, certify=False)
+        assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
+        assert plan.stats["map_policy"] and plan.stats["batch"] in pol.solver.ladder
+        assert plan.objective <= ref.objective * 1.2
+        assert plan.lower_bound is not None and plan.lower_bound <= plan.objective
+
+
+def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypatch):
+    """The batch is the largest ladder size whose measured time fits the time left, solved by
+    one call (a second only with time for it); nothing fits: no_solution at once."""
+    pol = policy
+    q = M.sample_queries(pol.problem, 1, seed=6)[0]
+    calls = []
+    real = pol.solver.solve
+
+    def counted(x0, xf, regions, record=True):
+        calls.append(len(regions))
+        return real(x0, xf, regions, record=False)
+
+    monkeypatch.setattr(pol.solver, "solve", counted)
+    monkeypatch.setitem(pol.seconds, "finish", 0.001)
+    for secs, want in (({8: 0.001, 64: 1.0}, 8), ({8: 0.001, 64: 0.0035}, 64)):
+        monkeypatch.setattr(pol.solver, "seconds", secs)
+        calls.clear()
+        plan = pol.plan(q, 0.03, refine=False)
+        assert plan.status == "feasible" and calls[0] == want and len(calls) <= 2, calls
+        assert plan.stats["batch"] == want
+    calls.clear()
+    monkeypatch.setattr(pol.solver, "seconds", {8: 1.0, 64: 4.0})
+    plan = pol.plan(q, 0.03, refine=False)
+    assert plan.status == "no_solution" and calls == []
+
+
+def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
+    """A policy whose proposals are all infeasible (a jump between regions that do not overlap,
+    a start outside its region) gives no_solution, not a plan."""
+    from jaxlns.rl import map_policy as MP
+
+    pol = policy
+    q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
+    K = pol.rcfg.K
+
+    def bad(b, k, K_):
+        jump = np.r_[np.zeros(K // 2, int), np.full(K - K // 2, 2)]  # 0 and 2 do not overlap
+        wrong = np.full(K, 2)  # x0 is not in region 2
+        return np.array([jump, wrong])
+
+    monkeypatch.setattr(MP, "candidates", bad)
+    for limit in (0.02, 0.1):
+        plan = jaxlns.solve(q, "policy", policy=pol, time_limit=limit, certify=False,
+                            refine=False)
+        assert plan.status == "no_solution" and plan.x is None
+
+
+def test_fast_path_honours_a_20ms_limit_warm(policy):
+    """In a warm process, answers at 20 ms take about that long: at least one of eight within
+    25 ms and all within 200 ms (a loaded 2-core machine), each a checked plan."""
+    pol = policy
+    qs = M.sample_queries(pol.problem, 8, seed=12)
+    times = []
+    for q in qs:
+        plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.02, certify=False)
+        assert plan.status in ("feasible", "no_solution")
+        if plan.status == "feasible":
+            assert jaxlns.check_plan(q, plan).valid
+        times.append(plan.runtime_s)
+    assert min(times) <= 0.025 and max(times) <= 0.2, times
+
+
+def test_compile_ahead_then_no_compilation(policy):
+    """jaxlns.compile registers every ladder shape and batched-lns's; a later fast query and a
+    short batched-lns solve of a new query compile nothing."""
+    from jaxlns.lns import compilation
+
+    pol = policy
+    p = pol.problem
+    out = jaxlns.compile(p, policy=pol)
+    for b in out["batches"]:
+        assert compilation.shape_key(p, b, {}) in compilation._COMPILED
+    compiles = []
+
+    def listen(name, dur, **kw):
+        if "backend_compile" in name:
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        q = M.sample_queries(p, 1, seed=13)[0]
+        jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
+        jaxlns.solve(q, "batched-lns", time_limit=0.3, certify=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+
+
+def test_query_on_another_map_is_refused_naming_the_field(policy, tmp_path, trained, capsys):
+    pol = policy
+    other = ring(shift=0.5)
+    with pytest.raises(PolicyError, match="regions"):
+        jaxlns.solve(other, "policy", policy=pol, time_limit=0.1)
+    with pytest.raises(PolicyError, match="'T'"):
+        jaxlns.solve(ring(T=T + 2), "policy", policy=pol, time_limit=0.1)
+    f = tmp_path / "other.json"
+    jaxlns.save_problem(other, f)
+    code, _, se = _main(capsys, "solve", f, "--method", "policy", "--policy", trained[2],
+                        "--quiet", "--out", tmp_path / "r.json")
+    assert code == 2 and "regions" in se and len(se.strip().splitlines()) == 1, se
+
+
+# -- command line -----------------------------------------------------------------------------
+def _cli(*argv, timeout=600):
+    r = subprocess.run([sys.executable, "-m", "jaxlns", *map(str, argv)], capture_output=True,
+                       text=True, timeout=timeout)
+    return r.returncode, r.stdout, r.stderr
+
+
+def _main(capsys, *argv):
+    """``jaxlns.cli.main`` in this process (its compiled shapes reused)."""
+    from jaxlns.cli import main
+
+    capsys.readouterr()
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_cli_train_map_bad_input(tmp_path, world):
+    p, _ = world
+    f = tmp_path / "ring.json"
+    jaxlns.save_problem(p, f)
+    for argv, what in [(["--map", f, "--family", "average"], "not allowed with"),
+                       (["--map", f, "--T", 20], "--T"),
+                       (["--map", f, "--steps", 3], "--steps"),
+                       (["--map", tmp_path / "none.json"], "none.json")]:
+        code, _, se = _cli("train", *argv, "--quiet", "--out", tmp_path / "x.ckpt")
+        assert code == 2 and what in se and len(se.strip().splitlines()) == 1, se
+
+
+def test_cli_train_map_then_solve(tmp_path, world, trained, capsys):
+    """jaxlns train --map writes a map checkpoint and its curve; jaxlns solve plans a query of
+    the map with it, and jaxlns check accepts the plan."""
+    p, _ = world
+    f, ck = tmp_path / "ring.json", tmp_path / "ring.ckpt"
+    jaxlns.save_problem(p, f)
+    code, so, se = _main(capsys, "train", "--map", f, *CLI_TRAIN, "--quiet", "--out", ck)
+    assert code == 0, se
+    assert "trained imitation on the map" in so and ck.with_suffix(".png").exists()
+    from jaxlns.rl.map_policy import load_map_checkpoint
+
+    assert load_map_checkpoint(ck).fingerprint == M.map_fingerprint(p)
+    q = tmp_path / "q.json"
+    jaxlns.save_problem(M.query(p, [2.5, 0.5, 0, 0], [0.5, 2.5, 0, 0], name="q"), q)
+    code, _, se = _main(capsys, "solve", q, "--method", "policy", "--policy", trained[2],
+                        "--time-limit", 2, "--quiet", "--out", tmp_path / "r.json")
+    assert code == 0, se
+    assert _cli("check", q, tmp_path / "r.json")[0] == 0
+    assert json.loads((tmp_path / "r.json").read_text())["method"] == "policy"
