@@ -320,6 +320,7 @@ def test_base_pass_matches_riccati_pass(T):
         assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-10 * scale
 
 
+@pytest.mark.slow
 def test_blocks_match_one_block(instance):
     """A batch larger than ``block`` iterates as independent blocks: same answers."""
     p = instance("cross6-T30")
@@ -355,6 +356,7 @@ def test_window_max_matches_numpy():
             assert np.all(np.isneginf(m[w][~fin]))
 
 
+@pytest.mark.slow
 def test_slot_tiers_match_all_slots():
     """Blocks of 256 lanes run their cheap iterations on the first third / two thirds of the
     slots while no sequence can outgrow them: the same answers as blocks of 128 (all slots

@@ -103,6 +103,7 @@ def test_bnb_proves_the_brute_force_optimum(tiny_cases, name):
     assert jaxlns.check_plan(p, plan).valid
 
 
+@pytest.mark.slow
 def test_bnb_on_a_public_instance(instance):
     p = instance("simple4-T30")
     plan = jaxlns.solve(p, "bnb", time_limit=120)
