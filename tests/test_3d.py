@@ -320,6 +320,18 @@ def test_lns_planners_in_3d(truth, method):
     assert plan.objective >= best * (1 - 1e-6)
 
 
+def test_policy_features_in_3d(truth):
+    from jaxlns.rl.env import N_REGION_FEATURES, make_env, region_features
+
+    p = truth["segment"][0]
+    f = region_features(p)
+    assert f.shape == (3, N_REGION_FEATURES) and np.all(np.isfinite(f))
+    assert f[1, 2] > f[0, 2]  # the shaft's centre is above the corridor's
+    assert np.allclose(f[1, 3:6], np.array([1.5, 1.5, 6.0]) / 6.0)
+    cfg, params = make_env([p, tiny3d("segment", 7)], windows=3, solver_data=False)
+    assert params.feats.shape == (2, 3, N_REGION_FEATURES) and params.glob.shape == (2, 4)
+
+
 # ---------------------------------------------------------------------------------------------
 # 2-D results are those of the 2-D code: stored numbers
 # ---------------------------------------------------------------------------------------------
