@@ -146,5 +146,6 @@ def test_every_feasible_plan_carries_a_sound_bound(instance, method, kw):
     assert plan.status == "feasible"
     assert plan.lower_bound is not None and plan.stats["lower_bound_source"] in (
         "relaxation", "energy")
-    assert plan.lower_bound <= KNOWN_OPTIMA["simple4-T30"] * (1 + 1e-9) <= plan.objective
+    best = KNOWN_OPTIMA["simple4-T30"]  # proven to a relative 1e-6
+    assert plan.lower_bound <= best * (1 + 1e-6) and plan.objective >= best * (1 - 1e-6)
     assert plan.gap is not None and 0 <= plan.gap < 1
