@@ -331,6 +331,21 @@ _FAMILY_TRAIN = {"T": 50, "safety": "segment", "windows": 10, "problems": 16,
                  "expert_time": 2.0}
 
 
+def _train_outputs(args) -> tuple[Path, Path]:
+    """``jaxlns train``'s checkpoint and learning-curve paths, checked (and ``--init``'s)."""
+    out = _out_path(args.out)
+    curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
+    if curve.suffix.lower() != ".png":
+        raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
+    if curve.resolve() == out.resolve():
+        raise BadInput(f"{args.out}: --out: the learning curve would overwrite the checkpoint "
+                       f"(--curve defaults to --out with .png): name the checkpoint *.ckpt or "
+                       f"give --curve")
+    if args.init and not Path(args.init).exists():
+        raise BadInput(f"{args.init}: --init: no such checkpoint")
+    return out, curve
+
+
 def cmd_train(args) -> int:
     from jaxlns.envs import FAMILIES
 
@@ -345,16 +360,7 @@ def cmd_train(args) -> int:
         raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")
     if args.steps is None and args.time_limit is None:
         args.time_limit = 600.0
-    out = _out_path(args.out)
-    curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
-    if curve.suffix.lower() != ".png":
-        raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
-    if curve.resolve() == out.resolve():
-        raise BadInput(f"{args.out}: --out: the learning curve would overwrite the checkpoint "
-                       f"(--curve defaults to --out with .png): name the checkpoint *.ckpt or "
-                       f"give --curve")
-    if args.init and not Path(args.init).exists():
-        raise BadInput(f"{args.init}: --init: no such checkpoint")
+    out, curve = _train_outputs(args)
     if args.windows > args.T - 1:
         raise BadInput(f"--windows: at most T-1 = {args.T - 1} windows, got {args.windows}")
     ray = _ray(args)
@@ -424,16 +430,7 @@ def _train_map(args) -> int:
     if args.seeds != 1:
         raise BadInput("--seeds: --map trains one seed")
     limit = 600.0 if args.time_limit is None else args.time_limit
-    out = _out_path(args.out)
-    curve = _out_path(args.curve, "--curve") if args.curve else out.with_suffix(".png")
-    if curve.suffix.lower() != ".png":
-        raise BadInput(f"{curve}: --curve: the learning curve is written as PNG; name it *.png")
-    if curve.resolve() == out.resolve():
-        raise BadInput(f"{args.out}: --out: the learning curve would overwrite the checkpoint "
-                       f"(--curve defaults to --out with .png): name the checkpoint *.ckpt or "
-                       f"give --curve")
-    if args.init and not Path(args.init).exists():
-        raise BadInput(f"{args.init}: --init: no such checkpoint")
+    out, curve = _train_outputs(args)
     problem = load_problem(args.map)
     ray = _ray(args)
     from jaxlns.plot import plot_learning_curves, save_figure
@@ -680,7 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "set-up is overrun. Exit 0 with a checkpoint, 2 on bad input, 130 on "
                        "Ctrl-C (the last checkpoint and the curve so far are kept).")
     what = t.add_mutually_exclusive_group(required=True)
-    what.add_argument("--family", help="simple, average or hard: a policy for the problems of "
+    what.add_argument("--family", help="a generate family (simple, average, hard, building3d, "
+                      "forest3d): a policy for the problems of "
                       "one family (the window MDP)")
     what.add_argument("--map", metavar="PROBLEM.json", help="a policy for one map: the "
                       "problem file without x0/xf (regions, dynamics, T, bounds, safety); it "

@@ -22,7 +22,6 @@ from __future__ import annotations
 import functools
 import json
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -35,7 +34,7 @@ from jaxlns.rl import common as C
 from jaxlns.rl import route as R
 from jaxlns.rl.map import MapGeometry, MapSolver, map_fingerprint, map_mismatch
 from jaxlns.rl.networks import NetConfig, Norm, RoutePolicyNet, init_params, normalize
-from jaxlns.rl.train import PolicyError
+from jaxlns.rl.train import PolicyError, fit_params, read_checkpoint
 
 MAP_FORMAT = "jaxlns.map-policy/1"
 #: beam width of the route search
@@ -391,21 +390,8 @@ def load_map_checkpoint(path) -> MapPolicy:
     """The :class:`MapPolicy` of a ``jaxlns.map-policy/1`` file; :class:`PolicyError`
     (``file: field: what``) for a file that is not one or whose parameters do not fit the
     network its header records."""
-    from flax import serialization
-
     src = str(path)
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise PolicyError(src, "file", e.strerror or str(e)) from None
-    try:
-        blob = serialization.msgpack_restore(raw)
-        meta = json.loads(blob["meta"])
-    except Exception:
-        raise PolicyError(src, "format", f"not a jaxlns policy checkpoint (expected "
-                          f"{MAP_FORMAT})") from None
-    if not isinstance(meta, dict) or meta.get("format") != MAP_FORMAT:
-        raise PolicyError(src, "format", f"expected {MAP_FORMAT}")
+    blob, meta = read_checkpoint(path, MAP_FORMAT)
     for field in ("map", "anchor", "fingerprint", "L", "net"):
         if field not in meta:
             raise PolicyError(src, field, "missing")
@@ -427,15 +413,7 @@ def load_map_checkpoint(path) -> MapPolicy:
         raise PolicyError(src, "features", "feature layout of another jaxlns version")
     want = jax.eval_shape(functools.partial(init_params, net, K=pol.rcfg.K),
                           jax.ShapeDtypeStruct((2,), jnp.uint32), obs)
-    got = blob.get("params")
-    shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
-    try:
-        same = shapes(serialization.to_state_dict(want)) == shapes(got)
-    except Exception:
-        same = False
-    if not same:
-        raise PolicyError(src, "params", f"parameters do not fit the recorded network {net}")
-    pol.params = jax.tree_util.tree_map(jnp.asarray, serialization.from_state_dict(want, got))
+    pol.params = fit_params(src, want, blob.get("params"), net)
     try:
         pol.norm = Norm(**{k: jnp.asarray(v) for k, v in blob["norm"].items()})
     except Exception:

@@ -330,11 +330,9 @@ def save_checkpoint(path: str | Path, result: TrainResult) -> None:
     atomic_write_bytes(path, serialization.msgpack_serialize(blob))
 
 
-def load_checkpoint(path: str | Path, family: str | None = None,
-                    net: NetConfig | None = None) -> tuple[dict, dict]:
-    """``({"params", "norm"}, meta)``; raises :class:`PolicyError` (``file: field: what``) for
-    a file that is not a jaxlns policy, was trained on another family, or whose parameters do
-    not fit the network its header records."""
+def read_checkpoint(path: str | Path, fmt: str) -> tuple[dict, dict]:
+    """``(blob, meta)`` of a policy checkpoint of format ``fmt`` (its msgpack blob and the
+    header's JSON); :class:`PolicyError` for a file that cannot be read or is not one."""
     from flax import serialization
 
     src = str(path)
@@ -347,10 +345,35 @@ def load_checkpoint(path: str | Path, family: str | None = None,
         meta = json.loads(blob["meta"])
     except Exception:
         raise PolicyError(src, "format", "not a jaxlns policy checkpoint "
-                          f"(expected {CHECKPOINT_FORMAT})") from None
-    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+                          f"(expected {fmt})") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
         got = meta.get("format") if isinstance(meta, dict) else None
-        raise PolicyError(src, "format", f"expected {CHECKPOINT_FORMAT}, got {got!r}")
+        raise PolicyError(src, "format", f"expected {fmt}, got {got!r}")
+    return blob, meta
+
+
+def fit_params(src: str, want, got, net: NetConfig):
+    """The stored parameters ``got`` as the pytree ``want`` (shapes of the recorded network
+    ``net``, from ``jax.eval_shape``); :class:`PolicyError` where any shape differs."""
+    from flax import serialization
+
+    shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
+    try:
+        same = shapes(serialization.to_state_dict(want)) == shapes(got)
+    except Exception:
+        same = False
+    if not same:
+        raise PolicyError(src, "params", f"parameters do not fit the recorded network {net}")
+    return jax.tree_util.tree_map(jnp.asarray, serialization.from_state_dict(want, got))
+
+
+def load_checkpoint(path: str | Path, family: str | None = None,
+                    net: NetConfig | None = None) -> tuple[dict, dict]:
+    """``({"params", "norm"}, meta)``; raises :class:`PolicyError` (``file: field: what``) for
+    a file that is not a jaxlns policy, was trained on another family, or whose parameters do
+    not fit the network its header records."""
+    src = str(path)
+    blob, meta = read_checkpoint(path, CHECKPOINT_FORMAT)
     if family is not None and meta.get("family") != family:
         raise PolicyError(src, "family", f"trained on family {meta.get('family')!r}, "
                           f"not {family!r}")
@@ -375,19 +398,11 @@ def load_checkpoint(path: str | Path, family: str | None = None,
     obs = E.Obs(regions=sds((N, n_feat), jnp.float32), glob=sds((n_glob,), jnp.float32),
                 adj=sds((N, N), bool), valid=sds((N,), bool), mask=sds((N,), bool))
     want = jax.eval_shape(functools.partial(init_params, rec), sds((2,), jnp.uint32), obs)
-    got = blob.get("params")
-    shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
-    try:
-        same = shapes(serialization.to_state_dict(want)) == shapes(got)
-    except Exception:
-        same = False
-    if not same:
-        raise PolicyError(src, "params", f"parameters do not fit the recorded network {rec}")
-    params = serialization.from_state_dict(want, got)
+    params = fit_params(src, want, blob.get("params"), rec)
     try:
         norm = {k: jnp.asarray(v) for k, v in blob["norm"].items()}
         Norm(**norm)
     except Exception:
         raise PolicyError(src, "norm", "observation statistics missing or malformed") from None
-    return {"params": jax.tree_util.tree_map(jnp.asarray, params), "norm": norm,
+    return {"params": params, "norm": norm,
             "config": rec}, meta
