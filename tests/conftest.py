@@ -35,3 +35,16 @@ def instance():
         return cache[name]
 
     return get
+
+
+#: the test files that take longest on 2 cores, in that order: they run first, so that the
+#: two workers of ``pytest -n 2 --dist loadfile --no-loadscope-reorder`` (.ci/run) end
+#: together rather than one of them running the longest file alone at the end
+_LONGEST_FIRST = ("test_rl.py", "test_batched.py", "test_rl_map.py", "test_notebooks.py",
+                  "test_experiment.py", "test_bound.py", "test_audit8.py", "test_fuzz.py",
+                  "test_3d.py", "test_lns.py", "test_properties.py", "test_compile_cache.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's order kept

@@ -30,7 +30,9 @@ def test_valid_and_not_below_optimum(instance, method):
 
 def test_batched_lns_finds_public_optimum(instance):
     p = instance("cross6-T30")
-    plan = jaxlns.solve(p, method="batched-lns", time_limit=20.0, certify=False)
+    # the search ends when it converges (seconds); the limit only has to outlast a cold
+    # compilation on a loaded machine
+    plan = jaxlns.solve(p, method="batched-lns", time_limit=120.0, certify=False)
     assert plan.objective == pytest.approx(KNOWN_OPTIMA["cross6-T30"], rel=1e-3)
     assert plan.stats["search_converged"]
 
