@@ -351,16 +351,22 @@ def _fingerprint() -> dict:
     import jax
     import scipy
 
+    try:  # XLA tunes its code to the processor model; its thread pool follows the core count
+        model = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                     if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        model = ""
     return dict(jax=jax.__version__, scipy=scipy.__version__, isa=_isa(),
-                xla_flags=os.environ.get("XLA_FLAGS", ""))
+                xla_flags=os.environ.get("XLA_FLAGS", ""), cpu=model, cores=os.cpu_count())
 
 
 @pytest.mark.numeric
 def test_2d_results_unchanged():
     """``solve_fixed_batch`` and ``jaxlns.solve(..., "qp")`` on 2-D problems (segment and
     waypoint mode) give the numbers stored in tests/data/results_2d.json, which the 2-D code
-    gave before positions had d dimensions: bit for bit where JAX, scipy and the instruction
-    set are those that stored them (XLA's rounding depends on them), else to the certified
+    gave before positions had d dimensions: bit for bit where JAX, scipy, the processor
+    model, its core count and instruction set are those that stored them (XLA's rounding
+    depends on them), else to the certified
     duality gap (1e-6 relative)."""
     from jaxlns.problem import load_problem
     from jaxlns.qp.batched import solve_fixed_batch

@@ -18,7 +18,6 @@ from jaxlns.qp.reference import solve_fixed
 from tests.conftest import KNOWN_OPTIMA
 from tests.test_miqp import brute_force, tiny
 
-pytestmark = pytest.mark.numeric
 
 
 def _without_bounds(p):
@@ -71,6 +70,7 @@ def test_infeasible_relaxation_gives_a_large_bound():
     assert rel.status == "infeasible" and rel.lower_bound > 1e3
 
 
+@pytest.mark.numeric  # XLA computes it (the batched QP, bnb's node solver)
 def test_dual_bound_of_the_batched_qp(instance):
     """Every row's ``lower_bound`` is at most Clarabel's optimum (to rounding), tight where the
     row converged; ``inf`` only where Clarabel proves the assignment infeasible."""
@@ -93,6 +93,7 @@ def test_dual_bound_of_the_batched_qp(instance):
         assert n_inf >= 3
 
 
+@pytest.mark.numeric  # XLA computes it (the batched QP, bnb's node solver)
 @pytest.mark.parametrize("name", ["tiny-segment", "tiny-waypoint", "tiny-segment-free"])
 def test_bnb_proves_the_brute_force_optimum(tiny_cases, name):
     p, best = tiny_cases[name]
