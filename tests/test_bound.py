@@ -19,7 +19,6 @@ from tests.conftest import KNOWN_OPTIMA
 from tests.test_miqp import brute_force, tiny
 
 
-
 def _without_bounds(p):
     return p.replace(u_max=None, v_max=None, name=p.name + "-free")
 
