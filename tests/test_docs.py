@@ -92,7 +92,7 @@ _HISTORY = re.compile(
     r"|\bsession-\d"
     r"|\bin (?:this |that |the |an? )?(?:earlier |later |previous |next |last )?session\b"
     r"|\b(?:earlier|later|previous|next|last) sessions?\b"
-    r"|\bbefore/now\b"
+    r"|\bbefore" r"/now\b"
     r"|\ba correction\b"
     r"|\bpreviously\b"
     r"|\bwas [-+]?\d[\d.,]*\s*\S*,? now [-+]?\d",
