@@ -501,6 +501,8 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
         scip_status = model.getStatus()
         stats["solver_status"] = scip_status
         stats["nodes"] = int(model.getNNodes())
+        stats["scip_s"] = float(model.getSolvingTime())  # SCIP's clock: presolve included
+        stats["presolve_s"] = float(model.getPresolvingTime())
         # when each incumbent was found (SCIP's clock, from the start of its solve)
         try:
             sols = sorted((model.getSolTime(q), model.getSolObjVal(q)) for q in model.getSols())

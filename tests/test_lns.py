@@ -119,3 +119,32 @@ def test_warm_first_searches_from_the_warm_starts(instance):
     assert jaxlns.check_plan(p, plan).valid
     assert KNOWN_OPTIMA["simple4-T30"] * (1 - 1e-5) <= plan.objective <= first
 
+
+
+def test_sub_budget_starts_no_sub_miqp_its_overhead_would_overrun():
+    """A sub-MIQP is started only when the time left covers the overhead last measured (wall
+    time beyond SCIP's own) plus a minimum of solver time; its limit never passes the
+    deadline (less the hand-back margin)."""
+    from types import SimpleNamespace
+
+    from jaxlns.lns.common import SubBudget
+
+    class FakeClock:
+        def __init__(self, left):
+            self.t = left
+
+        def left(self):
+            return self.t
+
+    clock = FakeClock(12.0)
+    b = SubBudget(clock, sub_limit=10.0)
+    assert b.grant() == 10.0  # capped by the sub-MIQP limit
+    b._start -= 4.0  # the call took 4 s of wall time, SCIP ran 1.5 of them
+    b.record(SimpleNamespace(stats={"scip_s": 1.5}))
+    assert b.overhead == pytest.approx(2.5, abs=0.05)
+    clock.t = 2.5 + SubBudget.MARGIN_S + SubBudget.MIN_SOLVE_S + 0.05
+    assert b.fits() and b.grant() == pytest.approx(clock.t - SubBudget.MARGIN_S)
+    b.record(SimpleNamespace(stats={"scip_s": 0.0}))  # ~0 s: overhead ~0
+    b.overhead = 2.5
+    clock.t = 2.5 + SubBudget.MARGIN_S + SubBudget.MIN_SOLVE_S - 0.05
+    assert not b.fits() and b.grant() is None

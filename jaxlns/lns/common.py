@@ -56,6 +56,51 @@ class Clock:
         return self.limit - self.elapsed()
 
 
+class SubBudget:
+    """Time for the sub-MIQPs of an LNS planner, so that the last one ends by the deadline.
+
+    A sub-MIQP costs more than its solver's time: building the model, cvxpy's compilation and
+    its construction of the SCIP model (seconds for a 3-D problem at T = 200), the warm start's
+    QP, the polish and check after it. :func:`jaxlns.miqp.solve_miqp` counts all of that
+    against the limit it is given, but SCIP cannot start with less than nothing: given less
+    time than that overhead, a sub-MIQP overruns it. ``grant`` therefore starts a sub-MIQP only
+    when the time left exceeds the overhead last measured (``record``: wall time less SCIP's
+    own) by ``MIN_SOLVE_S``; otherwise the planner stops, within its limit."""
+
+    #: seconds of solver time below which a sub-MIQP is not started
+    MIN_SOLVE_S = 0.3
+    #: overhead assumed before the first sub-MIQP is measured (seconds)
+    FIRST_OVERHEAD_S = 0.2
+    #: seconds kept back for the hand-back after the last sub-MIQP
+    MARGIN_S = 0.1
+
+    def __init__(self, clock: Clock, sub_limit: float):
+        self.clock, self.sub_limit = clock, float(sub_limit)
+        self.overhead = self.FIRST_OVERHEAD_S
+        self._start = None
+
+    def fits(self) -> bool:
+        """Whether a sub-MIQP still fits the time left."""
+        return self.clock.left() - self.MARGIN_S - self.overhead >= self.MIN_SOLVE_S
+
+    def grant(self) -> float | None:
+        """The time limit of the next sub-MIQP, or None when none fits the time left."""
+        if not self.fits():
+            return None
+        self._start = time.perf_counter()
+        return min(self.sub_limit, self.clock.left() - self.MARGIN_S)
+
+    def record(self, result) -> None:
+        """Measure the overhead of the sub-MIQP just granted: its wall time less the time
+        SCIP itself ran (all of it when the solver says nothing)."""
+        if self._start is None:
+            return
+        took = time.perf_counter() - self._start
+        scip = float(((result.stats or {}) if result is not None else {}).get("scip_s", 0.0))
+        self.overhead = max(0.0, took - scip)
+        self._start = None
+
+
 class Progress:
     """A one-line progress display on stderr (tqdm), off unless ``enabled``."""
 

@@ -22,6 +22,7 @@ from jaxlns.lns.common import (
     Clock,
     Incumbent,
     Progress,
+    SubBudget,
     default_assignment,
     fix_and_optimize,
     infeasible_plan,
@@ -58,10 +59,10 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """``req.options``: the fields of :class:`GarLNSOptions`."""
     opts = GarLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
+    budget = SubBudget(clock, opts.sub_time_limit)
     rng = np.random.default_rng(req.seed)
     K = problem.n_assign
     window = opts.window_for(K)
-    sub_limit = opts.sub_time_limit
     G = region_graph(problem)
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "gar-lns", interrupted=False)
@@ -72,7 +73,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     interrupted = False
     S = None
     try:
-        while clock.left() > 0.3:
+        while budget.fits():
             if restarts == 0 and req.regions is not None:
                 S = np.asarray(req.regions, int)
             else:
@@ -88,11 +89,12 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             if feasible:
                 inc.offer(S, qp.objective, qp.x, qp.u)
             for w in range(0, K, window):
-                left = clock.left()
-                if left <= 0.3:
+                limit = budget.grant()
+                if limit is None:
                     break
                 free = np.arange(w, min(K, w + window))
-                r = fix_and_optimize(problem, S, free, min(sub_limit, left - 0.1), warm=feasible)
+                r = fix_and_optimize(problem, S, free, limit, warm=feasible)
+                budget.record(r)
                 subs += 1
                 if r.regions is not None:
                     S, feasible = r.regions, True

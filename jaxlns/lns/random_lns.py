@@ -19,6 +19,7 @@ from jaxlns.lns.common import (
     Clock,
     Incumbent,
     Progress,
+    SubBudget,
     fix_and_optimize,
     infeasible_plan,
     initial_assignment,
@@ -50,9 +51,9 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """``req.options``: the fields of :class:`RandomLNSOptions`."""
     opts = RandomLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
+    budget = SubBudget(clock, opts.sub_time_limit)
     rng = np.random.default_rng(req.seed)
     frac = opts.subset_frac
-    sub_limit = opts.sub_time_limit
     K = problem.n_assign
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "random-lns", interrupted=False)
@@ -73,14 +74,14 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     rounds = subs = improved = 0
     interrupted = False
     try:
-        while clock.left() > 0.3:
+        while budget.fits():
             perm = rng.permutation(K)
             for X in np.array_split(perm, max(1, int(np.ceil(K / size)))):
-                left = clock.left()
-                if left <= 0.3:
+                limit = budget.grant()
+                if limit is None:
                     break
-                r = fix_and_optimize(problem, current, X, min(sub_limit, left - 0.1),
-                                     warm=inc.found)
+                r = fix_and_optimize(problem, current, X, limit, warm=inc.found)
+                budget.record(r)
                 subs += 1
                 if r.regions is not None and inc.offer(r.regions, r.objective, r.x, r.u):
                     current = inc.regions
