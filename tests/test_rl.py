@@ -4,6 +4,8 @@ imitation that reproduces its expert, checkpoints and the policy method."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 
 import jax
@@ -37,8 +39,20 @@ def _sub(env, i):
     return jax.tree_util.tree_map(lambda x: x[i], env)
 
 
+_WALKS: dict = {}
+
+
 def _masked_sequences(ecfg, params):
-    """Every sequence the action filter allows, by walking the mask (jax side)."""
+    """Every sequence the action filter allows, by walking the mask (jax side); kept per
+    problem (its mask and start region), since the walk steps the environment eagerly."""
+    key = (ecfg, *(np.asarray(a).tobytes() for a in (params.adj, params.start,
+                                                      params.dist_goal, params.valid)))
+    if key not in _WALKS:
+        _WALKS[key] = _walk_mask(ecfg, params)
+    return _WALKS[key]
+
+
+def _walk_mask(ecfg, params):
     out = []
 
     def walk(state, prefix):
@@ -111,14 +125,21 @@ def test_gae_matches_a_plain_loop():
     np.testing.assert_allclose(g, np.cumsum(r[::-1], 0)[::-1], rtol=1e-12)
 
 
-def _rollout(bank, cfg, key=0, **kw):
+@functools.cache
+def _compiled_rollout(cfg, ecfg, episodes, kw):
+    """One jitted rollout per (config, options): the tests that share them compile once."""
+    return jax.jit(lambda p, n, env, k, temperature=1.0: C.rollout(
+        cfg, ecfg, p, n, env, k, episodes, temperature=temperature, **dict(kw)))
+
+
+def _rollout(bank, cfg, key=0, temperature=1.0, **kw):
     probs, ecfg, env = bank
     env = E.with_c_star(env, TR.quick_best(ecfg, env, probs)[0])
     obs0 = E.observe(ecfg, _sub(env, 0), E.reset(ecfg, _sub(env, 0)))
     params = init_params(cfg.net, jax.random.PRNGKey(key), obs0)
     norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
-    ro = jax.jit(lambda p, k: C.rollout(cfg, ecfg, p, norm, env, k, 8, **kw))(
-        params, jax.random.PRNGKey(key))
+    ro = _compiled_rollout(cfg, ecfg, 8, tuple(sorted(kw.items())))(
+        params, norm, env, jax.random.PRNGKey(key), temperature)
     return env, params, norm, ro
 
 
@@ -145,24 +166,25 @@ def test_one_problem_rollout_matches_the_batched_one(bank):
     env, params, norm, ro = _rollout(bank, cfg, greedy=True, evaluate=False)
     for i in range(len(probs)):
         one = jax.tree_util.tree_map(lambda x, i=i: x[i : i + 1], env)
-        r1 = C.rollout(cfg, ecfg, params, norm, one, jax.random.PRNGKey(0), 8, greedy=True,
-                       evaluate=False)
+        r1 = _compiled_rollout(cfg, ecfg, 8, (("evaluate", False), ("greedy", True)))(
+            params, norm, one, jax.random.PRNGKey(0))
         np.testing.assert_array_equal(r1.windows[0], ro.windows[i])
         sl = slice(8 * i, 8 * i + 8)
         np.testing.assert_allclose(r1.logp, ro.logp[:, sl], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(r1.values, ro.values[:, sl], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(r1.obs.mask, ro.obs.mask[:, sl])
         tau = jnp.array([0.0, 1e6] * 4)
-        hot = C.rollout(cfg, ecfg, params, norm, one, jax.random.PRNGKey(1), 8, evaluate=False,
-                        temperature=tau, values=False)
+        hot = _compiled_rollout(cfg, ecfg, 8, (("evaluate", False), ("values", False)))(
+            params, norm, one, jax.random.PRNGKey(1), tau)
         np.testing.assert_array_equal(hot.windows[0, ::2],
                                       np.broadcast_to(ro.windows[i, 0], (4, ecfg.W)))
         assert np.all(np.asarray(hot.values) == 0)
 
 
 def test_trpo_step_respects_the_trust_region(bank):
-    cfg = C.TrainConfig(algo="trpo", net=NetConfig(hidden=16, layers=1), max_kl=0.005)
-    env, params, norm, ro = _rollout(bank, cfg, key=3)
+    base = C.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    cfg = dataclasses.replace(base, algo="trpo", max_kl=0.005)
+    env, params, norm, ro = _rollout(bank, base, key=3)
     rw = TR.learning_rewards(cfg, ro.rewards)
     opt = trpo.optimizer(cfg).init(params["value"])
     new, _, info = jax.jit(lambda p, o: trpo.update(cfg, p, o, norm, ro, None, rw))(params, opt)
@@ -354,33 +376,50 @@ def _cli(*argv, timeout=600):
     return r.returncode, r.stdout, r.stderr
 
 
-def test_cli_train_then_solve_with_the_policy(tmp_path, trained):
+def _main(capsys, *argv):
+    """``jaxlns.cli.main`` in this process (its compiled shapes reused): (exit code, stdout,
+    stderr)."""
+    from jaxlns.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse's usage errors
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_cli_train_then_solve_with_the_policy(tmp_path, trained, capsys):
     _, ckpt = trained
     out, png = tmp_path / "imit.ckpt", tmp_path / "curve.png"
-    code, so, se = _cli("train", "--family", "average", "--algo", "imitation", "--steps", "2",
-                        "--T", T, "--windows", W, "--problems", 2, "--episodes", 4,
-                        "--hidden", 16, "--layers", 1, "--expert-time", 1, "--quiet",
-                        "--curve", png, "--out", out)
+    code, so, se = _main(capsys, "train", "--family", "average", "--algo", "imitation",
+                         "--steps", "2", "--T", T, "--windows", W, "--problems", 2,
+                         "--episodes", 4, "--hidden", 16, "--layers", 1, "--expert-time", 1,
+                         "--quiet", "--curve", png, "--out", out)
     assert code == 0, se
     assert "trained imitation" in so and png.read_bytes()[:4] == b"\x89PNG"
     _, meta = TR.load_checkpoint(out, family="average")
     assert meta["algo"] == "imitation" and meta["iterations"] == 2
     prob, plan = tmp_path / "P.json", tmp_path / "R.json"
-    assert _cli("generate", "--family", "average", "--seed", 7, "--T", T, "--out", prob)[0] == 0
-    code, so, se = _cli("solve", prob, "--method", "policy", "--policy", ckpt, "--time-limit",
-                        15, "--quiet", "--out", plan)
+    assert _main(capsys, "generate", "--family", "average", "--seed", 7, "--T", T,
+                 "--out", prob)[0] == 0
+    code, so, se = _main(capsys, "solve", prob, "--method", "policy", "--policy", ckpt,
+                         "--time-limit", 5, "--quiet", "--out", plan)
     assert code == 0, se
-    assert _cli("check", prob, plan)[0] == 0
+    assert _main(capsys, "check", prob, plan)[0] == 0
     # unusable checkpoints are bad input: one line, exit 2
     hard = tmp_path / "H.json"
-    assert _cli("generate", "--family", "hard", "--seed", 0, "--T", T, "--out", hard)[0] == 0
+    assert _main(capsys, "generate", "--family", "hard", "--seed", 0, "--T", T,
+                 "--out", hard)[0] == 0
     for problem, pol, what in [(hard, ckpt, "family"), (prob, prob, "format"),
                                (prob, tmp_path / "none.ckpt", "no such checkpoint")]:
-        code, so, se = _cli("solve", problem, "--method", "policy", "--policy", pol, "--quiet",
-                            "--out", tmp_path / "X.json")
+        code, so, se = _main(capsys, "solve", problem, "--method", "policy", "--policy", pol,
+                             "--quiet", "--out", tmp_path / "X.json")
         assert code == 2 and what in se and len(se.strip().splitlines()) == 1, se
-    code, _, se = _cli("solve", prob, "--method", "policy", "--quiet", "--out", plan)
+    code, _, se = _main(capsys, "solve", prob, "--method", "policy", "--quiet", "--out", plan)
     assert code == 2 and "--policy" in se
+    # and through the installed entry point, in a process of its own
     code, _, se = _cli("train", "--family", "nope", "--out", out)
     assert code == 2 and "--family" in se and len(se.strip().splitlines()) == 1
 
