@@ -10,8 +10,10 @@ batched call, the best valid kept). Then unseen queries (seed 0), everything war
 * ``reference``: batched-lns (``certify=False``, ``--ref-limit`` s) converged objective and
   the time its incumbent first reached it; the policy limit is ``max(10 ms, median / 10)``;
 * at that limit: the imitation policy and PPO (``jaxlns.solve(q, "policy", policy=pol,
-  time_limit=limit, certify=False)``), the library, and batched-lns itself; and batched-lns
-  at 0.2 s;
+  time_limit=limit, certify=False)``: the map policy's fast path, its first batch the merge of
+  its strategy library's candidates and its beam search's, or the library's alone when the
+  limit leaves no time for the beam; per method the count of answers from each source), the
+  standalone library baseline, and batched-lns itself; and batched-lns at 0.2 s;
 * per method: how many plans pass ``jaxlns.check_plan`` (every returned plan must), the
   objective ratio to the reference, the fraction within 1% / 5%, the wall time of each call.
 
@@ -170,6 +172,12 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
                 why = pl.stats.get("reason", pl.status)
                 rows[m].setdefault("unanswered", {}).setdefault(why, 0)
                 rows[m]["unanswered"][why] += 1
+            if ok and valid and pl.stats.get("map_policy"):
+                src = str(pl.stats.get("source"))
+                rows[m].setdefault("source", {}).setdefault(src, 0)
+                rows[m]["source"][src] += 1
+                rows[m].setdefault("beam_skipped", 0)
+                rows[m]["beam_skipped"] += bool(pl.stats.get("beam_skipped"))
             if m == "ppo" and i < 20 and ok:
                 paths.append(np.asarray(pl.x)[:, : dim(q)].tolist())
     out = {"map": spec, "regions": p.n_regions, "T": p.T, "labels": len(labels),
@@ -181,18 +189,22 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
            "reference_converge_s_median": med, "policy_limit_s": limit,
            "reference_converge_s": t_conv,
            "methods": {m: dict(summarise(v["ratio"], v["valid"], v["wall"]), ratios=v["ratio"],
-                               unanswered=v.get("unanswered", {}))
+                               unanswered=v.get("unanswered", {}),
+                               **({"source": v.get("source", {}),
+                                   "beam_skipped": v.get("beam_skipped", 0)}
+                                  if m in pols else {}))
                        for m, v in rows.items()},
            "paths_ppo": paths,
            "queries": [[q.x0.tolist(), q.xf.tolist()] for q in tests]}
     for m, s in out["methods"].items():
         print(f"  {m:17s} answered {s['answered']}/{s['n']} within 1% {s['within_1pct']:.0%} "
               f"5% {s['within_5pct']:.0%} median ratio {s['ratio_median']:.4f} wall "
-              f"{s['wall_s_median'] * 1e3:.1f} ms", flush=True)
+              f"{s['wall_s_median'] * 1e3:.1f} ms"
+              + (f" from {s['source']}" if s.get("source") else ""), flush=True)
     return out
 
 
-def figures(results: list[dict]) -> None:
+def figures(results: list[dict], tag: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -217,7 +229,7 @@ def figures(results: list[dict]) -> None:
     ax.set_aspect("equal")
     ax.set_title(f"{res['map']}: {len(res['paths_ppo'])} unseen queries, PPO policy at "
                  f"{res['policy_limit_s'] * 1e3:.0f} ms")
-    save_figure(fig, OUT / "policy_map_paths.png")
+    save_figure(fig, OUT / f"policy_map_paths{tag}.png")
     fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 3.5), squeeze=False)
     for ax, res in zip(axes[0], results):
         for m in ("imitation", "ppo", "library", "batched-lns"):
@@ -227,7 +239,7 @@ def figures(results: list[dict]) -> None:
         ax.set_title(f"{res['map']} at {res['policy_limit_s'] * 1e3:.0f} ms")
         ax.set_xlabel("objective / batched-lns converged (clipped to 1.3)")
     axes[0][0].legend(fontsize=7)
-    save_figure(fig, OUT / "policy_map_ratios.png")
+    save_figure(fig, OUT / f"policy_map_ratios{tag}.png")
 
 
 def main() -> None:
@@ -247,7 +259,7 @@ def main() -> None:
     args = ap.parse_args()
     tag = f"_{args.tag}" if args.tag else ""
     if args.figures_only:
-        figures(json.loads((OUT / f"policy_map{tag}.json").read_text())["maps"])
+        figures(json.loads((OUT / f"policy_map{tag}.json").read_text())["maps"], tag)
         return
     ckdir = Path(args.ckpt_dir)
     ckdir.mkdir(parents=True, exist_ok=True)
@@ -261,7 +273,7 @@ def main() -> None:
            "jax": __import__("jax").__version__, "args": vars(args),
            "wall_s": round(time.perf_counter() - t0, 1), "maps": results}
     (OUT / f"policy_map{tag}.json").write_text(json.dumps(doc, indent=1) + "\n")
-    figures(results)
+    figures(results, tag)
     print(f"wrote {OUT / f'policy_map{tag}.json'} in {doc['wall_s']:.0f} s")
 
 

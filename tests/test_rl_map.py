@@ -2,7 +2,8 @@
 sampling, the route MDP's factored mask against networkx, labels it expresses exactly, the
 boundary-state swap against prepare, imitation and the RL learners on the route MDP, the fast
 path's mechanism (batch fitted to the time left, one batched call, never an invalid plan),
-jaxlns.compile, and the command line.
+its strategy library (in the checkpoint, merged with the beam's candidates, alone when the
+beam does not fit the limit), jaxlns.compile, and the command line.
 
 One small map (a ring of four boxes, T = 12), one short training run and one rollout
 compilation serve the module; the fast path's ladder is (8, 64) here (64: batched-lns's batch),
@@ -342,10 +343,167 @@ def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
         return np.array([jump, wrong])
 
     monkeypatch.setattr(MP, "candidates", bad)
+    monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
     for limit in (0.02, 0.1):
         plan = jaxlns.solve(q, "policy", policy=pol, time_limit=limit, certify=False,
                             refine=False)
         assert plan.status == "no_solution" and plan.x is None
+
+
+def _infeasible_library(pol, q):
+    """A library of strategies infeasible for ``q`` (0.5, 0.5 to 2.5, 2.5), recorded at
+    ``q``'s own start and goal: a jump between boxes 0 and 2 (which do not overlap) and every
+    single box (none holds both ends)."""
+    from jaxlns.rl.map_policy import Library
+
+    K = pol.rcfg.K
+    rows = [np.r_[np.zeros(K // 2, int), np.full(K - K // 2, 2)]] + \
+        [np.full(K, r) for r in range(4)]
+    f = np.repeat(np.r_[q.x0[:2], q.xf[:2]][None], len(rows), 0)
+    return Library(f.astype(np.float32), np.array(rows, np.int16))
+
+
+# -- the strategy library ---------------------------------------------------------------------
+def test_library_round_trips_through_the_checkpoint(world, trained):
+    """The checkpoint carries the kept labels' start/goal positions and assignments, and the
+    loaded policy's library equals them."""
+    from jaxlns.rl.map_policy import load_map_checkpoint
+
+    labels, res, out = trained
+    lib = res.library
+    assert lib.n == len(labels) == res.meta["library"] > 0
+    assert lib.features.shape == (len(labels), 4) and lib.assignment.dtype == np.int16
+    for i, lab in enumerate(labels):
+        np.testing.assert_allclose(lib.features[i], np.r_[lab.query.x0[:2], lab.query.xf[:2]],
+                                   rtol=1e-6)
+        np.testing.assert_array_equal(lib.assignment[i], lab.regions)
+    got = load_map_checkpoint(out).library
+    np.testing.assert_array_equal(got.features, lib.features)
+    np.testing.assert_array_equal(got.assignment, lib.assignment)
+
+
+def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained, tmp_path):
+    from flax import serialization
+
+    from jaxlns.rl.map_policy import load_map_checkpoint
+
+    blob = serialization.msgpack_restore(trained[2].read_bytes())
+    old = {k: v for k, v in blob.items() if k != "library"}
+    f = tmp_path / "old.ckpt"
+    f.write_bytes(serialization.msgpack_serialize(old))
+    pol = load_map_checkpoint(f)
+    assert pol.library.n == 0 and pol.library.assignment.shape == (0, pol.rcfg.K)
+    assert pol.nearest(pol.problem, 8).shape == (0, pol.rcfg.K)
+    bad = dict(blob, library=dict(blob["library"],
+                                  assignment=np.full_like(blob["library"]["assignment"], 9)))
+    f.write_bytes(serialization.msgpack_serialize(bad))
+    with pytest.raises(PolicyError, match="library"):
+        load_map_checkpoint(f)
+
+
+def test_nearest_and_merge():
+    """nearest: distinct assignments of the nearest training queries, nearest first; merge:
+    library and beam alternate (library first), repeats once, the longer kind fills up."""
+    from jaxlns.rl.map_policy import BEAM, LIBRARY, Library, merge, nearest
+
+    a = np.array([[0, 0, 1], [0, 1, 1], [0, 0, 1], [2, 2, 2]], np.int16)
+    f = np.array([[0, 0, 5, 5], [1, 0, 5, 5], [0.1, 0, 5, 5], [9, 9, 9, 9]], np.float32)
+    lib = Library(f, a)
+    h = a.astype(np.int64) @ np.random.default_rng(0).integers(1, 2**62, size=3)
+    got = nearest(lib, h, [0.05, 0, 0, 0], [5, 5, 0, 0], 8, 2)
+    np.testing.assert_array_equal(got, [[0, 0, 1], [0, 1, 1], [2, 2, 2]])
+    assert nearest(lib, h, [0.9, 0, 0, 0], [5, 5, 0, 0], 1, 2).tolist() == [[0, 1, 1]]
+    beam = np.array([[0, 1, 1], [1, 1, 1], [3, 3, 3], [4, 4, 4]])
+    c, src = merge(got, beam, 6)
+    assert c.tolist() == [[0, 0, 1], [0, 1, 1], [1, 1, 1], [2, 2, 2], [3, 3, 3], [4, 4, 4]]
+    assert src.tolist() == [LIBRARY, BEAM, BEAM, LIBRARY, BEAM, BEAM]
+    c, src = merge(got, beam, 2)
+    assert c.tolist() == [[0, 0, 1], [0, 1, 1]] and src.tolist() == [LIBRARY, BEAM]
+    c, src = merge(np.zeros((0, 3), int), beam, 3)
+    assert c.tolist() == beam[:3].tolist() and set(src.tolist()) == {BEAM}
+    c, src = merge(got, np.zeros((0, 3), int), 8)
+    assert c.tolist() == got.tolist() and set(src.tolist()) == {LIBRARY}
+
+
+def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, trained,
+                                                                         monkeypatch):
+    """The first batch holds both kinds; a training query's own strategy is among its
+    library candidates, so the plan is at most the label's objective; with the beam's
+    candidates removed the library alone answers, and its plans pass jaxlns.check_plan."""
+    from jaxlns.rl import map_policy as MP
+
+    pol = policy
+    labels = trained[0]
+    for lab in labels[:3]:
+        q = lab.query
+        plan = pol.plan(q, 0.1, refine=False)
+        st = plan.stats
+        assert st["candidates_library"] >= 1 and st["candidates_beam"] >= 1, st
+        assert st["candidates_library"] + st["candidates_beam"] == st["candidates"]
+        assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
+        assert plan.objective <= lab.objective * (1 + 1e-6)
+        assert st["source"] in ("library", "beam", "slack") and not st["beam_skipped"]
+    monkeypatch.setattr(MP, "candidates", lambda b, k, K: np.zeros((0, K), int))
+    for q in [lab.query for lab in labels[:3]] + M.sample_queries(pol.problem, 3, seed=21):
+        plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.1, certify=False,
+                            refine=False)
+        st = plan.stats
+        assert st["candidates_beam"] == 0 and st["candidates_library"] == st["candidates"] > 0
+        if plan.status == "feasible":
+            assert st["source"] in ("library", "slack") and jaxlns.check_plan(q, plan).valid
+        else:
+            assert plan.x is None
+
+
+def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch):
+    """A limit that admits the smallest batch but not the beam search before it (measured
+    times) skips the beam: the answer comes from the library, in one call of 8, checked."""
+    pol = policy
+    lab = trained[0][0]
+    calls = []
+    real = pol.solver.solve
+
+    def counted(x0, xf, regions, record=True):
+        calls.append(len(regions))
+        return real(x0, xf, regions, record=False)
+
+    def no_beam(*a, **kw):
+        raise AssertionError("the beam search ran")
+
+    monkeypatch.setattr(pol.solver, "solve", counted)
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
+    monkeypatch.setitem(pol.seconds, "finish", 0.001)
+    monkeypatch.setitem(pol.seconds, "beam", 0.5)
+    monkeypatch.setattr(pol, "propose", no_beam)
+    plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
+    st = plan.stats
+    assert st["beam_skipped"] and st["candidates_beam"] == 0 and calls[0] == 8, (st, calls)
+    assert plan.status == "feasible" and st["source"] in ("library", "slack")
+    assert jaxlns.check_plan(lab.query, plan).valid
+    assert plan.objective <= lab.objective * (1 + 1e-6)  # its own label is the nearest
+    # with time for the beam as well, it runs (and the library is merged with it)
+    monkeypatch.setitem(pol.seconds, "beam", 0.001)
+    with pytest.raises(AssertionError, match="beam search ran"):
+        pol.plan(lab.query, 0.05, refine=False)
+
+
+def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
+    """Every library strategy infeasible: the answer is a plan from the beam (checked) or
+    no_solution; with the beam skipped, no_solution."""
+    pol = policy
+    q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
+    monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
+    assert len(pol.nearest(q, 8)) == 5
+    plan = pol.plan(q, 0.1, refine=False)
+    assert plan.stats["candidates_library"] >= 1
+    if plan.status == "feasible":
+        assert plan.stats["source"] in ("beam", "slack") and jaxlns.check_plan(q, plan).valid
+    else:
+        assert plan.status == "no_solution" and plan.x is None
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
+    monkeypatch.setitem(pol.seconds, "beam", 0.5)
+    plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
+    assert plan.stats["beam_skipped"] and plan.status == "no_solution" and plan.x is None
 
 
 def test_fast_path_honours_a_20ms_limit_warm(policy):

@@ -4,17 +4,22 @@
 over the route MDP's factored actions (:func:`beam`: the likeliest region at each step, each
 region's likeliest switch time and its two runners-up), then around each route small moves of
 its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the trajectory
-crosses the overlap of two regions, so a switch time near the label's is often exact), as many
-as the time left allows (the batch size fitted to it, :meth:`jaxlns.rl.map.MapSolver.fit`), all
-solved by ONE batched QP call; with time for a second call, the switch times the best
+crosses the overlap of two regions, so a switch time near the label's is often exact); beside
+them the **strategy library**'s candidates (:class:`Library`: the whole assignments of the
+training queries nearest to the query by start/goal distance), the two kinds interleaved
+(:func:`merge`), as many as the time left allows (the batch size fitted to it,
+:meth:`jaxlns.rl.map.MapSolver.fit`), all solved by ONE batched QP call. When the time limit
+admits the smallest batch but not the beam search before it, the beam is skipped and the
+library alone answers; with time for a second call, the switch times the best
 trajectory already allows (batched-lns's never-uphill slack moves); with more time still,
 batched-lns continues from the best proposals. A plan is returned only when the batched
 solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it again); with none in time the
 answer is ``no_solution``.
 
 Checkpoints: one msgpack file, ``jaxlns.map-policy/1`` (:func:`save_map_checkpoint`), holding
-the parameters, observation statistics and a JSON header with the map itself (so the policy
-needs no other file) and its fingerprint.
+the parameters, observation statistics, the strategy library (absent from older files: an
+empty library) and a JSON header with the map itself (so the policy needs no other file) and
+its fingerprint.
 """
 
 from __future__ import annotations
@@ -44,6 +49,11 @@ WIDTH = 6
 FINISH_S = 0.0005
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
+#: most strategies a checkpoint's library holds (the first labels, in training order)
+LIBRARY_MAX = 8192
+#: the candidates' sources in ``plan.stats["source"]``
+LIBRARY, BEAM = 0, 1
+SOURCES = ("library", "beam")
 
 
 class Beam(NamedTuple):
@@ -168,6 +178,78 @@ def _first_of_each(rows: np.ndarray) -> np.ndarray:
     return rows[np.sort(first)]
 
 
+class Library(NamedTuple):
+    """The strategy library: the training labels' queries and whole strategies (host arrays).
+
+    features: (n, 2d) float32, each label's start and goal positions (x0[:d], xf[:d]);
+    assignment: (n, K) int16, its batched-lns assignment."""
+
+    features: np.ndarray
+    assignment: np.ndarray
+
+    @staticmethod
+    def empty(d: int, K: int) -> Library:
+        return Library(np.zeros((0, 2 * d), np.float32), np.zeros((0, K), np.int16))
+
+    @staticmethod
+    def of(labels, d: int, K: int, limit: int = LIBRARY_MAX) -> Library:
+        """The library of ``labels`` (objects with ``query`` and ``regions``, as
+        :class:`jaxlns.rl.map_train.Label`), the first ``limit`` of them."""
+        labels = list(labels)[:limit]
+        if not labels:
+            return Library.empty(d, K)
+        f = np.array([np.r_[lab.query.x0[:d], lab.query.xf[:d]] for lab in labels], np.float32)
+        a = np.array([np.asarray(lab.regions).reshape(K) for lab in labels], np.int16)
+        return Library(f, a)
+
+    @property
+    def n(self) -> int:
+        """The number of strategies."""
+        return int(self.assignment.shape[0])
+
+
+def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int) -> np.ndarray:
+    """``(m, K)`` int, m <= k: the distinct assignments of the library's training queries
+    nearest to ``x0 -> xf`` (Euclidean distance of the stacked start and goal positions),
+    nearest first. ``hashes``: the rows' :func:`_first_of_each` projections (precomputed)."""
+    if not lib.n or k <= 0:
+        return np.zeros((0, lib.assignment.shape[1]), int)
+    me = np.r_[np.asarray(x0, float)[:d], np.asarray(xf, float)[:d]]
+    dist = np.sum((lib.features - me) ** 2, axis=1)
+    order = np.argsort(dist, kind="stable")
+    _, first = np.unique(hashes[order], return_index=True)
+    return lib.assignment[order[np.sort(first)[:k]]].astype(int)
+
+
+def merge(lib: np.ndarray, beam: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``k`` distinct candidates from the library's (nearest first) and the beam's
+    (likeliest first), alternately, a library one first; when one kind runs out the other
+    fills the rest. ``(candidates (m, K), source (m,))``, source :data:`LIBRARY` or
+    :data:`BEAM` (an assignment both propose counts once, for the kind placed first)."""
+    K = lib.shape[1] if lib.ndim == 2 and lib.size else beam.shape[1] if beam.ndim == 2 else 0
+    rows, src, seen = [], [], set()
+    i = j = 0
+    turn = LIBRARY
+    while len(rows) < k and (i < len(lib) or j < len(beam)):
+        if turn == LIBRARY and i >= len(lib):
+            turn = BEAM
+        elif turn == BEAM and j >= len(beam):
+            turn = LIBRARY
+        if turn == LIBRARY:
+            a, i = lib[i], i + 1
+        else:
+            a, j = beam[j], j + 1
+        key = np.asarray(a, np.int16).tobytes()
+        if key not in seen:
+            seen.add(key)
+            rows.append(np.asarray(a, int))
+            src.append(turn)
+        turn = BEAM if turn == LIBRARY else LIBRARY
+    if not rows:
+        return np.zeros((0, K), int), np.zeros(0, int)
+    return np.array(rows), np.array(src)
+
+
 def candidates(b: Beam, k: int, K: int) -> np.ndarray:
     """``(m, K)`` assignments, m <= k, to solve: each route's switch moves
     (:func:`switch_moves`), the routes interleaved by likelihood (a route's ``i``-th move
@@ -194,7 +276,7 @@ class MapPolicy:
     policy=pol)``)."""
 
     def __init__(self, params: dict, norm: Norm, cfg: C.TrainConfig, meta: dict,
-                 source: str = "<policy>"):
+                 source: str = "<policy>", library: Library | None = None):
         self.params, self.norm, self.cfg, self.meta, self.source = params, norm, cfg, meta, \
             source
         self.map = meta["map"]
@@ -207,6 +289,24 @@ class MapPolicy:
         self.rcfg = R.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]), d=self.geo.d)
         self.shared = R.shared_of(self.geo, None)
         self.seconds = {"beam": None, "finish": FINISH_S}
+        self.library = library if library is not None else Library.empty(self.geo.d,
+                                                                          self.geo.K)
+
+    @property
+    def library(self) -> Library:
+        """The strategy library (:class:`Library`; empty for a checkpoint without one)."""
+        return self._library
+
+    @library.setter
+    def library(self, lib: Library) -> None:
+        lib = Library(np.asarray(lib.features, np.float32), np.asarray(lib.assignment, np.int16))
+        self._library = lib
+        self._lib_hash = lib.assignment.astype(np.int64) @ _HASH[: lib.assignment.shape[1]]
+
+    def nearest(self, problem: Problem, k: int) -> np.ndarray:
+        """The library's candidates for ``problem``: at most ``k`` distinct assignments of the
+        nearest training queries, nearest first (:func:`nearest`)."""
+        return nearest(self.library, self._lib_hash, problem.x0, problem.xf, k, self.geo.d)
 
     # -- set-up ------------------------------------------------------------------------------
     @property
@@ -266,15 +366,28 @@ class MapPolicy:
              seed: int = 0, progress: bool = False, lns_options: dict | None = None,
              width: int = WIDTH) -> Plan:
         """The fast path (see the module's docstring); ``clock`` counts from the caller's
-        start (default: now)."""
+        start (default: now).
+
+        ``plan.stats``: ``candidates_library`` / ``candidates_beam``, how many of the first
+        call's candidates each source gave; ``source``, where the returned plan's assignment
+        came from (``library``, ``beam``, ``slack``: the second call's moves, or
+        ``batched-lns``: the refinement); ``beam_skipped`` when the time limit admitted the
+        smallest batch but not the beam search before it."""
         from jaxlns.lns.common import Clock
 
         clock = clock or Clock(time_limit)
         stats: dict = {"policy": self.source, "map_policy": True}
-        b = self.propose(problem, width)
-        stats["beam_s"] = clock.elapsed()
         finish = self.seconds["finish"]
         solver = self.solver
+        beam_s = self.seconds["beam"]
+        # decided up front: a limit that admits a batch, but not the beam search before it,
+        # is answered from the library alone
+        skip = (self.library.n > 0 and beam_s is not None
+                and solver.fit(clock.left() - finish - 0.0005) is not None
+                and solver.fit(clock.left() - beam_s - finish - 0.0005) is None)
+        b = None if skip else self.propose(problem, width)
+        stats["beam_skipped"] = skip
+        stats["beam_s"] = clock.elapsed()
         k = solver.fit(clock.left() - finish - 0.0005)
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
             stats["reason"] = ("the fast path is not compiled (jaxlns.compile(problem, "
@@ -282,14 +395,21 @@ class MapPolicy:
                                "no batch of the ladder fits the time left")
             if refine and clock.left() >= REFINE_AFTER_S:
                 stats["history"] = []
-                return self._refine(problem, clock, None, b, stats, seed, progress,
-                                    lns_options)
+                return self._refine(problem, clock, None, b, np.zeros((0, self.rcfg.K), int),
+                                    stats, seed, progress, lns_options)
             return Plan("", "policy", "no_solution", stats=stats)
-        cands = candidates(b, k, self.rcfg.K)
-        stats.update(batch=k, candidates=len(cands), routes=int(np.sum(np.isfinite(b.score))))
+        lib_c = self.nearest(problem, k)
+        beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
+            np.zeros((0, self.rcfg.K), int)
+        cands, src = merge(lib_c, beam_c, k)
+        stats.update(batch=k, candidates=len(cands),
+                     candidates_library=int(np.sum(src == LIBRARY)),
+                     candidates_beam=int(np.sum(src == BEAM)),
+                     routes=0 if b is None else int(np.sum(np.isfinite(b.score))))
         if not len(cands):
             return Plan("", "policy", "no_solution", stats=dict(stats, reason="no route"))
         best = self._solve(problem, cands, k)
+        source = None if best is None else SOURCES[int(src[best[4]])]
         stats["first_batch_s"] = clock.elapsed()
         stats["history"] = [(clock.elapsed(), best[0])] if best is not None else []
         # a second call: the switch times the best trajectory already allows
@@ -300,26 +420,30 @@ class MapPolicy:
                 again = self._solve(problem, more, k2)
                 stats["second_batch"] = k2
                 if again is not None and again[0] < best[0]:
-                    best = again
+                    best, source = again, "slack"
                     stats["history"].append((clock.elapsed(), best[0]))
         stats["proposal_objective"] = None if best is None else best[0]
+        stats["proposal_source"] = source
         if refine and clock.left() >= REFINE_AFTER_S:
-            return self._refine(problem, clock, best, b, stats, seed, progress, lns_options)
+            return self._refine(problem, clock, best, b, cands, stats, seed, progress,
+                                lns_options)
         if best is None:
             return Plan("", "policy", "no_solution", stats=dict(stats, reason="no proposal "
                                                                  "passed the check"))
-        obj, a, x, u = best
-        return Plan("", "policy", "feasible", obj, None, a, x, u, stats=stats)
+        obj, a, x, u, _ = best
+        return Plan("", "policy", "feasible", obj, None, a, x, u,
+                    stats=dict(stats, source=source))
 
     def _solve(self, problem: Problem, cands: np.ndarray, k: int):
-        """The best valid candidate of one batched call: (objective, assignment, x, u)."""
+        """The best valid candidate of one batched call: (objective, assignment, x, u, its
+        index in ``cands``); None when none passed the batched solver's check."""
         pad = np.concatenate([cands, np.repeat(cands[-1:], k - len(cands), 0)])
         obj, x, u = self.solver.solve(problem.x0, problem.xf, pad)
         obj = obj[: len(cands)]
         j = int(np.argmin(obj))
         if not np.isfinite(obj[j]):
             return None
-        return float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy()
+        return float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy(), j
 
     def _slack(self, problem: Problem, best, tried: np.ndarray, k: int) -> np.ndarray:
         from jaxlns.lns.batched import _candidate, assignment, slack_moves
@@ -337,13 +461,18 @@ class MapPolicy:
                 out.append(a)
         return np.array(out[:k], int) if out else np.zeros((0, self.rcfg.K), int)
 
-    def _refine(self, problem, clock, best, b: Beam, stats, seed, progress, lns_options):
-        """batched-lns from the proposals, in the time left."""
+    def _refine(self, problem, clock, best, b: Beam | None, cands: np.ndarray, stats, seed,
+                progress, lns_options):
+        """batched-lns from the proposals (the best, the beam's routes, the first call's
+        library candidates), in the time left."""
         from jaxlns.lns.batched import solve as batched_lns
         from jaxlns.solve import SolveRequest
 
         warm = ([best[1]] if best is not None else []) + \
-            [a for a, s in zip(b.assignment, b.score) if np.isfinite(s)]
+            ([a for a, s in zip(b.assignment, b.score) if np.isfinite(s)] if b is not None
+             else [])
+        if not warm:  # the beam skipped or empty: the library's nearest
+            warm = list(cands[:WIDTH]) or list(self.nearest(problem, WIDTH))
         offset = clock.elapsed()
         sub = SolveRequest(time_limit=clock.left(), seed=seed, progress=progress,
                            options=dict({"warm_first": True}, **(lns_options or {}),
@@ -355,18 +484,23 @@ class MapPolicy:
         plan = plan.replace(stats=dict(st, **{k: v for k, v in stats.items()
                                               if k != "history"}, refined=True))
         if best is not None and (plan.objective is None or best[0] < plan.objective):
-            obj, a, x, u = best
+            obj, a, x, u, _ = best
             return Plan("", "policy", "feasible", obj, None, a, x, u,
-                        stats=dict(plan.stats, kept="proposal"))
+                        stats=dict(plan.stats, kept="proposal",
+                                   source=stats.get("proposal_source")))
+        if plan.objective is not None:
+            plan = plan.replace(stats=dict(plan.stats, source="batched-lns"))
         return plan.replace(method="policy")
 
 
 # ---------------------------------------------------------------------------------------------
 # checkpoints
 # ---------------------------------------------------------------------------------------------
-def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict) -> None:
+def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict,
+                        library: Library | None = None) -> None:
     """One msgpack file: the JSON header ``meta`` (format, map, fingerprint, network, …), the
-    parameters and the observation statistics, written atomically."""
+    parameters, the observation statistics and the strategy ``library`` (its features and
+    assignments; none: no library entry), written atomically."""
     from flax import serialization
 
     from jaxlns.io import atomic_write_bytes
@@ -374,7 +508,28 @@ def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict) -> None:
     blob = {"meta": json.dumps(dict(meta, format=MAP_FORMAT), allow_nan=True),
             "params": serialization.to_state_dict(jax.tree_util.tree_map(np.asarray, params)),
             "norm": {k: np.asarray(v) for k, v in norm._asdict().items()}}
+    if library is not None:
+        blob["library"] = {"features": np.asarray(library.features, np.float32),
+                           "assignment": np.asarray(library.assignment, np.int16),
+                           "n": library.n}
     atomic_write_bytes(path, serialization.msgpack_serialize(blob))
+
+
+def _read_library(src: str, raw, d: int, K: int, n_regions: int) -> Library:
+    """The checkpoint's library entry (``raw``: None for a file without one: empty), checked
+    against the map: ``(n, 2d)`` finite features, ``(n, K)`` assignments of its regions."""
+    if raw is None:
+        return Library.empty(d, K)
+    try:
+        n = int(raw["n"])
+        f = np.asarray(raw["features"], np.float32).reshape(n, 2 * d)
+        a = np.asarray(raw["assignment"]).reshape(n, K)
+    except Exception:
+        raise PolicyError(src, "library", "strategy library malformed") from None
+    if not np.all(np.isfinite(f)) or (n and (a.min() < 0 or a.max() >= n_regions)):
+        raise PolicyError(src, "library", "strategy library does not fit the map "
+                          "(features not finite or regions out of range)")
+    return Library(f, a.astype(np.int16))
 
 
 def is_map_checkpoint(raw: bytes) -> bool:
@@ -418,4 +573,5 @@ def load_map_checkpoint(path) -> MapPolicy:
         pol.norm = Norm(**{k: jnp.asarray(v) for k, v in blob["norm"].items()})
     except Exception:
         raise PolicyError(src, "norm", "observation statistics missing or malformed") from None
+    pol.library = _read_library(src, blob.get("library"), pol.geo.d, pol.geo.K, pol.geo.n)
     return pol

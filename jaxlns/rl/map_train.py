@@ -12,7 +12,11 @@ REINFORCE, PPO or TRPO on the route MDP (:mod:`jaxlns.rl.route`).
    sampled sequence its QP's cost against the label's (the window MDP's reward).
 
 The time limit counts everything (labels, compilation, training). The checkpoint
-(:func:`jaxlns.rl.map_policy.save_map_checkpoint`) records the map and its fingerprint.
+(:func:`jaxlns.rl.map_policy.save_map_checkpoint`) records the map and its fingerprint, and
+the labels' strategies as the policy's strategy library
+(:class:`jaxlns.rl.map_policy.Library`: each label's start and goal positions and its
+assignment; the first :data:`jaxlns.rl.map_policy.LIBRARY_MAX`), which the fast path
+searches beside the policy's own proposals.
 """
 
 from __future__ import annotations
@@ -197,6 +201,7 @@ class MapTrainResult:
     curves: list[dict]
     labels: list[Label]
     interrupted: bool = False
+    library: object = None  # jaxlns.rl.map_policy.Library of the kept labels
 
 
 def train_map(
@@ -256,6 +261,9 @@ def train_map(
     sh = R.shared_of(geo, solver)
     data, kept = route_data(geo, rcfg, labels)
     Q = len(kept)
+    from jaxlns.rl.map_policy import Library
+
+    library = Library.of(kept, geo.d, geo.K)
     rng = np.random.default_rng(seed)
     val = rng.permutation(Q)[: max(1, min(Q // 10, batch))]
     train_ix = np.setdiff1d(np.arange(Q), val) if Q > len(val) else np.arange(Q)
@@ -276,10 +284,11 @@ def train_map(
             "K": rcfg.K, "net": dataclasses.asdict(cfg.net), "algo": cfg.algo,
             "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "net"},
             "features": [int(obs0.regions.shape[-1]), int(obs0.glob.shape[-1])],
-            "labels": Q, "label_time_s": round(label_s, 1), "seed": seed}
+            "labels": Q, "library": library.n, "label_time_s": round(label_s, 1),
+            "seed": seed}
     curves: list[dict] = []
     result = MapTrainResult(params, norm, dict(meta, iterations=0, train_time_s=0.0), curves,
-                            kept)
+                            kept, library=library)
     left = lambda: time_limit - (time.perf_counter() - t0)  # noqa: E731
     end_imitation = time.perf_counter() + (left() if cfg.algo == "imitation"
                                            else imitation_share * left())
@@ -315,7 +324,7 @@ def train_map(
         if out is not None and (force or time.perf_counter() - last_ckpt >= checkpoint_every_s):
             from jaxlns.rl.map_policy import save_map_checkpoint
 
-            save_map_checkpoint(out, result.params, result.norm, result.meta)
+            save_map_checkpoint(out, result.params, result.norm, result.meta, library)
             last_ckpt = time.perf_counter()
 
     steps = 20
