@@ -367,10 +367,12 @@ def _dual_value(problem: Problem, lay: _Layout, ex: dict, z_eq: np.ndarray,
 
 
 def relax(problem: Problem, graph: TimeGraph | None = None, *, polytopes: Polytopes | None = None,
-          verbose: bool = False) -> Relaxation:
+          verbose: bool = False, time_limit: float | None = None) -> Relaxation:
     """Solve the relaxation on ``graph`` (default :func:`region_graph_layers`) with Clarabel and
     return its sound lower bound (see the module docstring). ``polytopes``: what the graph's
-    labels index (default: the problem's regions)."""
+    labels index (default: the problem's regions). ``time_limit``: seconds from the call,
+    building included, after which Clarabel stops; the multipliers it has then still give a
+    sound (weaker) bound, status "error" with ``solver_status`` "MaxTime"."""
     import clarabel
 
     if graph is None:
@@ -383,6 +385,8 @@ def relax(problem: Problem, graph: TimeGraph | None = None, *, polytopes: Polyto
     s = clarabel.DefaultSettings()
     s.verbose = verbose
     s.presolve_enable = True
+    if time_limit is not None:
+        s.time_limit = max(1e-6, float(time_limit) - (time.perf_counter() - t0))
     solver = clarabel.DefaultSolver(P, np.zeros(lay.n), A, b, cones, s)
     sol = solver.solve()
     st = str(sol.status)
@@ -424,20 +428,42 @@ def energy_lower_bound(problem: Problem) -> float | None:
     return J * (1 - 1e-7) if np.isfinite(J) and J > 0 else None
 
 
-#: seconds per vertex or edge of the time graph that the relaxation's solve takes at most (on
-#: the 2-core VM of docs/bounds.md: 0.1 s for 1,600, 2-6 s for 29,000)
+#: seconds per vertex or edge of the time graph that the relaxation's solve takes at most up
+#: to ``RELAX_LINEAR_UP_TO`` elements (on the 2-core VM of docs/bounds.md: 0.1 s for 1,600,
+#: 2-6 s for 29,000); past it the estimate grows with the square of the excess ratio, as
+#: Clarabel's first factorization does (forest3d at T = 200: 43,000 elements, 6 s before the
+#: first iteration, 14 s in all)
 RELAX_S_PER_ELEMENT = 2e-4
+RELAX_LINEAR_UP_TO = 20_000
+#: the relaxation's measured seconds in this process, by (vertices, edges, dimension)
+_RELAX_SECONDS: dict[tuple[int, int, int], float] = {}
+
+
+def relax_seconds(problem: Problem, graph: TimeGraph) -> float:
+    """The relaxation's expected seconds on ``graph``: as measured in this process for a
+    graph of that size, else the estimate of ``RELAX_S_PER_ELEMENT``."""
+    key = (graph.n_vertices, graph.n_edges, problem.dim)
+    if key in _RELAX_SECONDS:
+        return _RELAX_SECONDS[key]
+    n = graph.n_vertices + graph.n_edges
+    return RELAX_S_PER_ELEMENT * n * max(1.0, n / RELAX_LINEAR_UP_TO) ** 2
 
 
 def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | None]:
     """The best sound bound that fits in ``time_left`` seconds: the relaxation when its
     estimated time does, never below the minimum energy; ``(value, source)`` with source
     "relaxation" or "energy", ``(None, None)`` when neither gives one."""
+    t0 = time.perf_counter()
     eb = energy_lower_bound(problem)
     if time_left > 0.05:
         g = region_graph_layers(problem)
-        if RELAX_S_PER_ELEMENT * (g.n_vertices + g.n_edges) <= time_left:
-            rel = relax(problem, g)
+        if relax_seconds(problem, g) <= time_left:
+            # an estimate, not a promise: Clarabel is also told to stop in time
+            t1 = time.perf_counter()
+            rel = relax(problem, g, time_limit=time_left - (t1 - t0))
+            if rel.solver_status != "MaxTime":
+                _RELAX_SECONDS[(g.n_vertices, g.n_edges, problem.dim)] = \
+                    time.perf_counter() - t1
             if np.isfinite(rel.lower_bound) and (eb is None or rel.lower_bound > eb):
                 return float(rel.lower_bound), "relaxation"
     return (eb, "energy") if eb is not None else (None, None)

@@ -34,6 +34,24 @@ def tiny_cases():
     return out
 
 
+def test_relaxation_stopped_by_its_time_limit_is_still_sound(instance):
+    """Clarabel stopped after its first iteration (a time limit far below the solve): the bound
+    from its multipliers is weaker but still below the proven optimum, and ``plan_bound``
+    keeps its time by the measured or estimated solve time (never below the energy bound)."""
+    p = instance("simple4-T30")
+    full = bound.relax(p)
+    cut = bound.relax(p, time_limit=1e-9)
+    assert cut.solver_status == "MaxTime" and cut.status == "error"
+    assert cut.lower_bound <= full.lower_bound * (1 + 1e-9) + 1e-12
+    assert cut.lower_bound <= KNOWN_OPTIMA["simple4-T30"]
+    lb, source = bound.plan_bound(p, 60.0)
+    assert source == "relaxation" and lb == pytest.approx(full.lower_bound, rel=1e-6)
+    g = bound.region_graph_layers(p)
+    assert bound.relax_seconds(p, g) < 60.0  # now the measured time of this graph's solve
+    lb0, source0 = bound.plan_bound(p, 0.0)  # no time: the closed-form energy bound only
+    assert source0 in ("energy", None) and (lb0 is None or lb0 <= lb)
+
+
 def test_relaxation_bound_is_below_the_brute_force_optimum(tiny_cases):
     for name, (p, best) in tiny_cases.items():
         r = bound.lower_bound(p)
