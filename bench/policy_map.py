@@ -268,8 +268,7 @@ def main() -> None:
     doc = {"benchmark": "policy_map", "date": datetime.datetime.now(datetime.timezone.utc)
            .strftime("%Y-%m-%d %H:%M UTC"),
            "machine": f"{platform.machine()} {os.cpu_count()} CPUs ({platform.processor() or '?'}"
-                      f"), shared with other jobs; load average at the end "
-                      f"{os.getloadavg()[0]:.1f}",
+                      f"); load average at the end {os.getloadavg()[0]:.1f}",
            "jax": __import__("jax").__version__, "args": vars(args),
            "wall_s": round(time.perf_counter() - t0, 1), "maps": results}
     (OUT / f"policy_map{tag}.json").write_text(json.dumps(doc, indent=1) + "\n")
