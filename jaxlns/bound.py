@@ -439,12 +439,15 @@ RELAX_LINEAR_UP_TO = 20_000
 _RELAX_SECONDS: dict[tuple[int, int, int], float] = {}
 
 
+def _size(problem: Problem, graph: TimeGraph) -> tuple[int, int, int]:
+    return graph.n_vertices, graph.n_edges, problem.dim
+
+
 def relax_seconds(problem: Problem, graph: TimeGraph) -> float:
     """The relaxation's expected seconds on ``graph``: as measured in this process for a
     graph of that size, else the estimate of ``RELAX_S_PER_ELEMENT``."""
-    key = (graph.n_vertices, graph.n_edges, problem.dim)
-    if key in _RELAX_SECONDS:
-        return _RELAX_SECONDS[key]
+    if _size(problem, graph) in _RELAX_SECONDS:
+        return _RELAX_SECONDS[_size(problem, graph)]
     n = graph.n_vertices + graph.n_edges
     return RELAX_S_PER_ELEMENT * n * max(1.0, n / RELAX_LINEAR_UP_TO) ** 2
 
@@ -459,11 +462,9 @@ def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | 
         g = region_graph_layers(problem)
         if relax_seconds(problem, g) <= time_left:
             # an estimate, not a promise: Clarabel is also told to stop in time
-            t1 = time.perf_counter()
-            rel = relax(problem, g, time_limit=time_left - (t1 - t0))
+            rel = relax(problem, g, time_limit=time_left - (time.perf_counter() - t0))
             if rel.solver_status != "MaxTime":
-                _RELAX_SECONDS[(g.n_vertices, g.n_edges, problem.dim)] = \
-                    time.perf_counter() - t1
+                _RELAX_SECONDS[_size(problem, g)] = rel.solve_time
             if np.isfinite(rel.lower_bound) and (eb is None or rel.lower_bound > eb):
                 return float(rel.lower_bound), "relaxation"
     return (eb, "energy") if eb is not None else (None, None)
