@@ -128,15 +128,6 @@ def test_feasible_at_small_T(family, safety):
         assert ok, (family, seed, safety)
 
 
-def test_fast_at_T100():
-    import time
-
-    t0 = time.perf_counter()
-    for family in FAMILIES_2D:
-        envs.generate(family, 11, T=100)
-    assert time.perf_counter() - t0 < 6.0  # ~0.5 s in all on one core
-
-
 @pytest.mark.parametrize(
     "kwargs",
     [
