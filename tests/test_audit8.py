@@ -53,12 +53,12 @@ def test_a_waypoint_policy_proposes_walks_for_waypoint_problems(waypoint_ppo):
         sample_sequences(seg, str(path), samples=2)
 
 
-def test_curve_time_stamps_increase_within_a_compiled_chunk():
-    """Two iterations per compiled call used to share one time stamp: vertical jumps."""
-    res = TR.train("average", C.TrainConfig(algo="reinforce", episodes=2, net=TINY), T=T,
-                   windows=W, problems=1, steps=4)
+def test_curve_time_stamps_increase_within_a_compiled_chunk(waypoint_ppo):
+    """The two iterations of one compiled call (the fixture's first) get their own time
+    stamps: no vertical jumps in a learning curve."""
+    res, _ = waypoint_ppo
     ts = [r["time_s"] for r in res.curves[0]]
-    assert len(ts) == 4 and all(b > a for a, b in zip(ts, ts[1:])), ts
+    assert len(ts) == 3 and all(b > a for a, b in zip(ts, ts[1:])), ts
 
 
 def test_train_out_named_png_is_refused_before_training(tmp_path):

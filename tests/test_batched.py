@@ -229,6 +229,14 @@ def test_chunking_matches_one_call(instance):
     a = solve_fixed_batch(p, S)
     b = solve_fixed_batch(p, S, chunk=4)
     assert _agree(a, b) >= 3
+    # the chunk is the host's: a batch of 4 at chunk 4 and at the default chunk is one
+    # compilation (batched-lns passes its batch as the chunk, a map policy's solver does not)
+    from jaxlns.qp.batched.solver import _solve_jit
+
+    n = _solve_jit._cache_size()
+    c = solve_fixed_batch(p, S[:4])
+    assert _solve_jit._cache_size() == n
+    np.testing.assert_array_equal(c.objective, b.objective[:4])
 
 
 def test_compaction_stages(instance):

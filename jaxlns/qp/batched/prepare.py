@@ -4,6 +4,7 @@ the screens."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -50,6 +51,10 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
                       step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol)
     data = jax.tree_util.tree_map(jnp.asarray, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
+    # the device code never reads ``chunk`` (the host splits batches): one compilation per
+    # batch shape whatever chunk a caller passes (batched-lns passes its batch, a map
+    # policy's solver the default)
+    opts = dataclasses.replace(opts, chunk=BatchOptions.chunk)
     return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
                          reach=bool(np.all(np.isfinite(step))))
 
