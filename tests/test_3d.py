@@ -264,8 +264,8 @@ def _agree(p, S, r):
             assert check_plan(p, plan).valid, i
 
 
-@pytest.mark.numeric
-@pytest.mark.parametrize("safety", ["segment", "waypoint"])
+@pytest.mark.numeric  # the SSE4.2 rerun keeps the segment case
+@pytest.mark.parametrize("safety", ["segment", pytest.param("waypoint", marks=pytest.mark.slow)])
 def test_batched_qp_agrees_with_clarabel_3d(truth, safety):
     from jaxlns.qp.batched import solve_fixed_batch
 
@@ -295,6 +295,7 @@ def test_reach_screen_in_3d(truth):
 
 
 @pytest.mark.numeric
+@pytest.mark.slow  # once in CI (the QPs it rests on are rechecked under SSE4.2 above)
 def test_batched_lns_and_bnb_prove_the_3d_optimum(truth):
     p, best, _ = truth["segment"]
     for method in ("bnb", "batched-lns"):

@@ -223,6 +223,7 @@ def test_ill_conditioned():
                 assert not res.feasible[i]
 
 
+@pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
 def test_chunking_matches_one_call(instance):
     p = instance("cross6-T30")
     S = _random_assignments(p, np.random.default_rng(3), 10)
@@ -239,6 +240,7 @@ def test_chunking_matches_one_call(instance):
     np.testing.assert_array_equal(c.objective, b.objective[:4])
 
 
+@pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
 def test_compaction_stages(instance):
     """B=64 runs the dual iterations in stages of 64 and 16 live sequences: the results
     match Clarabel and the one-at-a-time solve (stage size 1)."""
@@ -257,6 +259,7 @@ def test_compaction_stages(instance):
     assert _agree(a, b, slice(0, 8)) >= 2
 
 
+@pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
 def test_batch_evaluator(instance):
     import jax.numpy as jnp
 
@@ -286,6 +289,7 @@ def test_generated_families(family, safety):
 
 
 # -- sharding over several host devices ----------------------------------------------------------
+@pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
 def test_sharded_two_devices(tmp_path):
     code = textwrap.dedent("""
         import numpy as np, jax

@@ -111,7 +111,10 @@ def test_dual_bound_of_the_batched_qp(instance):
 
 
 @pytest.mark.numeric  # XLA computes it (the batched QP, bnb's node solver)
-@pytest.mark.parametrize("name", ["tiny-segment", "tiny-waypoint", "tiny-segment-free"])
+# the SSE4.2 rerun keeps one case (each takes 20 s; the other two once, in the first run)
+@pytest.mark.parametrize("name", ["tiny-segment",
+                                  pytest.param("tiny-waypoint", marks=pytest.mark.slow),
+                                  pytest.param("tiny-segment-free", marks=pytest.mark.slow)])
 def test_bnb_proves_the_brute_force_optimum(tiny_cases, name):
     p, best = tiny_cases[name]
     plan = jaxlns.solve(p, "bnb", time_limit=120, incumbent=False)
