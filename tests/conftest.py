@@ -40,9 +40,10 @@ def instance():
 #: the test files that take longest on 2 cores, in that order: they run first, so that the
 #: two workers of ``pytest -n 2 --dist loadfile --no-loadscope-reorder`` (.ci/run) end
 #: together rather than one of them running the longest file alone at the end
-_LONGEST_FIRST = ("test_rl.py", "test_batched.py", "test_rl_map.py", "test_notebooks.py",
-                  "test_experiment.py", "test_bound.py", "test_audit8.py", "test_fuzz.py",
-                  "test_3d.py", "test_lns.py", "test_properties.py", "test_compile_cache.py")
+_LONGEST_FIRST = ("test_notebooks.py", "test_rl.py", "test_batched.py", "test_rl_map.py",
+                  "test_experiment.py", "test_3d.py", "test_bound.py", "test_fuzz.py",
+                  "test_audit8.py", "test_lns.py", "test_properties.py", "test_envs.py",
+                  "test_miqp.py", "test_compile_cache.py", "test_batch.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
