@@ -316,6 +316,9 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
 
     monkeypatch.setattr(pol.solver, "solve", counted)
     monkeypatch.setitem(pol.seconds, "finish", 0.001)
+    assert pol.seconds["host"] >= pol.seconds["host_library"] > 0  # measured by compile
+    monkeypatch.setitem(pol.seconds, "host", 0.001)
+    monkeypatch.setitem(pol.seconds, "host_library", 0.0005)
     for secs, want in (({8: 0.001, 64: 1.0}, 8), ({8: 0.001, 64: 0.0035}, 64)):
         monkeypatch.setattr(pol.solver, "seconds", secs)
         calls.clear()
@@ -324,6 +327,13 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
         assert plan.stats["batch"] == want
     calls.clear()
     monkeypatch.setattr(pol.solver, "seconds", {8: 1.0, 64: 4.0})
+    plan = pol.plan(q, 0.03, refine=False)
+    assert plan.status == "no_solution" and calls == []
+    # the host's time to build the batch is budgeted too: a batch that fits the time left
+    # only without it is not started
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.001, 64: 1.0})
+    monkeypatch.setitem(pol.seconds, "host", 0.05)
+    monkeypatch.setitem(pol.seconds, "host_library", 0.05)
     plan = pol.plan(q, 0.03, refine=False)
     assert plan.status == "no_solution" and calls == []
 

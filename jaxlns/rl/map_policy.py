@@ -47,6 +47,10 @@ WIDTH = 6
 #: seconds a plan's check and lower bound take after the method returns (jaxlns.solve), at
 #: least; measured per map by :meth:`MapPolicy.compile`
 FINISH_S = 0.0005
+#: seconds the host takes to build the first batch (the library's nearest strategies, the
+#: beam's switch moves, their merge; the library's alone when the beam is skipped), at least;
+#: measured per map by :meth:`MapPolicy.compile`
+HOST_S = 0.0005
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
 #: most strategies a checkpoint's library holds (the first labels, in training order)
@@ -288,7 +292,8 @@ class MapPolicy:
         self._solver: MapSolver | None = None
         self.rcfg = R.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]), d=self.geo.d)
         self.shared = R.shared_of(self.geo, None)
-        self.seconds = {"beam": None, "finish": FINISH_S}
+        self.seconds = {"beam": None, "finish": FINISH_S, "host": HOST_S,
+                        "host_library": HOST_S}
         self.library = library if library is not None else Library.empty(self.geo.d,
                                                                           self.geo.K)
 
@@ -327,19 +332,30 @@ class MapPolicy:
 
     def compile(self) -> None:
         """Compile and time everything the fast path runs: the beam search, the batched QP
-        solver at every ladder size, the plan's check and bound."""
+        solver at every ladder size, the host's building of the first batch, the plan's
+        check and bound."""
         from jaxlns.bound import plan_bound
         from jaxlns.lns.common import default_assignment
         from jaxlns.plan import check_plan
 
         self.solver.compile()
         q = self.problem
-        times = []
+        times, host, host_lib = [], [], []
+        k = self.solver.ladder[0]  # the batch of the shortest limits, where the time counts
+        none = np.zeros((0, self.rcfg.K), int)
         for _ in range(4):
             t = time.perf_counter()
-            self.propose(q)
+            b = self.propose(q)
             times.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            merge(self.nearest(q, k), candidates(b, k, self.rcfg.K), k)
+            host.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            merge(self.nearest(q, k), none, k)
+            host_lib.append(time.perf_counter() - t)
         self.seconds["beam"] = float(np.median(times[1:]))
+        self.seconds["host"] = max(HOST_S, 1.25 * float(np.median(host[1:])))
+        self.seconds["host_library"] = max(HOST_S, 1.25 * float(np.median(host_lib[1:])))
         a = default_assignment(q)
         obj, x, u = self.solver.solve(q.x0, q.xf, np.repeat(a[None], self.solver.ladder[0], 0),
                                       record=False)
@@ -380,15 +396,16 @@ class MapPolicy:
         finish = self.seconds["finish"]
         solver = self.solver
         beam_s = self.seconds["beam"]
-        # decided up front: a limit that admits a batch, but not the beam search before it,
-        # is answered from the library alone
+        host, host_lib = self.seconds["host"], self.seconds["host_library"]
+        # decided up front: a limit that admits a batch of the library's strategies, but not
+        # the beam search and its candidates before it, is answered from the library alone
         skip = (self.library.n > 0 and beam_s is not None
-                and solver.fit(clock.left() - finish - 0.0005) is not None
-                and solver.fit(clock.left() - beam_s - finish - 0.0005) is None)
+                and solver.fit(clock.left() - finish - host_lib) is not None
+                and solver.fit(clock.left() - beam_s - finish - host) is None)
         b = None if skip else self.propose(problem, width)
         stats["beam_skipped"] = skip
         stats["beam_s"] = clock.elapsed()
-        k = solver.fit(clock.left() - finish - 0.0005)
+        k = solver.fit(clock.left() - finish - (host_lib if skip else host))
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
             stats["reason"] = ("the fast path is not compiled (jaxlns.compile(problem, "
                                "policy=...))" if not solver.seconds else
