@@ -336,6 +336,15 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
     monkeypatch.setitem(pol.seconds, "host_library", 0.05)
     plan = pol.plan(q, 0.03, refine=False)
     assert plan.status == "no_solution" and calls == []
+    # an estimate left high by one slow call decays back to the compile-time measure (only a
+    # call updates it): refused at first, answered again after a few refusals
+    monkeypatch.setattr(pol.solver, "seconds", {8: 1.0})
+    monkeypatch.setattr(pol.solver, "measured", {8: 0.001})
+    monkeypatch.setitem(pol.seconds, "host", 0.001)
+    monkeypatch.setitem(pol.seconds, "host_library", 0.0005)
+    got = [pol.plan(q, 0.03, refine=False).status for _ in range(12)]
+    assert got[0] == "no_solution" and got[-1] == "feasible", got
+    assert pol.solver.seconds[8] < 0.03
 
 
 def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):

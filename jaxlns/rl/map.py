@@ -307,6 +307,7 @@ class MapSolver:
         self.data, self.st = prepare(problem, BatchOptions())
         self.basis = boundary_basis(self.data)
         self.seconds: dict[int, float] = {}  # batch size -> recent warm time of one call
+        self.measured: dict[int, float] = {}  # batch size -> its time measured by compile
 
     def compile(self, timeout: float = 1800.0) -> None:
         """Compile every batch size of the ladder (in this thread; a shape this process has
@@ -323,13 +324,21 @@ class MapSolver:
                 t = time.perf_counter()
                 self.solve(self.problem.x0, self.problem.xf, regions, record=False)
                 times.append(time.perf_counter() - t)
-            self.seconds[k] = float(np.median(times))
+            self.seconds[k] = self.measured[k] = float(np.median(times))
 
     def fit(self, budget: float) -> int | None:
         """The largest compiled batch size whose measured time is within ``budget`` seconds;
         None when even the smallest is not."""
         fits = [k for k in self.ladder if k in self.seconds and self.seconds[k] <= budget]
         return max(fits) if fits else None
+
+    def relax(self) -> None:
+        """Move every estimate halfway back to the time :meth:`compile` measured. Only a call
+        updates an estimate, so one slow call (a load spike) could keep a batch size out of
+        every later budget: the fast path calls this when no batch fitted."""
+        for k, ref in self.measured.items():
+            if k in self.seconds:
+                self.seconds[k] = max(ref, 0.5 * (self.seconds[k] + ref))
 
     def solve(self, x0, xf, regions: np.ndarray, record: bool = True):
         """Solve the QPs of ``regions`` (k, n_assign), k a ladder size, for the query

@@ -399,14 +399,17 @@ class MapPolicy:
         host, host_lib = self.seconds["host"], self.seconds["host_library"]
         # decided up front: a limit that admits a batch of the library's strategies, but not
         # the beam search and its candidates before it, is answered from the library alone
-        skip = (self.library.n > 0 and beam_s is not None
-                and solver.fit(clock.left() - finish - host_lib) is not None
+        fits = solver.fit(clock.left() - finish - host_lib) is not None
+        skip = (self.library.n > 0 and beam_s is not None and fits
                 and solver.fit(clock.left() - beam_s - finish - host) is None)
-        b = None if skip else self.propose(problem, width)
+        # no batch in time and no refinement after it: the beam would only cost time
+        idle = not fits and not (refine and clock.left() >= REFINE_AFTER_S)
+        b = None if skip or idle else self.propose(problem, width)
         stats["beam_skipped"] = skip
         stats["beam_s"] = clock.elapsed()
         k = solver.fit(clock.left() - finish - (host_lib if skip else host))
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
+            solver.relax()
             stats["reason"] = ("the fast path is not compiled (jaxlns.compile(problem, "
                                "policy=...))" if not solver.seconds else
                                "no batch of the ladder fits the time left")
