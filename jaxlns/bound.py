@@ -446,8 +446,9 @@ def _size(problem: Problem, graph: TimeGraph) -> tuple[int, int, int]:
 def relax_seconds(problem: Problem, graph: TimeGraph) -> float:
     """The relaxation's expected seconds on ``graph``: as measured in this process for a
     graph of that size, else the estimate of ``RELAX_S_PER_ELEMENT``."""
-    if _size(problem, graph) in _RELAX_SECONDS:
-        return _RELAX_SECONDS[_size(problem, graph)]
+    measured = _RELAX_SECONDS.get(_size(problem, graph))
+    if measured is not None:
+        return measured
     n = graph.n_vertices + graph.n_edges
     return RELAX_S_PER_ELEMENT * n * max(1.0, n / RELAX_LINEAR_UP_TO) ** 2
 

@@ -357,8 +357,7 @@ class MapPolicy:
         self.seconds["host"] = max(HOST_S, 1.25 * float(np.median(host[1:])))
         self.seconds["host_library"] = max(HOST_S, 1.25 * float(np.median(host_lib[1:])))
         a = default_assignment(q)
-        obj, x, u = self.solver.solve(q.x0, q.xf, np.repeat(a[None], self.solver.ladder[0], 0),
-                                      record=False)
+        obj, x, u = self.solver.solve(q.x0, q.xf, np.repeat(a[None], k, 0), record=False)
         if np.isfinite(obj[0]):
             plan = Plan("", "policy", "feasible", float(obj[0]), None, a, x[..., 0], u[..., 0])
             times = []
