@@ -13,15 +13,17 @@ batched call, the best valid kept). Then unseen queries (seed 0), everything war
   time_limit=limit, certify=False)``: the map policy's fast path, its first batch the merge of
   its strategy library's candidates and its beam search's, or the library's alone when the
   limit leaves no time for the beam; per method the count of answers from each source), the
-  standalone library baseline, and batched-lns itself; and batched-lns at 0.2 s;
+  standalone library baseline (``library``), the policy's library candidates alone (the same
+  nearest strategies retimed to the query, ``library-retimed``), and batched-lns itself; and
+  batched-lns at 0.2 s;
 * per method: how many plans pass ``jaxlns.check_plan`` (every returned plan must), the
   objective ratio to the reference, the fraction within 1% / 5%, the wall time of each call.
 
 Writes ``bench/results/policy_map.json``, a figure of one map with 20 queries' planned paths
 (``policy_map_paths.png``) and the histogram of the ratios (``policy_map_ratios.png``).
 
-    python bench/policy_map.py [--maps average-T50 hard-T100 narrow-T50] [--test 30]
-                               [--label-s 120] [--imitation-s 120] [--ppo-s 150]
+    python bench/policy_map.py [--maps average-T50 hard-T50 hard-T100 narrow-T50]
+                               [--test 100] [--label-s 240] [--imitation-s 120] [--ppo-s 150]
                                [--figures-only]
 """
 
@@ -76,24 +78,29 @@ def label(p, seconds: float, label_time: float) -> tuple[list, float]:
     return labels, time.perf_counter() - t0
 
 
-def library(pol, labels, q, limit: float, finish: float = 0.002):
+def library(pol, labels, q, limit: float, finish: float = 0.002, retimed: bool = False):
     """The k-nearest-neighbour strategy library: the assignments of the training queries
     nearest to ``q`` (start/goal distance), k the largest batch fitted to ``limit``, one
-    batched call; the best valid, or None."""
+    batched call; the best valid, or None. ``retimed``: the policy's library candidates
+    instead (the same strategies with their switch times moved to ``q``, ``MapPolicy.
+    nearest``), as the fast path uses them."""
     t0 = time.perf_counter()
     d = dim(q)
-    feats = np.array([np.r_[lab.query.x0[:d], lab.query.xf[:d]] for lab in labels])
-    me = np.r_[q.x0[:d], q.xf[:d]]
     k = pol.solver.fit(limit - finish) or pol.solver.ladder[0]
-    near = np.argsort(np.linalg.norm(feats - me, axis=1))
-    seen, cands = set(), []
-    for j in near:
-        key = labels[j].regions.astype(np.int16).tobytes()
-        if key not in seen:
-            seen.add(key)
-            cands.append(labels[j].regions)
-        if len(cands) == k:
-            break
+    if retimed:
+        cands = list(pol.nearest(q, k))
+    else:
+        feats = np.array([np.r_[lab.query.x0[:d], lab.query.xf[:d]] for lab in labels])
+        me = np.r_[q.x0[:d], q.xf[:d]]
+        near = np.argsort(np.linalg.norm(feats - me, axis=1))
+        seen, cands = set(), []
+        for j in near:
+            key = labels[j].regions.astype(np.int16).tobytes()
+            if key not in seen:
+                seen.add(key)
+                cands.append(labels[j].regions)
+            if len(cands) == k:
+                break
     cands = np.array(cands + [cands[-1]] * (k - len(cands)))
     obj, x, u = pol.solver.solve(q.x0, q.xf, cands)
     j = int(np.argmin(obj))
@@ -148,8 +155,8 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
     print(f"  batched-lns converges in a median {med:.3f} s; policy limit {limit * 1e3:.0f} ms",
           flush=True)
     rows: dict[str, dict] = {m: {"ratio": [], "valid": [], "wall": []}
-                             for m in ("imitation", "ppo", "library", "batched-lns",
-                                       "batched-lns-0.2s")}
+                             for m in ("imitation", "ppo", "library", "library-retimed",
+                                       "batched-lns", "batched-lns-0.2s")}
     paths = []
     for i, (q, r) in enumerate(zip(tests, ref)):
         for m in rows:
@@ -157,8 +164,9 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
             if m in pols:
                 pl = jaxlns.solve(q, "policy", policy=pols[m], time_limit=limit, certify=False)
                 wall = time.perf_counter() - t0
-            elif m == "library":
-                pl, wall = library(pols["imitation"], labels, q, limit)
+            elif m.startswith("library"):
+                pl, wall = library(pols["imitation"], labels, q, limit,
+                                   retimed=m.endswith("retimed"))
             else:
                 pl = jaxlns.solve(q, "batched-lns", certify=False,
                                   time_limit=0.2 if m.endswith("0.2s") else limit)
@@ -232,7 +240,7 @@ def figures(results: list[dict], tag: str = "") -> None:
     save_figure(fig, OUT / f"policy_map_paths{tag}.png")
     fig, axes = plt.subplots(1, len(results), figsize=(4.5 * len(results), 3.5), squeeze=False)
     for ax, res in zip(axes[0], results):
-        for m in ("imitation", "ppo", "library", "batched-lns"):
+        for m in ("imitation", "ppo", "library", "library-retimed", "batched-lns"):
             r = np.array([v for v in res["methods"][m]["ratios"] if v is not None])
             ax.hist(np.clip(r, 0.95, 1.3), bins=np.linspace(0.95, 1.3, 36), histtype="step",
                     label=m)
@@ -244,9 +252,10 @@ def figures(results: list[dict], tag: str = "") -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--maps", nargs="+", default=["average-T50", "hard-T100", "narrow-T50"])
-    ap.add_argument("--test", type=int, default=30)
-    ap.add_argument("--label-s", type=float, default=120.0)
+    ap.add_argument("--maps", nargs="+",
+                    default=["average-T50", "hard-T50", "hard-T100", "narrow-T50"])
+    ap.add_argument("--test", type=int, default=100)
+    ap.add_argument("--label-s", type=float, default=240.0)
     ap.add_argument("--label-time", type=float, default=2.0)
     ap.add_argument("--imitation-s", type=float, default=120.0)
     ap.add_argument("--ppo-s", type=float, default=150.0)

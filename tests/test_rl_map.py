@@ -396,9 +396,11 @@ def test_library_round_trips_through_the_checkpoint(world, trained):
         np.testing.assert_allclose(lib.features[i], np.r_[lab.query.x0[:2], lab.query.xf[:2]],
                                    rtol=1e-6)
         np.testing.assert_array_equal(lib.assignment[i], lab.regions)
+        np.testing.assert_allclose(lib.positions[i], lab.x[:, :2], rtol=1e-6)
     got = load_map_checkpoint(out).library
     np.testing.assert_array_equal(got.features, lib.features)
     np.testing.assert_array_equal(got.assignment, lib.assignment)
+    np.testing.assert_array_equal(got.positions, lib.positions)
 
 
 def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained, tmp_path):
@@ -413,11 +415,70 @@ def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained
     pol = load_map_checkpoint(f)
     assert pol.library.n == 0 and pol.library.assignment.shape == (0, pol.rcfg.K)
     assert pol.nearest(pol.problem, 8).shape == (0, pol.rcfg.K)
-    bad = dict(blob, library=dict(blob["library"],
-                                  assignment=np.full_like(blob["library"]["assignment"], 9)))
-    f.write_bytes(serialization.msgpack_serialize(bad))
-    with pytest.raises(PolicyError, match="library"):
-        load_map_checkpoint(f)
+    # a library without the trajectories' positions: its strategies as they are
+    lib = blob["library"]
+    f.write_bytes(serialization.msgpack_serialize(
+        dict(blob, library={k: v for k, v in lib.items() if k != "positions"})))
+    pol = load_map_checkpoint(f)
+    assert pol.library.positions is None and pol.library.n == int(lib["n"])
+    got = pol.nearest(pol.problem, 4)
+    assert {a.astype(np.int16).tobytes() for a in got} <= \
+        {a.astype(np.int16).tobytes() for a in np.asarray(lib["assignment"])}
+    for broken in (dict(lib, assignment=np.full_like(lib["assignment"], 9)),
+                   dict(lib, positions=np.full_like(lib["positions"], np.nan))):
+        f.write_bytes(serialization.msgpack_serialize(dict(blob, library=broken)))
+        with pytest.raises(PolicyError, match="library"):
+            load_map_checkpoint(f)
+
+
+def test_retime_moves_switches_with_the_legs():
+    """retime: a straight trajectory at constant speed from x = 0 to 10, switching regions at
+    x = 5 (waypoint 10 of 21); a query from x = -10 puts the switch point at 3/4 of the new
+    polyline, so the switch moves to waypoint 15; the trajectory's own query keeps it; no
+    switch, nothing to move; on random strategies the route is kept and the switch times stay
+    strictly increasing within 1..K-1."""
+    from jaxlns.rl.map_policy import retime
+
+    P, K = 21, 20
+    pos = np.c_[np.linspace(0, 10, P), np.zeros(P)]
+    a = np.r_[np.zeros(10, int), np.ones(K - 10, int)]
+    np.testing.assert_array_equal(retime(a, pos, [0, 0], [10, 0]), a)
+    got = retime(a, pos, [-10, 0], [10, 0])
+    assert np.flatnonzero(np.diff(got)).tolist() == [14] and got[0] == 0 and got[-1] == 1
+    got = retime(a, pos, [0, 0], [30, 0])  # the switch point at 1/6 of the way
+    assert np.flatnonzero(np.diff(got)).tolist() == [2]
+    np.testing.assert_array_equal(retime(np.full(K, 3), pos, [-5, 0], [10, 0]), np.full(K, 3))
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n_sw = int(rng.integers(1, 8))
+        sw = np.sort(rng.choice(np.arange(1, K), n_sw, replace=False))
+        route = rng.permutation(9)[: n_sw + 1]
+        a = route[np.searchsorted(sw, np.arange(K), side="right")]
+        pos = np.cumsum(rng.normal(size=(P, 2)), axis=0)
+        got = retime(a, pos, rng.normal(size=2) * 5, rng.normal(size=2) * 5)
+        cut = np.flatnonzero(np.diff(got)) + 1
+        np.testing.assert_array_equal(got[np.r_[0, cut]], route)
+        assert len(cut) == n_sw and cut.min() >= 1 and cut.max() <= K - 1
+
+
+def test_nearest_retimes_with_positions(trained):
+    """With the trajectories' positions, the library's candidates are the nearest strategies
+    retimed to the query, the nearest one also as it is (second); the same rows without
+    positions give the assignments as they are."""
+    from jaxlns.rl.map_policy import _HASH, Library, nearest, retime
+
+    lib = trained[1].library
+    h = lib.assignment.astype(np.int64) @ _HASH[: lib.assignment.shape[1]]
+    q = M.sample_queries(trained[0][0].query, 1, seed=77)[0]
+    plain = nearest(Library(lib.features, lib.assignment), h, q.x0, q.xf, 6, 2)
+    got = nearest(lib, h, q.x0, q.xf, 6, 2)
+    first = [j for j in np.argsort(np.sum((lib.features - np.r_[q.x0[:2], q.xf[:2]]) ** 2, 1),
+                                   kind="stable")
+             if (lib.assignment[j] == plain[0]).all()][0]
+    np.testing.assert_array_equal(got[0], retime(lib.assignment[first], lib.positions[first],
+                                                 q.x0, q.xf))
+    assert any((row == plain[0]).all() for row in got[:2])
+    assert len({r.astype(np.int16).tobytes() for r in got}) == len(got) <= 6
 
 
 def test_nearest_and_merge():
@@ -504,6 +565,41 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
     monkeypatch.setitem(pol.seconds, "beam", 0.001)
     with pytest.raises(AssertionError, match="beam search ran"):
         pol.plan(lab.query, 0.05, refine=False)
+
+
+def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monkeypatch):
+    """Measured times that admit a batch of 64 without the beam and 16 with it: a library of
+    20 distinct strategies fills more than 16, so the beam is skipped and the batch is 64; a
+    library of 5 does not, so the beam runs."""
+    from jaxlns.rl.map_policy import Library
+
+    pol = policy
+    K = pol.rcfg.K
+    q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
+    rows = [np.r_[np.zeros(s, int), np.full(K - s, r)] for r in (1, 2) for s in range(1, 11)]
+    f = np.repeat(np.r_[q.x0[:2], q.xf[:2]][None], len(rows), 0).astype(np.float32)
+    calls = []
+    real = pol.solver.solve
+
+    def counted(x0, xf, regions, record=True):
+        calls.append(len(regions))
+        return real(x0, xf, regions, record=False)
+
+    def no_beam(*a, **kw):
+        raise AssertionError("the beam search ran")
+
+    monkeypatch.setattr(pol.solver, "solve", counted)
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 16: 0.003, 64: 0.02})
+    for key, v in (("finish", 0.001), ("host", 0.001), ("host_library", 0.001), ("beam", 0.04)):
+        monkeypatch.setitem(pol.seconds, key, v)
+    monkeypatch.setattr(pol, "propose", no_beam)
+    monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
+    plan = pol.plan(q, 0.05, refine=False)
+    assert plan.stats["beam_skipped"] and plan.stats["batch"] == 64 and calls[0] == 64
+    assert plan.stats["candidates_library"] == 20
+    monkeypatch.setattr(pol, "library", Library(f[:5], np.array(rows[:5], np.int16)))
+    with pytest.raises(AssertionError, match="beam search ran"):
+        pol.plan(q, 0.05, refine=False)
 
 
 def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):

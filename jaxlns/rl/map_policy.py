@@ -6,11 +6,13 @@ region's likeliest switch time and its two runners-up), then around each route s
 its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the trajectory
 crosses the overlap of two regions, so a switch time near the label's is often exact); beside
 them the **strategy library**'s candidates (:class:`Library`: the whole assignments of the
-training queries nearest to the query by start/goal distance), the two kinds interleaved
+training queries nearest to the query by start/goal distance, their switch times moved to the
+query by :func:`retime_rows`), the two kinds interleaved
 (:func:`merge`), as many as the time left allows (the batch size fitted to it,
 :meth:`jaxlns.rl.map.MapSolver.fit`), all solved by ONE batched QP call. When the time limit
-admits the smallest batch but not the beam search before it, the beam is skipped and the
-library alone answers; with time for a second call, the switch times the best
+admits the smallest batch but not the beam search before it, or a larger batch without the
+beam than with it that the library's strategies fill, the beam is skipped and the library
+alone answers; with time for a second call, the switch times the best
 trajectory already allows (batched-lns's never-uphill slack moves); with more time still,
 batched-lns continues from the best proposals. A plan is returned only when the batched
 solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it again); with none in time the
@@ -186,10 +188,14 @@ class Library(NamedTuple):
     """The strategy library: the training labels' queries and whole strategies (host arrays).
 
     features: (n, 2d) float32, each label's start and goal positions (x0[:d], xf[:d]);
-    assignment: (n, K) int16, its batched-lns assignment."""
+    assignment: (n, K) int16, its batched-lns assignment; positions: (n, P, d) float32, the
+    positions of its planned trajectory (P waypoints), from which :func:`retime_rows` moves its
+    switch times to a new query (None: a library without them, whose strategies are used as
+    they are)."""
 
     features: np.ndarray
     assignment: np.ndarray
+    positions: np.ndarray | None = None
 
     @staticmethod
     def empty(d: int, K: int) -> Library:
@@ -197,14 +203,15 @@ class Library(NamedTuple):
 
     @staticmethod
     def of(labels, d: int, K: int, limit: int = LIBRARY_MAX) -> Library:
-        """The library of ``labels`` (objects with ``query`` and ``regions``, as
+        """The library of ``labels`` (objects with ``query``, ``regions`` and ``x``, as
         :class:`jaxlns.rl.map_train.Label`), the first ``limit`` of them."""
         labels = list(labels)[:limit]
         if not labels:
             return Library.empty(d, K)
         f = np.array([np.r_[lab.query.x0[:d], lab.query.xf[:d]] for lab in labels], np.float32)
         a = np.array([np.asarray(lab.regions).reshape(K) for lab in labels], np.int16)
-        return Library(f, a)
+        x = np.array([np.asarray(lab.x)[:, :d] for lab in labels], np.float32)
+        return Library(f, a, x)
 
     @property
     def n(self) -> int:
@@ -212,17 +219,127 @@ class Library(NamedTuple):
         return int(self.assignment.shape[0])
 
 
-def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int) -> np.ndarray:
-    """``(m, K)`` int, m <= k: the distinct assignments of the library's training queries
-    nearest to ``x0 -> xf`` (Euclidean distance of the stacked start and goal positions),
-    nearest first. ``hashes``: the rows' :func:`_first_of_each` projections (precomputed)."""
+class Switches(NamedTuple):
+    """The library's strategies as routes and switch points, padded (host arrays; ``S`` the
+    most switches of any strategy, at least 1), for :func:`retime_rows`.
+
+    route: (n, S+1) regions in order (-1 past the route's end); cut: (n, S) the switch times,
+    the first entry of each next region (K past the end); n_sw: (n,) switches; point: (n, S,
+    d) the trajectory's positions at its switches; mid: (n, S) the length of the polyline
+    through the switch points from the first to each; profile: (n, P) the fraction of the
+    trajectory's arc length covered at each waypoint, strictly increasing from 0 to 1;
+    moving: (n,) the trajectory moves at all."""
+
+    route: np.ndarray
+    cut: np.ndarray
+    n_sw: np.ndarray
+    point: np.ndarray
+    mid: np.ndarray
+    profile: np.ndarray
+    moving: np.ndarray
+
+
+def switch_table(assignment: np.ndarray, positions: np.ndarray) -> Switches:
+    """The :class:`Switches` of strategies ``assignment`` (n, K) and their trajectories'
+    ``positions`` (n, P, d)."""
+    a = np.asarray(assignment, int)
+    x = np.asarray(positions, float)
+    n, K = a.shape
+    P = x.shape[1]
+    change = np.diff(a, axis=1) != 0
+    n_sw = change.sum(axis=1)
+    S = max(1, int(n_sw.max(initial=0)))
+    r, c = np.nonzero(change)  # row-major: each row's switches in order
+    rank = np.arange(len(r)) - np.r_[0, np.cumsum(n_sw)][r]
+    cut = np.full((n, S), K, int)
+    cut[r, rank] = c + 1
+    route = np.full((n, S + 1), -1, int)
+    route[:, 0] = a[:, 0]
+    route[r, rank + 1] = a[r, c + 1]
+    point = x[np.arange(n)[:, None], np.minimum(cut, P - 1)]
+    seg = np.linalg.norm(np.diff(point, axis=1), axis=2) * (np.arange(1, S) < n_sw[:, None])
+    mid = np.c_[np.zeros(n), np.cumsum(seg, axis=1)]
+    arc = np.c_[np.zeros(n), np.cumsum(np.linalg.norm(np.diff(x, axis=1), axis=2), axis=1)]
+    end = arc[:, -1:]
+    moving = end[:, 0] > 0
+    # strictly increasing (a waypoint at rest repeats its predecessor's arc length)
+    profile = (arc + 1e-9 * end * np.arange(P)) / np.where(moving, end[:, 0], 1.0)[:, None] \
+        / (1 + 1e-9 * (P - 1))
+    return Switches(route, cut, n_sw, point, mid, profile, moving)
+
+
+def retime_rows(tab: Switches, rows: np.ndarray, x0, xf, K: int) -> np.ndarray:
+    """Strategies ``rows`` of ``tab`` with their switch times moved to the query ``x0 ->
+    xf``: ``(len(rows), K)`` assignments, the same routes.
+
+    A rest-to-rest trajectory over a fixed horizon covers its path with much the same profile
+    of progress over time whatever the path's length, so each strategy's trajectory gives its
+    profile (the fraction of its arc length covered at each waypoint); the new query's path is
+    estimated as the polyline from ``x0`` through the trajectory's switch points (its
+    positions at the switches, in the overlaps of consecutive regions) to ``xf``; each switch
+    moves to the waypoint where the profile reaches the switch point's fraction of that
+    polyline (linear between waypoints, rounded). The training query's own switch times fit a
+    new start and goal only where the legs to them keep their lengths; these follow the new
+    legs (measured in docs/policies.md). Switch times stay strictly increasing within
+    ``1..K-1``; a strategy without switches, or one the horizon cannot retime (or whose
+    trajectory does not move), keeps its own."""
+    rows = np.asarray(rows, int)
+    m = len(rows)
+    n_sw, o, mid, prof = tab.n_sw[rows], tab.point[rows], tab.mid[rows], tab.profile[rows]
+    d = o.shape[2]
+    S, P = o.shape[1], prof.shape[1]
+    ar = np.arange(m)
+    last = np.maximum(n_sw - 1, 0)
+    first = np.linalg.norm(o[:, 0] - np.asarray(x0, float)[:d], axis=1)
+    total = first + mid[ar, last] + np.linalg.norm(o[ar, last] - np.asarray(xf, float)[:d],
+                                                   axis=1)
+    frac = (first[:, None] + mid) / np.where(total > 0, total, 1.0)[:, None]
+    i = np.clip((prof[:, None, :] < frac[:, :, None]).sum(axis=2), 1, P - 1)
+    p0 = np.take_along_axis(prof, i - 1, axis=1)
+    p1 = np.take_along_axis(prof, i, axis=1)
+    t = i - 1 + np.clip((frac - p0) / np.maximum(p1 - p0, 1e-300), 0.0, 1.0)
+    step = np.arange(S)
+    sw = np.clip(np.rint(t).astype(int), 1, K - 1)
+    sw = np.maximum.accumulate(sw - step, axis=1) + step  # strictly increasing
+    real = step[None, :] < n_sw[:, None]
+    ok = tab.moving[rows] & (total > 0) & (np.where(real, sw, 0).max(axis=1) <= K - 1)
+    sw = np.where(ok[:, None], np.where(real, sw, K), tab.cut[rows])
+    j = (sw[:, None, :] <= np.arange(K)[None, :, None]).sum(axis=2)
+    return np.take_along_axis(tab.route[rows], j, axis=1)
+
+
+def retime(assignment, positions, x0, xf) -> np.ndarray:
+    """One strategy (``assignment`` (K,), its trajectory's ``positions`` (P, d)) retimed to
+    the query ``x0 -> xf`` (:func:`retime_rows`): ``(K,)``."""
+    a = np.asarray(assignment, int)[None]
+    return retime_rows(switch_table(a, np.asarray(positions, float)[None]), [0], x0, xf,
+                       a.shape[1])[0]
+
+
+def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int,
+            table: Switches | None = None) -> np.ndarray:
+    """``(m, K)`` int, m <= k: the library's candidates for the query ``x0 -> xf``, from the
+    training queries nearest to it (Euclidean distance of the stacked start and goal
+    positions), nearest first, one per distinct assignment. With the trajectories' positions
+    (``lib.positions``; ``table`` their :func:`switch_table`, built here when not given),
+    each strategy retimed to the query (:func:`retime_rows`), and the nearest one also as it
+    is, right after its retimed self (so a training query's own strategy is among its
+    candidates); without them, the assignments as they are. Each candidate once.
+    ``hashes``: the rows' :func:`_first_of_each` projections (precomputed)."""
     if not lib.n or k <= 0:
         return np.zeros((0, lib.assignment.shape[1]), int)
     me = np.r_[np.asarray(x0, float)[:d], np.asarray(xf, float)[:d]]
     dist = np.sum((lib.features - me) ** 2, axis=1)
     order = np.argsort(dist, kind="stable")
     _, first = np.unique(hashes[order], return_index=True)
-    return lib.assignment[order[np.sort(first)[:k]]].astype(int)
+    rows = order[np.sort(first)[:k]]
+    if lib.positions is None or not lib.positions.size:
+        return lib.assignment[rows].astype(int)
+    if table is None:
+        table = switch_table(lib.assignment, lib.positions)
+    out = retime_rows(table, rows, x0, xf, lib.assignment.shape[1])
+    out = np.insert(out, 1, lib.assignment[rows[0]], axis=0)
+    return _first_of_each(out)[:k]
 
 
 def merge(lib: np.ndarray, beam: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -304,14 +421,19 @@ class MapPolicy:
 
     @library.setter
     def library(self, lib: Library) -> None:
-        lib = Library(np.asarray(lib.features, np.float32), np.asarray(lib.assignment, np.int16))
+        lib = Library(np.asarray(lib.features, np.float32), np.asarray(lib.assignment, np.int16),
+                      None if lib.positions is None else np.asarray(lib.positions, np.float32))
         self._library = lib
         self._lib_hash = lib.assignment.astype(np.int64) @ _HASH[: lib.assignment.shape[1]]
+        self._lib_distinct = len(np.unique(self._lib_hash))
+        self._switches = None if lib.positions is None or not lib.n else \
+            switch_table(lib.assignment, lib.positions)
 
     def nearest(self, problem: Problem, k: int) -> np.ndarray:
         """The library's candidates for ``problem``: at most ``k`` distinct assignments of the
         nearest training queries, nearest first (:func:`nearest`)."""
-        return nearest(self.library, self._lib_hash, problem.x0, problem.xf, k, self.geo.d)
+        return nearest(self.library, self._lib_hash, problem.x0, problem.xf, k, self.geo.d,
+                       self._switches)
 
     # -- set-up ------------------------------------------------------------------------------
     @property
@@ -387,7 +509,8 @@ class MapPolicy:
         call's candidates each source gave; ``source``, where the returned plan's assignment
         came from (``library``, ``beam``, ``slack``: the second call's moves, or
         ``batched-lns``: the refinement); ``beam_skipped`` when the time limit admitted the
-        smallest batch but not the beam search before it."""
+        smallest batch but not the beam search before it, or a larger batch without it that
+        the library fills."""
         from jaxlns.lns.common import Clock
 
         clock = clock or Clock(time_limit)
@@ -396,11 +519,16 @@ class MapPolicy:
         solver = self.solver
         beam_s = self.seconds["beam"]
         host, host_lib = self.seconds["host"], self.seconds["host_library"]
-        # decided up front: a limit that admits a batch of the library's strategies, but not
-        # the beam search and its candidates before it, is answered from the library alone
-        fits = solver.fit(clock.left() - finish - host_lib) is not None
+        # decided up front: the beam search runs only where it costs the batch nothing the
+        # library could fill; a limit that admits a batch of the library's strategies but not
+        # the beam and its candidates before it, or a larger batch without the beam than with
+        # it that the library's distinct strategies fill past the smaller one, is answered
+        # from the library alone
+        k_lib = solver.fit(clock.left() - finish - host_lib)
+        fits = k_lib is not None
+        k_beam = None if beam_s is None else solver.fit(clock.left() - beam_s - finish - host)
         skip = (self.library.n > 0 and beam_s is not None and fits
-                and solver.fit(clock.left() - beam_s - finish - host) is None)
+                and (k_beam is None or (k_beam < k_lib and self._lib_distinct > k_beam)))
         # no batch in time and no refinement after it: the beam would only cost time
         idle = not fits and not (refine and clock.left() >= REFINE_AFTER_S)
         b = None if skip or idle else self.propose(problem, width)
@@ -531,24 +659,30 @@ def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict,
         blob["library"] = {"features": np.asarray(library.features, np.float32),
                            "assignment": np.asarray(library.assignment, np.int16),
                            "n": library.n}
+        if library.positions is not None:
+            blob["library"]["positions"] = np.asarray(library.positions, np.float32)
     atomic_write_bytes(path, serialization.msgpack_serialize(blob))
 
 
 def _read_library(src: str, raw, d: int, K: int, n_regions: int) -> Library:
     """The checkpoint's library entry (``raw``: None for a file without one: empty), checked
-    against the map: ``(n, 2d)`` finite features, ``(n, K)`` assignments of its regions."""
+    against the map: ``(n, 2d)`` finite features, ``(n, K)`` assignments of its regions,
+    ``(n, P, d)`` finite positions where the file has them."""
     if raw is None:
         return Library.empty(d, K)
     try:
         n = int(raw["n"])
         f = np.asarray(raw["features"], np.float32).reshape(n, 2 * d)
         a = np.asarray(raw["assignment"]).reshape(n, K)
+        x = raw.get("positions")
+        x = None if x is None else np.asarray(x, np.float32).reshape(n, -1, d)
     except Exception:
         raise PolicyError(src, "library", "strategy library malformed") from None
-    if not np.all(np.isfinite(f)) or (n and (a.min() < 0 or a.max() >= n_regions)):
+    if not np.all(np.isfinite(f)) or (n and (a.min() < 0 or a.max() >= n_regions)) or \
+            (x is not None and not np.all(np.isfinite(x))):
         raise PolicyError(src, "library", "strategy library does not fit the map "
-                          "(features not finite or regions out of range)")
-    return Library(f, a.astype(np.int16))
+                          "(features or positions not finite, or regions out of range)")
+    return Library(f, a.astype(np.int16), x)
 
 
 def is_map_checkpoint(raw: bytes) -> bool:
