@@ -422,8 +422,9 @@ def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained
     pol = load_map_checkpoint(f)
     assert pol.library.positions is None and pol.library.n == int(lib["n"])
     got = pol.nearest(pol.problem, 4)
+    own = np.asarray(lib["assignment"])
     assert {a.astype(np.int16).tobytes() for a in got} <= \
-        {a.astype(np.int16).tobytes() for a in np.asarray(lib["assignment"])}
+        {a.astype(np.int16).tobytes() for a in np.concatenate([own, own[:, ::-1]])}
     for broken in (dict(lib, assignment=np.full_like(lib["assignment"], 9)),
                    dict(lib, positions=np.full_like(lib["positions"], np.nan))):
         f.write_bytes(serialization.msgpack_serialize(dict(blob, library=broken)))
@@ -568,9 +569,9 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
 
 
 def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monkeypatch):
-    """Measured times that admit a batch of 64 without the beam and 16 with it: a library of
-    20 distinct strategies fills more than 16, so the beam is skipped and the batch is 64; a
-    library of 5 does not, so the beam runs."""
+    """Measured times that admit a batch of 64 without the beam and 8 with it: a library of
+    20 distinct strategies (40 with their reverses) fills more than 8, so the beam is skipped
+    and the batch is 64; a library of 3 (6) does not, so the beam runs."""
     from jaxlns.rl.map_policy import Library
 
     pol = policy
@@ -589,15 +590,15 @@ def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monk
         raise AssertionError("the beam search ran")
 
     monkeypatch.setattr(pol.solver, "solve", counted)
-    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 16: 0.003, 64: 0.02})
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 0.02})
     for key, v in (("finish", 0.001), ("host", 0.001), ("host_library", 0.001), ("beam", 0.04)):
         monkeypatch.setitem(pol.seconds, key, v)
     monkeypatch.setattr(pol, "propose", no_beam)
     monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
     plan = pol.plan(q, 0.05, refine=False)
     assert plan.stats["beam_skipped"] and plan.stats["batch"] == 64 and calls[0] == 64
-    assert plan.stats["candidates_library"] == 20
-    monkeypatch.setattr(pol, "library", Library(f[:5], np.array(rows[:5], np.int16)))
+    assert plan.stats["candidates_library"] == 40  # each strategy and its reverse
+    monkeypatch.setattr(pol, "library", Library(f[:3], np.array(rows[:3], np.int16)))
     with pytest.raises(AssertionError, match="beam search ran"):
         pol.plan(q, 0.05, refine=False)
 
@@ -608,7 +609,7 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     pol = policy
     q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
     monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
-    assert len(pol.nearest(q, 8)) == 5
+    assert len(pol.nearest(q, 8)) == 6  # the jump both ways, each single box once
     plan = pol.plan(q, 0.1, refine=False)
     assert plan.stats["candidates_library"] >= 1
     if plan.status == "feasible":
@@ -619,6 +620,46 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     monkeypatch.setitem(pol.seconds, "beam", 0.5)
     plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
     assert plan.stats["beam_skipped"] and plan.status == "no_solution" and plan.x is None
+
+
+def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
+    """The beam skipped for a batch of 64 that 20 distinct library strategies fill, none of
+    them valid for the query (a jump between boxes that do not overlap, or a start outside
+    the first box): the beam search runs after the first call and its candidates go in a
+    second; whatever is returned passes the check."""
+    from jaxlns.rl.map_policy import Library
+
+    pol = policy
+    K = pol.rcfg.K
+    q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
+    rows = [np.r_[np.full(s, a), np.full(K - s, b)] for a, b in ((0, 2), (1, 3))
+            for s in range(1, 11)]
+    f = np.repeat(np.r_[q.x0[:2], q.xf[:2]][None], len(rows), 0).astype(np.float32)
+    calls, beams = [], []
+    real, real_propose = pol.solver.solve, pol.propose
+
+    def counted(x0, xf, regions, record=True):
+        calls.append(len(regions))
+        return real(x0, xf, regions, record=False)
+
+    def propose(*a, **kw):
+        beams.append(len(calls))
+        return real_propose(*a, **kw)
+
+    monkeypatch.setattr(pol.solver, "solve", counted)
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 0.5})
+    for key, v in (("finish", 0.001), ("host", 0.001), ("host_library", 0.001), ("beam", 0.9)):
+        monkeypatch.setitem(pol.seconds, key, v)
+    monkeypatch.setattr(pol, "propose", propose)
+    monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
+    plan = pol.plan(q, 1.0, refine=False)
+    st = plan.stats
+    assert st["beam_skipped"] and calls[0] == 64 and beams == [1], (st, calls, beams)
+    assert st["rescue_batch"] == 8 and calls[1:] and calls[1] == 8
+    if plan.status == "feasible":
+        assert st["source"] in ("beam", "slack") and jaxlns.check_plan(q, plan).valid
+    else:
+        assert plan.x is None
 
 
 def test_fast_path_honours_a_20ms_limit_warm(policy):

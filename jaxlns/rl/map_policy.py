@@ -3,20 +3,21 @@
 :meth:`MapPolicy.plan` answers a query of its map: the policy's best routes by a beam search
 over the route MDP's factored actions (:func:`beam`: the likeliest region at each step, each
 region's likeliest switch time and its two runners-up), then around each route small moves of
-its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the trajectory
-crosses the overlap of two regions, so a switch time near the label's is often exact); beside
-them the **strategy library**'s candidates (:class:`Library`: the whole assignments of the
-training queries nearest to the query by start/goal distance, their switch times moved to the
-query by :func:`retime_rows`), the two kinds interleaved
-(:func:`merge`), as many as the time left allows (the batch size fitted to it,
-:meth:`jaxlns.rl.map.MapSolver.fit`), all solved by ONE batched QP call. When the time limit
-admits the smallest batch but not the beam search before it, or a larger batch without the
-beam than with it that the library's strategies fill, the beam is skipped and the library
-alone answers; with time for a second call, the switch times the best
-trajectory already allows (batched-lns's never-uphill slack moves); with more time still,
-batched-lns continues from the best proposals. A plan is returned only when the batched
-solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it again); with none in time the
-answer is ``no_solution``.
+its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the trajectory crosses
+the overlap of two regions, so a switch time near the label's is often exact); beside them the
+**strategy library**'s candidates (:class:`Library`: the whole assignments of the training
+queries nearest to the query by start/goal distance, each label also reversed in time
+(:func:`both_ways`), their switch times moved to the query by :func:`retime_rows`), the two
+kinds interleaved (:func:`merge`), as many as the time left
+allows (the batch size fitted to it, :meth:`jaxlns.rl.map.MapSolver.fit`), all solved by ONE
+batched QP call. When the time limit admits the smallest batch but not the beam search before
+it, or a larger batch without the beam than with it that the library's strategies fill, the
+beam is skipped and the library alone answers (and when none of its strategies is valid, the
+beam's candidates follow in a second call, if one fits after the beam search); with time for a
+second call, the switch times the best trajectory already allows (batched-lns's never-uphill
+slack moves); with more time still, batched-lns continues from the best proposals. A plan is
+returned only when the batched solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it
+again); with none in time the answer is ``no_solution``.
 
 Checkpoints: one msgpack file, ``jaxlns.map-policy/1`` (:func:`save_map_checkpoint`), holding
 the parameters, observation statistics, the strategy library (absent from older files: an
@@ -219,6 +220,22 @@ class Library(NamedTuple):
         return int(self.assignment.shape[0])
 
 
+def both_ways(lib: Library, d: int) -> Library:
+    """The library with each label also reversed in time: the query from its goal to its
+    start, the assignment read backwards (segment or waypoint ``t`` becomes ``K-1-t``), the
+    trajectory's positions backwards. Training queries are drawn with start and goal alike,
+    so the reverse of a label is as likely a query as the label; its strategy is a candidate
+    like any other (the batched QP solves it for the query's own dynamics and checks it).
+    Twice the strategies for no labelling time."""
+    if not lib.n:
+        return lib
+    f = np.concatenate([lib.features, np.c_[lib.features[:, d:], lib.features[:, :d]]])
+    a = np.concatenate([lib.assignment, lib.assignment[:, ::-1]])
+    x = None if lib.positions is None else \
+        np.concatenate([lib.positions, lib.positions[:, ::-1]])
+    return Library(f, a, x)
+
+
 class Switches(NamedTuple):
     """The library's strategies as routes and switch points, padded (host arrays; ``S`` the
     most switches of any strategy, at least 1), for :func:`retime_rows`.
@@ -371,6 +388,13 @@ def merge(lib: np.ndarray, beam: np.ndarray, k: int) -> tuple[np.ndarray, np.nda
     return np.array(rows), np.array(src)
 
 
+def _unseen(rows: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """The rows of ``rows`` that are not rows of ``seen``, in order."""
+    keys = {np.asarray(a, np.int16).tobytes() for a in seen}
+    keep = [i for i, a in enumerate(rows) if np.asarray(a, np.int16).tobytes() not in keys]
+    return rows[keep]
+
+
 def candidates(b: Beam, k: int, K: int) -> np.ndarray:
     """``(m, K)`` assignments, m <= k, to solve: each route's switch moves
     (:func:`switch_moves`), the routes interleaved by likelihood (a route's ``i``-th move
@@ -424,15 +448,18 @@ class MapPolicy:
         lib = Library(np.asarray(lib.features, np.float32), np.asarray(lib.assignment, np.int16),
                       None if lib.positions is None else np.asarray(lib.positions, np.float32))
         self._library = lib
-        self._lib_hash = lib.assignment.astype(np.int64) @ _HASH[: lib.assignment.shape[1]]
+        self._search = both_ways(lib, self.geo.d)
+        a = self._search.assignment
+        self._lib_hash = a.astype(np.int64) @ _HASH[: a.shape[1]]
         self._lib_distinct = len(np.unique(self._lib_hash))
         self._switches = None if lib.positions is None or not lib.n else \
-            switch_table(lib.assignment, lib.positions)
+            switch_table(a, self._search.positions)
 
     def nearest(self, problem: Problem, k: int) -> np.ndarray:
         """The library's candidates for ``problem``: at most ``k`` distinct assignments of the
-        nearest training queries, nearest first (:func:`nearest`)."""
-        return nearest(self.library, self._lib_hash, problem.x0, problem.xf, k, self.geo.d,
+        nearest training queries, each label also as its reverse (:func:`both_ways`),
+        nearest first, retimed to the query (:func:`nearest`)."""
+        return nearest(self._search, self._lib_hash, problem.x0, problem.xf, k, self.geo.d,
                        self._switches)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -510,7 +537,8 @@ class MapPolicy:
         came from (``library``, ``beam``, ``slack``: the second call's moves, or
         ``batched-lns``: the refinement); ``beam_skipped`` when the time limit admitted the
         smallest batch but not the beam search before it, or a larger batch without it that
-        the library fills."""
+        the library fills; ``rescue_batch``, the batch of the beam's candidates solved after
+        a first batch of library strategies none of which was valid."""
         from jaxlns.lns.common import Clock
 
         clock = clock or Clock(time_limit)
@@ -558,6 +586,18 @@ class MapPolicy:
         best = self._solve(problem, cands, k)
         source = None if best is None else SOURCES[int(src[best[4]])]
         stats["first_batch_s"] = clock.elapsed()
+        # none of the library's strategies valid and the beam skipped for a larger batch:
+        # the beam's routes in a second call, if one fits after the beam search
+        k3 = None if best is not None or b is not None or beam_s is None else \
+            solver.fit(clock.left() - beam_s - finish - host)
+        if k3 is not None:
+            b = self.propose(problem, width)
+            more = _unseen(candidates(b, k3 + len(cands), self.rcfg.K), cands)[:k3]
+            stats["rescue_batch"] = k3
+            if len(more):
+                best = self._solve(problem, more, k3)
+                source = None if best is None else "beam"
+                cands = np.concatenate([cands, more])
         stats["history"] = [(clock.elapsed(), best[0])] if best is not None else []
         # a second call: the switch times the best trajectory already allows
         k2 = solver.fit(clock.left() - finish - 0.001)
