@@ -244,6 +244,8 @@ def figures(results: list[dict], tag: str = "") -> None:
             r = np.array([v for v in res["methods"][m]["ratios"] if v is not None])
             ax.hist(np.clip(r, 0.95, 1.3), bins=np.linspace(0.95, 1.3, 36), histtype="step",
                     label=m)
+        for tol in (1.01, 1.05):  # the targets' tolerances
+            ax.axvline(tol, color="0.6", ls=":", lw=1)
         ax.set_title(f"{res['map']} at {res['policy_limit_s'] * 1e3:.0f} ms")
         ax.set_xlabel("objective / batched-lns converged (clipped to 1.3)")
     axes[0][0].legend(fontsize=7)
