@@ -536,11 +536,10 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
             assert plan.x is None
 
 
-def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch):
-    """A limit that admits the smallest batch but not the beam search before it (measured
-    times) skips the beam: the answer comes from the library, in one call of 8, checked."""
-    pol = policy
-    lab = trained[0][0]
+def _timed(pol, monkeypatch, solver_seconds: dict, **seconds) -> list:
+    """The policy's solver counting its calls and not folding their times into its estimates,
+    its batch sizes' measured times replaced by ``solver_seconds`` and the fast path's by
+    ``seconds``: the list of the calls' batch sizes, in order."""
     calls = []
     real = pol.solver.solve
 
@@ -548,14 +547,24 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
         calls.append(len(regions))
         return real(x0, xf, regions, record=False)
 
-    def no_beam(*a, **kw):
-        raise AssertionError("the beam search ran")
-
     monkeypatch.setattr(pol.solver, "solve", counted)
-    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
-    monkeypatch.setitem(pol.seconds, "finish", 0.001)
-    monkeypatch.setitem(pol.seconds, "beam", 0.5)
-    monkeypatch.setattr(pol, "propose", no_beam)
+    monkeypatch.setattr(pol.solver, "seconds", solver_seconds)
+    for key, v in seconds.items():
+        monkeypatch.setitem(pol.seconds, key, v)
+    return calls
+
+
+def _no_beam(*a, **kw):
+    raise AssertionError("the beam search ran")
+
+
+def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch):
+    """A limit that admits the smallest batch but not the beam search before it (measured
+    times) skips the beam: the answer comes from the library, in one call of 8, checked."""
+    pol = policy
+    lab = trained[0][0]
+    calls = _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.5)
+    monkeypatch.setattr(pol, "propose", _no_beam)
     plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
     st = plan.stats
     assert st["beam_skipped"] and st["candidates_beam"] == 0 and calls[0] == 8, (st, calls)
@@ -579,21 +588,9 @@ def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monk
     q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
     rows = [np.r_[np.zeros(s, int), np.full(K - s, r)] for r in (1, 2) for s in range(1, 11)]
     f = np.repeat(np.r_[q.x0[:2], q.xf[:2]][None], len(rows), 0).astype(np.float32)
-    calls = []
-    real = pol.solver.solve
-
-    def counted(x0, xf, regions, record=True):
-        calls.append(len(regions))
-        return real(x0, xf, regions, record=False)
-
-    def no_beam(*a, **kw):
-        raise AssertionError("the beam search ran")
-
-    monkeypatch.setattr(pol.solver, "solve", counted)
-    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 0.02})
-    for key, v in (("finish", 0.001), ("host", 0.001), ("host_library", 0.001), ("beam", 0.04)):
-        monkeypatch.setitem(pol.seconds, key, v)
-    monkeypatch.setattr(pol, "propose", no_beam)
+    calls = _timed(pol, monkeypatch, {8: 0.002, 64: 0.02}, finish=0.001, host=0.001,
+                   host_library=0.001, beam=0.04)
+    monkeypatch.setattr(pol, "propose", _no_beam)
     monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
     plan = pol.plan(q, 0.05, refine=False)
     assert plan.stats["beam_skipped"] and plan.stats["batch"] == 64 and calls[0] == 64
@@ -635,21 +632,14 @@ def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
     rows = [np.r_[np.full(s, a), np.full(K - s, b)] for a, b in ((0, 2), (1, 3))
             for s in range(1, 11)]
     f = np.repeat(np.r_[q.x0[:2], q.xf[:2]][None], len(rows), 0).astype(np.float32)
-    calls, beams = [], []
-    real, real_propose = pol.solver.solve, pol.propose
-
-    def counted(x0, xf, regions, record=True):
-        calls.append(len(regions))
-        return real(x0, xf, regions, record=False)
+    beams, real_propose = [], pol.propose
+    calls = _timed(pol, monkeypatch, {8: 0.002, 64: 0.5}, finish=0.001, host=0.001,
+                   host_library=0.001, beam=0.9)
 
     def propose(*a, **kw):
         beams.append(len(calls))
         return real_propose(*a, **kw)
 
-    monkeypatch.setattr(pol.solver, "solve", counted)
-    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 0.5})
-    for key, v in (("finish", 0.001), ("host", 0.001), ("host_library", 0.001), ("beam", 0.9)):
-        monkeypatch.setitem(pol.seconds, key, v)
     monkeypatch.setattr(pol, "propose", propose)
     monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
     plan = pol.plan(q, 1.0, refine=False)
