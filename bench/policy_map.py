@@ -252,6 +252,18 @@ def figures(results: list[dict], tag: str = "") -> None:
     save_figure(fig, OUT / f"policy_map_ratios{tag}.png")
 
 
+def record(name: str, args, t0: float, results: list) -> dict:
+    """The results file's document: the benchmark, when, on what machine, its arguments and
+    wall time (since ``t0``), and the per-map ``results``."""
+    return {"benchmark": name, "date": datetime.datetime.now(datetime.timezone.utc)
+            .strftime("%Y-%m-%d %H:%M UTC"),
+            "machine": f"{platform.machine()} {os.cpu_count()} CPUs "
+                       f"({platform.processor() or '?'}); load average at the end "
+                       f"{os.getloadavg()[0]:.1f}",
+            "jax": __import__("jax").__version__, "args": vars(args),
+            "wall_s": round(time.perf_counter() - t0, 1), "maps": results}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="+",
@@ -276,12 +288,7 @@ def main() -> None:
     ckdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = [run_map(s, args, ckdir) for s in args.maps]
-    doc = {"benchmark": "policy_map", "date": datetime.datetime.now(datetime.timezone.utc)
-           .strftime("%Y-%m-%d %H:%M UTC"),
-           "machine": f"{platform.machine()} {os.cpu_count()} CPUs ({platform.processor() or '?'}"
-                      f"); load average at the end {os.getloadavg()[0]:.1f}",
-           "jax": __import__("jax").__version__, "args": vars(args),
-           "wall_s": round(time.perf_counter() - t0, 1), "maps": results}
+    doc = record("policy_map", args, t0, results)
     (OUT / f"policy_map{tag}.json").write_text(json.dumps(doc, indent=1) + "\n")
     figures(results, tag)
     print(f"wrote {OUT / f'policy_map{tag}.json'} in {doc['wall_s']:.0f} s")
