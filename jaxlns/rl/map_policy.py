@@ -388,13 +388,6 @@ def merge(lib: np.ndarray, beam: np.ndarray, k: int) -> tuple[np.ndarray, np.nda
     return np.array(rows), np.array(src)
 
 
-def _unseen(rows: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """The rows of ``rows`` that are not rows of ``seen``, in order."""
-    keys = {np.asarray(a, np.int16).tobytes() for a in seen}
-    keep = [i for i, a in enumerate(rows) if np.asarray(a, np.int16).tobytes() not in keys]
-    return rows[keep]
-
-
 def candidates(b: Beam, k: int, K: int) -> np.ndarray:
     """``(m, K)`` assignments, m <= k, to solve: each route's switch moves
     (:func:`switch_moves`), the routes interleaved by likelihood (a route's ``i``-th move
@@ -592,7 +585,9 @@ class MapPolicy:
             solver.fit(clock.left() - beam_s - finish - host)
         if k3 is not None:
             b = self.propose(problem, width)
-            more = _unseen(candidates(b, k3 + len(cands), self.rcfg.K), cands)[:k3]
+            # the first call's candidates are distinct: what follows them is new
+            more = _first_of_each(np.concatenate(
+                [cands, candidates(b, k3 + len(cands), self.rcfg.K)]))[len(cands):][:k3]
             stats["rescue_batch"] = k3
             if len(more):
                 best = self._solve(problem, more, k3)
