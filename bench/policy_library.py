@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from policy_map import label, map_of, record  # bench/ is on sys.path when run as a script
+from policy_map import map_of, record  # bench/ is on sys.path when run as a script
 
 import jaxlns
 from jaxlns.lns.compilation import wait_compiled
@@ -47,6 +47,7 @@ from jaxlns.rl.map_policy import (
     retime_rows,
     switch_table,
 )
+from jaxlns.rl.map_train import label_map
 
 OUT = Path(__file__).parent / "results"
 BATCHES = (8, 16, 32, 64)
@@ -117,7 +118,7 @@ def run_map(spec: str, args) -> dict:
     print(f"== {spec}: {p.n_regions} regions, T={p.T}", flush=True)
     wait_compiled(p, 64)
     jaxlns.solve(p, "batched-lns", time_limit=2, certify=False)
-    labels, label_s = label(p, args.label_s, args.label_time)
+    labels, label_s = label_map(p, args.label_s, label_time=args.label_time)
     print(f"  {len(labels)} labels in {label_s:.0f} s", flush=True)
     solver = MapSolver(p)
     solver.compile()
@@ -168,7 +169,8 @@ def main() -> None:
     ap.add_argument("--maps", nargs="+", default=["average-T50", "narrow-T50", "hard-T100"])
     ap.add_argument("--test", type=int, default=30)
     ap.add_argument("--label-s", type=float, default=150.0)
-    ap.add_argument("--label-time", type=float, default=2.0)
+    ap.add_argument("--label-time", type=float, default=None,
+                    help="batched-lns seconds per label (default: jaxlns train --map's)")
     ap.add_argument("--ref-limit", type=float, default=3.0)
     args = ap.parse_args()
     t0 = time.perf_counter()

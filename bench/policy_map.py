@@ -1,11 +1,11 @@
 """One map, many queries: do map policies answer new start/goal queries sooner than batched-lns?
 
-For each map: rest-to-rest training queries (seeds from ``QUERY_SEED0``) labelled by warm
-batched-lns (certification off) for ``--label-s`` seconds; on those labels an imitation policy
-(``--imitation-s``) and PPO fine-tuned from it (``--ppo-s``); the labels also form the
-strategy library of the k-nearest-neighbour baseline (no learning: a query is answered with the
-assignments of the training queries nearest to it by start/goal distance, all solved in one
-batched call, the best valid kept). Then unseen queries (seed 0), everything warm:
+For each map: rest-to-rest training queries labelled by warm batched-lns (certification off)
+for ``--label-s`` seconds, as ``jaxlns train --map`` labels them (``label_map``); on those
+labels an imitation policy (``--imitation-s``) and PPO fine-tuned from it (``--ppo-s``); the
+labels also form the strategy library of the k-nearest-neighbour baseline (no learning: a query
+is answered with the assignments of the training queries nearest to it by start/goal distance,
+all solved in one batched call, the best valid kept). Then unseen queries (seed 0), everything warm:
 
 * ``reference``: batched-lns (``certify=False``, ``--ref-limit`` s) converged objective and
   the time its incumbent first reached it; the policy limit is ``max(10 ms, median / 10)``;
@@ -45,7 +45,7 @@ from jaxlns.lns.compilation import wait_compiled
 from jaxlns.problem import box, make_problem
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.map import dim, sample_queries
-from jaxlns.rl.map_train import QUERY_SEED0, label_queries, train_map
+from jaxlns.rl.map_train import label_map, train_map
 from jaxlns.rl.networks import NetConfig
 
 OUT = Path(__file__).parent / "results"
@@ -65,17 +65,6 @@ def map_of(spec: str) -> jaxlns.Problem:
     if name == "narrow":
         return narrow(int(t))
     return jaxlns.generate(name, seed=0, T=int(t))
-
-
-def label(p, seconds: float, label_time: float) -> tuple[list, float]:
-    """Label training queries for ``seconds`` (batched-lns warm, in chunks of 8)."""
-    t0 = time.perf_counter()
-    pool = sample_queries(p, 1000, seed=QUERY_SEED0)  # more than the time labels
-    labels, i = [], 0
-    while i < len(pool) and time.perf_counter() - t0 < seconds:
-        labels += [g for g in label_queries(pool[i : i + 8], label_time) if g is not None]
-        i += 8
-    return labels, time.perf_counter() - t0
 
 
 def library(pol, labels, q, limit: float, finish: float = 0.002, retimed: bool = False):
@@ -128,7 +117,7 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
     print(f"== {spec}: {p.n_regions} regions, T={p.T}", flush=True)
     wait_compiled(p, 64)
     jaxlns.solve(p, "batched-lns", time_limit=2, certify=False)
-    labels, label_s = label(p, args.label_s, args.label_time)
+    labels, label_s = label_map(p, args.label_s, label_time=args.label_time)
     print(f"  {len(labels)} labels in {label_s:.0f} s", flush=True)
     net = NetConfig(hidden=args.hidden, layers=2)
     res_im = train_map(p, TrainConfig(algo="imitation", lr=3e-3, net=net),
@@ -270,7 +259,8 @@ def main() -> None:
                     default=["average-T50", "hard-T50", "hard-T100", "narrow-T50"])
     ap.add_argument("--test", type=int, default=100)
     ap.add_argument("--label-s", type=float, default=240.0)
-    ap.add_argument("--label-time", type=float, default=2.0)
+    ap.add_argument("--label-time", type=float, default=None,
+                    help="batched-lns seconds per label (default: jaxlns train --map's)")
     ap.add_argument("--imitation-s", type=float, default=120.0)
     ap.add_argument("--ppo-s", type=float, default=150.0)
     ap.add_argument("--ref-limit", type=float, default=3.0)

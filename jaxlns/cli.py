@@ -706,9 +706,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--map: at most this many training queries (rest-to-rest start/goal "
                    "pairs drawn uniformly over the regions) are labelled by batched-lns, for "
                    "at most half the time limit (default 4000)")
-    t.add_argument("--label-time", type=_positive_float("--label-time"), default=3.0,
-                   help="--map: batched-lns seconds per training query at most (default 3; it "
-                   "stops when its search converges)")
+    t.add_argument("--label-time", type=_positive_float("--label-time"), default=None,
+                   help="--map: batched-lns seconds per training query at most (default: the "
+                   "first 8 queries at 2 s, the rest at 4 times their median time to their "
+                   "final objective, at least 0.25 s)")
     t.add_argument("--episodes", type=_int("--episodes", 1), default=None,
                    help="episodes per problem (query) and iteration (default 32; 8 with --map)")
     t.add_argument("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "

@@ -183,6 +183,36 @@ def test_labels_are_expressed_exactly(world, trained):
         np.testing.assert_array_equal(np.asarray(R.to_assignment(rcfg, s)), lab.regions)
 
 
+
+def test_label_time_adapts_to_the_first_labels(world, trained, monkeypatch):
+    """Without ``label_time`` the first chunk is labelled at the probe limit and the rest at
+    LABEL_FACTOR times its labels' median time to their final objective, clipped to
+    LABEL_TIME_MIN..probe; a given ``label_time`` is used for every chunk."""
+    from jaxlns.rl import map_train as MT
+
+    p, _ = world
+    lab = trained[0][0]
+    limits = []
+
+    def fake(queries, limit, *a):
+        limits.append(limit)
+        return [MT.Label(q, 1.0, lab.regions, lab.x, 0.1 * (i + 1)) for i, q in
+                enumerate(queries)]
+
+    monkeypatch.setattr(MT, "label_queries", fake)
+    labels, _ = MT.label_map(p, 60.0, queries=24)
+    # the first chunk's times: 0.1 .. 0.8, median 0.45
+    assert len(labels) == 24 and limits[0] == MT.LABEL_PROBE_S
+    assert limits[1:] == [pytest.approx(MT.LABEL_FACTOR * 0.45)] * 2
+    limits.clear()
+    MT.label_map(p, 60.0, queries=16, label_time=0.3)
+    assert limits == [0.3, 0.3]
+    short = [MT.Label(lab.query, 1.0, lab.regions, lab.x, 1e-3)] * 3
+    assert MT.adaptive_label_time(short) == MT.LABEL_TIME_MIN
+    slow = [MT.Label(lab.query, 1.0, lab.regions, lab.x, 9.0)]
+    assert MT.adaptive_label_time(slow) == MT.LABEL_PROBE_S
+    assert MT.adaptive_label_time([]) == MT.LABEL_PROBE_S
+
 @pytest.mark.numeric
 def test_boundary_swap_equals_prepare(world):
     """The map's solver data with a query's boundary states equals prepare() of the query, and

@@ -4,7 +4,9 @@ REINFORCE, PPO or TRPO on the route MDP (:mod:`jaxlns.rl.route`).
 1. **Queries and labels.** Rest-to-rest queries of the map (:func:`jaxlns.rl.map.
    sample_queries`, seeded), each labelled by batched-lns (certification off, its shape
    compiled first) until ``label_share`` of the time limit is spent or ``queries`` are done
-   (:func:`label_queries`, through :func:`jaxlns.batch.run_many`: ``workers`` processes).
+   (:func:`label_map`: :func:`label_queries` through :func:`jaxlns.batch.run_many`,
+   ``workers`` processes; each at ``label_time`` seconds at most, by default a multiple of
+   the first labels' time to their final objective).
 2. **Imitation** of the labels (teacher forcing, :mod:`jaxlns.rl.imitation`): minibatches of
    queries, a chunk of steps per compiled call.
 3. With ``algo`` reinforce, ppo or trpo: that learner on the route MDP from the imitation
@@ -76,6 +78,57 @@ def label_queries(queries: list[Problem], time_limit: float = 3.0, seed: int = 0
         out.append(Label(q, float(pl.objective), np.asarray(pl.regions, int),
                          np.asarray(pl.x, float), float(t)))
     return out
+
+
+#: without a given label time, the map's first chunk of training queries is labelled at this
+#: limit and the rest at :data:`LABEL_FACTOR` times the median time those labels took to
+#: reach their final objective, at least :data:`LABEL_TIME_MIN` (:func:`label_map`)
+LABEL_PROBE_S = 2.0
+LABEL_FACTOR = 4.0
+LABEL_TIME_MIN = 0.25
+
+
+def adaptive_label_time(labels: list[Label], cap: float = LABEL_PROBE_S) -> float:
+    """The label time for the rest of a map's queries after ``labels``: :data:`LABEL_FACTOR`
+    times their median time to the final objective, within ``LABEL_TIME_MIN..cap``."""
+    t = [lab.time_to_final for lab in labels]
+    if not t:
+        return cap
+    return float(np.clip(LABEL_FACTOR * np.median(t), min(LABEL_TIME_MIN, cap), cap))
+
+
+def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
+              label_time: float | None = None, seed: int = 0, workers: int = 1, ray=None,
+              say: Callable[[str], None] | None = None) -> tuple[list[Label], float]:
+    """Label ``problem``'s map for ``seconds`` (its first chunk of queries always): at most
+    ``queries`` training queries (seeds ``QUERY_SEED0 + seed``) by :func:`label_queries`, in
+    chunks of ``max(8, 4 workers)``. ``label_time``: batched-lns's limit per query; None
+    (default): the first chunk at :data:`LABEL_PROBE_S`, the rest at
+    :func:`adaptive_label_time` of the labels so far (batched-lns reaches its final
+    objective long before its search has converged: on hard-T50 a median 0.14 s of 0.8, and
+    at 0.5 s a query it labels within 1% of the 2 s label; docs/policies.md). Returns the
+    labels and the seconds spent."""
+    from jaxlns.lns.compilation import wait_compiled
+
+    t0 = time.perf_counter()
+    say = say or (lambda s: None)
+    if workers <= 1 and not ray:  # labels here: warm, the search's shape compiled first
+        wait_compiled(problem, 64)
+    pool = sample_queries(problem, queries, seed=QUERY_SEED0 + seed)
+    labels: list[Label] = []
+    i, step = 0, max(8, 4 * workers)
+    limit = LABEL_PROBE_S if label_time is None else label_time
+    # the first chunk always (a limit shorter than the set-up is overrun, as a compiled
+    # chunk of training is)
+    while i < len(pool) and (i == 0 or time.perf_counter() - t0 < seconds):
+        got = label_queries(pool[i : i + step], limit, seed, workers, ray)
+        labels += [g for g in got if g is not None]
+        if i == 0 and label_time is None:
+            limit = adaptive_label_time(labels)
+        i += step
+        say(f"labelled {len(labels)} queries in {time.perf_counter() - t0:.0f} s "
+            f"(at most {limit:.2g} s each)")
+    return labels, time.perf_counter() - t0
 
 
 class Data(NamedTuple):
@@ -210,7 +263,7 @@ def train_map(
     *,
     time_limit: float = 600.0,
     queries: int = 4000,
-    label_time: float = 3.0,
+    label_time: float | None = None,
     label_share: float = 0.5,
     imitation_share: float = 0.5,
     batch: int = 64,
@@ -232,8 +285,8 @@ def train_map(
     ``init``: ``{"params", "norm"}`` to start from (a previous result's). The checkpoint is
     written to ``out`` every ``checkpoint_every_s`` seconds and at the end; on Ctrl-C the
     last one stays and the KeyboardInterrupt is raised again, carrying the result so far as
-    its ``result`` attribute. ``workers`` / ``ray``: where the labels are solved
-    (:func:`label_queries`)."""
+    its ``result`` attribute. ``label_time``, ``workers`` / ``ray``: each label's limit and
+    where the labels are solved (:func:`label_map`)."""
     t0 = time.perf_counter()
     say = log or (lambda s: None)
     if cfg.algo not in _LEARNERS:
@@ -242,20 +295,9 @@ def train_map(
     solver = MapSolver(problem)
     label_s = 0.0
     if labels is None:
-        from jaxlns.lns.compilation import wait_compiled
-
-        if workers <= 1 and not ray:  # labels here: warm, the search's shape compiled first
-            wait_compiled(problem, 64)
-        pool = sample_queries(problem, queries, seed=QUERY_SEED0 + seed)
-        labels, i, step = [], 0, max(8, 4 * workers)
-        # the first chunk always (a limit shorter than the set-up is overrun, as a compiled
-        # chunk of training is)
-        while i < len(pool) and (i == 0 or time.perf_counter() - t0 < label_share * time_limit):
-            got = label_queries(pool[i : i + step], label_time, seed, workers, ray)
-            labels += [g for g in got if g is not None]
-            i += step
-            say(f"labelled {len(labels)} queries in {time.perf_counter() - t0:.0f} s")
-        label_s = time.perf_counter() - t0
+        labels, label_s = label_map(problem, label_share * time_limit, queries=queries,
+                                    label_time=label_time, seed=seed, workers=workers, ray=ray,
+                                    say=say)
     L = decisions(geo, labels)
     rcfg = R.make_config(geo, L, solver.st)
     sh = R.shared_of(geo, solver)
