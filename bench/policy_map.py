@@ -23,7 +23,7 @@ Writes ``bench/results/policy_map.json``, a figure of one map with 20 queries' p
 (``policy_map_paths.png``) and the histogram of the ratios (``policy_map_ratios.png``).
 
     python bench/policy_map.py [--maps average-T50 hard-T50 hard-T100 narrow-T50]
-                               [--test 100] [--label-s 240] [--imitation-s 120] [--ppo-s 150]
+                               [--test 100] [--label-s 350] [--imitation-s 90] [--ppo-s 120]
                                [--figures-only]
 """
 
@@ -258,11 +258,11 @@ def main() -> None:
     ap.add_argument("--maps", nargs="+",
                     default=["average-T50", "hard-T50", "hard-T100", "narrow-T50"])
     ap.add_argument("--test", type=int, default=100)
-    ap.add_argument("--label-s", type=float, default=240.0)
+    ap.add_argument("--label-s", type=float, default=350.0)
     ap.add_argument("--label-time", type=float, default=None,
                     help="batched-lns seconds per label (default: jaxlns train --map's)")
-    ap.add_argument("--imitation-s", type=float, default=120.0)
-    ap.add_argument("--ppo-s", type=float, default=150.0)
+    ap.add_argument("--imitation-s", type=float, default=90.0)
+    ap.add_argument("--ppo-s", type=float, default=120.0)
     ap.add_argument("--ref-limit", type=float, default=3.0)
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--tag", default="")

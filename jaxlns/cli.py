@@ -705,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--queries", type=_int("--queries", 1), default=4000,
                    help="--map: at most this many training queries (rest-to-rest start/goal "
                    "pairs drawn uniformly over the regions) are labelled by batched-lns, for "
-                   "at most half the time limit (default 4000)")
+                   "at most 60%% of the time limit (default 4000)")
     t.add_argument("--label-time", type=_positive_float("--label-time"), default=None,
                    help="--map: batched-lns seconds per training query at most (default: the "
                    "first 8 queries at 2 s, the rest at 4 times their median time to their "

@@ -553,7 +553,7 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
         assert st["candidates_library"] + st["candidates_beam"] == st["candidates"]
         assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
         assert plan.objective <= lab.objective * (1 + 1e-6)
-        assert st["source"] in ("library", "beam", "slack") and not st["beam_skipped"]
+        assert st["source"] in ("library", "beam", "slack", "moves") and not st["beam_skipped"]
     monkeypatch.setattr(MP, "candidates", lambda b, k, K: np.zeros((0, K), int))
     for q in [lab.query for lab in labels[:3]] + M.sample_queries(pol.problem, 3, seed=21):
         plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.1, certify=False,
@@ -561,7 +561,8 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
         st = plan.stats
         assert st["candidates_beam"] == 0 and st["candidates_library"] == st["candidates"] > 0
         if plan.status == "feasible":
-            assert st["source"] in ("library", "slack") and jaxlns.check_plan(q, plan).valid
+            assert st["source"] in ("library", "slack", "moves")
+            assert jaxlns.check_plan(q, plan).valid
         else:
             assert plan.x is None
 
@@ -598,7 +599,7 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
     plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
     st = plan.stats
     assert st["beam_skipped"] and st["candidates_beam"] == 0 and calls[0] == 8, (st, calls)
-    assert plan.status == "feasible" and st["source"] in ("library", "slack")
+    assert plan.status == "feasible" and st["source"] in ("library", "slack", "moves")
     assert jaxlns.check_plan(lab.query, plan).valid
     assert plan.objective <= lab.objective * (1 + 1e-6)  # its own label is the nearest
     # with time for the beam as well, it runs (and the library is merged with it)
@@ -640,7 +641,8 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     plan = pol.plan(q, 0.1, refine=False)
     assert plan.stats["candidates_library"] >= 1
     if plan.status == "feasible":
-        assert plan.stats["source"] in ("beam", "slack") and jaxlns.check_plan(q, plan).valid
+        assert plan.stats["source"] in ("beam", "slack", "moves")
+        assert jaxlns.check_plan(q, plan).valid
     else:
         assert plan.status == "no_solution" and plan.x is None
     monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
@@ -677,9 +679,47 @@ def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
     assert st["beam_skipped"] and calls[0] == 64 and beams == [1], (st, calls, beams)
     assert st["rescue_batch"] == 8 and calls[1:] and calls[1] == 8
     if plan.status == "feasible":
-        assert st["source"] in ("beam", "slack") and jaxlns.check_plan(q, plan).valid
+        assert st["source"] in ("beam", "slack", "moves") and jaxlns.check_plan(q, plan).valid
     else:
         assert plan.x is None
+
+
+def test_calls_around_the_best_reach_its_routes_best_switch_time(policy, monkeypatch):
+    """A library of one strategy, its switch 4 waypoints from the route's best (every switch
+    time solved by Clarabel): each call around the best holds new assignments of the same
+    route, the slack moves first and never uphill; with the beam's candidates removed and
+    time for several calls, the fast path reaches the route's best switch time."""
+    from jaxlns.qp.reference import solve_fixed
+    from jaxlns.rl import map_policy as MP
+
+    pol = policy
+    K = pol.rcfg.K
+    q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
+    rows = np.array([np.r_[np.zeros(s, int), np.ones(K - s, int)] for s in range(1, K)])
+    exact = np.array([solve_fixed(q, a).objective if solve_fixed(q, a).status == "optimal"
+                      else np.inf for a in rows])  # route 0 -> 1, switch at 1 .. K-1
+    best_s = int(np.argmin(exact)) + 1
+    start = best_s + 4 if best_s + 4 <= K - 1 and np.isfinite(exact[best_s + 3]) else \
+        best_s - 4
+    assert 1 <= start <= K - 1 and np.isfinite(exact[start - 1]), (exact, best_s)
+    first = pol._solve(q, rows[start - 1][None], 8)
+    tried = rows[start - 1][None]
+    more, n_slack = pol._moves(q, first, tried, 64)
+    assert len(more) and not any(np.array_equal(m, tried[0]) for m in more)
+    assert len(MP._first_of_each(more)) == len(more)
+    assert all(set(np.unique(m)) <= {0, 1} and np.all(np.diff(m) >= 0) for m in more)
+    if n_slack:
+        obj = pol.solver.solve(q.x0, q.xf, np.concatenate(
+            [more[:n_slack], np.repeat(more[:1], 8 - n_slack, 0)])[:8], record=False)[0]
+        assert np.all(obj[:n_slack] <= first[0] * (1 + 1e-6))
+    f = np.r_[q.x0[:2], q.xf[:2]][None].astype(np.float32)
+    monkeypatch.setattr(pol, "library", MP.Library(f, rows[start - 1][None].astype(np.int16)))
+    monkeypatch.setattr(MP, "candidates", lambda b, k, K: np.zeros((0, K), int))
+    plan = pol.plan(q, 0.5, refine=False)
+    st = plan.stats
+    assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
+    assert st["move_calls"] >= 1 and st["source"] in ("slack", "moves"), st
+    assert plan.objective <= exact.min() * (1 + 1e-6), (plan.objective, exact.min())
 
 
 def test_fast_path_honours_a_20ms_limit_warm(policy):

@@ -13,9 +13,11 @@ allows (the batch size fitted to it, :meth:`jaxlns.rl.map.MapSolver.fit`), all s
 batched QP call. When the time limit admits the smallest batch but not the beam search before
 it, or a larger batch without the beam than with it that the library's strategies fill, the
 beam is skipped and the library alone answers (and when none of its strategies is valid, the
-beam's candidates follow in a second call, if one fits after the beam search); with time for a
-second call, the switch times the best trajectory already allows (batched-lns's never-uphill
-slack moves); with more time still, batched-lns continues from the best proposals. A plan is
+beam's candidates follow in a second call, if one fits after the beam search); then, while a
+call fits, calls around the best so far: the switch times its trajectory already allows
+(batched-lns's never-uphill slack moves) and its switches moved by ±1, ±2, ...
+(:meth:`MapPolicy._moves`); with more time still, batched-lns continues from the best proposals
+after one such call. A plan is
 returned only when the batched solver's SPEC §1 check passed (and ``jaxlns.solve`` checks it
 again); with none in time the answer is ``no_solution``.
 
@@ -527,11 +529,13 @@ class MapPolicy:
 
         ``plan.stats``: ``candidates_library`` / ``candidates_beam``, how many of the first
         call's candidates each source gave; ``source``, where the returned plan's assignment
-        came from (``library``, ``beam``, ``slack``: the second call's moves, or
-        ``batched-lns``: the refinement); ``beam_skipped`` when the time limit admitted the
-        smallest batch but not the beam search before it, or a larger batch without it that
-        the library fills; ``rescue_batch``, the batch of the beam's candidates solved after
-        a first batch of library strategies none of which was valid."""
+        came from (``library``, ``beam``, ``slack`` / ``moves``: a later call's slack moves
+        or switch moves around the best, or ``batched-lns``: the refinement);
+        ``beam_skipped`` when the time limit admitted the smallest batch but not the beam
+        search before it, or a larger batch without it that the library fills;
+        ``rescue_batch``, the batch of the beam's candidates solved after a first batch of
+        library strategies none of which was valid; ``second_batch`` and ``move_calls``, the
+        batch of the first call around the best and how many such calls ran."""
         from jaxlns.lns.common import Clock
 
         clock = clock or Clock(time_limit)
@@ -594,16 +598,28 @@ class MapPolicy:
                 source = None if best is None else "beam"
                 cands = np.concatenate([cands, more])
         stats["history"] = [(clock.elapsed(), best[0])] if best is not None else []
-        # a second call: the switch times the best trajectory already allows
-        k2 = solver.fit(clock.left() - finish - 0.001)
-        if best is not None and k2 is not None:
-            more = self._slack(problem, best, cands, k2)
-            if len(more):
-                again = self._solve(problem, more, k2)
+        # further calls around the best, while one fits: the switch times its trajectory
+        # already allows, then its switches moved (:meth:`_moves`); one call when
+        # batched-lns will refine after them, else until the moves run out
+        calls = 0
+        while best is not None and (calls == 0 or not (refine and
+                                                        clock.left() >= REFINE_AFTER_S)):
+            # a margin for the moves' host time and a call slower than its estimate
+            k2 = solver.fit((clock.left() - finish - 0.001) / 1.25)
+            if k2 is None:
+                break
+            more, n_slack = self._moves(problem, best, cands, k2)
+            if not len(more):
+                break
+            again = self._solve(problem, more, k2)
+            cands = np.concatenate([cands, more])
+            if calls == 0:
                 stats["second_batch"] = k2
-                if again is not None and again[0] < best[0]:
-                    best, source = again, "slack"
-                    stats["history"].append((clock.elapsed(), best[0]))
+            calls += 1
+            if again is not None and again[0] < best[0]:
+                best, source = again, "slack" if again[4] < n_slack else "moves"
+                stats["history"].append((clock.elapsed(), best[0]))
+        stats["move_calls"] = calls
         stats["proposal_objective"] = None if best is None else best[0]
         stats["proposal_source"] = source
         if refine and clock.left() >= REFINE_AFTER_S:
@@ -627,21 +643,32 @@ class MapPolicy:
             return None
         return float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy(), j
 
-    def _slack(self, problem: Problem, best, tried: np.ndarray, k: int) -> np.ndarray:
+    def _moves(self, problem: Problem, best, tried: np.ndarray, k: int) -> tuple[np.ndarray,
+                                                                             int]:
+        """At most ``k`` assignments near ``best``'s not in ``tried``: first the switch times
+        its trajectory already allows (batched-lns's never-uphill slack moves), then its
+        switches moved (:func:`switch_moves`: each by ±1, ±2, all together, neighbouring
+        pairs, each by ±3, ±4). ``(candidates, how many of them are slack moves)``. A
+        library strategy retimed to the query keeps its route exactly; what it misses is most
+        often a switch a few waypoints off (measured in docs/policies.md)."""
         from jaxlns.lns.batched import _candidate, assignment, slack_moves
 
+        K = self.rcfg.K
+        none = np.zeros((0, K), int), 0
         c = _candidate(best[1])
         if c is None:
-            return np.zeros((0, self.rcfg.K), int)
-        seen = {a.astype(np.int16).tobytes() for a in tried}
-        out = []
-        for m in slack_moves(problem, c, best[2]):
-            a = assignment(problem, m)
-            key = a.astype(np.int16).tobytes()
-            if key not in seen:
-                seen.add(key)
-                out.append(a)
-        return np.array(out[:k], int) if out else np.zeros((0, self.rcfg.K), int)
+            return none
+        slack = [assignment(problem, m) for m in slack_moves(problem, c, best[2])]
+        sw = np.asarray(c.sw, int)
+        moves = switch_moves(sw, np.stack([sw, sw], axis=1), K)
+        route = np.asarray(c.path, int)
+        shifted = route[(moves[:, None, :] <= np.arange(K)[None, :, None]).sum(axis=2)]
+        # the new rows in order, each once (``tried`` is distinct: the calls' candidates)
+        tried = np.asarray(tried, int).reshape(-1, K)
+        slack = np.concatenate([tried, np.array(slack, int).reshape(-1, K)])
+        n_slack = len(_first_of_each(slack)) - len(tried)
+        fresh = _first_of_each(np.concatenate([slack, shifted]))[len(tried):]
+        return fresh[:k], min(n_slack, k)
 
     def _refine(self, problem, clock, best, b: Beam | None, cands: np.ndarray, stats, seed,
                 progress, lns_options):

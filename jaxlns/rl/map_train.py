@@ -264,7 +264,7 @@ def train_map(
     time_limit: float = 600.0,
     queries: int = 4000,
     label_time: float | None = None,
-    label_share: float = 0.5,
+    label_share: float = 0.6,
     imitation_share: float = 0.5,
     batch: int = 64,
     seed: int = 0,
