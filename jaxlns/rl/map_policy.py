@@ -56,6 +56,9 @@ FINISH_S = 0.0005
 #: beam's switch moves, their merge; the library's alone when the beam is skipped), at least;
 #: measured per map by :meth:`MapPolicy.compile`
 HOST_S = 0.0005
+#: seconds the host takes to build a call around the best (:meth:`MapPolicy._moves`), at
+#: first; a running estimate after each such call
+MOVES_S = 0.001
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
 #: most strategies a checkpoint's library holds (the first labels, in training order)
@@ -429,7 +432,7 @@ class MapPolicy:
         self.rcfg = R.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]), d=self.geo.d)
         self.shared = R.shared_of(self.geo, None)
         self.seconds = {"beam": None, "finish": FINISH_S, "host": HOST_S,
-                        "host_library": HOST_S}
+                        "host_library": HOST_S, "moves": MOVES_S}
         self.library = library if library is not None else Library.empty(self.geo.d,
                                                                           self.geo.K)
 
@@ -604,11 +607,14 @@ class MapPolicy:
         calls = 0
         while best is not None and (calls == 0 or not (refine and
                                                         clock.left() >= REFINE_AFTER_S)):
-            # a margin for the moves' host time and a call slower than its estimate
-            k2 = solver.fit((clock.left() - finish - 0.001) / 1.25)
+            # the moves' host time (a running estimate) and half a millisecond of margin
+            k2 = solver.fit(clock.left() - finish - self.seconds["moves"] - 0.0005)
             if k2 is None:
                 break
+            t = time.perf_counter()
             more, n_slack = self._moves(problem, best, cands, k2)
+            self.seconds["moves"] = 0.7 * self.seconds["moves"] + 0.3 * (time.perf_counter()
+                                                                         - t)
             if not len(more):
                 break
             again = self._solve(problem, more, k2)
