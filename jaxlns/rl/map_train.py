@@ -105,9 +105,9 @@ def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
     chunks of ``max(8, 4 workers)``. ``label_time``: batched-lns's limit per query; None
     (default): the first chunk at :data:`LABEL_PROBE_S`, the rest at
     :func:`adaptive_label_time` of the labels so far (batched-lns reaches its final
-    objective long before its search has converged: on hard-T50 a median 0.14 s of 0.8, and
-    at 0.5 s a query it labels within 1% of the 2 s label; docs/policies.md). Returns the
-    labels and the seconds spent."""
+    objective long before its search has converged: on hard-T50 in a median 0.14 s of 0.8 s,
+    and at 0.5 s each of 48 queries was labelled within 1% of its 2 s label; docs/policies.md).
+    Returns the labels and the seconds spent."""
     from jaxlns.lns.compilation import wait_compiled
 
     t0 = time.perf_counter()
