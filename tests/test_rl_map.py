@@ -737,6 +737,25 @@ def test_fast_path_honours_a_20ms_limit_warm(policy):
     assert min(times) <= 0.025 and max(times) <= 0.2, times
 
 
+def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained,
+                                                                         monkeypatch):
+    """A freshly loaded policy (nothing compiled or timed, as in a new process) does not
+    compile the beam search inside a query's limit: batched-lns answers, warm-started from the
+    library's nearest strategies, with a checked plan at most the label's objective."""
+    from jaxlns.rl.map_policy import load_map_checkpoint
+
+    labels, _, ckpt = trained
+    pol = load_map_checkpoint(ckpt)  # a new object (load_policy's is cached, compiled)
+    assert pol.seconds["beam"] is None and not pol.solver.seconds
+    monkeypatch.setattr(pol, "propose", _no_beam)
+    lab = labels[0]
+    plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=1.0, certify=False)
+    assert plan.status == "feasible" and plan.stats.get("refined"), plan.stats
+    assert "not compiled" in plan.stats["reason"]
+    assert jaxlns.check_plan(lab.query, plan).valid
+    assert plan.objective <= lab.objective * (1 + 1e-6)
+
+
 def test_compile_ahead_then_no_compilation(policy):
     """jaxlns.compile registers every ladder shape and batched-lns's; a later fast query and a
     short batched-lns solve of a new query compile nothing."""

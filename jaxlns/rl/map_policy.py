@@ -559,7 +559,10 @@ class MapPolicy:
                 and (k_beam is None or (k_beam < k_lib and self._lib_distinct > k_beam)))
         # no batch in time and no refinement after it: the beam would only cost time
         idle = not fits and not (refine and clock.left() >= REFINE_AFTER_S)
-        b = None if skip or idle else self.propose(problem, width)
+        # not compiled (a fresh process): its first call compiles for seconds, and the
+        # library's strategies warm-start batched-lns without it
+        cold = beam_s is None and self.library.n > 0
+        b = None if skip or idle or cold else self.propose(problem, width)
         stats["beam_skipped"] = skip
         stats["beam_s"] = clock.elapsed()
         k = solver.fit(clock.left() - finish - (host_lib if skip else host))
