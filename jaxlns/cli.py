@@ -563,6 +563,83 @@ def cmd_batch(args) -> int:
     return EXIT_OK if rep.all_valid else EXIT_NO_PLAN
 
 
+def cmd_map(args) -> int:
+    return args.map_func(args)
+
+
+def _floats(flag: str, n: tuple[int, ...]):
+    def parse(values: list[str]) -> list[float]:
+        try:
+            v = [float(s) for s in values]
+        except ValueError:
+            raise BadInput(f"{flag}: expected numbers, got {' '.join(values)!r}") from None
+        if len(v) not in n or not all(math.isfinite(x) for x in v):
+            want = " or ".join(str(k) for k in n)
+            raise BadInput(f"{flag}: expected {want} finite numbers, got {' '.join(values)!r}")
+        return v
+
+    return parse
+
+
+def cmd_map_import(args) -> int:
+    from jaxlns.maps import import_map, save_map
+
+    out = _out_path(args.out)
+    origin = _floats("--origin", (2, 3))(args.origin) if args.origin is not None else None
+    _say(args, f"importing {args.source} (robot radius {args.robot_radius:g})")
+    m = import_map(args.source, robot_radius=args.robot_radius, resolution=args.resolution,
+                   origin=origin, coverage=args.coverage, seed=args.seed)
+    save_map(m, out)
+    s = m.stats
+    what = (f"{s['eroded_cells']} of {s['free_cells']} free cells kept" if "eroded_cells" in s
+            else f"{100 * s['covered']:.1f}% of the free area covered" if "covered" in s
+            else f"{s.get('free_cells', 0)} free cells")
+    print(f"wrote {out}: {m.name}, {m.n_regions} regions ({s['method']}), {what}, "
+          f"{s['seconds']:.2f} s")
+    return EXIT_OK
+
+
+def cmd_map_query(args) -> int:
+    from jaxlns.maps import load_map, query
+    from jaxlns.problem import save_problem
+
+    out = _out_path(args.out)
+    m = load_map(args.map)
+    start = _floats("--start", (m.dim,))(args.start)
+    goal = _floats("--goal", (m.dim,))(args.goal)
+    p = query(m, start, goal, T=args.T, horizon=args.horizon, v_max=args.v_max,
+              u_max=args.u_max, safety=args.safety, name=args.name)
+    save_problem(p, out)
+    print(f"wrote {out}: {p.name}, {p.n_regions} regions, T={p.T}, horizon "
+          f"{p.dt * (p.T - 1):.4g} s, shortest route {p.extra['route']['regions']} regions, "
+          f"length {p.extra['route']['length']:.4g}")
+    return EXIT_OK
+
+
+def cmd_map_scen(args) -> int:
+    from jaxlns.maps import load_map, read_scen, scen_problems
+    from jaxlns.problem import save_problem
+
+    out = _out_dir(args.out)
+    m = load_map(args.map)
+    scen = read_scen(args.scen)
+    out.mkdir(exist_ok=True)
+    written, skipped = 0, 0
+    # every problem is built (and checked) before any is written: bad input writes nothing
+    problems = list(scen_problems(m, scen, count=args.count, T=args.T,
+                                  skip_blocked=args.skip_blocked, v_max=args.v_max,
+                                  u_max=args.u_max))
+    for s, p in problems:
+        if p is None:
+            skipped += 1
+            continue
+        save_problem(p, out / f"{p.name}.json")
+        written += 1
+    print(f"wrote {written} problems to {out}" + (f" ({skipped} scenarios skipped: start or "
+          f"goal outside the free space)" if skipped else ""))
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
@@ -788,6 +865,88 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--quiet", action="store_true", help="no progress output")
     bt.add_argument("--out", required=True, help="directory to write (created if missing)")
     bt.set_defaults(func=cmd_batch)
+
+    mp = sub.add_parser("map", help="import a map (ROS, Moving AI, image, obstacles) and write "
+                        "start/goal problems on it",
+                        description="Maps: `jaxlns map import` decomposes a map's free space "
+                        "into safe regions (jaxlns.map/1); `jaxlns map query` and `jaxlns map "
+                        "scen` write problems (jaxlns.problem/1) on it. Exit 0 on success, 2 on "
+                        "bad input (one line naming the file and the field; nothing written).")
+    msub = mp.add_subparsers(dest="map_command", metavar="SUBCOMMAND", parser_class=_Parser)
+    msub.required = True
+    mi = msub.add_parser("import", help="decompose a map into safe regions",
+                         description="Read a map and cover its free space, eroded by the "
+                         "robot radius, with overlapping convex safe regions: axis-aligned "
+                         "boxes for grids (every free cell in a box, boxes overlapping where "
+                         "the cells allow) and 3-D obstacle boxes, IRIS regions for 2-D "
+                         "obstacle polygons. SOURCE: a ROS map_server YAML (its image beside "
+                         "it; resolution, origin and yaw, negate, thresholds and mode as nav2 "
+                         "reads them; unknown cells are not free), a Moving AI .map, a "
+                         ".png/.pgm image, a .npy occupancy array (True or 1 = occupied), or a "
+                         "JSON obstacle list {\"format\": \"jaxlns.obstacles/1\", \"bounds\": "
+                         "[[lo...], [hi...]], \"polygons\": [...] or \"boxes\": [...]}.")
+    mi.add_argument("source", help="map file (.yaml, .map, .png, .pgm, .npy, .json)")
+    mi.add_argument("--robot-radius", type=float, default=0.0, help="erode the free space by "
+                    "a disk (ball) of this radius, in map units (default 0): the robot's "
+                    "centre anywhere in a region keeps it clear of every obstacle")
+    mi.add_argument("--resolution", type=_positive_float("--resolution"), default=None,
+                    help="images and .npy: map units per cell (default 1)")
+    mi.add_argument("--origin", nargs="+", default=None, metavar="X Y [YAW]",
+                    help="images and .npy: world position of the lower-left cell's corner and "
+                    "the map's yaw (default 0 0 0)")
+    mi.add_argument("--coverage", type=_positive_float("--coverage"), default=0.99,
+                    help="polygon maps: share of the free area (sampled) the IRIS regions "
+                    "must cover (default 0.99)")
+    mi.add_argument("--seed", type=_int("--seed", 0), default=0, help="polygon maps: seed of "
+                    "the sample points (default 0)")
+    mi.add_argument("--quiet", action="store_true", help="no progress output")
+    mi.add_argument("--out", required=True, help="map file to write (jaxlns.map/1)")
+    mi.set_defaults(func=cmd_map, map_func=cmd_map_import)
+
+    def _query_options(q):
+        q.add_argument("--T", type=_int("--T", 2), default=None, help="waypoints (default: "
+                       "from the shortest route's region count, 3 per region + 10, 20 to "
+                       "1000)")
+        q.add_argument("--v-max", type=_positive_float("--v-max"), default=1.0,
+                       help="speed bound, map units per second (default 1)")
+        q.add_argument("--u-max", type=_positive_float("--u-max"), default=None,
+                       help="control bound (default none)")
+
+    mq = msub.add_parser("query", help="write the problem of one start/goal query",
+                         description="Write the jaxlns.problem/1 problem of moving from START "
+                         "to GOAL at rest on the map: its regions, the double integrator with "
+                         "drag 0.1 of its dimension, the horizon 2 x route length / v_max and "
+                         "T from the shortest route unless given, and the map's grid or "
+                         "obstacles for figures. A start or goal in an obstacle (or within the "
+                         "robot radius of one) is bad input.")
+    mq.add_argument("map", help="map file (jaxlns.map/1)")
+    mq.add_argument("--start", nargs="+", required=True, metavar="X", help="start point "
+                    "(2 or 3 coordinates)")
+    mq.add_argument("--goal", nargs="+", required=True, metavar="X", help="goal point")
+    mq.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
+                    help="seconds from start to goal (default 2 x route length / v_max)")
+    mq.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
+                    help="safety mode (default segment)")
+    mq.add_argument("--name", default=None, help="problem name (default <map>-query)")
+    _query_options(mq)
+    mq.add_argument("--out", required=True, help="problem file to write")
+    mq.set_defaults(func=cmd_map, map_func=cmd_map_query)
+
+    ms = msub.add_parser("scen", help="write one problem per Moving AI scenario",
+                         description="Write DIR/<map>-<line>.json, one jaxlns.problem/1 per "
+                         "scenario of a Moving AI .scen file (line: 1 for the first scenario), "
+                         "from the centre of its start cell to the centre of its goal cell; "
+                         "each problem keeps the scenario (and its optimal octile length) in "
+                         "its field 'scen'.")
+    ms.add_argument("map", help="map file (jaxlns.map/1) of the scenarios' map")
+    ms.add_argument("scen", help="Moving AI scenario file (.scen)")
+    ms.add_argument("--count", type=_int("--count", 1), default=None,
+                    help="the first N scenarios only")
+    ms.add_argument("--skip-blocked", action="store_true", help="skip scenarios whose start "
+                    "or goal lies outside the eroded free space (default: bad input)")
+    _query_options(ms)
+    ms.add_argument("--out", required=True, help="directory to write (created if missing)")
+    ms.set_defaults(func=cmd_map, map_func=cmd_map_scen)
 
     d = sub.add_parser("demo", help="plan on a built-in problem and draw it",
                        description="Generate the built-in demo problem (average family, or "

@@ -181,11 +181,118 @@ def _regions_key(problem: Problem) -> str:
     return h.hexdigest()
 
 
+#: from this many regions on, boxes get their centres in closed form (the box's centre, the
+#: centre of each overlap) instead of one LP each; below it the LPs' Chebyshev centres, which
+#: the generated families' plans were measured with, are kept
+CLOSED_FORM_REGIONS = 64
+
+
+def box_frame(regions) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(axes, lo, hi)`` when every region is a box in one common frame, rows laid out as
+    :func:`jaxlns.problem.box` writes them (the first ``d`` rows orthonormal after scaling,
+    the last ``d`` their negatives): ``axes`` (d, d), rows the frame's directions in world
+    coordinates; ``lo``, ``hi`` (N, d), each box ``lo <= axes @ p <= hi``. None otherwise."""
+    if not regions:
+        return None
+    d = regions[0].A.shape[1]
+    A0 = np.asarray(regions[0].A, float)
+    if A0.shape != (2 * d, d):
+        return None
+    n0 = np.linalg.norm(A0, axis=1)
+    if np.any(n0 <= 0):
+        return None
+    axes = A0[:d] / n0[:d, None]
+    if not np.allclose(axes @ axes.T, np.eye(d), atol=1e-12, rtol=0):
+        return None
+    lo = np.empty((len(regions), d))
+    hi = np.empty((len(regions), d))
+    for i, r in enumerate(regions):
+        A = np.asarray(r.A, float)
+        if A.shape != (2 * d, d):
+            return None
+        n = np.linalg.norm(A, axis=1)
+        if np.any(n <= 0):
+            return None
+        N = A / n[:, None]
+        if not (np.allclose(N[:d], axes, atol=1e-12, rtol=0)
+                and np.allclose(N[d:], -axes, atol=1e-12, rtol=0)):
+            return None
+        c = np.asarray(r.b, float) / n
+        hi[i], lo[i] = c[:d], -c[d:]
+    return axes, lo, hi
+
+
+def _box_corners(lo: np.ndarray, hi: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Corners of the box ``lo <= axes @ p <= hi`` in world coordinates: 2-D counter-clockwise
+    (as :func:`_polygon_vertices`), 3-D in lexicographic order of the world coordinates."""
+    d = len(lo)
+    if d == 2:
+        local = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+        pts = local @ axes  # axes orthonormal: p = axes.T q
+        if np.linalg.det(axes) < 0:
+            pts = pts[::-1]
+        c = pts.mean(axis=0)
+        order = np.argsort(np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0]), kind="stable")
+        return pts[order]
+    local = np.array(list(itertools.product(*zip(lo, hi))), float)
+    pts = local @ axes
+    scale = 1.0 + float(np.max(np.abs(pts), initial=0.0))
+    key = np.round(pts / scale, 9)
+    return pts[np.lexsort(key.T[::-1])]
+
+
+def _box_geometry(problem: Problem, frame) -> _Geometry:
+    """:func:`_geometry` of box regions sharing a frame, in closed form: overlaps by interval
+    tests (touching counts, as the LP's ``OVERLAP_TOL``), areas as products of the sides; the
+    centres are the boxes' and the overlaps' own (from :data:`CLOSED_FORM_REGIONS` regions on)
+    or the LPs' Chebyshev centres (fewer)."""
+    axes, lo, hi = frame
+    n, d = lo.shape
+    verts = tuple(_box_corners(lo[i], hi[i], axes) for i in range(n))
+    width = hi - lo
+    areas = np.prod(width, axis=1)
+    # overlap: every axis' intervals meet (2 x the LP's tolerance on the half-width)
+    ov = np.ones((n, n), bool)
+    for k in range(d):
+        ov &= (np.minimum(hi[:, None, k], hi[None, :, k])
+               - np.maximum(lo[:, None, k], lo[None, :, k])) >= -2 * OVERLAP_TOL
+    np.fill_diagonal(ov, True)
+    pair_centres = {}
+    ii, jj = np.nonzero(np.triu(ov, k=1))
+    if n >= CLOSED_FORM_REGIONS:
+        centres = ((lo + hi) / 2) @ axes
+        radii = np.min(width, axis=1) / 2
+        mid = (np.maximum(lo[ii], lo[jj]) + np.minimum(hi[ii], hi[jj])) / 2 @ axes
+        for i, j, c in zip(ii.tolist(), jj.tolist(), mid):
+            pair_centres[(i, j)] = c
+    else:
+        regs = problem.regions
+        cr = [chebyshev_centre(r.A, r.b) for r in regs]
+        centres = np.array([c for c, _ in cr]).reshape(n, d)
+        radii = np.array([r for _, r in cr])
+        for i, j in zip(ii.tolist(), jj.tolist()):
+            A = np.vstack([regs[i].A, regs[j].A])
+            b = np.concatenate([regs[i].b, regs[j].b])
+            pair_centres[(i, j)] = chebyshev_centre(A, b)[0]
+    return _Geometry(ov, centres, radii, areas, verts, pair_centres)
+
+
 def _geometry(problem: Problem) -> _Geometry:
     key = _regions_key(problem)
     g = _cache.get(key)
     if g is not None:
         return g
+    frame = box_frame(problem.regions)
+    g = _box_geometry(problem, frame) if frame is not None else _polytope_geometry(problem)
+    if len(_cache) >= _CACHE_SIZE:
+        _cache.pop(next(iter(_cache)))
+    _cache[key] = g
+    return g
+
+
+def _polytope_geometry(problem: Problem) -> _Geometry:
+    """:func:`_geometry` of general polytopes: vertices, one Chebyshev LP per region, and one
+    LP per pair whose bounding boxes meet (the others are apart without one)."""
     regs = problem.regions
     n = len(regs)
     verts = tuple(region_vertices(r) for r in regs)
@@ -197,21 +304,21 @@ def _geometry(problem: Problem) -> _Geometry:
     hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(verts, centres, strict=True)])
     ov = np.eye(n, dtype=bool)
     pair_centres = {}
-    for i, j in itertools.combinations(range(n), 2):
-        slack = 1e-7 * (1.0 + max(np.abs(hi[i]).max(), np.abs(hi[j]).max()))
-        if np.any(lo[i] > hi[j] + slack) or np.any(lo[j] > hi[i] + slack):
-            continue  # bounding boxes apart: disjoint
+    scale = 1.0 + np.abs(hi).max(axis=1)
+    slack = 1e-7 * np.maximum(scale[:, None], scale[None, :])
+    near = np.ones((n, n), bool)
+    for k in range(problem.dim):
+        near &= ~((lo[:, None, k] > hi[None, :, k] + slack)
+                  | (lo[None, :, k] > hi[:, None, k] + slack))
+    ii, jj = np.nonzero(np.triu(near, k=1))
+    for i, j in zip(ii.tolist(), jj.tolist()):  # bounding boxes meet: the LP decides
         A = np.vstack([regs[i].A, regs[j].A])
         b = np.concatenate([regs[i].b, regs[j].b])
         c, r = chebyshev_centre(A, b)
         ov[i, j] = ov[j, i] = -r <= OVERLAP_TOL
         if ov[i, j]:
             pair_centres[(i, j)] = c
-    g = _Geometry(ov, centres, radii, areas, verts, pair_centres)
-    if len(_cache) >= _CACHE_SIZE:
-        _cache.pop(next(iter(_cache)))
-    _cache[key] = g
-    return g
+    return _Geometry(ov, centres, radii, areas, verts, pair_centres)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -292,11 +292,36 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _box_interior(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, bool] | None:
+    """:func:`region_interior` in closed form for a box of any orientation: ``2d`` rows, the
+    first ``d`` orthonormal directions (after normalising) and the last ``d`` their negatives
+    (the layout :func:`box` writes); None for any other polytope (the LPs decide it)."""
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    m, d = A.shape
+    if m != 2 * d:
+        return None
+    norms = np.linalg.norm(A, axis=1)
+    if np.any(norms <= 0):
+        return None
+    N, c = A / norms[:, None], b / norms
+    if not np.allclose(N[:d] @ N[:d].T, np.eye(d), atol=1e-12, rtol=0) \
+            or not np.allclose(N[d:], -N[:d], atol=1e-12, rtol=0):
+        return None
+    hi, lo = c[:d], -c[d:]  # lo <= N_k p <= hi along each direction
+    radius = float(min(np.min((hi - lo) / 2.0), 1e6))
+    centre = N[:d].T @ ((hi + lo) / 2.0)
+    return radius, centre, True
+
+
 def region_interior(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray | None, bool]:
     """Chebyshev ball and boundedness of ``{p in R^d : A p <= b}`` by LPs (HiGHS through
     scipy); ``A``: (m, d).
 
     Returns ``(radius, centre, bounded)``; ``radius <= 0`` means an empty interior."""
+    box = _box_interior(A, b)
+    if box is not None:
+        return box
     from scipy.optimize import linprog
 
     d = A.shape[1]
@@ -321,6 +346,38 @@ def region_interior(A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray | N
         if not bounded:
             break
     return radius, centre, bounded
+
+
+def regions_from_list(raw: Any, source: str = "<problem>") -> tuple[Region, ...]:
+    """Validate the ``regions`` list of a problem (or map) document: each an object with ``A``
+    (m, d) and ``b`` (m,), d = 2 or 3 and alike for all, bounded with a non-empty interior."""
+    ck = _Checker(source)
+    if not isinstance(raw, list) or not raw:
+        ck.fail("regions", f"must be a non-empty list, got {_kind(raw)}")
+    regions = []
+    dim = None  # the position dimension: regions[0]'s column count, the others alike
+    for i, r in enumerate(raw):
+        f = f"regions[{i}]"
+        if not isinstance(r, dict):
+            ck.fail(f, f"must be an object with A and b, got {_kind(r)}")
+        Ai = ck.matrix(r.get("A"), f + ".A")
+        if dim is None:
+            dim = Ai.shape[1]
+            if dim not in DIMS:
+                ck.fail(f + ".A", f"has {dim} columns; positions are 2-D or 3-D (2 or 3 "
+                        "columns)")
+        elif Ai.shape[1] != dim:
+            ck.fail(f + ".A", f"has {Ai.shape[1]} columns, regions[0] has {dim}")
+        bi = ck.vector(r.get("b"), f + ".b")
+        if len(bi) != len(Ai):
+            ck.fail(f + ".b", f"has {len(bi)} entries, A has {len(Ai)} rows")
+        radius, _, bounded = region_interior(Ai, bi)
+        if radius <= 1e-9:
+            ck.fail(f, "is empty or has no interior")
+        if not bounded:
+            ck.fail(f, "is unbounded")
+        regions.append(Region(_readonly(Ai), _readonly(bi)))
+    return tuple(regions)
 
 
 def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
@@ -372,32 +429,8 @@ def problem_from_dict(d: Any, source: str = "<problem>") -> Problem:
     if safety not in SAFETY_MODES:
         ck.fail("safety", f"must be 'segment' or 'waypoint', got {safety!r}")
 
-    raw_regions = d.get("regions")
-    if not isinstance(raw_regions, list) or not raw_regions:
-        ck.fail("regions", f"must be a non-empty list, got {_kind(raw_regions)}")
-    regions = []
-    dim = None  # the position dimension: regions[0]'s column count, the others alike
-    for i, r in enumerate(raw_regions):
-        f = f"regions[{i}]"
-        if not isinstance(r, dict):
-            ck.fail(f, f"must be an object with A and b, got {_kind(r)}")
-        Ai = ck.matrix(r.get("A"), f + ".A")
-        if dim is None:
-            dim = Ai.shape[1]
-            if dim not in DIMS:
-                ck.fail(f + ".A", f"has {dim} columns; positions are 2-D or 3-D (2 or 3 "
-                        "columns)")
-        elif Ai.shape[1] != dim:
-            ck.fail(f + ".A", f"has {Ai.shape[1]} columns, regions[0] has {dim}")
-        bi = ck.vector(r.get("b"), f + ".b")
-        if len(bi) != len(Ai):
-            ck.fail(f + ".b", f"has {len(bi)} entries, A has {len(Ai)} rows")
-        radius, _, bounded = region_interior(Ai, bi)
-        if radius <= 1e-9:
-            ck.fail(f, "is empty or has no interior")
-        if not bounded:
-            ck.fail(f, "is unbounded")
-        regions.append(Region(_readonly(Ai), _readonly(bi)))
+    regions = list(regions_from_list(d.get("regions"), source))
+    dim = regions[0].A.shape[1]
 
     obstacles = []
     raw_obs = d.get("obstacles", [])

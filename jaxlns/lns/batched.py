@@ -64,6 +64,11 @@ MIQP_MIN_S = 2.0
 _LEFT_MARGIN_S = 0.3  # kept back from the MIQP's limit (its child's start-up and exit)
 #: the incumbent is re-solved by Clarabel when this many seconds are left (30-40 ms at T=100)
 CLARABEL_MIN_S = 0.1
+#: from this many regions on, a map is searched by routes of least length (the line graph of
+#: jaxlns.route), which come first, before the global sample, as their own stage
+GEOMETRIC_FROM = 64
+#: routes timed by their geometry in the first sample (each with four switch-time choices)
+GEOMETRIC_ROUTES = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +197,7 @@ class _Search:
         self.seen: dict[bytes, float] = {}
         self.qps = 0
         self.G = region_graph(problem)
+        self._line = None  # jaxlns.route.line_graph, built when first asked for
         self._opts = dict(solver_options)
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
@@ -265,9 +271,38 @@ class _Search:
         return out
 
     # -- candidate generators ----------------------------------------------------------------
+    @property
+    def large(self) -> bool:
+        """A map of many regions (:data:`GEOMETRIC_FROM` on): routes come from the line graph
+        by length (:mod:`jaxlns.route`), not from region counts."""
+        return self.p.n_regions >= GEOMETRIC_FROM
+
+    def line_graph(self):
+        if self._line is None:
+            from jaxlns.route import line_graph
+
+            self._line = line_graph(self.p)
+        return self._line
+
     def paths(self, n_paths: int) -> list[tuple[int, ...]]:
         """The ``n_paths`` shortest start→goal region paths and up to ``n_paths`` random ones,
-        those that fit ``K`` entries."""
+        those that fit ``K`` entries. On a large map (:attr:`large`): the shortest routes by
+        length and alternatives to them (a quarter of ``n_paths``), then random routes by
+        length (:func:`jaxlns.route.shortest_routes`), since the shortest paths by region
+        count (Yen's algorithm, one search per node of the path) take seconds there and wind
+        through the map."""
+        if self.large:
+            from jaxlns.route import shortest_routes
+
+            L = self.line_graph()
+            paths = [tuple(r) for r, _ in shortest_routes(self.p, max(1, n_paths // 4), L,
+                                                          max_regions=self.K)]
+            for _ in range(n_paths - len(paths)):
+                for r, _ in shortest_routes(self.p, 1, L, max_regions=self.K, rng=self.rng,
+                                            spread=0.5):
+                    if tuple(r) not in paths:
+                        paths.append(tuple(r))
+            return paths
         paths = [tuple(p) for p in simple_paths(self.p, max_paths=n_paths)]
         aug = augmented_graph(self.p, self.G)  # once: a copy per draw took 2 ms of 2.5
         for _ in range(n_paths):
@@ -275,6 +310,16 @@ class _Search:
             if rp is not None and tuple(rp) not in paths:
                 paths.append(tuple(rp))
         return [p for p in paths if len(p) <= self.K]
+
+    def geometric(self, n_routes: int) -> list[Candidate]:
+        """The shortest routes by length and alternatives to them (:func:`jaxlns.route.
+        shortest_routes`), each timed by its geometry (:func:`jaxlns.route.timed_routes`:
+        both speed profiles along the shortest polyline and along the overlaps' centres)."""
+        from jaxlns.route import shortest_routes, timed_routes
+
+        routes = [r for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
+                                                max_regions=self.K)]
+        return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
     def initial(self, n_paths: int, per_path: int):
         """``(defaults, jitters)``: each path with its distance-proportional switch times, and
@@ -504,8 +549,14 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         first = bool(warm) and opts.warm_first
         if first:
             yield "warm", warm
+        geometric = finder.geometric(GEOMETRIC_ROUTES)
+        if finder.large:  # the routes by length first: on a map, the plan of the first second
+            yield "routes", ([] if first else warm) + geometric
         defaults, jitters = finder.initial(opts.paths, opts.per_path)
-        yield "global", ([] if first else warm) + defaults
+        if finder.large:
+            yield "global", defaults
+        else:
+            yield "global", ([] if first else warm) + defaults + geometric
         yield "jitters", jitters
         if not inc.found:  # nothing feasible near the default switch times: look further
             yield "rescue", finder.rescue(opts.paths, opts.rescue_per_path)
