@@ -449,7 +449,11 @@ def relax_seconds(problem: Problem, graph: TimeGraph) -> float:
     measured = _RELAX_SECONDS.get(_size(problem, graph))
     if measured is not None:
         return measured
-    n = graph.n_vertices + graph.n_edges
+    return _estimate(graph.n_vertices + graph.n_edges)
+
+
+def _estimate(n: int) -> float:
+    """Expected seconds of a relaxation of ``n`` vertices and edges (``RELAX_S_PER_ELEMENT``)."""
     return RELAX_S_PER_ELEMENT * n * max(1.0, n / RELAX_LINEAR_UP_TO) ** 2
 
 
@@ -460,7 +464,13 @@ def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | 
     t0 = time.perf_counter()
     eb = energy_lower_bound(problem)
     if time_left > 0.05:
-        g = region_graph_layers(problem)
+        mask = allowed_mask(problem)
+        vertices = int(mask.sum())
+        # the vertices alone take longer than the time left: the edges need not be built (on
+        # a map of 1,000 regions at T = 800 that alone takes seconds)
+        if _estimate(vertices) > time_left:
+            return (eb, "energy") if eb is not None else (None, None)
+        g = region_graph_layers(problem, mask)
         if relax_seconds(problem, g) <= time_left:
             # an estimate, not a promise: Clarabel is also told to stop in time
             rel = relax(problem, g, time_limit=time_left - (time.perf_counter() - t0))

@@ -282,7 +282,8 @@ def cmd_plot(args) -> int:
         if bad:
             print(f"jaxlns: warning: {r}: the plan fails `jaxlns check` (drawn dashed, "
                   f"marked INVALID)", file=sys.stderr)
-    fig = plot_problem(problem, plans, show_graph=not args.no_graph, invalid=invalid)
+    fig = plot_problem(problem, plans, show_graph=args.graph, invalid=invalid,
+                       show_labels=args.labels)
     save_figure(fig, out)
     print(f"wrote {out}")
     return EXIT_OK
@@ -728,14 +729,22 @@ def build_parser() -> argparse.ArgumentParser:
     k.set_defaults(func=cmd_compile)
 
     pl = sub.add_parser("plot", help="draw a problem and plans as PNG",
-                        description="Draw the regions, obstacles, region graph, start/goal "
-                        "and any number of plans. A plan that fails `jaxlns check` is drawn "
+                        description="Draw the regions, obstacles (polygons, or a map's grid), "
+                        "region graph, start/goal and any number of plans; above 40 regions the "
+                        "region numbers and the graph are left out unless asked for. A plan that fails `jaxlns check` is drawn "
                         "dashed and marked INVALID, with a warning on stderr; a plan of another "
                         "problem gets a warning too. Exit 0 when the figure is written, 2 on "
                         "bad input.")
     pl.add_argument("problem", help="problem file")
     pl.add_argument("results", nargs="*", help="plan files to draw")
-    pl.add_argument("--no-graph", action="store_true", help="leave out the region graph")
+    pl.add_argument("--graph", dest="graph", action="store_true", default=None,
+                    help="draw the region graph (default: up to 40 regions)")
+    pl.add_argument("--no-graph", dest="graph", action="store_false",
+                    help="leave out the region graph")
+    pl.add_argument("--labels", dest="labels", action="store_true", default=None,
+                    help="number the regions (default: up to 40 regions)")
+    pl.add_argument("--no-labels", dest="labels", action="store_false",
+                    help="leave out the region numbers")
     pl.add_argument("--out", required=True, help="figure to write (.png)")
     pl.set_defaults(func=cmd_plot)
 
@@ -905,8 +914,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def _query_options(q):
         q.add_argument("--T", type=_int("--T", 2), default=None, help="waypoints (default: "
-                       "from the shortest route's region count, 3 per region + 10, 20 to "
-                       "1000)")
+                       "3 per region of the shortest route + 10, rounded up to one of 20, 32, "
+                       "48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)")
         q.add_argument("--v-max", type=_positive_float("--v-max"), default=1.0,
                        help="speed bound, map units per second (default 1)")
         q.add_argument("--u-max", type=_positive_float("--u-max"), default=None,

@@ -135,19 +135,81 @@ def _spread(anchors, verts, min_frac: float = 0.04) -> list[np.ndarray]:
     return out
 
 
+#: above this many regions, region labels and the region graph are left out unless asked for
+#: (a map of hundreds of boxes would be covered by them)
+LABELS_UP_TO = 40
+_GRID_COLOURS = {"occupied": "#3b3b3b", "unknown": "#b4b4b4", "margin": "#f2c4bf",
+                 "free": "#ffffff"}
+
+
+def _grid_image(problem: Problem):
+    """The map grid a problem of :func:`jaxlns.maps.query` carries (``extra["map"]``) as an RGB
+    image, rows from the top: occupied dark, unknown grey, the margin the robot radius erodes
+    light red, free white; with its placement ``(resolution, origin)``; None without a grid."""
+    mp = problem.extra.get("map") if isinstance(problem.extra, dict) else None
+    grid = mp.get("grid") if isinstance(mp, dict) else None
+    if not isinstance(grid, dict) or not grid.get("rows"):
+        return None
+    from matplotlib.colors import to_rgb
+
+    from jaxlns.maps.boxes import erode
+
+    rows = grid["rows"]
+    img = np.frombuffer("".join(rows).encode("ascii"), np.uint8).reshape(len(rows), -1)
+    frame = mp.get("frame") or {}
+    res = float(frame.get("resolution", 1.0))
+    origin = [float(v) for v in frame.get("origin", [0.0, 0.0, 0.0])]
+    free = img == ord(".")
+    kept = erode(free, float(mp.get("robot_radius", 0.0)) / res)
+    rgb = np.empty(img.shape + (3,))
+    rgb[:] = to_rgb(_GRID_COLOURS["occupied"])
+    rgb[img == ord("?")] = to_rgb(_GRID_COLOURS["unknown"])
+    rgb[free] = to_rgb(_GRID_COLOURS["margin"])
+    rgb[kept] = to_rgb(_GRID_COLOURS["free"])
+    return rgb, res, origin
+
+
+def _draw_grid(ax, problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
+    """Draw the problem's map grid (:func:`_grid_image`) under everything; returns the world
+    box it covers, ``(lo, hi)``, or None without a grid."""
+    got = _grid_image(problem)
+    if got is None:
+        return None
+    from matplotlib.transforms import Affine2D
+
+    rgb, res, (ox, oy, yaw) = got
+    h, w = rgb.shape[:2]
+    im = ax.imshow(rgb, origin="upper", extent=(ox, ox + w * res, oy, oy + h * res),
+                   interpolation="nearest", zorder=0)
+    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], float) * res
+    if yaw:
+        im.set_transform(Affine2D().rotate_around(ox, oy, yaw) + ax.transData)
+        c, s = math.cos(yaw), math.sin(yaw)
+        corners = corners @ np.array([[c, s], [-s, c]])
+    corners += [ox, oy]
+    return corners.min(axis=0), corners.max(axis=0)
+
+
 def plot_problem(
     problem: Problem,
     plans: Sequence = (),
     ax=None,
-    show_graph: bool = True,
+    show_graph: bool | None = None,
     labels: Sequence[str] | None = None,
     invalid: Sequence[bool] | None = None,
     views: Sequence[tuple[float, float]] = ((22.0, -62.0), (40.0, 32.0)),
+    show_labels: bool | None = None,
 ) -> Figure:
     """Draw the world of ``problem`` and the trajectories ``plan.x[:, :2]`` of ``plans``
     (objects with ``x`` (T, nx), ``method``, ``objective``). ``labels`` override the legend
     entries, one per plan. Returns the figure drawn on.
 
+    - The obstacles: the polygons of ``obstacles``, or the map grid of a problem written by
+      :func:`jaxlns.maps.query` (occupied cells dark, unknown grey, the robot radius's margin
+      light red), drawn as an image; nothing is drawn outside the map's extent.
+    - ``show_labels`` (region indices) and ``show_graph`` (the region graph, dashed between
+      region centres): None (the default) draws them up to :data:`LABELS_UP_TO` regions and
+      leaves them out above; True or False forces them.
     - A :class:`jaxlns.plan.Plan` with a trajectory that fails :func:`jaxlns.plan.check_plan`
       (or whose check raises) is drawn dashed, its legend entry ending in " INVALID". Other
       objects (notebooks' lightweight ones) are drawn unchecked. ``invalid`` (one flag per
@@ -160,9 +222,14 @@ def plot_problem(
       (segments between waypoints may cross obstacles).
     - A 3-D problem (``problem.dim == 3``) is drawn once per ``(elevation, azimuth)`` of
       ``views``, side by side, or into ``ax`` (a 3-D axes) from ``views[0]``."""
+    few = problem.n_regions <= LABELS_UP_TO
+    show_graph = few if show_graph is None else bool(show_graph)
+    show_labels = few if show_labels is None else bool(show_labels)
     if problem.dim == 3:
-        return _plot_problem_3d(problem, list(plans), ax, show_graph, labels, invalid, views)
+        return _plot_problem_3d(problem, list(plans), ax, show_graph, labels, invalid, views,
+                                show_labels)
     fig, ax = _new_axes(ax)
+    extent = _draw_grid(ax, problem)
     for poly in problem.obstacles:
         ax.add_patch(Polygon(poly, closed=True, fc=_OBSTACLE, ec="none", alpha=0.85, zorder=1))
     G = graph.region_graph(problem)
@@ -170,18 +237,24 @@ def plot_problem(
     # labels and graph edges at vertex centroids: Chebyshev centres of long corridors are
     # arbitrary points of a segment and crowd together
     anchors = [v.mean(axis=0) if len(v) else G.nodes[i]["centre"] for i, v in enumerate(verts)]
-    label_at = _spread(anchors, verts)
+    label_at = _spread(anchors, verts) if show_labels else anchors
     for i, v in enumerate(verts):
-        if len(v) >= 3:
+        if len(v) >= 3 and few:
             ax.add_patch(
                 Polygon(v, closed=True, fc=_REGION, ec=_REGION, alpha=0.18, lw=1.0, zorder=2)
             )
-        c = label_at[i]
-        ax.text(c[0], c[1], str(i), ha="center", va="center", fontsize=8, color="navy", zorder=6)
+        elif len(v) >= 3:  # many overlapping regions: thin outlines, the map stays readable
+            ax.add_patch(Polygon(v, closed=True, fill=False, ec=_REGION, alpha=0.35, lw=0.35,
+                                 zorder=2))
+        if show_labels:
+            c = label_at[i]
+            ax.text(c[0], c[1], str(i), ha="center", va="center", fontsize=8, color="navy",
+                    zorder=6, clip_on=True)
     if show_graph:
         for i, j in G.edges():
             a, b = anchors[i], anchors[j]
-            ax.plot([a[0], b[0]], [a[1], b[1]], ls="--", color="grey", lw=0.8, zorder=3)
+            ax.plot([a[0], b[0]], [a[1], b[1]], ls="--", color="grey", lw=0.8 if few else 0.3,
+                    zorder=3)
     _draw_plans(ax, problem, list(plans), labels, invalid)
     ax.plot(
         *problem.x0[:2],
@@ -196,13 +269,19 @@ def plot_problem(
     ax.plot(
         *problem.xf[:2], marker="*", ms=13, color="gold", mec="k", zorder=7, ls="none", label="goal"
     )
-    allv = np.vstack([v for v in verts if len(v)])
-    lo, hi = allv.min(axis=0), allv.max(axis=0)
-    pad = 0.03 * float(np.max(hi - lo))
+    if extent is not None:
+        lo, hi = extent
+        pad = 0.0
+    else:
+        allv = np.vstack([v for v in verts if len(v)])
+        lo, hi = allv.min(axis=0), allv.max(axis=0)
+        pad = 0.03 * float(np.max(hi - lo))
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
     title = problem.name or "problem"
+    if not few:
+        title += f" ({problem.n_regions} regions)"
     if getattr(problem, "safety", "segment") == "waypoint":
         title += "\n(waypoint safety: only the waypoints must lie in the regions)"
     ax.set_title(title)
@@ -253,7 +332,7 @@ def _box_vertices(b) -> np.ndarray:
 
 
 def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: bool,
-             verts: list[np.ndarray], G) -> None:
+             verts: list[np.ndarray], G, show_labels: bool = True) -> None:
     from matplotlib.colors import to_rgba
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -276,9 +355,10 @@ def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: boo
             ax.add_collection3d(Poly3DCollection(
                 faces, facecolor=to_rgba(_REGION, 0.035), edgecolor=to_rgba(_REGION, 0.4),
                 linewidths=0.4, zorder=2))
-        c = v.mean(axis=0) if len(v) else G.nodes[i]["centre"]
-        ax.text(c[0], c[1], c[2], str(i), fontsize=6, color="navy", ha="center", va="center",
-                zorder=4)
+        if show_labels:
+            c = v.mean(axis=0) if len(v) else G.nodes[i]["centre"]
+            ax.text(c[0], c[1], c[2], str(i), fontsize=6, color="navy", ha="center",
+                    va="center", zorder=4)
     if show_graph:
         for i, j in G.edges():
             a, b = verts[i].mean(axis=0), verts[j].mean(axis=0)
@@ -303,8 +383,12 @@ def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: boo
             ls="none", label="start", zorder=7)
     ax.plot(*[[v] for v in problem.xf[:3]], marker="*", ms=14, color="gold", mec="k",
             ls="none", label="goal", zorder=7)
-    allv = np.vstack([v for v in verts if len(v)])
-    lo, hi = allv.min(axis=0), allv.max(axis=0)
+    bounds = problem.extra.get("bounds")
+    if bounds is not None and np.shape(bounds) == (2, 3):  # a map: its extent
+        lo, hi = np.asarray(bounds, float)
+    else:
+        allv = np.vstack([v for v in verts if len(v)])
+        lo, hi = allv.min(axis=0), allv.max(axis=0)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
@@ -315,7 +399,8 @@ def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: boo
     ax.tick_params(labelsize=6, pad=-2)
 
 
-def _plot_problem_3d(problem, plans, ax, show_graph, labels, invalid, views) -> Figure:
+def _plot_problem_3d(problem, plans, ax, show_graph, labels, invalid, views,
+                     show_labels: bool = True) -> Figure:
     """:func:`plot_problem` of a 3-D problem: one panel per view, or ``ax`` alone."""
     G = graph.region_graph(problem)
     verts = [graph.region_vertices(r) for r in problem.regions]
@@ -328,7 +413,7 @@ def _plot_problem_3d(problem, plans, ax, show_graph, labels, invalid, views) -> 
         axes = [fig.add_subplot(1, len(views), k + 1, projection="3d")
                 for k in range(len(views))]
     for a, (elev, azim) in zip(axes, views):
-        _draw_3d(a, problem, plans, labels, invalid, show_graph, verts, G)
+        _draw_3d(a, problem, plans, labels, invalid, show_graph, verts, G, show_labels)
         a.view_init(elev=elev, azim=azim)
     title = problem.name or "problem"
     if getattr(problem, "safety", "segment") == "waypoint":

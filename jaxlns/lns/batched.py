@@ -69,6 +69,16 @@ CLARABEL_MIN_S = 0.1
 GEOMETRIC_FROM = 64
 #: routes timed by their geometry in the first sample (each with four switch-time choices)
 GEOMETRIC_ROUTES = 4
+#: a shortest route of more regions than this is evaluated by Clarabel, not the batched
+#: solver: each corner of a long route holds about two constraints active, more than the
+#: batched solver's 48 slots (k_active), and with the slots raised to fit (192 for 90 regions
+#: at T = 280) it solves 30-60 QPs/s, as Clarabel does (docs/maps.md)
+SPARSE_ROUTE_REGIONS = 20
+#: candidates Clarabel evaluates before the search checks for an improvement (sparse mode)
+SPARSE_CHUNK = 16
+#: the MIQP's certification runs on models of at most this many binaries (entries times
+#: regions): cvxpy and SCIP take minutes to build larger ones
+MIQP_MAX_BINARIES = 40_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,8 +213,15 @@ class _Search:
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
         self.clarabel_qps = 0
+        #: routes of more regions than the batched solver's active set holds (its slots fill
+        #: before the optimum and it answers "not feasible"): Clarabel evaluates, as fast
+        self.sparse = evaluator is None and "k_active" not in self._opts \
+            and self.route_regions() > SPARSE_ROUTE_REGIONS
         if evaluator is not None:
             self.ready, self._solve_batch = evaluator.ready, evaluator.solve
+        elif self.sparse:
+            self.ready = threading.Event()  # never set: no compilation, Clarabel throughout
+            self._solve_batch = None
         else:
             self.ready = compilation.ready(problem, batch, self._opts, time_limit)
             self._solve_batch = lambda part: compilation.solve_batch(
@@ -276,6 +293,16 @@ class _Search:
         """A map of many regions (:data:`GEOMETRIC_FROM` on): routes come from the line graph
         by length (:mod:`jaxlns.route`), not from region counts."""
         return self.p.n_regions >= GEOMETRIC_FROM
+
+    def route_regions(self) -> int:
+        """Regions of the shortest route by length on a large map (0 on a small one, or when
+        start and goal are not joined)."""
+        if not self.large:
+            return 0
+        from jaxlns.route import shortest_routes
+
+        routes = shortest_routes(self.p, 1, self.line_graph())
+        return len(routes[0][0]) if routes else 0
 
     def line_graph(self):
         if self._line is None:
@@ -563,7 +590,8 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification where that rest is long enough for it;
     # else at 95% (certification still runs when the search converges early enough)
-    reserve = certify and 0.3 * req.time_limit - _LEFT_MARGIN_S >= MIQP_MIN_S
+    miqp_fits = problem.n_assign * problem.n_regions <= MIQP_MAX_BINARIES
+    reserve = certify and miqp_fits and 0.3 * req.time_limit - _LEFT_MARGIN_S >= MIQP_MIN_S
     search_budget = req.time_limit * (0.7 if reserve else 0.95)
     rounds, converged, interrupted = 0, False, False
     stage_log: list[dict] = []  # when each stage began (stats["stages"])
@@ -583,6 +611,17 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             costs.append(obj)
         return pool
 
+    def slack_descent() -> None:
+        """Clarabel's search (:attr:`_Search.sparse`): the best candidate's switches all moved
+        within the windows its trajectory allows (:func:`slack_moves`, never uphill), one QP at
+        a time, while that improves it."""
+        while best and not out_of_time():
+            obj, c = best[0]
+            moves = finder.slack_moves(c, traj[c])[-3:]  # all switches together
+            finder.evaluate(moves, out_of_time, take)
+            if not best or best[0][0] >= obj * (1 - 1e-9):
+                return
+
     def local_search() -> bool:
         """Neighbourhood rounds from the pool until no move size improves any pool route;
         True when it converged (rather than ran out of time)."""
@@ -591,13 +630,24 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         while clock.elapsed() < search_budget and best:
             pool = pool_now()
             before = {c.path: obj for obj, c in pool}
+            if finder.sparse:
+                slack_descent()
+                pool = pool_now()
+                before = {c.path: obj for obj, c in pool}
             neigh = []
             for _, c in pool:
                 others = [o for _, o in pool if o != c]
                 neigh += finder.slack_moves(c, traj[c])
                 neigh += finder.neighbours(c, others, steps[si])
                 neigh += finder.perturb(c, steps[si], n=16)
-            finder.evaluate(neigh, out_of_time, take)
+            if finder.sparse:  # one QP at a time: the next round from the first improvement
+                top = inc.objective
+                for i in range(0, len(neigh), SPARSE_CHUNK):
+                    finder.evaluate(neigh[i : i + SPARSE_CHUNK], out_of_time, take)
+                    if inc.objective < top * (1 - 1e-9) or out_of_time():
+                        break
+            else:
+                finder.evaluate(neigh, out_of_time, take)
             rounds += 1
             after = {c.path: obj for obj, c in pool_now()}
             if any(after.get(r, np.inf) < v * (1 - 1e-9) for r, v in before.items()) \
@@ -632,6 +682,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             interrupted = True
         stats = {"interrupted": interrupted, "qps_evaluated": finder.qps,
                  "qps_by_clarabel_while_compiling": finder.clarabel_qps, "rounds": rounds,
+                 "evaluator": "clarabel" if finder.sparse else "batched",
                  "search_converged": converged, "search_s": clock.elapsed(),
                  "stages": stage_log,
                  "history": list(inc.history)}
@@ -644,7 +695,10 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         # else the MIQP, not warm-started, searches in the time left
         status, lower, m = "feasible", None, None
         left = clock.left() - _LEFT_MARGIN_S
-        if certify and left >= MIQP_MIN_S and not interrupted:
+        if certify and not miqp_fits:
+            stats["miqp"] = {"status": "skipped", "reason": f"{problem.n_assign} entries x "
+                             f"{problem.n_regions} regions exceed {MIQP_MAX_BINARIES} binaries"}
+        if certify and miqp_fits and left >= MIQP_MIN_S and not interrupted:
             from jaxlns.miqp import gap_proven, solve_miqp
 
             bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps, phase="MIQP")

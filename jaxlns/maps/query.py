@@ -7,8 +7,9 @@ The horizon and the waypoint count default from the query's shortest route
 - ``horizon = HORIZON_FACTOR · length / v_max`` s: a rest-to-rest motion along the route at
   half the speed bound on average (the minimum-energy profile peaks at 1.5 times the average,
   three quarters of the bound on a straight line; turns slow it down);
-- ``T = clip(T_PER_REGION · regions + T_EXTRA, T_MIN, T_MAX)``: every region of the route gets
-  a few segments, enough to turn inside each overlap.
+- ``T``: the smallest of :data:`T_LADDER` at least ``T_PER_REGION · regions + T_EXTRA``:
+  every region of the route gets a few segments, enough to turn inside each overlap, and the
+  queries of a map share a few shapes (the batched solver compiles once per shape).
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ from jaxlns.maps.mapfile import Map
 from jaxlns.problem import Problem, double_integrator, make_problem
 
 HORIZON_FACTOR = 3.0
-T_PER_REGION, T_EXTRA, T_MIN, T_MAX = 3, 10, 20, 1000
+T_PER_REGION, T_EXTRA = 3, 10
+#: the waypoint counts a query's default T is rounded up to
+T_LADDER = (20, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)
 #: defaults of a query's bounds and dynamics (map units: metres for ROS maps, cells for
 #: Moving AI maps)
 V_MAX, U_MAX, DRAG = 1.0, None, 0.1
@@ -140,7 +143,7 @@ def query(m: Map, start, goal, T: int | None = None, horizon: float | None = Non
                      **({"grid": fields.pop("grid")} if "grid" in fields else {})}
     fields.update(extra or {})
     label = name or f"{m.name}-query"
-    probe = make_problem(list(m.regions), x0, xf, T=max(T or T_MIN, 2), dt=1.0, A=A, B=B,
+    probe = make_problem(list(m.regions), x0, xf, T=max(T or T_LADDER[0], 2), dt=1.0, A=A, B=B,
                          u_max=u_max, v_max=v_max, safety=safety, name=label)
     from jaxlns.route import polyline, shortest_routes
 
@@ -153,7 +156,8 @@ def query(m: Map, start, goal, T: int | None = None, horizon: float | None = Non
         length = float(np.linalg.norm(ends["goal"] - ends["start"]))
         k = 1
     if T is None:
-        T = int(np.clip(T_PER_REGION * k + T_EXTRA, T_MIN, T_MAX))
+        need = T_PER_REGION * k + T_EXTRA
+        T = next((t for t in T_LADDER if t >= need), need)
     if horizon is None:
         speed = v_max if v_max is not None else 1.0
         horizon = max(HORIZON_FACTOR * length / speed, 1e-3)
