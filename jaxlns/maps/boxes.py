@@ -14,9 +14,14 @@ The cover (:func:`cover`):
    wherever the free cells let two boxes share cells: a switch between them is an area, not a
    shared edge.
 2. **Redundant boxes dropped:** smallest first, a box whose every cell another box covers.
-3. **Bridges.** Two boxes that only touch along a face (no shared cell) where the cells
-   across that face are free get the maximal box grown from those cells added, so that every
-   connection of the free cells through a face is also an overlap of boxes.
+3. **Bridges.** Two boxes that only touch along a face (no shared cell), where the cells
+   across that face are free and no chain of overlapping boxes joins them, get the maximal box
+   grown from those cells added: whatever the free cells join through their faces, a chain of
+   boxes with positive overlaps joins too. Redundant boxes are dropped again, keeping those
+   chains. (Bridging every touching pair instead adds 15-20% more boxes on cluttered grids,
+   more than the plain greedy cover has; on rooms and mazes neither adds any. On random
+   clutter of a quarter of the cells or more, the bridges alone can take the count past the
+   plain greedy cover's, which joins nothing by overlaps.)
 
 Every free cell lies in a box and no box holds a non-free cell (both tested).
 """
@@ -179,23 +184,74 @@ def _drop_redundant(shape, boxes: list) -> list:
 
 def _bridge(free, S_blocked, boxes: list, orders) -> list:
     """Add, for each pair of boxes that touch along a face without sharing a cell where the
-    cells on both sides of the touching part are free, the maximal box grown from those cells,
-    unless some box already shares cells with both (:func:`touching_faces`); then drop,
-    smallest first, every box whose cells the others cover and whose removal leaves each such
-    pair with a box that shares cells with both."""
+    cells on both sides of the touching part are free, and that no chain of overlapping boxes
+    joins yet, the maximal box grown from those cells (:func:`touching_faces`); then drop,
+    smallest first, every box whose cells the others cover and whose removal splits no such
+    chain."""
     if len(boxes) < 2:
         return boxes
     arr = np.array([[a, b] for a, b in boxes], int)
     pairs = [(i, j) for i, j, lo, hi in touching_faces(arr) if _box_sum(S_blocked, lo, hi) == 0]
+    if not pairs:
+        return boxes
+    parent = list(range(len(boxes)))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    def join(a: int, b: int) -> None:
+        parent[find(a)] = find(b)
+
+    lo, hi = arr[:, 0], arr[:, 1]
+    for i in range(len(boxes)):  # components of the overlap graph (shared cells)
+        share = np.all(np.minimum(hi[i], hi[i + 1:]) - np.maximum(lo[i], lo[i + 1:]) > 0, axis=1)
+        for j in np.flatnonzero(share) + i + 1:
+            join(i, int(j))
     out = list(boxes)
+    added = False
     for i, j in pairs:
-        lo, hi = _cross_slab(arr, i, j)
-        if _shared(np.array([[a, b] for a, b in out], int), i, j).any():
+        if find(i) == find(j):
             continue
-        for a, b in _maximal(S_blocked, lo, hi, orders[:1]):
-            if (a, b) not in out:
-                out.append((a, b))
-    return _drop_keeping_pairs(free.shape, out, pairs)
+        a_lo, a_hi = _cross_slab(arr, i, j)
+        for a, b in _maximal(S_blocked, a_lo, a_hi, orders[:1]):
+            out.append((a, b))
+            parent.append(len(parent))
+            join(len(out) - 1, i)
+            join(i, j)
+            added = True
+    return _drop_redundant_connected(free.shape, out) if added else out
+
+
+def _drop_redundant_connected(shape, boxes: list) -> list:
+    """:func:`_drop_redundant` keeping the overlap graph's components: a box is dropped only
+    when the others cover its cells and the boxes it overlaps stay joined without it."""
+    import networkx as nx
+
+    arr = np.array([[a, b] for a, b in boxes], int)
+    lo, hi = arr[:, 0], arr[:, 1]
+    G = nx.Graph()
+    G.add_nodes_from(range(len(boxes)))
+    for i in range(len(boxes)):
+        share = np.all(np.minimum(hi[i], hi[i + 1:]) - np.maximum(lo[i], lo[i + 1:]) > 0, axis=1)
+        G.add_edges_from((i, int(j)) for j in np.flatnonzero(share) + i + 1)
+    count = np.zeros(shape, np.int32)
+    sl = [tuple(slice(x, y) for x, y in zip(a, b)) for a, b in boxes]
+    for s in sl:
+        count[s] += 1
+    vol = [int(np.prod(np.subtract(b, a))) for a, b in boxes]
+    for k in np.argsort(vol, kind="stable"):
+        if count[sl[k]].min() < 2:
+            continue
+        nb = list(G.neighbors(k))
+        H = G.subgraph([v for v in G if v != k])
+        if len(nb) > 1 and not all(nx.has_path(H, nb[0], v) for v in nb[1:]):
+            continue
+        count[sl[k]] -= 1
+        G.remove_node(k)
+    return [boxes[k] for k in sorted(G.nodes)]
 
 
 def _cross_slab(arr: np.ndarray, i: int, j: int):
@@ -203,40 +259,6 @@ def _cross_slab(arr: np.ndarray, i: int, j: int):
     for ii, jj, lo, hi in touching_faces(arr[[i, j]]):
         return lo, hi
     raise ValueError("boxes do not touch")  # pragma: no cover
-
-
-def _shared(arr: np.ndarray, i: int, j: int) -> np.ndarray:
-    """bool (K,): the boxes other than ``i`` and ``j`` that share cells with both."""
-    lo, hi = arr[:, 0], arr[:, 1]
-    with_i = np.all((lo < hi[i]) & (lo[i] < hi), axis=1)
-    with_j = np.all((lo < hi[j]) & (lo[j] < hi), axis=1)
-    both = with_i & with_j
-    both[[i, j]] = False
-    return both
-
-
-def _drop_keeping_pairs(shape, boxes: list, pairs: list) -> list:
-    """:func:`_drop_redundant` that also keeps, for each touching pair ``(i, j)`` (indices
-    into ``boxes``, both kept), some box sharing cells with both; a box of a pair is kept."""
-    arr = np.array([[a, b] for a, b in boxes], int)
-    count = np.zeros(shape, np.int32)
-    sl = [tuple(slice(x, y) for x, y in zip(a, b)) for a, b in boxes]
-    for s in sl:
-        count[s] += 1
-    shared = {p: set(np.flatnonzero(_shared(arr, *p)).tolist()) for p in pairs}
-    in_pair = {k for p in pairs for k in p}
-    vol = [int(np.prod(np.subtract(b, a))) for a, b in boxes]
-    keep = np.ones(len(boxes), bool)
-    for k in np.argsort(vol, kind="stable"):
-        if k in in_pair or count[sl[k]].min() < 2:
-            continue
-        if any(k in s and len(s) == 1 for s in shared.values()):
-            continue
-        count[sl[k]] -= 1
-        keep[k] = False
-        for s in shared.values():
-            s.discard(int(k))
-    return [bx for bx, k in zip(boxes, keep) if k]
 
 
 def touching_faces(arr: np.ndarray):
