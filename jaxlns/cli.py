@@ -67,6 +67,20 @@ def _regions(s: str) -> list[int]:
     return out
 
 
+def _route(s: str) -> list[int]:
+    try:
+        out = [int(t) for t in s.replace(" ", "").split(",") if t != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--route must be comma-separated region indices like 3,7,12, got {s[:40]!r}"
+        ) from None
+    if not out:
+        raise argparse.ArgumentTypeError("--route: no region given")
+    if any(abs(v) >= 2**31 for v in out):
+        raise argparse.ArgumentTypeError("--route: a region index is out of range")
+    return out
+
+
 def _out_path(path: str, flag: str = "--out") -> Path:
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
@@ -184,6 +198,12 @@ def cmd_solve(args) -> int:
             regions = check_regions(problem, args.regions)
         except ValueError as e:
             raise BadInput(f"{args.problem}: --{e}") from None
+    options = {}
+    if args.route is not None:
+        if method != "batched-lns":
+            raise BadInput(f"--route: plans along a route with batched-lns only (the method is "
+                           f"{method!r})")
+        options["route"] = args.route
     if method == "policy" and not args.policy:
         raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
     if args.policy and not Path(args.policy).exists():
@@ -194,7 +214,7 @@ def cmd_solve(args) -> int:
     _say(args, f"solving {args.problem} with {method} (time limit {args.time_limit:g} s)")
     plan = jaxlns.solve(
         problem, method=method, time_limit=args.time_limit, seed=args.seed, regions=regions,
-        policy=args.policy, progress=_progress_enabled(args),
+        policy=args.policy, progress=_progress_enabled(args), **options,
     )
     plan.save(out)
     print(_summary(plan) + f" -> {out}")
@@ -689,6 +709,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--regions", type=_regions, default=None, help="an assignment, comma "
                    "separated region indices (T-1 for segment safety, T for waypoint): the QP's "
                    "assignment, or a warm start for the other methods")
+    s.add_argument("--route", type=_route, default=None, metavar="R0,R1,...",
+                   help="batched-lns: plan along this region route only, comma-separated "
+                   "region indices from a region holding the start to one holding the goal "
+                   "(each overlapping the next); only the switch times are searched")
     s.add_argument("--policy", default=None, help="policy checkpoint written by `jaxlns "
                    "train` (method policy: the policy proposes region sequences, batched-lns "
                    "refines and certifies the best)")

@@ -201,6 +201,19 @@ def assignments(v: Any) -> tuple:
     return items
 
 
+def route(v: Any) -> tuple | None:
+    """A region route: a sequence of region indices (None: no route), as a tuple of ints."""
+    what = "a sequence of region indices (a route) or None"
+    if v is None:
+        return None
+    if isinstance(v, (str, bytes, Mapping)):
+        raise BadValue(what)
+    a = _array(v, 1, "iu")
+    if a is None or len(a) == 0:
+        raise BadValue(what)
+    return tuple(int(x) for x in a)
+
+
 def region_mask(*, none: bool = False) -> Check:
     """An (n_assign, N) array of the regions each entry may take (bool, or 0/1); ``None`` too
     when ``none``. The value is kept as given."""

@@ -495,3 +495,40 @@ def test_map_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, argv, says):
     assert code == 2
     assert err.count("\n") == 1 and says in err, err
     assert not out.exists()
+
+
+def _route_of(regions) -> list[int]:
+    out = [int(regions[0])]
+    for r in regions[1:]:
+        if int(r) != out[-1]:
+            out.append(int(r))
+    return out
+
+
+def test_plan_along_a_route(random_map, monkeypatch):
+    """``route=``: the plan keeps to the route, and is no worse than the route's own
+    geometric timings solved by Clarabel (the search starts from them)."""
+    import jaxlns
+    from jaxlns.graph import path_to_assignment
+    from jaxlns.options import OptionError
+    from jaxlns.qp.reference import solve_fixed
+    from jaxlns.route import shortest_routes, timed_routes
+
+    monkeypatch.setenv("JAXLNS_COMPILE", "never")
+    p = query(random_map, [11.5, 25.5], [7.5, 13.5])
+    routes = [r for r, _ in shortest_routes(p, 3, max_regions=p.n_assign)]
+    alt = routes[-1]
+    plan = jaxlns.solve(p, time_limit=3, route=alt)
+    assert plan.status == "feasible" and _route_of(plan.regions) == alt
+    assert plan.stats["route"] == alt
+    timed = [solve_fixed(p, path_to_assignment(p, list(r), np.array(sw)))
+             for r, sw in timed_routes(p, [alt])]
+    assert plan.objective <= min(t.objective for t in timed) * (1 + 1e-7)
+    with pytest.raises(OptionError, match="does not hold the start"):
+        jaxlns.solve(p, time_limit=1, route=alt[1:])
+    with pytest.raises(OptionError, match="twice"):
+        jaxlns.solve(p, time_limit=1, route=alt + alt[-1:])
+    far = next(r for r in range(p.n_regions) if not
+               any(np.array_equal(r, q) for q in alt) and r != alt[0])
+    with pytest.raises(OptionError):
+        jaxlns.solve(p, time_limit=1, route=[alt[0], far, alt[-1]])

@@ -52,6 +52,7 @@ from jaxlns.lns.common import (
     jump_path,
 )
 from jaxlns.options import MethodOptions, assignments, boolean, integer, option
+from jaxlns.options import route as route_check
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
@@ -195,7 +196,7 @@ class _Search:
 
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator,
                  solver_options: dict, time_limit: float | None = None,
-                 evaluator: Evaluator | None = None):
+                 evaluator: Evaluator | None = None, route: tuple | None = None):
         """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
         search's, for the CLI's short-run compile rule (:func:`jaxlns.lns.compilation.ready`);
         None always compiles. ``evaluator``: another batched evaluator to use instead (the one
@@ -208,6 +209,7 @@ class _Search:
         self.qps = 0
         self.G = region_graph(problem)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
+        self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
@@ -244,6 +246,8 @@ class _Search:
         for c in cands:
             if not _valid_sw(c.sw, self.K) or len(set(c.path)) != len(c.path) \
                     or len(c.sw) != len(c.path) - 1:
+                continue
+            if self.route is not None and c.path != self.route:
                 continue
             a = assignment(self.p, c)
             key = a.astype(np.int16).tobytes()
@@ -297,6 +301,8 @@ class _Search:
     def route_regions(self) -> int:
         """Regions of the shortest route by length on a large map (0 on a small one, or when
         start and goal are not joined)."""
+        if self.route is not None:
+            return len(self.route)
         if not self.large:
             return 0
         from jaxlns.route import shortest_routes
@@ -318,6 +324,8 @@ class _Search:
         length (:func:`jaxlns.route.shortest_routes`), since the shortest paths by region
         count (Yen's algorithm, one search per node of the path) take seconds there and wind
         through the map."""
+        if self.route is not None:
+            return [self.route]
         if self.large:
             from jaxlns.route import shortest_routes
 
@@ -344,8 +352,9 @@ class _Search:
         both speed profiles along the shortest polyline and along the overlaps' centres)."""
         from jaxlns.route import shortest_routes, timed_routes
 
-        routes = [r for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
-                                                max_regions=self.K)]
+        routes = [self.route] if self.route is not None else [
+            r for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
+                                          max_regions=self.K)]
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
     def initial(self, n_paths: int, per_path: int):
@@ -413,6 +422,8 @@ class _Search:
             for f in (1 - step / K, 1 + step / K):  # stretch / squeeze around the middle
                 mid = K / 2
                 out.append(Candidate(c.path, tuple(int(round(mid + (s - mid) * f)) for s in sw)))
+        if self.route is not None:  # switch times only
+            return [n for n in out if _valid_sw(n.sw, K) and n.path == self.route]
         # drop a region whose neighbours overlap
         for i in range(1, len(c.path) - 1):
             if self.G.has_edge(c.path[i - 1], c.path[i + 1]):
@@ -491,6 +502,10 @@ class BatchedLNSOptions(MethodOptions):
     warm:      assignments to start from, besides ``regions``
     warm_first: search from the warm starts alone before the global sample
     certify:   run Clarabel and the warm-started MIQP in the time left
+    route:     plan along this region route only (region indices, start region first): the
+               search moves switch times alone (timed by the route's geometry, then
+               neighbourhood moves of its switches); no MIQP (it would leave the route), the
+               plan's bound is the relaxation's of the whole problem
     k_active, rounds, shard: options of the batched solver
                (:class:`jaxlns.qp.batched.BatchOptions`); None leaves its default
     """
@@ -505,6 +520,7 @@ class BatchedLNSOptions(MethodOptions):
     warm: tuple = option((), check=assignments)
     warm_first: bool = option(False, check=boolean())
     certify: bool = option(True, check=boolean())
+    route: tuple | None = option(None, check=route_check)
     k_active: int | None = option(None, check=integer(1, none=True), solver=True)
     rounds: int | None = option(None, check=integer(1, none=True), solver=True)
     shard: bool | None = option(None, check=boolean(none=True), solver=True)
@@ -514,6 +530,37 @@ class BatchedLNSOptions(MethodOptions):
         :func:`jaxlns.solve_fixed_batch`; part of the compiled shape's key)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if f.metadata.get("solver") and getattr(self, f.name) is not None}
+
+
+def check_route(problem: Problem, route) -> tuple[int, ...]:
+    """``route`` validated for ``problem``: region indices, no region twice, at most
+    ``n_assign`` of them, the first holding the start and the last the goal, and (segment mode)
+    each overlapping the next. Raises :class:`jaxlns.options.OptionError` naming what is
+    wrong."""
+    from jaxlns.graph import goal_regions, overlap_matrix, start_regions
+    from jaxlns.options import OptionError
+
+    r = tuple(int(v) for v in route)
+
+    def bad(what: str):
+        raise OptionError(f"batched-lns: route: {what}")
+
+    if any(v < 0 or v >= problem.n_regions for v in r):
+        bad(f"regions must lie in 0..{problem.n_regions - 1}")
+    if len(set(r)) != len(r):
+        bad("visits a region twice")
+    if len(r) > problem.n_assign:
+        bad(f"{len(r)} regions do not fit the {problem.n_assign} entries of T={problem.T}")
+    if r[0] not in start_regions(problem):
+        bad(f"region {r[0]} does not hold the start")
+    if r[-1] not in goal_regions(problem):
+        bad(f"region {r[-1]} does not hold the goal")
+    if problem.safety == "segment":
+        ov = overlap_matrix(problem)
+        for a, b_ in zip(r[:-1], r[1:]):
+            if not ov[a, b_]:
+                bad(f"regions {a} and {b_} do not overlap (segment safety)")
+    return r
 
 
 def solve(problem: Problem, req: SolveRequest) -> Plan:
@@ -540,8 +587,11 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         return proof
     rng = np.random.default_rng(req.seed)
     pool_n, certify = opts.pool, opts.certify
+    route = None if opts.route is None else check_route(problem, opts.route)
+    if route is not None:
+        certify = False  # the MIQP would leave the route
     finder = _Search(problem, opts.batch, rng, opts.solver_options(), time_limit=req.time_limit,
-                    evaluator=evaluator)
+                    evaluator=evaluator, route=route)
     inc = Incumbent(t0=clock.t0)
     best: list[tuple[float, Candidate]] = []
     bar = Progress(req.progress, "batched-lns", req.time_limit)
@@ -577,10 +627,10 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         if first:
             yield "warm", warm
         geometric = finder.geometric(GEOMETRIC_ROUTES)
-        if finder.large:  # the routes by length first: on a map, the plan of the first second
+        if finder.large or route is not None:  # the routes by length first: on a map, the plan of the first second
             yield "routes", ([] if first else warm) + geometric
         defaults, jitters = finder.initial(opts.paths, opts.per_path)
-        if finder.large:
+        if finder.large or route is not None:
             yield "global", defaults
         else:
             yield "global", ([] if first else warm) + defaults + geometric
@@ -683,6 +733,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         stats = {"interrupted": interrupted, "qps_evaluated": finder.qps,
                  "qps_by_clarabel_while_compiling": finder.clarabel_qps, "rounds": rounds,
                  "evaluator": "clarabel" if finder.sparse else "batched",
+                 **({"route": list(route)} if route is not None else {}),
                  "search_converged": converged, "search_s": clock.elapsed(),
                  "stages": stage_log,
                  "history": list(inc.history)}
