@@ -99,6 +99,10 @@ def allowed_mask(problem: Problem) -> np.ndarray:
         ds, dg = _hops(adj, starts), _hops(adj, goals)
         k = np.arange(K)[:, None]
         mask = (ds[None, :] <= k) & (dg[None, :] <= K - 1 - k)
+        reach = _steps_needed(problem)
+        if reach is not None:  # the speed bound: far regions only late, and only early ones
+            ss, sg = reach  # near the goal
+            mask &= (ss[None, :] <= k) & (sg[None, :] <= K - 1 - k)
     else:
         mask[:] = True
         mask[0] = False
@@ -107,6 +111,87 @@ def allowed_mask(problem: Problem) -> np.ndarray:
         last[goals] = True
         mask[-1] &= last
     return mask
+
+
+def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(from_start, to_goal)``, int (N,): the fewest time steps in which a plan's waypoints
+    can reach region ``i`` from ``x0`` and ``xf`` from it, by the speed bound; None without
+    ``v_max`` (or with a state that is not a double integrator's ``(p, v)``).
+
+    With ``|v| <= v_max`` per entry, the trapezoid step ``p_{t+1} - p_t = dt/2 (v_t + v_{t+1})``
+    moves a waypoint at most ``dt · v_max`` along each axis (the max-norm). A walk of waypoints
+    from ``x0`` into region ``i`` passes through a chain of overlaps of consecutive regions
+    (segment mode: the waypoint of each change of region lies in both), so its max-norm length
+    is at least the shortest chain of max-norm distances between consecutive overlaps' bounding
+    boxes (:func:`jaxlns.route.line_graph`'s nodes; a box bounds any overlap from outside, so the
+    distances are never too long). Sound: a region is dropped from an entry only when no plan
+    passing the check can put that entry there."""
+    if problem.v_max is None or problem.nx != 2 * problem.dim \
+            or not np.allclose(problem.A[: problem.dim, problem.dim:], np.eye(problem.dim)) \
+            or np.any(problem.A[: problem.dim, : problem.dim]):
+        return None
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    from jaxlns.graph import _geometry, goal_regions, start_regions
+
+    g = _geometry(problem)
+    d = problem.dim
+    N = problem.n_regions
+    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
+    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
+    pairs = sorted(g.pair_centres)
+    if not pairs:
+        return None
+    P = np.array(pairs, int)
+    olo = np.maximum(lo[P[:, 0]], lo[P[:, 1]])  # each overlap's bounding box
+    ohi = np.minimum(hi[P[:, 0]], hi[P[:, 1]])
+    n = len(P)
+
+    def gap(alo, ahi, blo, bhi):  # max-norm distance between boxes
+        return np.max(np.maximum(0.0, np.maximum(alo - bhi, blo - ahi)), axis=-1)
+
+    rows, cols, w = [], [], []
+    by_region: dict[int, list[int]] = {}
+    for k, (i, j) in enumerate(pairs):
+        by_region.setdefault(i, []).append(k)
+        by_region.setdefault(j, []).append(k)
+    for nodes in by_region.values():
+        a = np.array(nodes)
+        ia, ib = np.triu_indices(len(a), k=1)
+        rows.append(a[ia])
+        cols.append(a[ib])
+        w.append(gap(olo[a[ia]], ohi[a[ia]], olo[a[ib]], ohi[a[ib]]))
+    rows, cols, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    # the check lets a point leave a region by 1e-5 on a row: a gap between two overlaps may
+    # shrink by twice that over the smallest row norm, once per change of region, and a plan
+    # changes region at most once per step; the speed bound holds within 1e-5 too
+    norms = np.concatenate([np.linalg.norm(r.A, axis=1) for r in problem.regions])
+    eps = 1e-5 / max(float(norms[norms > 0].min()), 1e-12)
+    step = problem.dt * (problem.v_max + 1e-5) * (1 + 1e-9) + 2 * eps + 1e-12
+
+    def steps_from(point, ends) -> np.ndarray:
+        """Steps to each region: Dijkstra from a node joined to the overlaps of the regions
+        holding ``point`` (at its distance to each)."""
+        first = np.full(n, np.inf)
+        for r in ends:
+            for k in by_region.get(r, []):
+                first[k] = min(first[k], float(gap(point, point, olo[k], ohi[k])))
+        src = np.flatnonzero(np.isfinite(first))
+        G = sp.csr_matrix((np.r_[np.maximum(w, 1e-300), np.maximum(first[src], 1e-300)],
+                           (np.r_[rows, np.full(len(src), n)], np.r_[cols, src])),
+                          shape=(n + 1, n + 1))
+        dist = dijkstra(G, directed=False, indices=n)[:n]
+        reach = np.full(N, np.inf)
+        for r, ks in by_region.items():  # a region is entered at one of its overlaps
+            reach[r] = float(np.min(dist[ks]))
+        for r in ends:
+            reach[r] = 0.0
+        return np.where(np.isfinite(reach), np.floor(reach / step), 1e9)
+
+    ss = steps_from(problem.x0[:d], start_regions(problem)).astype(np.int64)
+    sg = steps_from(problem.xf[:d], goal_regions(problem)).astype(np.int64)
+    return ss, sg
 
 
 def region_graph_layers(problem: Problem, mask: np.ndarray | None = None) -> TimeGraph:
@@ -501,14 +586,29 @@ class BoundResult:
                 "status": self.status}
 
 
-def lower_bound(problem: Problem) -> BoundResult:
+def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResult:
     """The relaxation's sound lower bound on the MIQP optimum of ``problem``, never below the
-    closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`)."""
+    closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`).
+
+    ``time_limit``: seconds for the relaxation; when its expected time
+    (:func:`relax_seconds`) exceeds them it is not started (status "too large": the minimum
+    energy alone), else Clarabel stops at the limit (its multipliers still give a sound
+    bound). None: no limit."""
     t0 = time.perf_counter()
-    g = region_graph_layers(problem)
-    rel = relax(problem, g)
-    lb = rel.lower_bound
+    mask = allowed_mask(problem)
     eb = energy_lower_bound(problem)
+    if time_limit is not None and _estimate(int(mask.sum())) > time_limit:
+        lb = eb if eb is not None else -np.inf
+        return BoundResult(problem.label(), float(lb), time.perf_counter() - t0,
+                           int(mask.sum()), 0, "too large")
+    g = region_graph_layers(problem, mask)
+    if time_limit is not None and relax_seconds(problem, g) > time_limit:
+        lb = eb if eb is not None else -np.inf
+        return BoundResult(problem.label(), float(lb), time.perf_counter() - t0,
+                           g.n_vertices, g.n_edges, "too large")
+    left = None if time_limit is None else time_limit - (time.perf_counter() - t0)
+    rel = relax(problem, g, time_limit=left)
+    lb = rel.lower_bound
     if eb is not None:
         lb = max(lb, eb)
     return BoundResult(problem.label(), float(lb), time.perf_counter() - t0, g.n_vertices,

@@ -249,11 +249,15 @@ def cmd_bound(args) -> int:
     out = _out_path(args.out) if args.out else None
     problem = load_problem(args.problem)
     _say(args, f"bounding {args.problem}: the hull relaxation on the time-expanded region graph")
-    res = lower_bound(problem)
+    res = lower_bound(problem, time_limit=args.time_limit)
     d = res.to_dict()
     if out is not None:
         atomic_write_text(out, json.dumps(d, indent=1) + "\n")
     lb = "none" if d["lower_bound"] is None else f"{d['lower_bound']:.6g}"
+    if res.status == "too large":
+        print(f"jaxlns: warning: the relaxation ({res.vertices} vertices) would take longer "
+              f"than --time-limit {args.time_limit:g} s: the bound is the minimum energy alone",
+              file=sys.stderr)
     print(f"lower bound {lb} ({res.status}), {res.vertices} vertices, {res.edges} edges, "
           f"{res.runtime_s:.2f} s" + (f" -> {out}" if out is not None else ""))
     return EXIT_OK
@@ -735,6 +739,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "closed-form minimum energy. Writes jaxlns.bound/1 with --out. Exit 0, "
                        "2 on bad input.")
     b.add_argument("problem", help="problem file (jaxlns.problem/1)")
+    b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=300.0,
+                   help="seconds for the relaxation (default 300); a relaxation expected to "
+                   "take longer is not started and the bound is the minimum energy alone "
+                   "(status 'too large')")
     b.add_argument("--out", default=None, help="bound file to write (JSON, jaxlns.bound/1)")
     b.add_argument("--quiet", action="store_true", help="no progress output")
     b.set_defaults(func=cmd_bound)

@@ -279,6 +279,22 @@ def switch_times(problem: Problem, route, points: np.ndarray | None = None,
     return sw
 
 
+def shortcut(route, overlap: np.ndarray) -> list[int]:
+    """``route`` with every region whose neighbours in the route overlap each other dropped,
+    first to last, until none is left (``overlap``: :func:`jaxlns.graph.overlap_matrix`). The
+    line graph's routes pass through regions that only join two overlaps; fewer regions leave
+    the switch times more room."""
+    out = [int(v) for v in route]
+    i = 1
+    while i < len(out) - 1:
+        if overlap[out[i - 1], out[i + 1]]:
+            del out[i]
+            i = max(1, i - 1)
+        else:
+            i += 1
+    return out
+
+
 def timed_routes(problem: Problem, routes) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """Each route with the switch times of both :data:`PROFILES` along both its shortest
     polyline (:func:`polyline`) and the polyline through its overlaps' centres
@@ -313,5 +329,5 @@ def route_length(problem: Problem) -> tuple[list[int], float] | None:
 
 
 __all__ = ["LineGraph", "line_graph", "min_energy_time", "polyline", "route_length",
-           "shortest_routes", "switch_times", "timed_routes"]
+           "shortcut", "shortest_routes", "switch_times", "timed_routes"]
 

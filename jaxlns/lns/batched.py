@@ -75,6 +75,8 @@ GEOMETRIC_ROUTES = 4
 #: batched solver's 48 slots (k_active), and with the slots raised to fit (192 for 90 regions
 #: at T = 280) it solves 30-60 QPs/s, as Clarabel does (docs/maps.md)
 SPARSE_ROUTE_REGIONS = 20
+#: sparse mode: blocks of this many consecutive switches are also moved together
+BLOCKS = (3, 6)
 #: candidates Clarabel evaluates before the search checks for an improvement (sparse mode)
 SPARSE_CHUNK = 16
 #: the MIQP's certification runs on models of at most this many binaries (entries times
@@ -352,9 +354,18 @@ class _Search:
         both speed profiles along the shortest polyline and along the overlaps' centres)."""
         from jaxlns.route import shortest_routes, timed_routes
 
-        routes = [self.route] if self.route is not None else [
-            r for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
-                                          max_regions=self.K)]
+        if self.route is not None:
+            routes = [self.route]
+        else:
+            from jaxlns.graph import overlap_matrix
+            from jaxlns.route import shortcut
+
+            ov = overlap_matrix(self.p)
+            routes = []
+            for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
+                                        max_regions=self.K):
+                short = shortcut(r, ov)
+                routes += [r] + ([short] if short != r else [])
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
     def initial(self, n_paths: int, per_path: int):
@@ -406,6 +417,18 @@ class _Search:
         return out
 
     def neighbours(self, c: Candidate, others: list[Candidate], step: int) -> list[Candidate]:
+        """Moves of ``c``: each switch shifted by ``step`` (alone and with the next), all of
+        them stretched or squeezed, a region dropped where its neighbours overlap, a window
+        re-routed, a splice with each of ``others``. With Clarabel evaluating one at a time
+        (:attr:`sparse`) the few moves that change the route come first: on a long route they
+        are the large steps."""
+        shifts = self._shifts(c, step)
+        if self.route is not None:  # switch times only
+            return shifts
+        changes = self._route_changes(c, others)
+        return changes + shifts if self.sparse else shifts + changes
+
+    def _shifts(self, c: Candidate, step: int) -> list[Candidate]:
         K, out = self.K, []
         sw = list(c.sw)
         for j in range(len(sw)):
@@ -422,8 +445,54 @@ class _Search:
             for f in (1 - step / K, 1 + step / K):  # stretch / squeeze around the middle
                 mid = K / 2
                 out.append(Candidate(c.path, tuple(int(round(mid + (s - mid) * f)) for s in sw)))
-        if self.route is not None:  # switch times only
-            return [n for n in out if _valid_sw(n.sw, K) and n.path == self.route]
+        return [n for n in out if _valid_sw(n.sw, K)]
+
+    def pressure(self, c: Candidate, x: np.ndarray, width: int) -> np.ndarray:
+        """For each switch of ``c``, the region rows its trajectory ``x`` (T, nx) presses on
+        (within 1e-6 of the boundary) at the waypoints within ``width`` of the switch: where
+        the timing binds, and a move of that switch is most likely to pay. (n_switches,)."""
+        p = x[:, : self.p.dim]
+        a = assignment(self.p, c)
+        tight = np.zeros(self.p.T)
+        for r in set(c.path):
+            reg = self.p.regions[r]
+            act = (p @ reg.A.T - reg.b > -1e-6).sum(axis=1)
+            ent = np.flatnonzero(a == r)
+            pts = np.unique(np.r_[ent, ent + 1]) if self.p.safety == "segment" else ent
+            tight[pts[pts < self.p.T]] += act[pts[pts < self.p.T]]
+        cum = np.r_[0.0, np.cumsum(tight)]
+        sw = np.array(c.sw, int)
+        lo = np.clip(sw - width, 0, self.p.T)
+        hi = np.clip(sw + width + 1, 0, self.p.T)
+        return cum[hi] - cum[lo]
+
+    def pressed_shifts(self, c: Candidate, x: np.ndarray, step: int) -> list[Candidate]:
+        """:meth:`_shifts` of ``c``, the moves of the switches under most pressure first
+        (:meth:`pressure`); the stretch moves last."""
+        moves = self._shifts(c, step)
+        if not c.sw:
+            return moves
+        sw = list(c.sw)
+        for w in BLOCKS:  # a block of consecutive switches moved together
+            for j in range(0, max(1, len(sw) - w + 1)):
+                for d in (-step, step):
+                    s = sw[:j] + [v + d for v in sw[j:j + w]] + sw[j + w:]
+                    if _valid_sw(s, self.K):
+                        moves.append(Candidate(c.path, tuple(s)))
+        order = np.argsort(-self.pressure(c, x, max(2, step)), kind="stable")
+        rank = {int(j): k for k, j in enumerate(order)}
+
+        def key(n: Candidate):
+            moved = [j for j, (u, v) in enumerate(zip(n.sw, c.sw)) if u != v]
+            if len(moved) > max(BLOCKS):  # stretch / squeeze
+                return len(rank) + 1
+            return min(rank[j] for j in moved) if moved else len(rank)
+
+        return sorted(moves, key=key)
+
+    def _route_changes(self, c: Candidate, others: list[Candidate]) -> list[Candidate]:
+        K, out = self.K, []
+        sw = list(c.sw)
         # drop a region whose neighbours overlap
         for i in range(1, len(c.path) - 1):
             if self.G.has_edge(c.path[i - 1], c.path[i + 1]):
@@ -676,7 +745,9 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         """Neighbourhood rounds from the pool until no move size improves any pool route;
         True when it converged (rather than ran out of time)."""
         nonlocal rounds
-        steps, si = [8, 4, 2, 1], 0
+        # Clarabel's search starts close (the geometric timing): small steps; block moves
+        steps, si = ([2, 1] if finder.sparse else [8, 4, 2, 1]), 0
+        cursor = [0]  # sparse mode: where the switch moves of the next round start
         while clock.elapsed() < search_budget and best:
             pool = pool_now()
             before = {c.path: obj for obj, c in pool}
@@ -685,18 +756,35 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
                 pool = pool_now()
                 before = {c.path: obj for obj, c in pool}
             neigh = []
-            for _, c in pool:
-                others = [o for _, o in pool if o != c]
-                neigh += finder.slack_moves(c, traj[c])
-                neigh += finder.neighbours(c, others, steps[si])
-                neigh += finder.perturb(c, steps[si], n=16)
-            if finder.sparse:  # one QP at a time: the next round from the first improvement
+            if finder.sparse:
+                # one QP at a time, the next round from the first improvement: the moves that
+                # change the route first (few, and the large steps on a long route), then the
+                # switch moves, from where the last round stopped (a round that starts over at
+                # the first switch every time never reaches the last ones)
+                changes, moves = [], []
+                for _, c in pool:
+                    others = [o for _, o in pool if o != c]
+                    if finder.route is None:
+                        changes += finder._route_changes(c, others)
+                    moves += finder.slack_moves(c, traj[c])[::-1] \
+                        + finder.pressed_shifts(c, traj[c], steps[si])
+                start = cursor[0] % max(1, len(moves))
                 top = inc.objective
-                for i in range(0, len(neigh), SPARSE_CHUNK):
-                    finder.evaluate(neigh[i : i + SPARSE_CHUNK], out_of_time, take)
+                for part, rotate in ((changes, False), (moves[start:] + moves[:start], True)):
+                    for i in range(0, len(part), SPARSE_CHUNK):
+                        finder.evaluate(part[i : i + SPARSE_CHUNK], out_of_time, take)
+                        if rotate:
+                            cursor[0] = start + i + SPARSE_CHUNK
+                        if inc.objective < top * (1 - 1e-9) or out_of_time():
+                            break
                     if inc.objective < top * (1 - 1e-9) or out_of_time():
                         break
             else:
+                for _, c in pool:
+                    others = [o for _, o in pool if o != c]
+                    neigh += finder.slack_moves(c, traj[c])
+                    neigh += finder.neighbours(c, others, steps[si])
+                    neigh += finder.perturb(c, steps[si], n=16)
                 finder.evaluate(neigh, out_of_time, take)
             rounds += 1
             after = {c.path: obj for obj, c in pool_now()}
