@@ -81,7 +81,8 @@ def _queries(m, name: str, n: int, maps_dir: Path, seed: int = 0):
     free = m.eroded()
     cells = np.argwhere(free)
     rng = np.random.default_rng(seed)
-    size = max(free.shape)
+    ext = cells.max(axis=0) - cells.min(axis=0) + 1
+    size = max(ext)  # the free space's extent (a map may hold it in a corner)
     tries = 0
     while len(out) < n and tries < 10_000:
         tries += 1

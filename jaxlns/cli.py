@@ -376,6 +376,8 @@ def cmd_train(args) -> int:
 
     if args.map is not None:
         return _train_map(args)
+    if args.horizon is not None:
+        raise BadInput("--horizon: applies to --map with a map file (jaxlns.map/1)")
     for k, v in _FAMILY_TRAIN.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
@@ -447,16 +449,33 @@ def _train_map(args) -> int:
     """``jaxlns train --map P.json``: a policy for the queries of one map."""
     from jaxlns.problem import load_problem
 
+    from jaxlns.problem import read_json
+
+    doc = read_json(args.map, "map or problem file")
+    is_map = isinstance(doc, dict) and doc.get("format") == "jaxlns.map/1"
+    map_only = ("T",) if is_map else ()  # a map file's T (and horizon) are the policy's own
     for k in (*_FAMILY_TRAIN, "steps"):
-        if getattr(args, k) is not None:
+        if getattr(args, k) is not None and k not in map_only:
             flag = "--" + k.replace("_", "-")
             raise BadInput(f"{flag}: applies to --family training (a map has its own T, safety "
                            f"mode and queries; --map trains for --time-limit seconds)")
+    if args.horizon is not None and not is_map:
+        raise BadInput("--horizon: applies to --map with a map file (jaxlns.map/1); a problem "
+                       "file has its own dt")
     if args.seeds != 1:
         raise BadInput("--seeds: --map trains one seed")
     limit = 600.0 if args.time_limit is None else args.time_limit
     out, curve = _train_outputs(args)
-    problem = load_problem(args.map)
+    if is_map:
+        from jaxlns.maps import load_map
+        from jaxlns.maps.query import template
+
+        problem = template(load_map(args.map), T=args.T, horizon=args.horizon)
+        _say(args, f"the map's queries: T={problem.T}, horizon "
+             f"{problem.dt * (problem.T - 1):.4g} s (jaxlns map query/scen --T {problem.T} "
+             f"--horizon {problem.dt * (problem.T - 1):.6g} writes queries the policy answers)")
+    else:
+        problem = load_problem(args.map)
     ray = _ray(args)
     from jaxlns.plot import plot_learning_curves, save_figure
     from jaxlns.rl.common import TrainConfig
@@ -652,8 +671,8 @@ def cmd_map_scen(args) -> int:
     written, skipped = 0, 0
     # every problem is built (and checked) before any is written: bad input writes nothing
     problems = list(scen_problems(m, scen, count=args.count, T=args.T,
-                                  skip_blocked=args.skip_blocked, v_max=args.v_max,
-                                  u_max=args.u_max))
+                                  skip_blocked=args.skip_blocked, horizon=args.horizon,
+                                  v_max=args.v_max, u_max=args.u_max))
     for s, p in problems:
         if p is None:
             skipped += 1
@@ -798,9 +817,11 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--family", help="a generate family (simple, average, hard, building3d, "
                       "forest3d): a policy for the problems of "
                       "one family (the window MDP)")
-    what.add_argument("--map", metavar="PROBLEM.json", help="a policy for one map: the "
-                      "problem file without x0/xf (regions, dynamics, T, bounds, safety); it "
-                      "answers new start/goal queries of that map (the route MDP)")
+    what.add_argument("--map", metavar="MAP.json", help="a policy for one map: a map file "
+                      "(jaxlns.map/1, from jaxlns map import; T and the horizon from its long "
+                      "queries unless --T/--horizon give them), or a problem file whose x0/xf "
+                      "are ignored (regions, dynamics, T, bounds, safety); it answers new "
+                      "start/goal queries of that map of its T and dt (the route MDP)")
     t.add_argument("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
                    help="learner (default ppo); imitation clones batched-lns plans of the "
                    "training problems; with --map the other learners start from imitation "
@@ -812,7 +833,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds of training, set-up included (default 600 when --steps is "
                    "not given; with --map labelling included)")
     t.add_argument("--T", type=_int("--T", 5), default=None, help="waypoints of the training "
-                   "problems (default 50; the generated families need T >= 5; --family only)")
+                   "problems (default 50; the generated families need T >= 5); with --map "
+                   "MAP.json the queries' T")
+    t.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
+                   help="--map MAP.json: the queries' horizon in seconds (default: 3 x the "
+                   "95th percentile route length / v_max)")
     t.add_argument("--safety", choices=("segment", "waypoint"), default=None,
                    help="safety mode of the training problems (SPEC §1; default segment): a "
                    "policy plans problems of its own mode only (--family only)")
@@ -956,7 +981,7 @@ def build_parser() -> argparse.ArgumentParser:
     mq = msub.add_parser("query", help="write the problem of one start/goal query",
                          description="Write the jaxlns.problem/1 problem of moving from START "
                          "to GOAL at rest on the map: its regions, the double integrator with "
-                         "drag 0.1 of its dimension, the horizon 2 x route length / v_max and "
+                         "drag 0.1 of its dimension, the horizon 3 x route length / v_max and "
                          "T from the shortest route unless given, and the map's grid or "
                          "obstacles for figures. A start or goal in an obstacle (or within the "
                          "robot radius of one) is bad input.")
@@ -965,7 +990,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(2 or 3 coordinates)")
     mq.add_argument("--goal", nargs="+", required=True, metavar="X", help="goal point")
     mq.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
-                    help="seconds from start to goal (default 2 x route length / v_max)")
+                    help="seconds from start to goal (default 3 x route length / v_max)")
     mq.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
                     help="safety mode (default segment)")
     mq.add_argument("--name", default=None, help="problem name (default <map>-query)")
@@ -983,6 +1008,9 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("scen", help="Moving AI scenario file (.scen)")
     ms.add_argument("--count", type=_int("--count", 1), default=None,
                     help="the first N scenarios only")
+    ms.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
+                    help="seconds from start to goal of every problem (default: each "
+                    "scenario's 3 x route length / v_max)")
     ms.add_argument("--skip-blocked", action="store_true", help="skip scenarios whose start "
                     "or goal lies outside the eroded free space (default: bad input)")
     _query_options(ms)

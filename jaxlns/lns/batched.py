@@ -211,6 +211,7 @@ class _Search:
         self.qps = 0
         self.G = region_graph(problem)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
+        self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
         self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)
         # JAX compiles the batched solver for this shape in the background (seconds, once per
@@ -522,11 +523,15 @@ class _Search:
             if j - i > span:
                 continue
             a, b = path[i], path[j]
-            try:
-                gen = nx.shortest_simple_paths(self.G, a, b)
-                subs = [tuple(s) for s in itertools.islice(gen, alts + 1)]
-            except nx.NetworkXNoPath:
-                continue
+            key = (a, b, alts)
+            subs = self._subpaths.get(key)
+            if subs is None:  # the graph does not change: each pair's alternatives once
+                try:
+                    gen = nx.shortest_simple_paths(self.G, a, b)
+                    subs = [tuple(s) for s in itertools.islice(gen, alts + 1)]
+                except nx.NetworkXNoPath:
+                    subs = []
+                self._subpaths[key] = subs
             for sub in subs:
                 if sub == path[i : j + 1]:
                     continue

@@ -5,8 +5,9 @@ The horizon and the waypoint count default from the query's shortest route
 (:func:`jaxlns.route.shortest_routes`, its length by :func:`jaxlns.route.polyline`):
 
 - ``horizon = HORIZON_FACTOR · length / v_max`` s: a rest-to-rest motion along the route at
-  half the speed bound on average (the minimum-energy profile peaks at 1.5 times the average,
-  three quarters of the bound on a straight line; turns slow it down);
+  a third of the speed bound on average (the minimum-energy profile peaks at 1.5 times the
+  average, half the bound on a straight line); the route's turns and the polyline's cut corners
+  take the rest (at twice the length over the bound, long maze routes had no feasible timing);
 - ``T``: the smallest of :data:`T_LADDER` at least ``T_PER_REGION · regions + T_EXTRA``:
   every region of the route gets a few segments, enough to turn inside each overlap, and the
   queries of a map share a few shapes (the batched solver compiles once per shape).
@@ -171,8 +172,51 @@ def query(m: Map, start, goal, T: int | None = None, horizon: float | None = Non
                         name=label, extra=fields)
 
 
+def template(m: Map, T: int | None = None, horizon: float | None = None, samples: int = 24,
+             seed: int = 0, **kw) -> Problem:
+    """A problem of the map ``m`` whose ``T`` and horizon fit its long queries, for what plans
+    many queries of one map with one shape (``jaxlns train --map MAP.json``: a map policy
+    answers queries of its map's ``T`` and ``dt``): ``T`` and the horizon default from the
+    95th percentile of the shortest routes' region counts and lengths of ``samples`` seeded
+    queries between free points (module docstring's rules), ``x0``/``xf`` those of the first
+    one. ``kw``: :func:`query`'s bounds, drag and safety mode."""
+    from jaxlns.rl.map import sample_points
+    from jaxlns.route import polyline, shortest_routes
+
+    rng = np.random.default_rng(seed)
+    probe = query(m, _inner(m, 0), _inner(m, 0), T=T_LADDER[0], horizon=1.0, **kw)
+    pts = sample_points(probe, rng, 2 * samples)
+    regions, lengths, first = [], [], None
+    for a, b in zip(pts[0::2], pts[1::2]):
+        q = query(m, a, b, T=T_LADDER[0], horizon=1.0, **kw)
+        routes = shortest_routes(q, 1)
+        if not routes:
+            continue
+        first = first or (a, b)
+        regions.append(len(routes[0][0]))
+        lengths.append(polyline(q, routes[0][0])[1])
+    if first is None:
+        raise MapError(m.name, "", "no two sampled points of the map are joined")
+    k = int(np.ceil(np.percentile(regions, 95)))
+    if T is None:
+        need = T_PER_REGION * k + T_EXTRA
+        T = next((t for t in T_LADDER if t >= need), need)
+    if horizon is None:
+        v = kw.get("v_max", V_MAX) or 1.0
+        horizon = max(HORIZON_FACTOR * float(np.percentile(lengths, 95)) / v, 1e-3)
+    return query(m, first[0], first[1], T=T, horizon=horizon, name=f"{m.name}-map", **kw)
+
+
+def _inner(m: Map, i: int) -> np.ndarray:
+    """A point well inside region ``i`` (its Chebyshev centre)."""
+    from jaxlns.graph import chebyshev_centre
+
+    return chebyshev_centre(m.regions[i].A, m.regions[i].b)[0]
+
+
 def scen_problems(m: Map, scenarios: list[Scenario], count: int | None = None,
-                  T: int | None = None, skip_blocked: bool = False, **kw):
+                  T: int | None = None, skip_blocked: bool = False,
+                  horizon: float | None = None, **kw):
     """Yield ``(scenario, problem or None)`` for the first ``count`` scenarios (all by
     default): the query between the scenario's cells' centres (:func:`cell_centre`), named
     ``<map>-<line>``. A scenario whose map size differs from the map's grid is bad input; one
@@ -187,7 +231,7 @@ def scen_problems(m: Map, scenarios: list[Scenario], count: int | None = None,
                                f"{nx_} x {ny_}")
         try:
             p = query(m, cell_centre(m, s.start, s.height), cell_centre(m, s.goal, s.height),
-                      T=T, name=f"{m.name}-{s.line}",
+                      T=T, horizon=horizon, name=f"{m.name}-{s.line}",
                       extra={"scen": {"line": s.line, "bucket": s.bucket, "map": s.map,
                                       "start": list(s.start), "goal": list(s.goal),
                                       "optimal_length": s.optimal}}, **kw)

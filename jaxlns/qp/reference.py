@@ -68,30 +68,41 @@ def _dynamics_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
     return G, g
 
 
+@functools.lru_cache(maxsize=16)
+def _region_table(problem: Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every region's rows stacked: ``(A (M, d), b (M,), start (N+1,))``, region ``i`` owning
+    rows ``start[i]:start[i+1]`` (kept per problem object, like :func:`_fixed_parts`)."""
+    A = np.vstack([np.asarray(r.A, float) for r in problem.regions])
+    b = np.concatenate([np.asarray(r.b, float) for r in problem.regions])
+    start = np.r_[0, np.cumsum([len(r.b) for r in problem.regions])]
+    return A, b, start
+
+
 def _region_rows(problem: Problem, regions: np.ndarray) -> tuple[sp.spmatrix, np.ndarray]:
-    """Inequality rows ``H v <= h`` of the safety constraints for assignment ``regions``."""
+    """Inequality rows ``H v <= h`` of the safety constraints for assignment ``regions``:
+    for each constrained point (segment mode: both ends of every segment, the first ends then
+    the second; waypoint mode: every waypoint) its region's rows on the point's position."""
     T, nx, nu = problem.T, problem.nx, problem.nu
-    pts = (
-        [(k, k) for k in range(T - 1)] + [(k, k + 1) for k in range(T - 1)]
-        if problem.safety == "segment"
-        else [(k, k) for k in range(T)]
-    )
-    rows, cols, vals, rhs = [], [], [], []
-    r = 0
-    for k, t in pts:
-        reg = problem.regions[int(regions[k])]
-        m = len(reg.b)
-        for j in range(problem.dim):  # the position: the first d state entries
-            rows.append(np.arange(r, r + m))
-            cols.append(np.full(m, t * nx + j))
-            vals.append(reg.A[:, j])
-        rhs.append(reg.b)
-        r += m
-    H = sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(r, T * (nx + nu)),
-    )
-    return H, np.concatenate(rhs)
+    d = problem.dim
+    regions = np.asarray(regions, int)
+    if problem.safety == "segment":
+        ks = np.r_[np.arange(T - 1), np.arange(T - 1)]
+        ts = np.r_[np.arange(T - 1), np.arange(1, T)]
+    else:
+        ks = ts = np.arange(T)
+    At, bt, start = _region_table(problem)
+    reg = regions[ks]
+    counts = start[reg + 1] - start[reg]
+    # the table rows of each point's region, in order
+    offs = np.repeat(start[reg] - np.r_[0, np.cumsum(counts)[:-1]], counts)
+    src = np.arange(int(counts.sum())) + offs
+    point_t = np.repeat(ts, counts)
+    r = len(src)
+    rows = np.repeat(np.arange(r), d)
+    cols = (point_t[:, None] * nx + np.arange(d)[None, :]).ravel()
+    vals = At[src].ravel()
+    H = sp.csr_matrix((vals, (rows, cols)), shape=(r, T * (nx + nu)))
+    return H, bt[src]
 
 
 def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:

@@ -30,7 +30,10 @@ from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
 
 #: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
 QUERY_FIELDS = ("x0", "xf")
-_NOT_MAP = ("format", "name", *QUERY_FIELDS)
+#: what :func:`jaxlns.maps.query` records of each query beside the map (its shortest route,
+#: its Moving AI scenario): not part of the map either
+QUERY_NOTES = ("route", "scen")
+_NOT_MAP = ("format", "name", *QUERY_FIELDS, *QUERY_NOTES)
 #: batch sizes of the map's fast path (each compiled once per map shape)
 LADDER = (8, 16, 32, 64)
 
