@@ -13,6 +13,8 @@ nav:
   - Home: index.md
   - The model: model.md
   - Three dimensions: 3d.md
+  - Your own map: maps.md
+  - Compared with other planners: peers.md
   - The planners: planners.md
   - The batched QP: batched-qp.md
   - The MIQP: miqp.md

@@ -789,7 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("problem", help="problem file")
     pl.add_argument("results", nargs="*", help="plan files to draw")
     pl.add_argument("--graph", dest="graph", action="store_true", default=None,
-                    help="draw the region graph (default: up to 40 regions)")
+                    help="draw the region graph (default: up to 40 regions and 60 edges)")
     pl.add_argument("--no-graph", dest="graph", action="store_false",
                     help="leave out the region graph")
     pl.add_argument("--labels", dest="labels", action="store_true", default=None,

@@ -138,6 +138,8 @@ def _spread(anchors, verts, min_frac: float = 0.04) -> list[np.ndarray]:
 #: above this many regions, region labels and the region graph are left out unless asked for
 #: (a map of hundreds of boxes would be covered by them)
 LABELS_UP_TO = 40
+#: ... and above this many region-graph edges, the graph
+EDGES_UP_TO = 60
 _GRID_COLOURS = {"occupied": "#3b3b3b", "unknown": "#b4b4b4", "margin": "#f2c4bf",
                  "free": "#ffffff"}
 
@@ -208,8 +210,9 @@ def plot_problem(
       :func:`jaxlns.maps.query` (occupied cells dark, unknown grey, the robot radius's margin
       light red), drawn as an image; nothing is drawn outside the map's extent.
     - ``show_labels`` (region indices) and ``show_graph`` (the region graph, dashed between
-      region centres): None (the default) draws them up to :data:`LABELS_UP_TO` regions and
-      leaves them out above; True or False forces them.
+      region centres): None (the default) draws them up to :data:`LABELS_UP_TO` regions (the
+      graph up to :data:`EDGES_UP_TO` edges too) and leaves them out above; True or False
+      forces them.
     - A :class:`jaxlns.plan.Plan` with a trajectory that fails :func:`jaxlns.plan.check_plan`
       (or whose check raises) is drawn dashed, its legend entry ending in " INVALID". Other
       objects (notebooks' lightweight ones) are drawn unchecked. ``invalid`` (one flag per
@@ -223,7 +226,8 @@ def plot_problem(
     - A 3-D problem (``problem.dim == 3``) is drawn once per ``(elevation, azimuth)`` of
       ``views``, side by side, or into ``ax`` (a 3-D axes) from ``views[0]``."""
     few = problem.n_regions <= LABELS_UP_TO
-    show_graph = few if show_graph is None else bool(show_graph)
+    if show_graph is None:  # a dense graph (long corridors crossing many) would hide the map
+        show_graph = few and graph.region_graph(problem).number_of_edges() <= EDGES_UP_TO
     show_labels = few if show_labels is None else bool(show_labels)
     if problem.dim == 3:
         return _plot_problem_3d(problem, list(plans), ax, show_graph, labels, invalid, views,
