@@ -22,7 +22,11 @@ all solved in one batched call, the best valid kept). Then unseen queries (seed 
 Writes ``bench/results/policy_map.json``, a figure of one map with 20 queries' planned paths
 (``policy_map_paths.png``) and the histogram of the ratios (``policy_map_ratios.png``).
 
-    python bench/policy_map.py [--maps average-T50 hard-T50 hard-T100 narrow-T50]
+A map ``scen:<name>`` is a Moving AI map decomposed by ``jaxlns.maps.import_map``, its unseen
+queries its ``.scen`` file's scenarios (``--test`` of them, spread over the file).
+
+    python bench/policy_map.py [--maps average-T50 hard-T50 hard-T100 narrow-T50
+                                scen:random-32-32-10]
                                [--test 100] [--label-s 350] [--imitation-s 90] [--ppo-s 120]
                                [--figures-only]
 """
@@ -60,7 +64,19 @@ def narrow(T: int = 50) -> jaxlns.Problem:
                         u_max=20.0, v_max=10.0, name=f"narrow-T{T}")
 
 
+#: where ``scen:<map>`` specs find their Moving AI map and scenarios
+MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
+
+
 def map_of(spec: str) -> jaxlns.Problem:
+    """A map spec: ``<family>-T<T>`` (a generated problem's map), ``narrow-T<T>``, or
+    ``scen:<moving ai map>`` (the decomposed map, its queries' T and horizon from its long
+    queries, as ``jaxlns train --map MAP.json`` sets them)."""
+    if spec.startswith("scen:"):
+        from jaxlns.maps import import_map
+        from jaxlns.maps.query import template
+
+        return template(import_map(MAPS_DIR / f"{spec[5:]}.map"))
     name, t = spec.rsplit("-T", 1)
     if name == "narrow":
         return narrow(int(t))
@@ -101,6 +117,24 @@ def library(pol, labels, q, limit: float, finish: float = 0.002, retimed: bool =
     return plan, wall
 
 
+def test_queries(spec: str, p: jaxlns.Problem, n: int) -> list[jaxlns.Problem]:
+    """The unseen queries: ``n`` of the map's Moving AI scenarios spread over the file
+    (``scen:`` specs, with the map's T and horizon), else ``n`` sampled ones (seed 0)."""
+    if not spec.startswith("scen:"):
+        return sample_queries(p, n, seed=0, prefix=spec)
+    from jaxlns.maps import import_map, read_scen, scen_problems
+
+    name = spec[5:]
+    m = import_map(MAPS_DIR / f"{name}.map")
+    scen = [s for f in sorted(MAPS_DIR.glob(f"{name}-*.scen")) for s in read_scen(f)]
+    pick = [scen[i] for i in np.linspace(0, len(scen) - 1, n).round().astype(int)]
+    out = []
+    for _, q in scen_problems(m, pick, T=p.T, horizon=p.dt * (p.T - 1), skip_blocked=True):
+        if q is not None:
+            out.append(q)
+    return out
+
+
 def summarise(ratios: list, valid: list, walls: list) -> dict:
     r = np.array([np.inf if v is None else v for v in ratios])
     return {"n": len(r), "answered": int(np.isfinite(r).sum()),
@@ -132,7 +166,7 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
             for name in ("imitation", "ppo")}
     for pol in pols.values():
         jaxlns.compile(p, policy=pol)
-    tests = sample_queries(p, args.test, seed=0, prefix=spec)
+    tests = test_queries(spec, p, args.test)
     ref, t_conv = [], []
     for q in tests:
         pl = jaxlns.solve(q, "batched-lns", time_limit=args.ref_limit, certify=False)

@@ -19,7 +19,9 @@ violated the relaxed trajectory is feasible for a real assignment, whose exact Q
 the node's bound: it becomes an incumbent candidate. A node is discarded exactly when its bound
 is at least ``(1 - mip_gap)`` times the incumbent, so when no node is left the incumbent is
 optimal to the relative gap ``mip_gap``; stopped by the time limit, the smallest bound of the
-nodes left is the plan's ``lower_bound``. The first incumbent comes from batched-lns.
+nodes left is the plan's ``lower_bound``. The first incumbent comes from batched-lns. A problem
+of more than :data:`MAX_ENTRIES` entries times regions (a map of hundreds of regions at a long
+horizon) is not searched: its plan is batched-lns's, with the bound every plan gets.
 
 Nodes are taken best-first (smallest bound; ties: the most restricted), ``batch`` at a time,
 and all children are bounded in one batched call. An assignment whose batched QP neither
@@ -344,6 +346,8 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     proof = infeasible_plan(problem, "bnb")
     if proof is not None:
         return proof
+    if problem.n_assign * problem.n_regions > MAX_ENTRIES:
+        return _too_large(problem, req)
     t0 = time.perf_counter()
     deadline = t0 + req.time_limit
     S = _Search(problem, opts)
@@ -362,8 +366,15 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             best = inc
     t_inc = time.perf_counter() - t0
     t_wait = time.perf_counter()
-    ready.wait()
+    ready.wait(timeout=max(0.0, deadline - time.perf_counter()))
     t_wait = time.perf_counter() - t_wait  # the compilation outlasting the first incumbent
+    if not ready.is_set():  # the node solver is not compiled within the limit: no search
+        stats = dict(_stats(S, 0, 0, t_inc, t_wait, [], True, opts),
+                     reason="the node solver's compilation outlasted the time limit")
+        if best is None:
+            return Plan("", "bnb", "no_solution", stats=stats)
+        return best.replace(method="bnb", status="feasible",
+                            stats=dict(best.stats or {}, **stats))
     U = best.objective if best is not None else np.inf
     # 2. the search
     K, N = S.K, S.N
@@ -484,6 +495,27 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
                  incumbent=("batched-lns" if improved == 0 else "bnb"))
     return best.replace(method="bnb", status="optimal" if proven else "feasible",
                         lower_bound=float(lower), stats=dict(best.stats or {}, **stats))
+
+
+#: above this many (entry, region) pairs the search's masks, hulls and node QPs outgrow the
+#: time limits bnb is given (a 986-region map at T = 384: 380,000); the plan is then
+#: batched-lns's, with the bound every plan gets
+MAX_ENTRIES = 40_000
+
+
+def _too_large(problem: Problem, req: SolveRequest) -> Plan:
+    """bnb on a problem of more than :data:`MAX_ENTRIES` entries x regions: batched-lns
+    (certification off) for the whole limit, the reason in ``stats["bnb"]``."""
+    from jaxlns.lns.batched import search
+    from jaxlns.solve import SolveRequest
+
+    sub = SolveRequest(time_limit=req.time_limit, seed=req.seed, regions=req.regions,
+                       progress=req.progress, options={"certify": False})
+    plan = search(problem, sub)
+    why = (f"{problem.n_assign} entries x {problem.n_regions} regions exceed {MAX_ENTRIES}: "
+           f"the plan is batched-lns's")
+    return plan.replace(method="bnb", stats=dict(plan.stats, bnb={"status": "skipped",
+                                                                  "reason": why}))
 
 
 def _stats(S: _Search, nodes: int, improved: int, t_inc: float, t_wait: float, heap,

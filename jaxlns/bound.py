@@ -125,7 +125,9 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     is at least the shortest chain of max-norm distances between consecutive overlaps' bounding
     boxes (:func:`jaxlns.route.line_graph`'s nodes; a box bounds any overlap from outside, so the
     distances are never too long). Sound: a region is dropped from an entry only when no plan
-    passing the check can put that entry there."""
+    passing the check can put that entry there. The straight max-norm distance from the point to
+    each region's bounding box bounds it too (the larger of the two is used): a chain crosses a
+    long overlap for nothing, the straight line does not."""
     if problem.v_max is None or problem.nx != 2 * problem.dim \
             or not np.allclose(problem.A[: problem.dim, problem.dim:], np.eye(problem.dim)) \
             or np.any(problem.A[: problem.dim, : problem.dim]):
@@ -187,6 +189,9 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
             reach[r] = float(np.min(dist[ks]))
         for r in ends:
             reach[r] = 0.0
+        # the chain skips across a long overlap for nothing; the straight max-norm distance
+        # to the region's box is a lower bound too, and the larger of two is one
+        reach = np.maximum(reach, gap(point[None, :], point[None, :], lo, hi))
         return np.where(np.isfinite(reach), np.floor(reach / step), 1e9)
 
     ss = steps_from(problem.x0[:d], start_regions(problem)).astype(np.int64)

@@ -532,3 +532,81 @@ def test_plan_along_a_route(random_map, monkeypatch):
                any(np.array_equal(r, q) for q in alt) and r != alt[0])
     with pytest.raises(OptionError):
         jaxlns.solve(p, time_limit=1, route=[alt[0], far, alt[-1]])
+
+
+# ---------------------------------------------------------------------------------------------
+# routes by geometry, and the planners at scale
+# ---------------------------------------------------------------------------------------------
+def test_polyline_is_the_shortest_through_the_overlaps(random_map):
+    """jaxlns.route.polyline (Clarabel, built by hand) against the same SOCP in cvxpy."""
+    import cvxpy as cp
+
+    from jaxlns.graph import box_frame
+    from jaxlns.route import min_energy_time, polyline, shortest_routes, switch_times
+
+    p = query(random_map, [11.5, 25.5], [7.5, 13.5])
+    _, lo, hi = box_frame(p.regions)
+    for route, _ in shortest_routes(p, 3):
+        pts, length = polyline(p, route)
+        q = cp.Variable((len(route) + 1, 2))
+        cons = [q[0] == p.x0[:2], q[-1] == p.xf[:2]]
+        for j in range(len(route) - 1):
+            a, b = route[j], route[j + 1]
+            cons += [q[j + 1] >= np.maximum(lo[a], lo[b]), q[j + 1] <= np.minimum(hi[a], hi[b])]
+        ref = cp.Problem(cp.Minimize(cp.sum(cp.norm(q[1:] - q[:-1], 2, axis=1))), cons)
+        ref.solve(solver="SCS", eps=1e-9)
+        assert length == pytest.approx(ref.value, rel=1e-5)
+        for prof in ("min-energy", "uniform"):
+            sw = switch_times(p, route, pts, prof)
+            assert np.all(np.diff(sw) > 0) and sw[0] >= 1 and sw[-1] <= p.n_assign - 1
+    s = np.linspace(0, 1, 11)
+    tau = min_energy_time(s)
+    assert np.allclose(3 * tau ** 2 - 2 * tau ** 3, s)
+
+
+def test_the_speed_bound_keeps_every_plans_assignment(random_map, monkeypatch):
+    """The relaxation's mask drops (entry, region) pairs the speed bound cannot reach; every
+    entry of every valid plan, on a map and on generated problems, is kept."""
+    import jaxlns
+    from jaxlns.bound import allowed_mask
+
+    monkeypatch.setenv("JAXLNS_COMPILE", "never")
+    cases = [query(random_map, [11.5, 25.5], [7.5, 13.5], horizon=20.0),
+             jaxlns.generate("hard", seed=2, T=30)]
+    for p in cases:
+        plan = jaxlns.solve(p, time_limit=3, certify=False)
+        assert plan.status == "feasible"
+        mask = allowed_mask(p)
+        assert mask[np.arange(p.n_assign), plan.regions].all()
+    tight = cases[0]
+    assert allowed_mask(tight).sum() < allowed_mask(tight.replace(v_max=None)).sum()
+
+
+def test_long_routes_are_planned_with_clarabel_and_bnb_keeps_its_limit(monkeypatch):
+    import time
+
+    import jaxlns
+    import jaxlns.bnb as bnb
+
+    m = import_map(MAPS / "maze-32-32-2.map")
+    p = query(m, [28.5, 8.5], [4.5, 24.5])  # cells (28, 8) and (4, 24): 25 regions apart
+    assert p.extra["route"]["regions"] > 20
+    plan = jaxlns.solve(p, time_limit=4, certify=False)
+    assert plan.status == "feasible" and plan.stats["evaluator"] == "clarabel"
+    assert grid_clearance(m, plan.x).clear
+    monkeypatch.setattr(bnb, "MAX_ENTRIES", 100)
+    t = time.perf_counter()
+    plan = jaxlns.solve(p, "bnb", time_limit=4)
+    assert time.perf_counter() - t < 4 + 3
+    assert plan.status == "feasible" and plan.stats["bnb"]["status"] == "skipped"
+    assert plan.lower_bound is not None and plan.lower_bound <= plan.objective
+
+
+def test_bound_time_limit_leaves_out_a_relaxation_too_large():
+    from jaxlns.bound import energy_lower_bound, lower_bound
+
+    m = import_map(MAPS / "room-32-32-4.map")
+    p = query(m, [1.5, 5.5], [30.5, 28.5])
+    r = lower_bound(p, time_limit=1e-3)
+    assert r.status == "too large"
+    assert r.lower_bound == pytest.approx(energy_lower_bound(p))

@@ -302,11 +302,11 @@ class _Search:
         return self.p.n_regions >= GEOMETRIC_FROM
 
     def route_regions(self) -> int:
-        """Regions of the shortest route by length on a large map (0 on a small one, or when
-        start and goal are not joined)."""
+        """Regions of the shortest route by length (0 on a map of at most
+        :data:`SPARSE_ROUTE_REGIONS` regions, or when start and goal are not joined)."""
         if self.route is not None:
             return len(self.route)
-        if not self.large:
+        if self.p.n_regions <= SPARSE_ROUTE_REGIONS:  # no route can be that long
             return 0
         from jaxlns.route import shortest_routes
 
