@@ -187,10 +187,23 @@ def one_map(name: str, args) -> dict:
         print(f"{name} {p.name}: T={p.T}, route {row['route_regions']} regions, first "
               f"{row['first_s']}, ratio@20 {row[f'ratio_{args.time_limit:g}s']}", flush=True)
     cold = _cold(qs[: args.cold], args)
-    return {"map": name, "source": file, "robot_radius": radius, "regions": m.n_regions,
+    return {"map": name, "commit": _commit(), "source": file, "robot_radius": radius,
+            "regions": m.n_regions,
             "decompose_s": decompose_s, "graph_s": graph_s, "stats": m.stats,
             "queries": rows, "cold": cold,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _commit() -> str | None:
+    """The git commit the benchmark ran at (with ``+`` when the tree had changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=ROOT, capture_output=True, text=True, timeout=10).stdout
+        return head + ("+" if dirty.strip() else "") if head else None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _cold(qs, args) -> list[dict]:

@@ -253,7 +253,8 @@ def one_map(name: str, args) -> dict:
               f"{row.get('gcs', {}).get('judged', {}).get('objective')}", flush=True)
         rows.append(row)
     cold = mapbench._cold(qs[: args.cold], args)
-    return {"map": name, "regions": m.n_regions, "fpp_preprocess_s": fpp_pre,
+    return {"map": name, "commit": mapbench._commit(), "regions": m.n_regions,
+            "fpp_preprocess_s": fpp_pre,
             "gcs": gcs_on, "queries": rows, "cold": cold}
 
 
