@@ -610,3 +610,28 @@ def test_bound_time_limit_leaves_out_a_relaxation_too_large():
     r = lower_bound(p, time_limit=1e-3)
     assert r.status == "too large"
     assert r.lower_bound == pytest.approx(energy_lower_bound(p))
+
+
+def test_map_policy_template_and_train_flags(tmp_path, capsys, random_map):
+    """``jaxlns train --map MAP.json``'s map problem: T and horizon from the map's long
+    queries; the queries ``map scen --T --horizon`` writes are queries of that map."""
+    from jaxlns.maps.query import template
+    from jaxlns.rl.map import map_fingerprint
+
+    p = template(random_map)
+    assert p.T in (20, 32, 48, 64, 96) and p.dt > 0
+    scen = read_scen(MAPS / "random-32-32-10-random-1.scen")
+    from jaxlns.maps import scen_problems
+
+    for _, q in scen_problems(random_map, scen[:3], T=p.T, horizon=p.dt * (p.T - 1)):
+        assert map_fingerprint(q) == map_fingerprint(p)
+    save_map(random_map, tmp_path / "m.json")
+    code, _, err = _run(capsys, "train", "--map", MAPS / "random-32-32-10.map", "--out",
+                        tmp_path / "c.ckpt")
+    assert code == 2  # a Moving AI file is not a map file
+    code, _, err = _run(capsys, "train", "--map", tmp_path / "m.json", "--windows", "3",
+                        "--out", tmp_path / "c.ckpt")
+    assert code == 2 and "--windows" in err
+    code, _, err = _run(capsys, "train", "--family", "average", "--horizon", "3", "--out",
+                        tmp_path / "c.ckpt")
+    assert code == 2 and "--horizon" in err
