@@ -11,6 +11,7 @@ theme:
     - content.code.copy
 nav:
   - Home: index.md
+  - The contract (SPEC): spec.md
   - The model: model.md
   - Three dimensions: 3d.md
   - Your own map: maps.md
