@@ -48,6 +48,11 @@ def test_bigfirst_default_switch_times_infeasible_but_batched_lns_finds_a_plan()
     from jaxlns.graph import path_to_assignment
 
     assert jaxlns.solve(p, "qp", regions=path_to_assignment(p, [0, 1])).status == "infeasible"
+    from jaxlns.route import timed_routes
+
+    timed = [jaxlns.solve(p, "qp", regions=path_to_assignment(p, list(r), np.array(sw)))
+             for r, sw in timed_routes(p, [[0, 1]])]
+    assert any(t.status == "feasible" for t in timed)  # the geometry times it
     plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False)
     assert plan.status == "feasible", plan.stats
     assert jaxlns.check_plan(p, plan).valid
@@ -56,7 +61,9 @@ def test_bigfirst_default_switch_times_infeasible_but_batched_lns_finds_a_plan()
 
 def test_batched_lns_rescue_stage_tries_far_switch_times():
     p = bigfirst()
-    plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False, per_path=1)
+    # geometric=0: without the routes timed by their geometry, which time this one feasibly
+    plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False, per_path=1,
+                        geometric=0)
     assert plan.status == "feasible", plan.stats
     assert [s["stage"] for s in plan.stats["stages"]][-1] == "rescue"
     assert jaxlns.check_plan(p, plan).valid
@@ -67,7 +74,8 @@ def test_batched_lns_falls_back_to_the_miqp():
     # no jitters, no rescue candidates: only the MIQP can find the plan (SCIP proves it in
     # about a second; the generous limit holds on a loaded machine, and the run ends when
     # SCIP does)
-    plan = jaxlns.solve(p, "batched-lns", time_limit=60.0, per_path=1, rescue_per_path=0)
+    plan = jaxlns.solve(p, "batched-lns", time_limit=60.0, per_path=1, rescue_per_path=0,
+                        geometric=0)
     assert plan.status in ("feasible", "optimal"), plan.stats
     assert "miqp" in plan.stats and "search_objective" not in plan.stats
     assert jaxlns.check_plan(p, plan).valid

@@ -68,8 +68,6 @@ CLARABEL_MIN_S = 0.1
 #: from this many regions on, a map is searched by routes of least length (the line graph of
 #: jaxlns.route), which come first, before the global sample, as their own stage
 GEOMETRIC_FROM = 64
-#: routes timed by their geometry in the first sample (each with four switch-time choices)
-GEOMETRIC_ROUTES = 4
 #: a shortest route of more regions than this is evaluated by Clarabel, not the batched
 #: solver: each corner of a long route holds about two constraints active, more than the
 #: batched solver's 48 slots (k_active), and with the slots raised to fit (192 for 90 regions
@@ -576,6 +574,8 @@ class BatchedLNSOptions(MethodOptions):
     warm:      assignments to start from, besides ``regions``
     warm_first: search from the warm starts alone before the global sample
     certify:   run Clarabel and the warm-started MIQP in the time left
+    geometric: routes by length timed by their geometry in the first sample (four
+               switch-time choices each, :func:`jaxlns.route.timed_routes`; 0: none)
     route:     plan along this region route only (region indices, start region first): the
                search moves switch times alone (timed by the route's geometry, then
                neighbourhood moves of its switches); no MIQP (it would leave the route), the
@@ -595,6 +595,7 @@ class BatchedLNSOptions(MethodOptions):
     warm_first: bool = option(False, check=boolean())
     certify: bool = option(True, check=boolean())
     route: tuple | None = option(None, check=route_check)
+    geometric: int = option(4, check=integer(0))
     k_active: int | None = option(None, check=integer(1, none=True), solver=True)
     rounds: int | None = option(None, check=integer(1, none=True), solver=True)
     shard: bool | None = option(None, check=boolean(none=True), solver=True)
@@ -700,7 +701,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         first = bool(warm) and opts.warm_first
         if first:
             yield "warm", warm
-        geometric = finder.geometric(GEOMETRIC_ROUTES)
+        geometric = finder.geometric(opts.geometric) if opts.geometric else []
         if finder.large or route is not None:  # the routes by length first: on a map, the plan of the first second
             yield "routes", ([] if first else warm) + geometric
         defaults, jitters = finder.initial(opts.paths, opts.per_path)
