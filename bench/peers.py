@@ -3,8 +3,9 @@
 ``GcsTrajectoryOptimization`` (Marcucci et al., Science Robotics 2023).
 
     pip install -e '.[peers]'
-    python bench/peers.py [--maps room-32-32-4 ...] [--queries 20] [--time-limit 20]
-                          [--route-time 10] [--gcs-timeout 120] [--gcs-max-regions 160]
+    python bench/peers.py [--maps room-32-32-4 ...] [--queries 20] [--big-queries 5]
+                          [--time-limit 20] [--route-time 10] [--gcs-timeout 120]
+                          [--gcs-max-regions 160]
 
 The objectives differ (FPP penalises a derivative of its Bézier curve, GCS trades time against
 length, jaxlns minimises control energy over a fixed horizon with drag), so each peer is judged
@@ -203,7 +204,8 @@ def one_map(name: str, args) -> dict:
 
     file, radius = mapbench.MAPS[name]
     m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
-    qs = mapbench._queries(m, name, args.queries, Path(args.maps_dir))
+    n = args.queries if m.n_regions <= args.big_regions else args.big_queries
+    qs = mapbench._queries(m, name, n, Path(args.maps_dir))
     frame = box_frame(m.regions)
     assert frame is not None and np.allclose(frame[0], np.eye(2)), "axis-aligned boxes only"
     _, lo, hi = frame
@@ -318,6 +320,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS))
     ap.add_argument("--queries", type=int, default=20)
+    ap.add_argument("--big-queries", type=int, default=5,
+                    help="queries on a map of more boxes than --big-regions")
+    ap.add_argument("--big-regions", type=int, default=200)
     ap.add_argument("--time-limit", type=float, default=20.0)
     ap.add_argument("--route-time", type=float, default=10.0)
     ap.add_argument("--gcs-timeout", type=float, default=120.0)
