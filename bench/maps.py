@@ -52,17 +52,10 @@ SCEN = {"random-32-32-10": "random-32-32-10-random-1.scen"}
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     import jax
+    from batch import machine as cpu  # bench/batch.py: the CPU's model name
 
-    return f"{cpu}, {os.cpu_count()} cores, JAX {jax.__version__} on CPU"
+    return f"{cpu()}, JAX {jax.__version__} on CPU"
 
 
 def _queries(m, name: str, n: int, maps_dir: Path, seed: int = 0):

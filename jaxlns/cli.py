@@ -969,7 +969,10 @@ def build_parser() -> argparse.ArgumentParser:
     mi.add_argument("--out", required=True, help="map file to write (jaxlns.map/1)")
     mi.set_defaults(func=cmd_map, map_func=cmd_map_import)
 
-    def _query_options(q):
+    def _query_options(q, horizon: str):
+        q.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
+                       help=f"seconds from start to goal{horizon} (default: 3 x the shortest "
+                       "route's length / v_max)")
         q.add_argument("--T", type=_int("--T", 2), default=None, help="waypoints (default: "
                        "3 per region of the shortest route + 10, rounded up to one of 20, 32, "
                        "48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)")
@@ -989,12 +992,10 @@ def build_parser() -> argparse.ArgumentParser:
     mq.add_argument("--start", nargs="+", required=True, metavar="X", help="start point "
                     "(2 or 3 coordinates)")
     mq.add_argument("--goal", nargs="+", required=True, metavar="X", help="goal point")
-    mq.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
-                    help="seconds from start to goal (default 3 x route length / v_max)")
     mq.add_argument("--safety", choices=("segment", "waypoint"), default="segment",
                     help="safety mode (default segment)")
     mq.add_argument("--name", default=None, help="problem name (default <map>-query)")
-    _query_options(mq)
+    _query_options(mq, "")
     mq.add_argument("--out", required=True, help="problem file to write")
     mq.set_defaults(func=cmd_map, map_func=cmd_map_query)
 
@@ -1008,12 +1009,9 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("scen", help="Moving AI scenario file (.scen)")
     ms.add_argument("--count", type=_int("--count", 1), default=None,
                     help="the first N scenarios only")
-    ms.add_argument("--horizon", type=_positive_float("--horizon"), default=None,
-                    help="seconds from start to goal of every problem (default: each "
-                    "scenario's 3 x route length / v_max)")
     ms.add_argument("--skip-blocked", action="store_true", help="skip scenarios whose start "
                     "or goal lies outside the eroded free space (default: bad input)")
-    _query_options(ms)
+    _query_options(ms, " of every problem")
     ms.add_argument("--out", required=True, help="directory to write (created if missing)")
     ms.set_defaults(func=cmd_map, map_func=cmd_map_scen)
 

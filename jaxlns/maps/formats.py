@@ -79,6 +79,15 @@ class Obstacles:
     def dim(self) -> int:
         return int(self.bounds.shape[1])
 
+    def inner_bounds(self, radius: float, where: str) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds moved in by ``radius`` (the robot's centre keeps it from the world's
+        walls); :class:`MapError` naming ``--robot-radius`` when nothing is left."""
+        lo, hi = self.bounds[0] + radius, self.bounds[1] - radius
+        if np.any(hi <= lo):
+            raise MapError(where, "--robot-radius", f"the robot radius {radius:g} leaves no "
+                           f"room inside the bounds")
+        return lo, hi
+
 
 def read_source(path: str | Path, resolution: float | None = None,
                 origin: tuple | None = None) -> Occupancy | Obstacles:

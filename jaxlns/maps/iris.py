@@ -253,11 +253,7 @@ def iris_map(obs: Obstacles, radius: float, name: str, where: str, coverage: flo
     from jaxlns.maps.mapfile import Map
 
     t0 = time.perf_counter()
-    lo = obs.bounds[0] + radius
-    hi = obs.bounds[1] - radius
-    if np.any(hi <= lo):
-        raise MapError(where, "--robot-radius", f"the robot radius {radius:g} leaves no room "
-                       f"inside the bounds")
+    lo, hi = obs.inner_bounds(radius, where)
     bounds = np.array([lo, hi])
     pieces = []
     for poly in obs.polygons:

@@ -295,11 +295,7 @@ def _box_world_map(obs: Obstacles, radius: float, name: str, where: str) -> Map:
     radius (each face moved out by it: a ball of the radius around a point outside the grown
     box misses the box) and of the bounds moved in by it, covered by boxes."""
     t0 = time.perf_counter()
-    lo_w = obs.bounds[0] + radius
-    hi_w = obs.bounds[1] - radius
-    if np.any(hi_w <= lo_w):
-        raise MapError(where, "--robot-radius", f"the robot radius {radius:g} leaves no room "
-                       f"inside the bounds")
+    lo_w, hi_w = obs.inner_bounds(radius, where)
     grown = [np.array([b[0] - radius, b[1] + radius]) for b in obs.boxes]
     edges = []
     for k in range(3):
