@@ -82,10 +82,10 @@ def _queries(m, name: str, n: int, maps_dir: Path, seed: int = 0):
         a, b = cells[rng.integers(len(cells), size=2)]
         if np.linalg.norm(a - b) < 0.4 * size:
             continue
-        from jaxlns.maps.mapfile import _to_world
+        from jaxlns.maps.formats import to_world
 
-        pa = _to_world((a + 0.5) * m.grid.resolution, m.grid.origin)
-        pb = _to_world((b + 0.5) * m.grid.resolution, m.grid.origin)
+        pa = to_world((a + 0.5) * m.grid.resolution, m.grid.origin)
+        pb = to_world((b + 0.5) * m.grid.resolution, m.grid.origin)
         p = query(m, pa, pb, name=f"{name}-q{len(out)}")
         if p.extra.get("route", {}).get("regions", 0) > p.n_assign:
             continue

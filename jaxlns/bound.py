@@ -135,14 +135,12 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     import scipy.sparse as sp
     from scipy.sparse.csgraph import dijkstra
 
-    from jaxlns.graph import _geometry, goal_regions, start_regions
+    from jaxlns.graph import bounding_boxes, goal_regions, overlap_points, start_regions
 
-    g = _geometry(problem)
     d = problem.dim
     N = problem.n_regions
-    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
-    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
-    pairs = sorted(g.pair_centres)
+    lo, hi = bounding_boxes(problem)
+    pairs = sorted(overlap_points(problem))
     if not pairs:
         return None
     P = np.array(pairs, int)

@@ -324,6 +324,21 @@ def _polytope_geometry(problem: Problem) -> _Geometry:
 # ---------------------------------------------------------------------------------------------
 # the graph
 # ---------------------------------------------------------------------------------------------
+def overlap_points(problem: Problem) -> dict[tuple[int, int], np.ndarray]:
+    """A point of each overlap: ``{(i, j): (d,)}`` for every overlapping pair ``i < j``, the
+    Chebyshev centre of the intersection (the intersection box's centre for boxes of one
+    frame from :data:`CLOSED_FORM_REGIONS` regions on). A copy."""
+    return {k: np.array(v, float) for k, v in _geometry(problem).pair_centres.items()}
+
+
+def bounding_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, (N, d) each: every region's axis-aligned bounding box."""
+    g = _geometry(problem)
+    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
+    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
+    return lo, hi
+
+
 def overlap_matrix(problem: Problem) -> np.ndarray:
     """``(N, N)`` bool: True where regions ``i`` and ``j`` intersect (touching counts);
     the diagonal is True. Decided by one LP per pair whose bounding boxes meet."""

@@ -55,14 +55,14 @@ def line_graph(problem: Problem) -> LineGraph:
     goal when one region holds both."""
     import scipy.sparse as sp
 
-    g = _graph._geometry(problem)
+    centres = _graph.overlap_points(problem)
     d = problem.dim
-    keys = sorted(g.pair_centres)
+    keys = sorted(centres)
     pairs = np.array(keys, int).reshape(-1, 2)
     n_ov = len(keys)
     p0 = np.asarray(problem.x0[:d], float)
     pf = np.asarray(problem.xf[:d], float)
-    points = np.vstack([np.array([g.pair_centres[k] for k in keys]).reshape(n_ov, d), p0, pf])
+    points = np.vstack([np.array([centres[k] for k in keys]).reshape(n_ov, d), p0, pf])
     start, goal = n_ov, n_ov + 1
     members: dict[int, list[int]] = {}
     for n, (i, j) in enumerate(keys):

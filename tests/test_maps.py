@@ -17,7 +17,7 @@ from jaxlns.maps import MapError, import_map, load_map, query, read_scen, save_m
 from jaxlns.maps.boxes import cover, erode
 from jaxlns.maps.check import grid_clearance, octile_length
 from jaxlns.maps.formats import FREE, OCCUPIED, UNKNOWN, Occupancy, read_source
-from jaxlns.maps.mapfile import _to_world
+from jaxlns.maps.formats import to_world
 
 MAPS = Path(__file__).parent / "data" / "maps"
 
@@ -130,7 +130,7 @@ def test_public_maps_need_no_more_boxes_than_the_greedy_cover():
 # ---------------------------------------------------------------------------------------------
 def _centre(m, ix, iy) -> np.ndarray:
     g = m.grid
-    return _to_world(np.array([ix + 0.5, iy + 0.5]) * g.resolution, g.origin)
+    return to_world(np.array([ix + 0.5, iy + 0.5]) * g.resolution, g.origin)
 
 
 def _in_some_region(m, p) -> bool:
@@ -163,7 +163,7 @@ def test_ros_yaml_thresholds_negate_origin_and_yaw(tmp_path, negate, yaw):
             p = _centre(m, c, H - 1 - r)
             assert _in_some_region(m, p) == (want[r, c] == FREE)
     # the lower-left pixel's corner sits at the origin
-    assert np.allclose(_to_world(np.zeros(2), m.grid.origin), [1.5, -2.0])
+    assert np.allclose(to_world(np.zeros(2), m.grid.origin), [1.5, -2.0])
 
 
 def test_turtlebot3_world_with_a_robot_radius():

@@ -13,7 +13,8 @@ import dataclasses
 
 import numpy as np
 
-from jaxlns.maps.mapfile import Map, _to_local
+from jaxlns.maps.formats import to_local
+from jaxlns.maps.mapfile import Map
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +51,7 @@ def grid_clearance(m: Map, points: np.ndarray, step: float | None = None,
     for a, d, k in zip(pts[:-1], seg, n):
         s = (np.arange(1, k + 1) / k)[:, None]
         samples.append(a + s * d)
-    q = _to_local(np.vstack(samples), g.origin) / g.resolution  # cell units
+    q = to_local(np.vstack(samples), g.origin) / g.resolution  # cell units
     nx_, ny_ = free.shape
     ok = np.zeros(len(q), bool)
     for dx in (-tol, tol):
@@ -64,9 +65,9 @@ def grid_clearance(m: Map, points: np.ndarray, step: float | None = None,
     bad = ~ok
     first = None
     if bad.any():
-        from jaxlns.maps.mapfile import _to_world
+        from jaxlns.maps.formats import to_world
 
-        first = _to_world(q[int(np.argmax(bad))] * g.resolution, g.origin)
+        first = to_world(q[int(np.argmax(bad))] * g.resolution, g.origin)
     return Clearance(len(q), int(bad.sum()), float(bad.mean()), first)
 
 

@@ -23,6 +23,7 @@ from jaxlns.problem import MAX_ABS, ProblemError
 
 __all__ = [
     "FREE", "OCCUPIED", "UNKNOWN", "MapError", "Obstacles", "Occupancy", "read_source",
+    "to_local", "to_world",
 ]
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, -1
@@ -87,6 +88,20 @@ class Obstacles:
             raise MapError(where, "--robot-radius", f"the robot radius {radius:g} leaves no "
                            f"room inside the bounds")
         return lo, hi
+
+
+def to_world(local: np.ndarray, origin) -> np.ndarray:
+    """Map-frame points (..., 2) to the world: rotated by the origin's yaw, then shifted by its
+    position (map_server's convention)."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    return np.asarray(local, float) @ np.array([[c, s], [-s, c]]) + np.asarray(origin[:2], float)
+
+
+def to_local(world: np.ndarray, origin) -> np.ndarray:
+    """World points (..., 2) to the map frame (:func:`to_world`'s inverse)."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    return (np.asarray(world, float) - np.asarray(origin[:2], float)) @ np.array([[c, -s],
+                                                                                   [s, c]])
 
 
 def read_source(path: str | Path, resolution: float | None = None,

@@ -230,9 +230,9 @@ def iris_region(seed: np.ndarray, obstacles: list[np.ndarray], bounds: np.ndarra
 
 def _tidy(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Drop redundant rows (those no vertex of the polygon lies on) and round."""
-    from jaxlns.graph import _polygon_vertices
+    from jaxlns.graph import region_vertices
 
-    V = _polygon_vertices(A, b, 1e-9)
+    V = region_vertices(Region(A, b))
     if len(V) < 3:
         return A, b
     on = np.any(np.abs(V @ A.T - b) <= 1e-7 * (1 + np.abs(b)), axis=0)
@@ -246,12 +246,10 @@ def _inside_any(P: np.ndarray, pieces) -> np.ndarray:
     return hit
 
 
-def iris_map(obs: Obstacles, radius: float, name: str, where: str, coverage: float = 0.99,
-             seed: int = 0):
-    """A :class:`jaxlns.maps.mapfile.Map` of IRIS regions among ``obs``'s polygons, grown by
-    ``radius``, covering ``coverage`` of the free area's sample points (module docstring)."""
-    from jaxlns.maps.mapfile import Map
-
+def iris_regions(obs: Obstacles, radius: float, where: str, coverage: float = 0.99,
+                 seed: int = 0) -> tuple[tuple[Region, ...], dict]:
+    """IRIS regions among ``obs``'s polygons grown by ``radius``, covering ``coverage`` of the
+    free area's sample points (module docstring): ``(regions, stats)``."""
     t0 = time.perf_counter()
     lo, hi = obs.inner_bounds(radius, where)
     bounds = np.array([lo, hi])
@@ -292,7 +290,7 @@ def iris_map(obs: Obstacles, radius: float, name: str, where: str, coverage: flo
         inside |= np.all(P @ A.T <= b + 1e-9, axis=1)
     stats = {"method": "iris", "samples": int(len(P)), "covered": float(inside.mean()),
              "coverage_target": coverage, "iris_s": round(time.perf_counter() - t0, 4)}
-    return Map(name, regs, {}, radius, None, obs, None, stats)
+    return regs, stats
 
 
 def _clearance(P: np.ndarray, pieces, bounds) -> np.ndarray:
@@ -313,12 +311,12 @@ def _join(regions: list, pieces, bounds, gap: float | None = None, rounds: int =
     until no such pair joins two parts of the region graph."""
     import networkx as nx
 
-    from jaxlns.graph import _polygon_vertices
+    from jaxlns.graph import region_vertices
 
     gap = 0.02 * float(np.min(bounds[1] - bounds[0])) if gap is None else gap
     for _ in range(rounds):
         n = len(regions)
-        verts = [_polygon_vertices(A, b, 1e-9) for A, b in regions]
+        verts = [region_vertices(Region(A, b)) for A, b in regions]
         G = nx.Graph()
         G.add_nodes_from(range(n))
         close = []

@@ -28,6 +28,7 @@ from jaxlns.maps.formats import (
     Occupancy,
     obstacles_from_dict,
     read_source,
+    to_world,
 )
 from jaxlns.problem import MAX_ABS, ProblemError, Region
 
@@ -69,7 +70,7 @@ class Map:
         g = self.grid
         nx_, ny_ = g.state.shape
         corners = np.array([[0, 0], [nx_, 0], [0, ny_], [nx_, ny_]], float) * g.resolution
-        w = _to_world(corners, g.origin)
+        w = to_world(corners, g.origin)
         return np.array([w.min(axis=0), w.max(axis=0)])
 
     def eroded(self) -> np.ndarray:
@@ -228,9 +229,11 @@ def import_map(source: str | Path | Occupancy | Obstacles, robot_radius: float =
     elif src.dim == 3:
         m = _box_world_map(src, float(robot_radius), label, where)
     else:
-        from jaxlns.maps.iris import iris_map
+        from jaxlns.maps.iris import iris_regions
 
-        m = iris_map(src, float(robot_radius), label, where, coverage=coverage, seed=seed)
+        regions, stats = iris_regions(src, float(robot_radius), where, coverage=coverage,
+                                      seed=seed)
+        m = Map(label, regions, {}, float(robot_radius), None, src, None, stats)
     stats = dict(m.stats, read_s=round(t_read, 4),
                  seconds=round(time.perf_counter() - t0, 4), regions=m.n_regions)
     return dataclasses.replace(m, stats=stats)
@@ -239,17 +242,6 @@ def import_map(source: str | Path | Occupancy | Obstacles, robot_radius: float =
 def _rotation(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s], [s, c]])
-
-
-def _to_world(local: np.ndarray, origin) -> np.ndarray:
-    """Map-frame points (..., 2) to the world: rotated by the origin's yaw, then shifted."""
-    R = _rotation(origin[2])
-    return np.asarray(local, float) @ R.T + np.asarray(origin[:2], float)
-
-
-def _to_local(world: np.ndarray, origin) -> np.ndarray:
-    R = _rotation(origin[2])
-    return (np.asarray(world, float) - np.asarray(origin[:2], float)) @ R
 
 
 def box_region(lo, hi, origin=None) -> Region:

@@ -96,13 +96,13 @@ def cell_centre(m: Map, cell: tuple[int, int], height: int) -> np.ndarray:
     """The world point of a Moving AI cell (column x, row y from the top) of a map ``height``
     rows high: the centre of ``[x, x+1] × [H-1-y, H-y]`` (SPEC §4.2), placed by the map's
     frame."""
-    from jaxlns.maps.mapfile import _to_world
+    from jaxlns.maps.formats import to_world
 
     x, y = cell
     local = np.array([x + 0.5, height - 1 - y + 0.5], float)
     if m.grid is None:
         return local
-    return _to_world(local * m.grid.resolution, m.grid.origin)
+    return to_world(local * m.grid.resolution, m.grid.origin)
 
 
 def _containing(m: Map, p: np.ndarray) -> bool:
