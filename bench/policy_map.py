@@ -122,17 +122,18 @@ def test_queries(spec: str, p: jaxlns.Problem, n: int) -> list[jaxlns.Problem]:
     (``scen:`` specs, with the map's T and horizon), else ``n`` sampled ones (seed 0)."""
     if not spec.startswith("scen:"):
         return sample_queries(p, n, seed=0, prefix=spec)
-    from jaxlns.maps import import_map, read_scen, scen_problems
+    from jaxlns.maps import import_map, read_scen
+    from jaxlns.maps.query import cell_centre
+    from jaxlns.rl.map import query, rest_state
 
     name = spec[5:]
     m = import_map(MAPS_DIR / f"{name}.map")
     scen = [s for f in sorted(MAPS_DIR.glob(f"{name}-*.scen")) for s in read_scen(f)]
     pick = [scen[i] for i in np.linspace(0, len(scen) - 1, n).round().astype(int)]
-    out = []
-    for _, q in scen_problems(m, pick, T=p.T, horizon=p.dt * (p.T - 1), skip_blocked=True):
-        if q is not None:
-            out.append(q)
-    return out
+    # the map's own problem with each scenario's ends: the policy's map, bit for bit
+    return [query(p, rest_state(p, cell_centre(m, s.start, s.height)),
+                  rest_state(p, cell_centre(m, s.goal, s.height)), name=f"{name}-{s.line}")
+            for s in pick]
 
 
 def summarise(ratios: list, valid: list, walls: list) -> dict:
