@@ -471,9 +471,10 @@ def _train_map(args) -> int:
         from jaxlns.maps.query import template
 
         problem = template(load_map(args.map), T=args.T, horizon=args.horizon)
-        _say(args, f"the map's queries: T={problem.T}, horizon "
-             f"{problem.dt * (problem.T - 1):.4g} s (jaxlns map query/scen --T {problem.T} "
-             f"--horizon {problem.dt * (problem.T - 1):.6g} writes queries the policy answers)")
+        h = args.horizon if args.horizon is not None else float(
+            f"{problem.dt * (problem.T - 1):.4g}")
+        _say(args, f"the map's queries: T={problem.T}, horizon {h:g} s (jaxlns map query or "
+             f"scen with --T {problem.T} --horizon {h:g} writes queries the policy answers)")
     else:
         problem = load_problem(args.map)
     ray = _ray(args)
@@ -521,6 +522,11 @@ def _train_map(args) -> int:
         raise BadInput(f"train: {e}") from None
     save_figure(plot_learning_curves({args.algo: [res.curves]}, x="time_s"), curve)
     last = res.curves[-1]
+    if is_map:
+        h = args.horizon if args.horizon is not None else float(
+            f"{problem.dt * (problem.T - 1):.4g}")
+        print(f"the policy answers the map's queries of --T {problem.T} --horizon {h:g} "
+              f"(jaxlns map query / scen)")
     print(f"trained {args.algo} on the map: {res.meta['labels']} labelled queries "
           f"({res.meta['label_time_s']:.0f} s), {res.meta['iterations']} iterations in "
           f"{res.meta['train_time_s']:.0f} s; last: sampled valid {last['valid']:.2f}, median "

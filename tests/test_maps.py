@@ -623,7 +623,8 @@ def test_map_policy_template_and_train_flags(tmp_path, capsys, random_map):
     scen = read_scen(MAPS / "random-32-32-10-random-1.scen")
     from jaxlns.maps import scen_problems
 
-    for _, q in scen_problems(random_map, scen[:3], T=p.T, horizon=p.dt * (p.T - 1)):
+    h = float(f"{p.dt * (p.T - 1):g}")  # the horizon as train --map prints it
+    for _, q in scen_problems(random_map, scen[:3], T=p.T, horizon=h):
         assert map_fingerprint(q) == map_fingerprint(p)
     save_map(random_map, tmp_path / "m.json")
     code, _, err = _run(capsys, "train", "--map", MAPS / "random-32-32-10.map", "--out",

@@ -201,9 +201,9 @@ def template(m: Map, T: int | None = None, horizon: float | None = None, samples
     if T is None:
         need = T_PER_REGION * k + T_EXTRA
         T = next((t for t in T_LADDER if t >= need), need)
-    if horizon is None:
+    if horizon is None:  # 4 significant digits: the value printed is the value used
         v = kw.get("v_max", V_MAX) or 1.0
-        horizon = max(HORIZON_FACTOR * float(np.percentile(lengths, 95)) / v, 1e-3)
+        horizon = float(f"{max(HORIZON_FACTOR * float(np.percentile(lengths, 95)) / v, 1e-3):.4g}")
     return query(m, first[0], first[1], T=T, horizon=horizon, name=f"{m.name}-map", **kw)
 
 
