@@ -30,7 +30,8 @@ import numpy as np
 import jaxlns
 from jaxlns import bound
 from jaxlns.envs import generate
-from jaxlns.miqp import relative_gap, solve_miqp
+from jaxlns.miqp import solve_miqp
+from jaxlns.plan import relative_gap
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"

@@ -30,7 +30,7 @@ import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 from jaxlns.cli import _compilation_cache
-from jaxlns.lns import compile_cache
+from jaxlns.qp import compile_cache
 
 OUT = Path(__file__).parent / "results"
 METHODS = ("batched-lns", "policy")

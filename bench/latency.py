@@ -19,7 +19,7 @@ import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
-from jaxlns.lns.compilation import wait_compiled
+from jaxlns.qp.compiled import wait_compiled
 
 OUT = Path(__file__).parent / "results"
 

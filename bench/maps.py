@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -113,10 +112,10 @@ def _first_within(history, target: float) -> float | None:
 
 def one_map(name: str, args) -> dict:
     import jaxlns
-    from jaxlns.lns.compilation import wait_compiled
     from jaxlns.maps import import_map
     from jaxlns.maps.check import grid_clearance, path_length
     from jaxlns.plan import check_plan
+    from jaxlns.qp.compiled import wait_compiled
 
     maps_dir = Path(args.maps_dir)
     file, radius = MAPS[name]
@@ -255,7 +254,9 @@ def table(results: list[dict], tl: float) -> str:
     for r in results:
         q = r["queries"]
         first = [x["first_s"] for x in q]
-        rat = lambda k: [x[k] for x in q]  # noqa: E731
+        def rat(k, q=q):
+            return [x[k] for x in q]
+
         within = sum(1 for x in q if x[f"ratio_{tl:g}s"] is not None
                      and x[f"ratio_{tl:g}s"] <= 1.01)
         path = [x["path_length"] / x["octile"] for x in q if x["path_length"] and x["octile"]]

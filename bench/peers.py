@@ -114,8 +114,12 @@ def run_fpp(S, p, lo, hi) -> dict:
 
 def _gcs_child(lo, hi, p0, pf, horizon, v_max, conn) -> None:
     try:
-        from pydrake.all import GcsTrajectoryOptimization, GraphOfConvexSetsOptions, HPolyhedron
-        from pydrake.all import Point
+        from pydrake.all import (
+            GcsTrajectoryOptimization,
+            GraphOfConvexSetsOptions,
+            HPolyhedron,
+            Point,
+        )
 
         t0 = time.perf_counter()
         gcs = GcsTrajectoryOptimization(2)
@@ -193,14 +197,14 @@ def geometry(m, points, eroded, octile) -> dict:
 
 
 def one_map(name: str, args) -> dict:
-    import jaxlns
     from fastpathplanning import SafeSet
 
+    import jaxlns
     from jaxlns.graph import box_frame, overlap_matrix
     from jaxlns.lns.batched import _Search
-    from jaxlns.lns.compilation import wait_compiled
     from jaxlns.maps import import_map
     from jaxlns.plan import check_plan
+    from jaxlns.qp.compiled import wait_compiled
 
     file, radius = mapbench.MAPS[name]
     m = import_map(Path(args.maps_dir) / file, robot_radius=radius)

@@ -39,8 +39,8 @@ import numpy as np
 import jaxlns
 from jaxlns.batch import Task, compilation_cache_env, run_tasks
 from jaxlns.envs import generate
-from jaxlns.lns.compilation import wait_compiled
 from jaxlns.plot import plot_problem, save_figure
+from jaxlns.qp.compiled import wait_compiled
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"

@@ -40,8 +40,8 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
-from jaxlns.lns.compilation import wait_compiled
 from jaxlns.plot import plot_learning_curves, save_figure
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans
 from jaxlns.rl.train import load_checkpoint, train

@@ -37,7 +37,7 @@ import numpy as np
 from policy_map import map_of, record  # bench/ is on sys.path when run as a script
 
 import jaxlns
-from jaxlns.lns.compilation import wait_compiled
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.map import MapSolver, dim, sample_queries
 from jaxlns.rl.map_policy import (
     _HASH,

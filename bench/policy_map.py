@@ -45,8 +45,8 @@ import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
-from jaxlns.lns.compilation import wait_compiled
 from jaxlns.problem import box, make_problem
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.common import TrainConfig
 from jaxlns.rl.map import dim, sample_queries
 from jaxlns.rl.map_train import label_map, train_map

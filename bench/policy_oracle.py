@@ -39,7 +39,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
-from jaxlns.lns.compilation import wait_compiled
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl import env as E
 from jaxlns.rl.imitation import expert_windows
 from jaxlns.rl.policy import load_policy, sample_sequences

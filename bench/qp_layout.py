@@ -6,7 +6,7 @@ matrix products as broadcasts, and runs its host precomputation in numpy.
 Times, on one problem's base gains (:func:`jaxlns.qp.batched.prepare`): :func:`base_pass` on a
 batch-last (T, ny, B) array against ``jax.vmap`` of the same pass written for one problem, at
 B = 256 and 1024; ``M @ v`` for the (nx, nx) dynamics matrix as broadcast products
-(:func:`jaxlns.qp.batched.ops._mv`) against ``jnp.einsum``; and the Green's function of
+(:func:`jaxlns.qp.batched.ops.mat_vec`) against ``jnp.einsum``; and the Green's function of
 ``prepare`` (T·ny right-hand sides) by the numpy pass against the jitted device pass, first
 call (compilation included) and second. Each device time is the fastest of ``--repeat`` runs
 (the minimum is the least disturbed by other processes). Writes bench/results/qp_layout.json.
@@ -27,8 +27,8 @@ import numpy as np
 
 from jaxlns.envs import generate
 from jaxlns.qp.batched import BatchOptions, base_pass, lq_pass, prepare
-from jaxlns.qp.batched.lq import _np_pass
-from jaxlns.qp.batched.ops import _mv
+from jaxlns.qp.batched.lq import np_lq_pass
+from jaxlns.qp.batched.ops import mat_vec
 
 OUT = Path(__file__).parent / "results"
 
@@ -60,7 +60,7 @@ def main():
         last = jax.jit(lambda f: base_pass(g, f))
         one = jax.jit(jax.vmap(lambda fi: base_pass(g, fi[..., None]), in_axes=2, out_axes=-1))
         v = jnp.asarray(rng.normal(size=(T, st.nx, B)))
-        bro = jax.jit(lambda v: _mv(g.M, v))
+        bro = jax.jit(lambda v: mat_vec(g.M, v))
         ein = jax.jit(lambda v: jnp.einsum("mn,tnb->tmb", g.M, v))
         rows.append(dict(B=B, base_pass_batch_last_ms=fastest_ms(last, f, repeat=args.repeat),
                          base_pass_vmap_one_ms=fastest_ms(one, f, repeat=args.repeat),
@@ -70,7 +70,7 @@ def main():
     hom = host._replace(c0=0 * host.c0, x0=0 * host.x0, xf=0 * host.xf)
     eye = np.eye(T * ny).reshape(T * ny, T, ny).transpose(1, 2, 0)
     t0 = time.perf_counter()
-    _np_pass(hom, eye)
+    np_lq_pass(hom, eye)
     numpy_ms = 1e3 * (time.perf_counter() - t0)
     jitted = jax.jit(lq_pass)
     t0 = time.perf_counter()

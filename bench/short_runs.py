@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxlns.lns import compile_cache
+from jaxlns.qp import compile_cache
 
 OUT = Path(__file__).parent / "results"
 

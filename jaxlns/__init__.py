@@ -37,7 +37,7 @@ __all__ = [
 _LAZY = {
     "solve_fixed_batch": ("jaxlns.qp.batched", "solve_fixed_batch"),
     "generate": ("jaxlns.envs", "generate"),
-    "compile": ("jaxlns.lns.compilation", "compile_problem"),
+    "compile": ("jaxlns.warmup", "compile_problem"),
 }
 
 

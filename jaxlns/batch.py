@@ -116,10 +116,10 @@ def _custom_methods(tasks: Sequence[Task]) -> dict[str, str]:
 
 def _solve(task: Task) -> Plan:
     """``jaxlns.solve`` of one task; an exception becomes an ``"error"`` plan."""
-    import jaxlns
+    from jaxlns.solve import solve
 
     try:
-        return jaxlns.solve(task.problem, task.method, time_limit=task.time_limit,
+        return solve(task.problem, task.method, time_limit=task.time_limit,
                             seed=task.seed, regions=task.regions, policy=task.policy,
                             **task.options)
     except Exception as e:

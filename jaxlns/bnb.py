@@ -37,7 +37,6 @@ import heapq
 import itertools
 import threading
 import time
-from types import SimpleNamespace
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -47,7 +46,7 @@ from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
 if TYPE_CHECKING:
-    from jaxlns.solve import SolveRequest
+    from jaxlns.options import SolveRequest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,8 +203,7 @@ class _Search:
         from jaxlns.bound import allowed_mask
         from jaxlns.graph import overlap_matrix
         from jaxlns.qp.arrays import to_arrays
-        from jaxlns.qp.batched.api import _prepared
-        from jaxlns.qp.batched.options import BatchOptions
+        from jaxlns.qp.batched import BatchSolver
 
         self.problem = problem
         self.opts = opts
@@ -216,7 +214,7 @@ class _Search:
         n_rows = len({r.tobytes() for r in self.root})
         need = self.N + max(1024, 16 * n_rows)  # a power of two: problems of one size share it
         self.vocab = _Vocabulary(problem, opts.facet_cap, 1 << (need - 1).bit_length())
-        self.base_data, self.st = _prepared(problem, BatchOptions())
+        self.solver = BatchSolver(problem, opts.batch)
         pa = to_arrays(problem)
         self.fA = np.asarray(pa.facets_A)  # (N, m, d) for the violations
         self.d = self.fA.shape[-1]
@@ -246,31 +244,17 @@ class _Search:
         return np.array([self.vocab.index(row) for row in m], np.int32)
 
     # -- bounds -------------------------------------------------------------------------------
-    def run(self, rows: np.ndarray) -> dict:
+    def run(self, rows: np.ndarray):
         """Batched QPs of virtual assignments ``rows`` (n, K), ``batch`` per call (padded: one
-        compiled shape): numpy arrays, batch first."""
-        import jax.numpy as jnp
-
-        from jaxlns.qp.batched.solver import _solve_jit
-
-        B = self.opts.batch
-        data = self.vocab.data(self.base_data, self.st)
-        outs = []
-        for i in range(0, len(rows), B):
-            part = np.asarray(rows[i: i + B], np.int32)
-            n = len(part)
-            if n < B:
-                part = np.concatenate([part, np.repeat(part[-1:], B - n, axis=0)])
-            best = _solve_jit(data, self.st, jnp.asarray(part.T))
-            self.batches += 1
-            outs.append({k: np.moveaxis(np.asarray(getattr(best, k))[..., :n], -1, 0)
-                         for k in ("lower_bound", "objective", "valid", "converged", "x", "u")})
-        return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+        compiled shape): a :class:`jaxlns.qp.batched.BatchResult`, batch first."""
+        data = self.vocab.data(self.solver.data, self.solver.static)
+        self.batches += -(-len(rows) // self.solver.batch)
+        return self.solver.solve(rows, data=data)
 
     def evaluate(self, rows: np.ndarray):
         """:meth:`run`'s (lower_bound, objective, feasible, converged, positions (n, T, d))."""
         r = self.run(rows)
-        return r["lower_bound"], r["objective"], r["valid"], r["converged"], r["x"][:, :, :self.d]
+        return r.lower_bound, r.objective, r.feasible, r.converged, r.x[:, :, :self.d]
 
     def compile_in_background(self) -> threading.Event:
         """Compile the node solver for this shape in a thread; the event is set when it is."""
@@ -294,12 +278,7 @@ class _Search:
         regions): the first incumbent and the proof share one compilation."""
         from jaxlns.lns.batched import Evaluator
 
-        def solve(part: np.ndarray):
-            r = self.run(part)
-            return SimpleNamespace(objective=r["objective"], feasible=r["valid"], x=r["x"],
-                                   u=r["u"])
-
-        return Evaluator(ready, solve)
+        return Evaluator(ready, self.run)
 
     def clarabel_bound(self, row: np.ndarray) -> tuple[float, float | None]:
         """A rigorous bound of one virtual assignment (vocabulary indices) by Clarabel, and its
@@ -339,8 +318,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """Branch-and-bound (see the module docstring). ``req.options``: the fields of
     :class:`BnBOptions`."""
     from jaxlns.lns.common import infeasible_plan
-    from jaxlns.miqp import gap_proven, relative_gap
-    from jaxlns.plan import check_plan
+    from jaxlns.plan import check_plan, gap_proven, relative_gap
 
     opts = BnBOptions.from_options(req.options)
     proof = infeasible_plan(problem, "bnb")
@@ -356,7 +334,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     best = None
     if opts.incumbent:
         from jaxlns.lns.batched import search
-        from jaxlns.solve import SolveRequest
+        from jaxlns.options import SolveRequest
 
         sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
                            seed=req.seed, regions=req.regions,
@@ -507,7 +485,7 @@ def _too_large(problem: Problem, req: SolveRequest) -> Plan:
     """bnb on a problem of more than :data:`MAX_ENTRIES` entries x regions: batched-lns
     (certification off) for the whole limit, the reason in ``stats["bnb"]``."""
     from jaxlns.lns.batched import search
-    from jaxlns.solve import SolveRequest
+    from jaxlns.options import SolveRequest
 
     sub = SolveRequest(time_limit=req.time_limit, seed=req.seed, regions=req.regions,
                        progress=req.progress, options={"certify": False})

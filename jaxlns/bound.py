@@ -39,6 +39,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from jaxlns.dynamics import bound_rows, dynamics_rows, energy_bound
 from jaxlns.problem import Problem
 
 FORMAT = "jaxlns.bound/1"
@@ -313,7 +314,6 @@ def _build(problem: Problem, g: TimeGraph, polys: Polytopes):
     """The relaxation as Clarabel data, plus what the dual evaluation needs."""
     import clarabel
 
-    from jaxlns.qp.reference import _bound_rows, _dynamics_rows
 
     T, nx, nu = problem.T, problem.nx, problem.nu
     d = polys.A[0].shape[1]
@@ -335,7 +335,7 @@ def _build(problem: Problem, g: TimeGraph, polys: Polytopes):
         return q0 + (role * nV + vert) * d + j
 
     # --- equality rows: dynamics and x0 (kept: they define x), then the others (dualised)
-    G, gr = _dynamics_rows(problem)  # (T-1)·nx dynamics, nx for x0, nx for xf
+    G, gr = dynamics_rows(problem)  # (T-1)·nx dynamics, nx for x0, nx for xf
     G = G.tocsr()
     n_dyn = (T - 1) * nx
     keep = np.r_[np.arange(n_dyn), n_dyn + np.arange(nx)]
@@ -390,7 +390,7 @@ def _build(problem: Problem, g: TimeGraph, polys: Polytopes):
             row += m
         if row:
             ineq.add(np.concatenate(rr), np.concatenate(cc), np.concatenate(vv), np.zeros(row))
-    Bd, bd = _bound_rows(problem)
+    Bd, bd = bound_rows(problem)
     if Bd.shape[0]:
         c = Bd.tocoo()
         ineq.add(c.row, c.col, c.data, bd)
@@ -500,22 +500,6 @@ def relax(problem: Problem, graph: TimeGraph | None = None, *, polytopes: Polyto
     return Relaxation(lb if np.isfinite(lb) else -np.inf, np.nan, "error", dt, solver_status=st)
 
 
-def energy_lower_bound(problem: Problem) -> float | None:
-    """The closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`)
-    as a sound bound: only where the Gramian is well conditioned (``cond < 1e8``, so its solve
-    is accurate to far better than the ``1e-7`` taken off), else None."""
-    from jaxlns.miqp import energy_gramian
-
-    wd = energy_gramian(problem)
-    if wd is None:
-        return None
-    W, d = wd
-    if not np.any(d) or np.linalg.cond(W) >= 1e8:
-        return None
-    J = float(d @ np.linalg.solve(W, d))
-    return J * (1 - 1e-7) if np.isfinite(J) and J > 0 else None
-
-
 #: seconds per vertex or edge of the time graph that the relaxation's solve takes at most up
 #: to ``RELAX_LINEAR_UP_TO`` elements (on the 2-core VM of docs/bounds.md: 0.1 s for 1,600,
 #: 2-6 s for 29,000); past it the estimate grows with the square of the excess ratio, as
@@ -550,7 +534,7 @@ def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | 
     estimated time does, never below the minimum energy; ``(value, source)`` with source
     "relaxation" or "energy", ``(None, None)`` when neither gives one."""
     t0 = time.perf_counter()
-    eb = energy_lower_bound(problem)
+    eb = energy_bound(problem, sound=True)
     if time_left > 0.05:
         mask = allowed_mask(problem)
         vertices = int(mask.sum())
@@ -591,7 +575,7 @@ class BoundResult:
 
 def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResult:
     """The relaxation's sound lower bound on the MIQP optimum of ``problem``, never below the
-    closed-form minimum energy of the boundary states (:func:`jaxlns.miqp.energy_bound`).
+    closed-form minimum energy of the boundary states (:func:`jaxlns.dynamics.energy_bound`).
 
     ``time_limit``: seconds for the relaxation; when its expected time
     (:func:`relax_seconds`) exceeds them it is not started (status "too large": the minimum
@@ -599,7 +583,7 @@ def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResul
     bound). None: no limit."""
     t0 = time.perf_counter()
     mask = allowed_mask(problem)
-    eb = energy_lower_bound(problem)
+    eb = energy_bound(problem, sound=True)
     if time_limit is not None and _estimate(int(mask.sum())) > time_limit:
         lb = eb if eb is not None else -np.inf
         return BoundResult(problem.label(), float(lb), time.perf_counter() - t0,

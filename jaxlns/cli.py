@@ -266,15 +266,15 @@ def cmd_bound(args) -> int:
 def cmd_compile(args) -> int:
     import time
 
-    from jaxlns.lns import compilation, compile_cache
     from jaxlns.problem import load_problem
+    from jaxlns.qp import compile_cache, compiled
 
     problems = [load_problem(f) for f in args.problems]  # all read before any compiles
     for f, problem in zip(args.problems, problems):
-        key = compilation.shape_key(problem, args.batch, {})
+        key = compiled.shape_key(problem, args.batch, {})
         was = compile_cache.is_cached(key)
         t0 = time.perf_counter()
-        if not compilation.wait_compiled(problem, args.batch, timeout=3600.0):
+        if not compiled.wait_compiled(problem, args.batch, timeout=3600.0):
             raise RuntimeError(f"{f}: the compilation did not finish in an hour")
         print(f"{f}: T={problem.T}, {problem.n_regions} regions, {problem.safety} safety: "
               f"{'in the cache, loaded' if was else 'compiled'} in "
@@ -447,9 +447,7 @@ def cmd_train(args) -> int:
 
 def _train_map(args) -> int:
     """``jaxlns train --map P.json``: a policy for the queries of one map."""
-    from jaxlns.problem import load_problem
-
-    from jaxlns.problem import read_json
+    from jaxlns.problem import load_problem, read_json
 
     doc = read_json(args.map, "map or problem file")
     is_map = isinstance(doc, dict) and doc.get("format") == "jaxlns.map/1"
@@ -679,7 +677,7 @@ def cmd_map_scen(args) -> int:
     problems = list(scen_problems(m, scen, count=args.count, T=args.T,
                                   skip_blocked=args.skip_blocked, horizon=args.horizon,
                                   v_max=args.v_max, u_max=args.u_max))
-    for s, p in problems:
+    for _, p in problems:
         if p is None:
             skipped += 1
             continue
@@ -788,10 +786,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw a problem and plans as PNG",
                         description="Draw the regions, obstacles (polygons, or a map's grid), "
                         "region graph, start/goal and any number of plans; above 40 regions the "
-                        "region numbers and the graph are left out unless asked for. A plan that fails `jaxlns check` is drawn "
-                        "dashed and marked INVALID, with a warning on stderr; a plan of another "
-                        "problem gets a warning too. Exit 0 when the figure is written, 2 on "
-                        "bad input.")
+                        "region numbers and the graph are left out unless asked for. A plan that "
+                        "fails `jaxlns check` is drawn dashed and marked INVALID, with a warning "
+                        "on stderr; a plan of another problem gets a warning too. Exit 0 when "
+                        "the figure is written, 2 on bad input.")
     pl.add_argument("problem", help="problem file")
     pl.add_argument("results", nargs="*", help="plan files to draw")
     pl.add_argument("--graph", dest="graph", action="store_true", default=None,
@@ -1100,7 +1098,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if _EXITS_AFTER_COMMAND and args.func in (cmd_solve, cmd_demo):
-            from jaxlns.lns import compile_cache
+            from jaxlns.qp import compile_cache
 
             # one solve, then the process ends: a compilation it cannot finish is lost
             # (train and experiment solve many times in one process and compile as the API)

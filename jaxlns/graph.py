@@ -158,7 +158,9 @@ def chebyshev_centre(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Geometry:
+class RegionGeometry:
+    """What the region graph, the route search and the map features read of the regions."""
+
     overlap: np.ndarray  # (N, N) bool
     centres: np.ndarray  # (N, d) Chebyshev centres
     radii: np.ndarray  # (N,)
@@ -167,7 +169,7 @@ class _Geometry:
     pair_centres: dict  # (i, j), i < j, overlapping: Chebyshev centre of the intersection
 
 
-_cache: dict[str, _Geometry] = {}
+_cache: dict[str, RegionGeometry] = {}
 
 
 def _regions_key(problem: Problem) -> str:
@@ -241,11 +243,11 @@ def _box_corners(lo: np.ndarray, hi: np.ndarray, axes: np.ndarray) -> np.ndarray
     return pts[np.lexsort(key.T[::-1])]
 
 
-def _box_geometry(problem: Problem, frame) -> _Geometry:
-    """:func:`_geometry` of box regions sharing a frame, in closed form: overlaps by interval
-    tests (touching counts, as the LP's ``OVERLAP_TOL``), areas as products of the sides; the
-    centres are the boxes' and the overlaps' own (from :data:`CLOSED_FORM_REGIONS` regions on)
-    or the LPs' Chebyshev centres (fewer)."""
+def _box_geometry(problem: Problem, frame) -> RegionGeometry:
+    """:func:`region_geometry` of box regions sharing a frame, in closed form: overlaps by
+    interval tests (touching counts, as the LP's ``OVERLAP_TOL``), areas as products of the
+    sides; the centres are the boxes' and the overlaps' own (from :data:`CLOSED_FORM_REGIONS`
+    regions on) or the LPs' Chebyshev centres (fewer)."""
     axes, lo, hi = frame
     n, d = lo.shape
     verts = tuple(_box_corners(lo[i], hi[i], axes) for i in range(n))
@@ -274,10 +276,13 @@ def _box_geometry(problem: Problem, frame) -> _Geometry:
             A = np.vstack([regs[i].A, regs[j].A])
             b = np.concatenate([regs[i].b, regs[j].b])
             pair_centres[(i, j)] = chebyshev_centre(A, b)[0]
-    return _Geometry(ov, centres, radii, areas, verts, pair_centres)
+    return RegionGeometry(ov, centres, radii, areas, verts, pair_centres)
 
 
-def _geometry(problem: Problem) -> _Geometry:
+def region_geometry(problem: Problem) -> RegionGeometry:
+    """The geometry of ``problem``'s regions (overlaps, centres, radii, areas, vertices, the
+    centres of the overlaps), computed once per list of regions: every query of one map
+    shares it."""
     key = _regions_key(problem)
     g = _cache.get(key)
     if g is not None:
@@ -290,8 +295,8 @@ def _geometry(problem: Problem) -> _Geometry:
     return g
 
 
-def _polytope_geometry(problem: Problem) -> _Geometry:
-    """:func:`_geometry` of general polytopes: vertices, one Chebyshev LP per region, and one
+def _polytope_geometry(problem: Problem) -> RegionGeometry:
+    """:func:`region_geometry` of general polytopes: vertices, one Chebyshev LP per region, and one
     LP per pair whose bounding boxes meet (the others are apart without one)."""
     regs = problem.regions
     n = len(regs)
@@ -318,7 +323,7 @@ def _polytope_geometry(problem: Problem) -> _Geometry:
         ov[i, j] = ov[j, i] = -r <= OVERLAP_TOL
         if ov[i, j]:
             pair_centres[(i, j)] = c
-    return _Geometry(ov, centres, radii, areas, verts, pair_centres)
+    return RegionGeometry(ov, centres, radii, areas, verts, pair_centres)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,12 +333,12 @@ def overlap_points(problem: Problem) -> dict[tuple[int, int], np.ndarray]:
     """A point of each overlap: ``{(i, j): (d,)}`` for every overlapping pair ``i < j``, the
     Chebyshev centre of the intersection (the intersection box's centre for boxes of one
     frame from :data:`CLOSED_FORM_REGIONS` regions on). A copy."""
-    return {k: np.array(v, float) for k, v in _geometry(problem).pair_centres.items()}
+    return {k: np.array(v, float) for k, v in region_geometry(problem).pair_centres.items()}
 
 
 def bounding_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     """``(lo, hi)``, (N, d) each: every region's axis-aligned bounding box."""
-    g = _geometry(problem)
+    g = region_geometry(problem)
     lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
     hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
     return lo, hi
@@ -342,14 +347,14 @@ def bounding_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
 def overlap_matrix(problem: Problem) -> np.ndarray:
     """``(N, N)`` bool: True where regions ``i`` and ``j`` intersect (touching counts);
     the diagonal is True. Decided by one LP per pair whose bounding boxes meet."""
-    return _geometry(problem).overlap.copy()
+    return region_geometry(problem).overlap.copy()
 
 
 def region_graph(problem: Problem) -> nx.Graph:
     """Undirected graph with a node per region (attributes ``centre``: (d,) Chebyshev centre,
     ``radius``, ``area``: the area in 2-D, the volume in 3-D) and an edge where two regions
     overlap; no self loops."""
-    g = _geometry(problem)
+    g = region_geometry(problem)
     G = nx.Graph()
     for i in range(problem.n_regions):
         G.add_node(i, centre=g.centres[i].copy(), radius=float(g.radii[i]), area=float(g.areas[i]))
@@ -433,7 +438,7 @@ def transition_points(problem: Problem, path: list[int]) -> np.ndarray:
     overlap, ``xf[:d]``; (len(path)+1, d)."""
     regs = problem.regions
     d = problem.dim
-    known = _geometry(problem).pair_centres  # the overlap LPs already found these centres
+    known = region_geometry(problem).pair_centres  # the overlap LPs already found these centres
     pts = [np.asarray(problem.x0[:d], float)]
     for a, b_ in zip(path[:-1], path[1:], strict=True):
         c = known.get((min(a, b_), max(a, b_)))
@@ -513,3 +518,26 @@ def random_assignments(problem: Problem, rng: np.random.Generator, n: int) -> np
         sw = np.sort(rng.choice(np.arange(1, problem.n_assign), k - 1, replace=False))
         out.append(path_to_assignment(problem, path, sw if k > 1 else None))
     return np.array(out)
+
+
+def union_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box ``(lo, hi)`` of the union of the regions."""
+    v = np.vstack([region_vertices(r) for r in problem.regions])
+    return v.min(axis=0), v.max(axis=0)
+
+
+def sample_points(problem: Problem, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` points (n, d) uniform over the union of the regions: uniform in its bounding box,
+    kept when inside some region (rejection sampling; a point in an overlap counts once, so
+    the density is uniform over the union)."""
+    lo, hi = union_box(problem)
+    A = [np.asarray(r.A, float) for r in problem.regions]
+    b = [np.asarray(r.b, float) for r in problem.regions]
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        pts = rng.uniform(lo, hi, size=(max(64, 2 * (n - len(out))), len(lo)))
+        inside = np.zeros(len(pts), bool)
+        for Ai, bi in zip(A, b):
+            inside |= np.all(pts @ Ai.T - bi <= 0.0, axis=1)
+        out += list(pts[inside])
+    return np.array(out[:n])

@@ -44,6 +44,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from jaxlns.dynamics import energy_bound
 from jaxlns.options import (
     MethodOptions,
     assignment,
@@ -55,6 +56,7 @@ from jaxlns.options import (
     region_mask,
     text,
 )
+from jaxlns.plan import GAP_FLOOR, gap_proven, relative_gap
 from jaxlns.problem import Problem, problem_from_dict
 
 FORMULATIONS = ("hull", "bigm")
@@ -63,7 +65,6 @@ FORMULATIONS = ("hull", "bigm")
 #: cone, which SCIP handles by outer approximation without an NLP solver.
 SCIP_SAFE_PARAMS = {"nlp/disable": True}
 #: the absolute floor of the relative gap's denominator: ``gap = (obj - lb) / max(|obj|, floor)``
-GAP_FLOOR = 1e-12
 #: the solver is asked for this share of ``mip_gap``, so that the certificate, re-measured on
 #: the re-solved objective in the problem's units, still meets ``mip_gap``
 SOLVER_GAP_SHARE = 0.5
@@ -120,19 +121,6 @@ class MIQPResult:
         return relative_gap(self.objective, self.lower_bound)
 
 
-def relative_gap(objective: float, lower_bound: float) -> float:
-    """``max(0, objective - lower_bound) / max(|objective|, GAP_FLOOR)``."""
-    return max(0.0, objective - lower_bound) / max(abs(objective), GAP_FLOOR)
-
-
-def gap_proven(objective: float, lower_bound: float | None, mip_gap: float) -> bool:
-    """Whether ``lower_bound`` proves ``objective`` optimal to the relative gap ``mip_gap``:
-    ``objective - lower_bound <= mip_gap * max(|objective|, GAP_FLOOR)``."""
-    if lower_bound is None or not np.isfinite(lower_bound) or not np.isfinite(objective):
-        return False
-    return objective - lower_bound <= mip_gap * max(abs(objective), GAP_FLOOR)
-
-
 def gurobi_available() -> bool:
     """True when gurobipy imports and a licence lets it build a model."""
     try:
@@ -170,75 +158,6 @@ def big_m(problem: Problem) -> list[np.ndarray]:
     lo, hi = pts.min(0), pts.max(0)
     corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
     return [np.maximum((corners @ r.A.T - r.b).max(0), 0.0) + 1e-6 for r in problem.regions]
-
-
-_GRAMIANS: dict = {}
-
-
-def _gramian(problem: Problem, M: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """``W = sum_k G_k R^-1 G_k'`` of :func:`energy_gramian`: the same for every pair of
-    boundary states, so kept per dynamics, cost and horizon (0.5 ms a plan at T = 50)."""
-    T = problem.T
-    key = (M.tobytes(), N.tobytes(), np.asarray(problem.R, float).tobytes(), M.shape, N.shape,
-           T)
-    W = _GRAMIANS.get(key)
-    if W is None:
-        P = np.empty((T - 1, problem.nx, problem.nu))  # P[j] = M^j N
-        P[0] = N
-        for j in range(1, T - 1):
-            P[j] = M @ P[j - 1]
-        rev = P[::-1]
-        G = np.zeros((T, problem.nx, problem.nu))
-        G[: T - 1] += rev
-        G[1:] += rev
-        W = np.einsum("kia,ab,kjb->ij", G, np.linalg.inv(problem.R), G)
-        W.setflags(write=False)
-        if len(_GRAMIANS) > 16:
-            _GRAMIANS.clear()
-        _GRAMIANS[key] = W
-    return W
-
-
-def energy_gramian(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(W, d)`` of the minimum-energy problem of :func:`energy_bound`: the controllability
-    Gramian ``W = sum_k G_k R^-1 G_k'`` and the state error ``d = xf - M^{T-1} x0``; None when
-    they overflow."""
-    from jaxlns.problem import discrete_step
-
-    T = problem.T
-    try:
-        with np.errstate(all="ignore"):
-            M, N = discrete_step(problem)
-            W = _gramian(problem, M, N)
-            xT = problem.x0.copy()
-            for _ in range(T - 1):
-                xT = M @ xT
-            d = problem.xf - xT
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    if not (np.all(np.isfinite(W)) and np.all(np.isfinite(d))):
-        return None
-    return W, d
-
-
-def energy_bound(problem: Problem) -> float | None:
-    """``min sum_t u_t' R u_t`` subject to the trapezoid dynamics and the two boundary states
-    only (no regions, no bounds): a lower bound of the MIQP optimum, in closed form.
-
-    ``x_{T-1} = M^{T-1} x0 + sum_k G_k u_k`` with ``G_k = M^{T-2-k} N + M^{T-1-k} N`` (the terms
-    that exist), so the bound is ``d' W^+ d`` with ``d = xf - M^{T-1} x0`` and the Gramian
-    ``W = sum_k G_k R^-1 G_k'`` (:func:`energy_gramian`). None when it is not a finite positive
-    number (overflowing powers of ``M``, or ``d = 0``)."""
-    wd = energy_gramian(problem)
-    if wd is None:
-        return None
-    W, d = wd
-    try:
-        y = np.linalg.lstsq(W, d, rcond=1e-12)[0]
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    J = float(d @ y)
-    return J if np.isfinite(J) and J > 0 else None
 
 
 @dataclasses.dataclass(frozen=True)

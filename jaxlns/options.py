@@ -218,3 +218,17 @@ def region_mask(*, none: bool = False) -> Check:
     """An (n_assign, N) array of the regions each entry may take (bool, or 0/1); ``None`` too
     when ``none``. The value is kept as given."""
     return _kept("an (n_assign, regions) boolean array", 2, "biu", none)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveRequest:
+    """What every method may read. ``options`` holds method-specific keyword arguments (each
+    built-in method reads them into its options dataclass, e.g.
+    :class:`jaxlns.lns.batched.BatchedLNSOptions`)."""
+
+    time_limit: float = 60.0
+    seed: int = 0
+    regions: np.ndarray | None = None
+    policy: Any = None  # a checkpoint's path or a loaded policy (jaxlns.rl.load_policy)
+    progress: bool = False
+    options: dict = dataclasses.field(default_factory=dict)

@@ -26,6 +26,23 @@ TOL_REGION = 1e-5
 TOL_OBJECTIVE = 1e-6  # relative
 
 
+#: the smallest objective magnitude a relative gap divides by
+GAP_FLOOR = 1e-12
+
+
+def relative_gap(objective: float, lower_bound: float) -> float:
+    """``max(0, objective - lower_bound) / max(|objective|, GAP_FLOOR)``."""
+    return max(0.0, objective - lower_bound) / max(abs(objective), GAP_FLOOR)
+
+
+def gap_proven(objective: float, lower_bound: float | None, mip_gap: float) -> bool:
+    """Whether ``lower_bound`` proves ``objective`` optimal to the relative gap ``mip_gap``:
+    ``objective - lower_bound <= mip_gap * max(|objective|, GAP_FLOOR)``."""
+    if lower_bound is None or not np.isfinite(lower_bound) or not np.isfinite(objective):
+        return False
+    return objective - lower_bound <= mip_gap * max(abs(objective), GAP_FLOOR)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Plan:
     """One result of SPEC §3. ``x``: (T, nx), ``u``: (T, nu), ``regions``: (n_assign,) int;
@@ -51,7 +68,7 @@ class Plan:
         """Relative gap ``(objective - lower_bound) / objective`` when both are known."""
         if self.objective is None or self.lower_bound is None:
             return None
-        return max(0.0, self.objective - self.lower_bound) / max(abs(self.objective), 1e-12)
+        return relative_gap(self.objective, self.lower_bound)
 
     def replace(self, **changes: Any) -> Plan:
         return dataclasses.replace(self, **changes)

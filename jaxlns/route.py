@@ -23,6 +23,7 @@ import numpy as np
 from jaxlns import graph as _graph
 from jaxlns.problem import Problem
 
+
 @dataclasses.dataclass(frozen=True)
 class LineGraph:
     """The overlap (line) graph of the module's docstring as arrays: node ``n`` is the overlap

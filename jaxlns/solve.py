@@ -8,30 +8,15 @@ every plan that claims a trajectory: a plan that fails the SPEC §1 rule is neve
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from jaxlns.options import SolveRequest
 from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import Problem
-
-
-@dataclasses.dataclass(frozen=True)
-class SolveRequest:
-    """What every method may read. ``options`` holds method-specific keyword arguments (each
-    built-in method reads them into its options dataclass, e.g.
-    :class:`jaxlns.lns.batched.BatchedLNSOptions`)."""
-
-    time_limit: float = 60.0
-    seed: int = 0
-    regions: np.ndarray | None = None
-    policy: Any = None  # a checkpoint's path or a loaded policy (jaxlns.rl.load_policy)
-    progress: bool = False
-    options: dict = dataclasses.field(default_factory=dict)
-
 
 Method = Callable[[Problem, SolveRequest], Plan]
 #: name -> method, or "module:function" imported on first use (keeps `import jaxlns` light)
@@ -89,7 +74,8 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
     from jaxlns.qp.reference import solve_fixed
 
     if req.regions is None:
-        from jaxlns.lns.common import default_assignment, infeasible_plan
+        from jaxlns.assignment import default_assignment
+        from jaxlns.lns.common import infeasible_plan
 
         proof = infeasible_plan(problem, "qp", assignment=None)
         if proof is not None:  # no assignment at all can be feasible: the MIQP is infeasible
@@ -145,7 +131,7 @@ def _with_bound(problem: Problem, plan: Plan, time_left: float) -> Plan:
     stats = dict(plan.stats, lower_bound_source=source,
                  lower_bound_s=round(time.perf_counter() - t, 4))
     if "gap" in stats or plan.lower_bound is None:
-        from jaxlns.miqp import relative_gap
+        from jaxlns.plan import relative_gap
 
         stats["gap"] = relative_gap(plan.objective, lb)
     return plan.replace(lower_bound=lb, stats=stats)

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxlns import miqp
+from jaxlns import dynamics
 from jaxlns.cli import main
 from jaxlns.miqp import solve_miqp
 from jaxlns.problem import box, load_problem, make_problem, problem_from_dict, save_problem
@@ -85,9 +85,9 @@ def test_energy_bound_is_the_unconstrained_optimum():
     p = make_problem([box(-100, -100, 100, 100)], [1, 1, 0, 0], [9, 4, 0, 0], T=25, dt=0.25,
                      R=np.diag([1.0, 2.0]))
     qp = solve_fixed(p, np.zeros(p.n_assign, int))
-    assert miqp.energy_bound(p) == pytest.approx(qp.objective, rel=1e-6)
+    assert dynamics.energy_bound(p) == pytest.approx(qp.objective, rel=1e-6)
     still = make_problem([box(0, 0, 1, 1)], [0.5, 0.5, 0, 0], [0.5, 0.5, 0, 0], T=5, dt=0.5)
-    assert miqp.energy_bound(still) is None  # nothing to move: no scale from it
+    assert dynamics.energy_bound(still) is None  # nothing to move: no scale from it
 
 
 # -- 2. the plan's "problem" of an unnamed problem is the file's sha256 ----------------------

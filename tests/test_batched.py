@@ -232,11 +232,11 @@ def test_chunking_matches_one_call(instance):
     assert _agree(a, b) >= 3
     # the chunk is the host's: a batch of 4 at chunk 4 and at the default chunk is one
     # compilation (batched-lns passes its batch as the chunk, a map policy's solver does not)
-    from jaxlns.qp.batched.solver import _solve_jit
+    from jaxlns.qp.batched.solver import solve_jit
 
-    n = _solve_jit._cache_size()
+    n = solve_jit._cache_size()
     c = solve_fixed_batch(p, S[:4])
-    assert _solve_jit._cache_size() == n
+    assert solve_jit._cache_size() == n
     np.testing.assert_array_equal(c.objective, b.objective[:4])
 
 
@@ -245,11 +245,12 @@ def test_compaction_stages(instance):
     """B=64 runs the dual iterations in stages of 64 and 16 live sequences: the results
     match Clarabel and the one-at-a-time solve (stage size 1)."""
     from jaxlns.qp.batched import BatchOptions
-    from jaxlns.qp.batched.stages import _shrink, _stages
+    from jaxlns.qp.batched.stages import shrink_factor, stage_sizes
 
-    assert _stages(64, 2) == [64, 32, 16] and _stages(1) == [1]
-    assert _stages(64, _shrink(BatchOptions(), 64)) == [64, 16]
-    assert _shrink(BatchOptions(), 4096) == 2 and _shrink(BatchOptions(shrink=3), 64) == 3
+    assert stage_sizes(64, 2) == [64, 32, 16] and stage_sizes(1) == [1]
+    assert stage_sizes(64, shrink_factor(BatchOptions(), 64)) == [64, 16]
+    assert shrink_factor(BatchOptions(), 4096) == 2
+    assert shrink_factor(BatchOptions(shrink=3), 64) == 3
     p = instance("cross6-T30")
     S = _random_assignments(p, np.random.default_rng(5), 64)
     n_opt, n_inf = _compare(p, S)
@@ -318,7 +319,7 @@ def test_base_pass_matches_riccati_pass(T):
     import jax.numpy as jnp
 
     from jaxlns.qp.batched import base_pass, lq_pass, prepare
-    from jaxlns.qp.batched.lq import _np_pass
+    from jaxlns.qp.batched.lq import np_lq_pass
 
     p = _rotated_corridor(T=T)
     data, st = prepare(p)
@@ -326,7 +327,7 @@ def test_base_pass_matches_riccati_pass(T):
     x0, u0 = lq_pass(data.base, jnp.asarray(hy))
     x1, u1 = base_pass(data.base, jnp.asarray(hy))
     g = type(data.base)(*(np.asarray(a) for a in data.base))
-    x2, u2 = _np_pass(g, hy)
+    x2, u2 = np_lq_pass(g, hy)
     scale = 1 + np.abs(x2).max()
     for a, b in ((x0, x1), (u0, u1), (x1, x2), (u1, u2)):
         assert np.abs(np.asarray(a) - np.asarray(b)).max() <= 1e-10 * scale
@@ -347,7 +348,7 @@ def test_window_max_matches_numpy():
     ties, -inf rows and mixed signs (float64 keys)."""
     import jax.numpy as jnp
 
-    from jaxlns.qp.batched.ops import _window_max
+    from jaxlns.qp.batched.ops import window_max
 
     rng = np.random.default_rng(3)
     v = rng.standard_normal((37, 50)) * 10.0 ** rng.integers(-9, 4, (37, 50))
@@ -356,7 +357,7 @@ def test_window_max_matches_numpy():
     v[:, 10:13] = -np.inf  # nothing at all
     v[:, 13] = -0.0
     for W in (1, 3, 4):
-        m, i = map(np.asarray, _window_max(jnp.asarray(v), W))
+        m, i = map(np.asarray, window_max(jnp.asarray(v), W))
         c = -(-v.shape[0] // W)
         for w in range(W):
             blk = v[w * c:(w + 1) * c]
@@ -423,7 +424,7 @@ def test_reach_screen_is_sound(safety):
 
     from jaxlns import envs
     from jaxlns.qp.batched import prepare
-    from jaxlns.qp.batched.screen import _reach_screen
+    from jaxlns.qp.batched.screen import reach_screen
 
     caught = 0
     for fam in ("simple", "average", "hard"):
@@ -431,7 +432,7 @@ def test_reach_screen_is_sound(safety):
         S = _random_assignments(p, np.random.default_rng(11), 96)
         data, st = prepare(p)
         assert st.reach
-        screen = jax.jit(lambda s, data=data, st=st: _reach_screen(data, st, s))
+        screen = jax.jit(lambda s, data=data, st=st: reach_screen(data, st, s))
         bad = np.asarray(screen(jnp.asarray(S.T)))
         for i in np.nonzero(bad)[0]:
             assert solve_fixed(p, S[i]).status == "infeasible", (fam, i)

@@ -1,5 +1,5 @@
 """When a process that exits after its solve (the CLI) compiles the batched solver, and the
-detached child that compiles a shape for the next run (jaxlns/lns/compile_cache.py)."""
+detached child that compiles a shape for the next run (jaxlns/qp/compile_cache.py)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import time
 
 import jaxlns
-from jaxlns.lns import compile_cache as CC
-from jaxlns.lns.compilation import shape_key
+from jaxlns.qp import compile_cache as CC
+from jaxlns.qp.compiled import shape_key
 from tests._reliability import cli_subprocess
 
 
@@ -88,14 +88,14 @@ def test_a_failed_compilation_ends_the_wait(monkeypatch):
     whole timeout (an hour for ``jaxlns compile``)."""
     import pytest
 
-    from jaxlns.lns import compilation
+    from jaxlns.qp import compiled
 
     def broken(self, *a, **k):
         raise FloatingPointError("no compile today")
 
-    monkeypatch.setattr(compilation, "solve_batch", broken)
+    monkeypatch.setattr(compiled, "solve_batch", broken)
     p = jaxlns.generate("simple", seed=3, T=13)  # a shape no other test compiles
     t0 = time.perf_counter()
     with pytest.raises(RuntimeError, match="no compile today"):
-        compilation.wait_compiled(p, batch=8, timeout=120.0)
+        compiled.wait_compiled(p, batch=8, timeout=120.0)
     assert time.perf_counter() - t0 < 30

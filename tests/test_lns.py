@@ -52,7 +52,7 @@ def test_batched_lns_seed_determinism_cold_and_warm(tmp_path):
     script = tmp_path / "det.py"
     script.write_text(
         "import json, sys, jaxlns\n"
-        "from jaxlns.lns.compilation import wait_compiled\n"
+        "from jaxlns.qp.compiled import wait_compiled\n"
         "p = jaxlns.generate('average', seed=0, T=30)\n"
         "out = []\n"
         "for k in range(2):\n"

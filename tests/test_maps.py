@@ -16,8 +16,7 @@ import pytest
 from jaxlns.maps import MapError, import_map, load_map, query, read_scen, save_map
 from jaxlns.maps.boxes import cover, erode
 from jaxlns.maps.check import grid_clearance, octile_length
-from jaxlns.maps.formats import FREE, OCCUPIED, UNKNOWN, Occupancy, read_source
-from jaxlns.maps.formats import to_world
+from jaxlns.maps.formats import FREE, OCCUPIED, UNKNOWN, Occupancy, read_source, to_world
 
 MAPS = Path(__file__).parent / "data" / "maps"
 
@@ -406,7 +405,7 @@ def test_scenario_plans_are_clear_on_the_grid_and_a_broken_plan_is_not(random_ma
     monkeypatch.setenv("JAXLNS_COMPILE", "never")
     scen = read_scen(MAPS / "random-32-32-10-random-1.scen")
     free = random_map.eroded()
-    for s, p in scen_problems(random_map, scen[:40:13]):
+    for _, p in scen_problems(random_map, scen[:40:13]):
         plan = jaxlns.solve(p, time_limit=3, certify=False)
         assert plan.status == "feasible"
         assert check_plan(p, plan).valid
@@ -603,13 +602,14 @@ def test_long_routes_are_planned_with_clarabel_and_bnb_keeps_its_limit(monkeypat
 
 
 def test_bound_time_limit_leaves_out_a_relaxation_too_large():
-    from jaxlns.bound import energy_lower_bound, lower_bound
+    from jaxlns.bound import lower_bound
+    from jaxlns.dynamics import energy_bound
 
     m = import_map(MAPS / "room-32-32-4.map")
     p = query(m, [1.5, 5.5], [30.5, 28.5])
     r = lower_bound(p, time_limit=1e-3)
     assert r.status == "too large"
-    assert r.lower_bound == pytest.approx(energy_lower_bound(p))
+    assert r.lower_bound == pytest.approx(energy_bound(p, sound=True))
 
 
 def test_map_policy_template_and_train_flags(tmp_path, capsys, random_map):

@@ -759,13 +759,13 @@ def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained
 def test_compile_ahead_then_no_compilation(policy):
     """jaxlns.compile registers every ladder shape and batched-lns's; a later fast query and a
     short batched-lns solve of a new query compile nothing."""
-    from jaxlns.lns import compilation
+    from jaxlns.qp import compiled
 
     pol = policy
     p = pol.problem
     out = jaxlns.compile(p, policy=pol)
     for b in out["batches"]:
-        assert compilation.shape_key(p, b, {}) in compilation._COMPILED
+        assert compiled.is_compiled(p, b, {})
     compiles = []
 
     def listen(name, dur, **kw):

@@ -36,32 +36,36 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 import networkx as nx
 import numpy as np
 
+from jaxlns.assignment import (
+    Candidate,
+    default_switches,
+    from_regions,
+    jump_path,
+    slack_moves,
+    to_regions,
+    valid_switches,
+)
 from jaxlns.graph import (
     augmented_graph,
-    path_to_assignment,
     random_path,
     region_graph,
     simple_paths,
 )
-from jaxlns.lns import compilation
-from jaxlns.lns.common import (
-    Clock,
-    Incumbent,
-    Progress,
-    infeasible_plan,
-    jump_path,
-)
+from jaxlns.lns.common import Clock, Incumbent, Progress, infeasible_plan
 from jaxlns.options import MethodOptions, assignments, boolean, integer, option
 from jaxlns.options import route as route_check
-from jaxlns.plan import Plan
+from jaxlns.plan import Plan, gap_proven, relative_gap
 from jaxlns.problem import Problem
+from jaxlns.qp import compiled
 
 if TYPE_CHECKING:
-    from jaxlns.solve import SolveRequest
+    from jaxlns.options import SolveRequest
 
 
 #: the MIQP's certification runs when at least this many seconds are left after the search
 MIQP_MIN_S = 2.0
+#: the batch of batched-lns's evaluations on the batched solver (option ``batch``)
+BATCH = 64
 _LEFT_MARGIN_S = 0.3  # kept back from the MIQP's limit (its child's start-up and exit)
 #: the incumbent is re-solved by Clarabel when this many seconds are left (30-40 ms at T=100)
 CLARABEL_MIN_S = 0.1
@@ -82,35 +86,6 @@ SPARSE_CHUNK = 16
 MIQP_MAX_BINARIES = 40_000
 
 
-@dataclasses.dataclass(frozen=True)
-class Candidate:
-    path: tuple[int, ...]
-    sw: tuple[int, ...]  # len(path) - 1 switch times, strictly increasing in 1..K-1
-
-
-def assignment(problem: Problem, c: Candidate) -> np.ndarray:
-    return path_to_assignment(problem, list(c.path), np.array(c.sw, int) if c.sw else None)
-
-
-def _candidate(regions) -> Candidate | None:
-    """The candidate of an assignment; None when it visits a region twice (not a path)."""
-    r = np.asarray(regions, int)
-    cut = np.flatnonzero(np.diff(r)) + 1
-    path = tuple(int(v) for v in np.r_[r[0], r[cut]])
-    if len(set(path)) != len(path):
-        return None
-    return Candidate(path, tuple(int(k) for k in cut))
-
-
-def _valid_sw(sw, K: int) -> bool:
-    return all(1 <= s <= K - 1 for s in sw) and all(a < b for a, b in zip(sw, sw[1:]))
-
-
-def _default_sw(problem: Problem, path) -> tuple[int, ...]:
-    a = path_to_assignment(problem, list(path))
-    return tuple(int(k) for k in np.flatnonzero(np.diff(a)) + 1)
-
-
 def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] | None:
     """Random switch times near ``sw``: Dirichlet-perturbed interval lengths."""
     if not sw:
@@ -119,7 +94,7 @@ def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] |
     new = rng.dirichlet(lengths / lengths.sum() * (1.0 / max(scale, 1e-3)) * len(lengths))
     cut = np.rint(np.cumsum(new)[:-1] * K).astype(int)
     out = tuple(int(c) for c in cut)
-    return out if _valid_sw(out, K) else None
+    return out if valid_switches(out, K) else None
 
 
 def _rank(objective: float, c: Candidate) -> tuple:
@@ -128,58 +103,6 @@ def _rank(objective: float, c: Candidate) -> tuple:
     ties and near-ties are broken the same way whichever evaluated them: same seed, same
     plan, cold or warm."""
     return (float(f"{objective:.9g}"), c.path, c.sw)
-
-
-def switch_windows(problem: Problem, c: Candidate, x: np.ndarray) -> tuple[list, list]:
-    """``(early, late)``: for each switch of ``c`` between regions ``a`` and ``b``, the
-    earliest and latest positions at which every entry between the switch and that position
-    lies, on the trajectory ``x`` (T, nx), in the region it would get. ``x`` stays feasible for
-    any switch time in ``[early, late]`` (one switch moved, the others kept)."""
-    p = x[:, : problem.dim]
-    K, path, sw = problem.n_assign, c.path, list(c.sw)
-    # 1e-6: optimal points sit on region boundaries (active facets); Clarabel and the
-    # batched solver put them there to ~1e-9 either side, and both must classify them alike
-    inside = {r: np.all(p @ problem.regions[r].A.T - problem.regions[r].b <= 1e-6, axis=1)
-              for r in set(path)}
-    if problem.safety == "segment":
-        ok = {r: v[:-1] & v[1:] for r, v in inside.items()}
-    else:
-        ok = inside
-    early, late = [], []
-    for j in range(len(sw)):
-        a, b = path[j], path[j + 1]
-        lo = (sw[j - 1] if j > 0 else 0) + 1
-        hi = (sw[j + 1] if j + 1 < len(sw) else K) - 1
-        e = sw[j]
-        while e - 1 >= lo and ok[b][e - 1]:
-            e -= 1
-        late_j = sw[j]
-        while late_j + 1 <= hi and ok[a][late_j]:
-            late_j += 1
-        early.append(e)
-        late.append(late_j)
-    return early, late
-
-
-def slack_moves(problem: Problem, c: Candidate, x: np.ndarray) -> list[Candidate]:
-    """Switch times the trajectory ``x`` of ``c`` already allows (:func:`switch_windows`): each
-    switch moved to the earliest, latest or middle position of its window, and all of them
-    together. ``x`` stays feasible for each such assignment, so each candidate's QP optimum is
-    at most ``c``'s: moves that never go uphill."""
-    path, sw = c.path, list(c.sw)
-    if not sw:
-        return []
-    early, late = switch_windows(problem, c, x)
-    out = []
-    for j in range(len(sw)):
-        for v in {early[j], late[j], (early[j] + late[j]) // 2}:
-            if v != sw[j]:
-                s2 = sw.copy()
-                s2[j] = v
-                out.append(Candidate(path, tuple(s2)))
-    for combo in (early, late, [(e + lt) // 2 for e, lt in zip(early, late)]):
-        out.append(Candidate(path, tuple(combo)))
-    return out
 
 
 class Evaluator(NamedTuple):
@@ -198,7 +121,7 @@ class _Search:
                  solver_options: dict, time_limit: float | None = None,
                  evaluator: Evaluator | None = None, route: tuple | None = None):
         """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
-        search's, for the CLI's short-run compile rule (:func:`jaxlns.lns.compilation.ready`);
+        search's, for the CLI's short-run compile rule (:func:`jaxlns.qp.compiled.ready`);
         None always compiles. ``evaluator``: another batched evaluator to use instead (the one
         bnb compiles), with its own readiness event."""
         self.p = problem
@@ -226,9 +149,9 @@ class _Search:
             self.ready = threading.Event()  # never set: no compilation, Clarabel throughout
             self._solve_batch = None
         else:
-            self.ready = compilation.ready(problem, batch, self._opts, time_limit)
-            self._solve_batch = lambda part: compilation.solve_batch(
-                self.p, part, chunk=self.batch, **self._opts)
+            self.ready = compiled.ready(problem, batch, self._opts, time_limit)
+            self._solve_batch = lambda part: compiled.solve_batch(
+                self.p, part, self.batch, **self._opts)
 
     def _evaluate_one(self, a: np.ndarray):
         from jaxlns.qp.reference import solve_fixed
@@ -245,12 +168,12 @@ class _Search:
         feasible ones."""
         fresh, arrays, keys = [], [], set()
         for c in cands:
-            if not _valid_sw(c.sw, self.K) or len(set(c.path)) != len(c.path) \
+            if not valid_switches(c.sw, self.K) or len(set(c.path)) != len(c.path) \
                     or len(c.sw) != len(c.path) - 1:
                 continue
             if self.route is not None and c.path != self.route:
                 continue
-            a = assignment(self.p, c)
+            a = to_regions(self.p, c)
             key = a.astype(np.int16).tobytes()
             if key in self.seen or key in keys:
                 continue
@@ -260,7 +183,7 @@ class _Search:
         out = []
         i = 0
         # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel
-        # evaluates hundreds of candidates meanwhile (jaxlns.lns.compile_cache)
+        # evaluates hundreds of candidates meanwhile (jaxlns.qp.compile_cache)
         while i < len(fresh) and not self.ready.is_set():  # Clarabel until JAX is compiled
             if i > 0 and stop():
                 return out
@@ -277,9 +200,7 @@ class _Search:
                 break
             part = np.array(arrays[i : i + self.batch])
             n = len(part)
-            if n < self.batch:  # pad: one shape, one compilation
-                part = np.concatenate([part, np.repeat(part[-1:], self.batch - n, axis=0)])
-            res = self._solve_batch(part)
+            res = self._solve_batch(part)  # padded to the batch: one shape, one compilation
             self.qps += n
             got = []
             for j in range(n):
@@ -371,7 +292,7 @@ class _Search:
         """``(defaults, jitters)``: each path with its distance-proportional switch times, and
         ``per_path - 1`` random jitters of each."""
         paths = self.paths(n_paths)
-        defaults = [Candidate(path, _default_sw(self.p, path)) for path in paths]
+        defaults = [Candidate(path, default_switches(self.p, path)) for path in paths]
         jitters = []
         for _ in range(per_path - 1):
             for c in defaults:
@@ -402,7 +323,7 @@ class _Search:
                 per.append([Candidate(path, ())])
                 continue
             if comb(K - 1, k) <= per_path:
-                d = np.array(_default_sw(self.p, path))
+                d = np.array(default_switches(self.p, path))
                 sws = sorted(itertools.combinations(range(1, K), k),
                              key=lambda sw: (int(np.abs(np.array(sw) - d).sum()), sw))
             else:
@@ -444,14 +365,14 @@ class _Search:
             for f in (1 - step / K, 1 + step / K):  # stretch / squeeze around the middle
                 mid = K / 2
                 out.append(Candidate(c.path, tuple(int(round(mid + (s - mid) * f)) for s in sw)))
-        return [n for n in out if _valid_sw(n.sw, K)]
+        return [n for n in out if valid_switches(n.sw, K)]
 
     def pressure(self, c: Candidate, x: np.ndarray, width: int) -> np.ndarray:
         """For each switch of ``c``, the region rows its trajectory ``x`` (T, nx) presses on
         (within 1e-6 of the boundary) at the waypoints within ``width`` of the switch: where
         the timing binds, and a move of that switch is most likely to pay. (n_switches,)."""
         p = x[:, : self.p.dim]
-        a = assignment(self.p, c)
+        a = to_regions(self.p, c)
         tight = np.zeros(self.p.T)
         for r in set(c.path):
             reg = self.p.regions[r]
@@ -476,7 +397,7 @@ class _Search:
             for j in range(0, max(1, len(sw) - w + 1)):
                 for d in (-step, step):
                     s = sw[:j] + [v + d for v in sw[j:j + w]] + sw[j + w:]
-                    if _valid_sw(s, self.K):
+                    if valid_switches(s, self.K):
                         moves.append(Candidate(c.path, tuple(s)))
         order = np.argsort(-self.pressure(c, x, max(2, step)), kind="stable")
         rank = {int(j): k for k, j in enumerate(order)}
@@ -500,7 +421,7 @@ class _Search:
         out += self._reroutes(c)
         for o in others:
             out += self._splices(c, o)
-        return [n for n in out if _valid_sw(n.sw, K) and len(set(n.path)) == len(n.path)]
+        return [n for n in out if valid_switches(n.sw, K) and len(set(n.path)) == len(n.path)]
 
     def slack_moves(self, c: Candidate, x: np.ndarray) -> list[Candidate]:
         """:func:`slack_moves` of ``c`` and its trajectory ``x``."""
@@ -586,7 +507,7 @@ class BatchedLNSOptions(MethodOptions):
 
     METHOD: ClassVar[str] = "batched-lns"
 
-    batch: int = option(64, check=integer(1))
+    batch: int = option(BATCH, check=integer(1))
     paths: int = option(32, check=integer(1))
     per_path: int = option(8, check=integer(1))
     pool: int = option(4, check=integer(1))
@@ -638,6 +559,14 @@ def check_route(problem: Problem, route) -> tuple[int, ...]:
     return r
 
 
+def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
+    """Compile what batched-lns runs on ``problem``'s shape (its batched solver at
+    :data:`BATCH`); the batches compiled. RuntimeError if that takes over ``timeout`` s."""
+    if not compiled.wait_compiled(problem, BATCH, timeout=timeout):
+        raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
+    return [BATCH]
+
+
 def solve(problem: Problem, req: SolveRequest) -> Plan:
     """The method: :func:`search` with the batched solver of the problem's own shape."""
     return search(problem, req)
@@ -679,7 +608,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         for obj, c, x, u in results:
             r = _rank(obj, c)
             if inc_rank is None or r < inc_rank:
-                inc.offer(assignment(problem, c), obj, x, u, force=True)
+                inc.offer(to_regions(problem, c), obj, x, u, force=True)
                 inc_rank = r
             best.append((obj, c))
             traj[c] = x
@@ -691,7 +620,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
 
     # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
     warm = ([] if req.regions is None else [req.regions]) + list(opts.warm)
-    warm = [c for c in map(_candidate, warm) if c is not None]
+    warm = [c for c in map(from_regions, warm) if c is not None]
 
     def stages():
         """The candidate sets evaluated in turn, each followed by local search: the warm
@@ -702,7 +631,8 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
         if first:
             yield "warm", warm
         geometric = finder.geometric(opts.geometric) if opts.geometric else []
-        if finder.large or route is not None:  # the routes by length first: on a map, the plan of the first second
+        # the routes by length first: on a map, the plan of the first second
+        if finder.large or route is not None:
             yield "routes", ([] if first else warm) + geometric
         defaults, jitters = finder.initial(opts.paths, opts.per_path)
         if finder.large or route is not None:
@@ -844,7 +774,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             stats["miqp"] = {"status": "skipped", "reason": f"{problem.n_assign} entries x "
                              f"{problem.n_regions} regions exceed {MIQP_MAX_BINARIES} binaries"}
         if certify and miqp_fits and left >= MIQP_MIN_S and not interrupted:
-            from jaxlns.miqp import gap_proven, solve_miqp
+            from jaxlns.miqp import solve_miqp
 
             bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps, phase="MIQP")
             try:
@@ -877,7 +807,6 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             return Plan("", "batched-lns", "no_solution", stats=stats)
         stats["history"] = list(inc.history)
         if lower is not None:
-            from jaxlns.miqp import relative_gap
 
             stats["gap"] = relative_gap(inc.objective, lower)
         return Plan("", "batched-lns", status, inc.objective, lower, inc.regions, inc.x, inc.u,

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from jaxlns.assignment import default_assignment
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
@@ -241,33 +242,6 @@ def _tolerant_path_length(problem: Problem) -> int | None:
     hops = nx.multi_source_dijkstra_path_length(G, starts, weight=None)  # edges from a start
     reached = [hops[g] for g in goals if g in hops]
     return 1 + min(reached) if reached else None
-
-
-def default_assignment(problem: Problem) -> np.ndarray:
-    """The shortest region path (fewest regions) with distance-proportional switch times; where
-    no path of overlapping regions joins start and goal within ``n_assign`` entries, a jump from
-    a start region to a goal region at the distance-proportional time (a plan in waypoint mode,
-    where consecutive waypoints may lie in regions that do not overlap; in segment mode only a
-    starting point for a search that may repair it)."""
-    from jaxlns.graph import path_to_assignment, simple_paths
-
-    paths = simple_paths(problem, max_paths=1)
-    if paths and len(paths[0]) <= problem.n_assign:
-        return path_to_assignment(problem, paths[0])
-    return path_to_assignment(problem, jump_path(problem))
-
-
-def jump_path(problem: Problem) -> list[int]:
-    """``[a start region, a goal region]`` (one region when they coincide or ``n_assign`` is 1):
-    a path that ignores the region graph."""
-    from jaxlns.graph import goal_regions, start_regions
-
-    s, g = start_regions(problem), goal_regions(problem)
-    s, g = (s or [0]), (g or [0])
-    both = sorted(set(s) & set(g))
-    if both:
-        return [both[0]]
-    return [s[0], g[0]] if problem.n_assign >= 2 else [s[0]]
 
 
 def initial_assignment(problem: Problem, rng: np.random.Generator, tries: int = 8):

@@ -17,13 +17,13 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from jaxlns.assignment import default_assignment
 from jaxlns.graph import path_to_assignment, random_path, region_graph
 from jaxlns.lns.common import (
     Clock,
     Incumbent,
     Progress,
     SubBudget,
-    default_assignment,
     fix_and_optimize,
     infeasible_plan,
 )
@@ -33,7 +33,7 @@ from jaxlns.problem import Problem
 from jaxlns.qp.reference import solve_fixed
 
 if TYPE_CHECKING:
-    from jaxlns.solve import SolveRequest
+    from jaxlns.options import SolveRequest
 
 
 @dataclasses.dataclass(frozen=True)

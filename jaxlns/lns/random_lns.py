@@ -29,7 +29,7 @@ from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
 if TYPE_CHECKING:
-    from jaxlns.solve import SolveRequest
+    from jaxlns.options import SolveRequest
 
 
 @dataclasses.dataclass(frozen=True)

@@ -256,7 +256,7 @@ def _drop_redundant_connected(shape, boxes: list) -> list:
 
 def _cross_slab(arr: np.ndarray, i: int, j: int):
     """The cells of boxes ``i`` and ``j`` on both sides of their touching face."""
-    for ii, jj, lo, hi in touching_faces(arr[[i, j]]):
+    for _, _, lo, hi in touching_faces(arr[[i, j]]):
         return lo, hi
     raise ValueError("boxes do not touch")  # pragma: no cover
 

@@ -180,7 +180,7 @@ def template(m: Map, T: int | None = None, horizon: float | None = None, samples
     95th percentile of the shortest routes' region counts and lengths of ``samples`` seeded
     queries between free points (module docstring's rules), ``x0``/``xf`` those of the first
     one. ``kw``: :func:`query`'s bounds, drag and safety mode."""
-    from jaxlns.rl.map import sample_points
+    from jaxlns.graph import sample_points
     from jaxlns.route import polyline, shortest_routes
 
     rng = np.random.default_rng(seed)

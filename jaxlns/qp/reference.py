@@ -23,6 +23,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from jaxlns.dynamics import bound_rows, dynamics_rows
 from jaxlns.problem import Problem
 
 
@@ -48,24 +49,6 @@ class BuiltQP:
     T: int
     nx: int
     nu: int
-
-
-def _dynamics_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
-    """Equality rows ``G v = g``: trapezoid dynamics then the two boundary states."""
-    T, nx, nu = problem.T, problem.nx, problem.nu
-    h = 0.5 * problem.dt
-    eye = np.eye(nx)
-    # (I - hA) x_{t+1} - (I + hA) x_t - hB (u_t + u_{t+1}) = 0
-    shift_next = sp.eye(T - 1, T, k=1)
-    shift_cur = sp.eye(T - 1, T, k=0)
-    Gx = sp.kron(shift_next, eye - h * problem.A) - sp.kron(shift_cur, eye + h * problem.A)
-    Gu = -sp.kron(shift_next + shift_cur, h * problem.B)
-    sel0 = sp.csr_matrix(([1.0], ([0], [0])), shape=(1, T))
-    selT = sp.csr_matrix(([1.0], ([0], [T - 1])), shape=(1, T))
-    Bx = sp.vstack([sp.kron(sel0, eye), sp.kron(selT, eye)])
-    G = sp.vstack([sp.hstack([Gx, Gu]), sp.hstack([Bx, sp.csr_matrix((2 * nx, T * nu))])])
-    g = np.concatenate([np.zeros((T - 1) * nx), problem.x0, problem.xf])
-    return G, g
 
 
 @functools.lru_cache(maxsize=16)
@@ -105,27 +88,6 @@ def _region_rows(problem: Problem, regions: np.ndarray) -> tuple[sp.spmatrix, np
     return H, bt[src]
 
 
-def _bound_rows(problem: Problem) -> tuple[sp.spmatrix, np.ndarray]:
-    T, nx, nu = problem.T, problem.nx, problem.nu
-    n = T * (nx + nu)
-    idx, lim = [], []
-    d = problem.dim
-    if problem.v_max is not None and nx > d:  # v_max bounds every non-position state
-        i = (np.arange(T)[:, None] * nx + np.arange(d, nx)[None, :]).ravel()
-        idx.append(i)
-        lim.append(np.full(i.size, problem.v_max))
-    if problem.u_max is not None:
-        i = T * nx + np.arange(T * nu)
-        idx.append(i)
-        lim.append(np.full(i.size, problem.u_max))
-    if not idx:
-        return sp.csr_matrix((0, n)), np.zeros(0)
-    i = np.concatenate(idx)
-    L = np.concatenate(lim)
-    S = sp.csr_matrix((np.ones(i.size), (np.arange(i.size), i)), shape=(i.size, n))
-    return sp.vstack([S, -S]), np.concatenate([L, L])
-
-
 @functools.lru_cache(maxsize=16)
 def _fixed_parts(problem: Problem):
     """What does not depend on the assignment: the cost, the dynamics and the bounds (kept
@@ -135,8 +97,8 @@ def _fixed_parts(problem: Problem):
     P = sp.block_diag(
         [sp.csr_matrix((T * nx, T * nx)), sp.kron(sp.eye(T), 2.0 * problem.R)], format="csc"
     )
-    G, g = _dynamics_rows(problem)
-    Bd, bd = _bound_rows(problem)
+    G, g = dynamics_rows(problem)
+    Bd, bd = bound_rows(problem)
     return P, G.tocsr(), g, Bd.tocsr(), bd
 
 

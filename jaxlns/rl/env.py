@@ -12,7 +12,7 @@ step ``t`` chooses the region of window ``t``.
   sequence reaches the goal — only regions from which a goal region is at most ``W-1-t`` hops
   away, so the last window lies in a goal region;
 * **reward**: when the sequence is complete, its fixed-assignment QP is solved by the batched JAX
-  solver (:func:`jaxlns.qp.batched.solver._solve`, no external solver) and
+  solver (:func:`jaxlns.qp.batched.solver.solve_device`, no external solver) and
   :math:`R = \mathrm{clip}((C^* - \hat C)/C^*, -1000, 0)`, ``-1000`` when infeasible, with
   :math:`C^*` the best known cost of that problem. Earlier steps get 0: the report's per-step
   reward needs the cost of an unfinished sequence, which is undefined, so the return of an
@@ -38,8 +38,8 @@ from jaxlns.graph import goal_regions, region_graph, region_vertices, start_regi
 from jaxlns.problem import Problem
 from jaxlns.qp import batched as qpb
 from jaxlns.qp.arrays import vertex_rows
-from jaxlns.qp.batched.data import _Static
-from jaxlns.qp.batched.solver import _solve
+from jaxlns.qp.batched.data import SolverStatic
+from jaxlns.qp.batched.solver import solve_device
 
 REWARD_MIN = -1000.0
 _FAR = 10_000  # hop distance of a region that cannot reach the goal
@@ -61,7 +61,7 @@ class EnvConfig:
     W: int  # windows (steps) per episode
     N: int  # regions, padded
     bounds: tuple[int, ...]  # (W + 1,) first entry of each window, then n_assign
-    solver: _Static | None  # static part of the batched QP solver
+    solver: SolverStatic | None  # static part of the batched QP solver
 
     @property
     def entry_window(self) -> np.ndarray:
@@ -307,7 +307,7 @@ def evaluate(cfg: EnvConfig, params: EnvParams, windows: jnp.ndarray) -> Outcome
 
 def evaluate_assignments(cfg: EnvConfig, params: EnvParams, regions: jnp.ndarray) -> Outcome:
     """As :func:`evaluate` for full assignments ``regions``: (B, n_assign) int."""
-    best = _solve(params.solver, cfg.solver, jnp.asarray(regions, jnp.int32).T)
+    best = solve_device(params.solver, cfg.solver, jnp.asarray(regions, jnp.int32).T)
     return Outcome(objective=best.objective, feasible=best.valid,
                    reward=reward(params.c_star, best.objective, best.valid))
 

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import networkx as nx
 import numpy as np
 
+from jaxlns.graph import sample_points, union_box
 from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
 
 #: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
@@ -99,31 +100,6 @@ def rest_state(problem: Problem, position) -> np.ndarray:
     x = np.zeros(problem.nx)
     x[: dim(problem)] = position
     return x
-
-
-def union_box(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
-    """The bounding box ``(lo, hi)`` of the union of the regions."""
-    from jaxlns.graph import region_vertices
-
-    v = np.vstack([region_vertices(r) for r in problem.regions])
-    return v.min(axis=0), v.max(axis=0)
-
-
-def sample_points(problem: Problem, rng: np.random.Generator, n: int) -> np.ndarray:
-    """``n`` points (n, d) uniform over the union of the regions: uniform in its bounding box,
-    kept when inside some region (rejection sampling; a point in an overlap counts once, so
-    the density is uniform over the union)."""
-    lo, hi = union_box(problem)
-    A = [np.asarray(r.A, float) for r in problem.regions]
-    b = [np.asarray(r.b, float) for r in problem.regions]
-    out: list[np.ndarray] = []
-    while len(out) < n:
-        pts = rng.uniform(lo, hi, size=(max(64, 2 * (n - len(out))), len(lo)))
-        inside = np.zeros(len(pts), bool)
-        for Ai, bi in zip(A, b):
-            inside |= np.all(pts @ Ai.T - bi <= 0.0, axis=1)
-        out += list(pts[inside])
-    return np.array(out[:n])
 
 
 def sample_queries(problem: Problem, n: int, seed: int = 0,
@@ -213,9 +189,9 @@ class MapGeometry:
 
     @staticmethod
     def of(problem: Problem) -> MapGeometry:
-        from jaxlns.graph import _geometry, region_graph
+        from jaxlns.graph import region_geometry, region_graph
 
-        geo = _geometry(problem)
+        geo = region_geometry(problem)
         G = region_graph(problem)
         n, d = problem.n_regions, dim(problem)
         adj = np.asarray(geo.overlap, bool).copy()
@@ -297,7 +273,7 @@ class MapSolver:
     (shared with it: batched-lns's batch of 64 is the same compilation).
 
     :meth:`compile` compiles every batch size (once per shape and process, through
-    :mod:`jaxlns.lns.compilation`) and times each warm; :meth:`fit` picks the largest batch
+    :mod:`jaxlns.qp.compiled`) and times each warm; :meth:`fit` picks the largest batch
     whose time fits a budget; :meth:`solve` runs one batch and keeps the time it took."""
 
     def __init__(self, problem: Problem, ladder: tuple[int, ...] | None = None):
@@ -315,8 +291,8 @@ class MapSolver:
     def compile(self, timeout: float = 1800.0) -> None:
         """Compile every batch size of the ladder (in this thread; a shape this process has
         compiled is not compiled again) and time each: the median of three warm calls."""
-        from jaxlns.lns.common import default_assignment
-        from jaxlns.lns.compilation import wait_compiled
+        from jaxlns.assignment import default_assignment
+        from jaxlns.qp.compiled import wait_compiled
 
         a = default_assignment(self.problem)
         for k in self.ladder:
@@ -350,12 +326,12 @@ class MapSolver:
         import jax.numpy as jnp
 
         from jaxlns.qp.batched.prepare import with_boundary
-        from jaxlns.qp.batched.solver import _solve_jit
+        from jaxlns.qp.batched.solver import solve_jit
 
         t = time.perf_counter()
         k = len(regions)
         data = with_boundary(self.data, self.basis, x0, xf)
-        best = _solve_jit(data, self.st, jnp.asarray(np.asarray(regions, np.int32).T))
+        best = solve_jit(data, self.st, jnp.asarray(np.asarray(regions, np.int32).T))
         obj = np.where(np.asarray(best.valid), np.asarray(best.objective), np.inf)
         x, u = np.asarray(best.x), np.asarray(best.u)
         if record and k in self.seconds:  # an estimate that follows the machine's load

@@ -38,6 +38,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.assignment import (
+    default_assignment,
+    from_regions,
+    pad_rows,
+    slack_moves,
+    to_regions,
+)
 from jaxlns.plan import Plan
 from jaxlns.problem import FORMAT, Problem, problem_from_dict
 from jaxlns.rl import common as C
@@ -482,7 +489,6 @@ class MapPolicy:
         solver at every ladder size, the host's building of the first batch, the plan's
         check and bound."""
         from jaxlns.bound import plan_bound
-        from jaxlns.lns.common import default_assignment
         from jaxlns.plan import check_plan
 
         self.solver.compile()
@@ -644,8 +650,7 @@ class MapPolicy:
     def _solve(self, problem: Problem, cands: np.ndarray, k: int):
         """The best valid candidate of one batched call: (objective, assignment, x, u, its
         index in ``cands``); None when none passed the batched solver's check."""
-        pad = np.concatenate([cands, np.repeat(cands[-1:], k - len(cands), 0)])
-        obj, x, u = self.solver.solve(problem.x0, problem.xf, pad)
+        obj, x, u = self.solver.solve(problem.x0, problem.xf, pad_rows(cands, k))
         obj = obj[: len(cands)]
         j = int(np.argmin(obj))
         if not np.isfinite(obj[j]):
@@ -660,14 +665,13 @@ class MapPolicy:
         pairs, each by ±3, ±4). ``(candidates, how many of them are slack moves)``. A
         library strategy retimed to the query keeps its route exactly; what it misses is most
         often a switch a few waypoints off (measured in docs/policies.md)."""
-        from jaxlns.lns.batched import _candidate, assignment, slack_moves
 
         K = self.rcfg.K
         none = np.zeros((0, K), int), 0
-        c = _candidate(best[1])
+        c = from_regions(best[1])
         if c is None:
             return none
-        slack = [assignment(problem, m) for m in slack_moves(problem, c, best[2])]
+        slack = [to_regions(problem, m) for m in slack_moves(problem, c, best[2])]
         sw = np.asarray(c.sw, int)
         moves = switch_moves(sw, np.stack([sw, sw], axis=1), K)
         route = np.asarray(c.path, int)
@@ -684,7 +688,7 @@ class MapPolicy:
         """batched-lns from the proposals (the best, the beam's routes, the first call's
         library candidates), in the time left."""
         from jaxlns.lns.batched import solve as batched_lns
-        from jaxlns.solve import SolveRequest
+        from jaxlns.options import SolveRequest
 
         warm = ([best[1]] if best is not None else []) + \
             ([a for a, s in zip(b.assignment, b.score) if np.isfinite(s)] if b is not None

@@ -108,7 +108,7 @@ def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
     objective long before its search has converged: on hard-T50 in a median 0.14 s of 0.8 s,
     and at 0.5 s each of 48 queries was labelled within 1% of its 2 s label; docs/policies.md).
     Returns the labels and the seconds spent."""
-    from jaxlns.lns.compilation import wait_compiled
+    from jaxlns.qp.compiled import wait_compiled
 
     t0 = time.perf_counter()
     say = say or (lambda s: None)

@@ -21,13 +21,12 @@ import numpy as np
 
 from jaxlns.lns.batched import BatchedLNSOptions
 from jaxlns.lns.batched import solve as batched_lns
-from jaxlns.options import BadValue, MethodOptions, boolean, integer, option
+from jaxlns.options import BadValue, MethodOptions, SolveRequest, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.rl import common as C
 from jaxlns.rl import env as E
 from jaxlns.rl.train import PolicyError, load_checkpoint
-from jaxlns.solve import SolveRequest
 
 
 class Loaded(NamedTuple):
@@ -195,6 +194,29 @@ class PolicyOptions(MethodOptions):
     temperatures: tuple[float, ...] = option(TEMPERATURES, check=_temperatures_option)
     refine: bool = option(True, check=boolean())
     warm: int | None = option(None, check=integer(1, none=True))
+
+
+def warm_up(problem: Problem, policy=None, timeout: float = 1800.0) -> list[int]:
+    """Compile what the policy method runs on ``problem``'s shape: the batched solver at every
+    batch size of a map policy's fast path (:data:`jaxlns.rl.map.LADDER`) and, with
+    ``policy`` (a checkpoint's path or a loaded policy), the policy's own: a map policy's beam
+    search and timings (:meth:`jaxlns.rl.map_policy.MapPolicy.compile`), a family policy's
+    sampling rollout. The batches compiled; RuntimeError if one takes over ``timeout`` s."""
+    from jaxlns.qp.compiled import wait_compiled
+    from jaxlns.rl.map import LADDER
+    from jaxlns.rl.map_policy import MapPolicy
+
+    for b in LADDER:
+        if not wait_compiled(problem, b, timeout=timeout):
+            raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
+    if policy is not None:
+        pol = load_policy(policy)
+        if isinstance(pol, MapPolicy):
+            pol.check(problem)
+            pol.compile()
+        else:
+            sample_sequences(problem, pol, 256)
+    return list(LADDER)
 
 
 def solve(problem: Problem, req: SolveRequest) -> Plan:

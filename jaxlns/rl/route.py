@@ -51,7 +51,7 @@ class RouteConfig:
     K: int  # assignment entries
     L: int  # decisions per episode: at most L - 1 regions, then STOP
     d: int  # position dimension
-    solver: object = None  # the batched QP solver's static part (_Static), for rewards
+    solver: object = None  # the batched QP solver's static part (SolverStatic), for rewards
 
     @property
     def STOP(self) -> int:  # noqa: N802 (an action index, like a constant)
@@ -189,7 +189,7 @@ def expert_actions(cfg: RouteConfig, geo: MapGeometry, assignment, x=None,
     acts[: len(route), 0], acts[: len(route), 1] = route, sw
     lo, hi = acts[:, 1].copy(), acts[:, 1].copy()
     if x is not None and window and len(route) > 1:
-        from jaxlns.lns.batched import Candidate, switch_windows
+        from jaxlns.assignment import Candidate, switch_windows
 
         c = Candidate(tuple(int(r) for r in route), tuple(int(v) for v in sw[1:]))
         early, late = switch_windows(geo.problem, c, np.asarray(x, float))
@@ -304,9 +304,9 @@ def query_data(sh: RouteShared, p: RouteParams):
 def evaluate(cfg: RouteConfig, sh: RouteShared, p: RouteParams, assignments) -> Outcome:
     """Solve the QPs of ``assignments`` (E, K) for one query and score them (the window
     MDP's reward: ``clip((C* - Ĉ)/C*, -1000, 0)``, -1000 when infeasible)."""
-    from jaxlns.qp.batched.solver import _solve_jit  # inlined under jit; alone, the
+    from jaxlns.qp.batched.solver import solve_jit  # inlined under jit; alone, the
     from jaxlns.rl.env import reward  # map solver's compilation of its shape
 
-    best = _solve_jit(query_data(sh, p), cfg.solver, jnp.asarray(assignments, jnp.int32).T)
+    best = solve_jit(query_data(sh, p), cfg.solver, jnp.asarray(assignments, jnp.int32).T)
     return Outcome(objective=best.objective, feasible=best.valid,
                    reward=reward(p.c_star, best.objective, best.valid))

@@ -22,7 +22,7 @@ multiplier that reaches zero (any violated constraint may enter: the dual object
 rises). The inverse of the active set's Schur complement ``S_JJ = C_J Gpos C_J'`` is kept by
 rank-one updates (O(k²) per step); with ``refactor``, in the last compaction stage, where the
 few long-running sequences end up, it is recomputed from scratch every few searches and the
-tight set re-tightened (:func:`_refactor`), since rounding builds up in nearly dependent active
+tight set re-tightened (:func:`refactorize`), since rounding builds up in nearly dependent active
 sets. Multipliers
 stay ``>= 0``, so when a search finds nothing
 violated the point satisfies KKT: it is the QP optimum (``converged``). All arrays have the batch
@@ -60,7 +60,11 @@ import jax
 # before any submodule creates an array: the solver runs in float64
 jax.config.update("jax_enable_x64", True)
 
-from jaxlns.qp.batched.api import make_batch_evaluator, solve_fixed_batch  # noqa: E402
+from jaxlns.qp.batched.api import (  # noqa: E402
+    BatchSolver,
+    make_batch_evaluator,
+    solve_fixed_batch,
+)
 from jaxlns.qp.batched.check import CHECK_MARGIN, check_batch  # noqa: E402
 from jaxlns.qp.batched.data import SolverData  # noqa: E402
 from jaxlns.qp.batched.lq import Gains, base_pass, lq_pass  # noqa: E402
@@ -75,6 +79,7 @@ __all__ = [
     "REFACTOR_STEPS",
     "BatchOptions",
     "BatchResult",
+    "BatchSolver",
     "Gains",
     "SolverData",
     "base_pass",

@@ -1,8 +1,8 @@
 """The dual active-set method (Goldfarb-Idnani) on the Green's function of the base LQ
-problem: its state (:class:`_Dual`), the exact trajectory of the multipliers
-(:func:`_trajectory`), the search for violated constraints (:func:`_search`), one iteration
+problem: its state (:class:`DualState`), the exact trajectory of the multipliers
+(:func:`dual_trajectory`), the search for violated constraints (:func:`_search`), one iteration
 without a trajectory (:func:`_gi_step`), and the cheap iterations of a round on the smallest
-slot tier that fits (:func:`_inner`, :func:`_round`)."""
+slot tier that fits (:func:`_inner`, :func:`active_set_round`)."""
 
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxlns.qp.batched.data import SolverData, _ny, _Static
+from jaxlns.qp.batched.data import SolverData, SolverStatic, n_y
 from jaxlns.qp.batched.lq import base_pass
-from jaxlns.qp.batched.ops import _argmax0, _lin, _pin, _window_max
-from jaxlns.qp.batched.regions import _facet_values, _Reg
+from jaxlns.qp.batched.ops import argmax0, lincomb, pin, window_max
+from jaxlns.qp.batched.regions import RegionFacets, facet_values
 
 
-class _Dual(NamedTuple):
+class DualState(NamedTuple):
     """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
 
     A constraint is ``sum_j c_j y[i_j] <= d`` on ``y`` (T*ny) flattened t-major, with one term
@@ -49,7 +49,7 @@ class _Dual(NamedTuple):
     steps: jnp.ndarray  # (B,) iterations used
 
 
-class _Final(NamedTuple):
+class FinalState(NamedTuple):
     """What the final check needs of the dual state (the forces and the flags)."""
 
     asg: jnp.ndarray
@@ -62,14 +62,14 @@ class _Final(NamedTuple):
     steps: jnp.ndarray
 
 
-def _final(s: _Dual) -> _Final:
-    return _Final(*(getattr(s, f) for f in _Final._fields))
+def final_state(s: DualState) -> FinalState:
+    return FinalState(*(getattr(s, f) for f in FinalState._fields))
 
 
-def _trajectory(data: SolverData, st: _Static, s: _Dual | _Final):
+def dual_trajectory(data: SolverData, st: SolverStatic, s: DualState | FinalState):
     """x (T, nx, B), u (T, nu, B) of the multipliers: one exact linear pass with the forces
     ``C_J' lam`` (so no error accumulates in the primal iterate)."""
-    T, ny = st.T, _ny(st)
+    T, ny = st.T, n_y(st)
     nb = s.lam.shape[-1]
     cols = jnp.arange(nb)[None, :]
     f = jnp.zeros((T * ny, nb), s.lam.dtype)
@@ -78,13 +78,13 @@ def _trajectory(data: SolverData, st: _Static, s: _Dual | _Final):
     return base_pass(data.base, f.reshape(T, ny, nb))
 
 
-def _values(data: SolverData, st: _Static, reg: _Reg, s: _Dual, x, y):
+def _values(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState, x, y):
     """Values ``c y - d`` of every constraint that may enter the set: facets (n_f, B), boxes
     (n_b, B), both time-major; -inf at the fixed end points, for absent bounds and for the
     slots in use. ``reg``: the facets of ``s.asg`` (gathered once per loop, not per search)."""
     T, nx = st.T, st.nx
     nb = x.shape[-1]
-    vf = _facet_values(st, reg, x)  # (n, P, m, B)
+    vf = facet_values(st, reg, x)  # (n, P, m, B)
     n, P = vf.shape[:2]
     t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
     free = (t_pt > 0) & (t_pt < T - 1)
@@ -109,14 +109,14 @@ def _values(data: SolverData, st: _Static, reg: _Reg, s: _Dual, x, y):
     return vf, vb
 
 
-def _n_facet_rows(data: SolverData, st: _Static) -> int:
+def _n_facet_rows(data: SolverData, st: SolverStatic) -> int:
     return (st.T - 1 if st.n_pts == 2 else st.T) * st.n_pts * data.pa.facets_b.shape[1]
 
 
-def _coefficients(data: SolverData, st: _Static, asg: jnp.ndarray, q: jnp.ndarray, n_f: int):
+def _coefficients(data: SolverData, st: SolverStatic, asg: jnp.ndarray, q: jnp.ndarray, n_f: int):
     """``(i_0, …, i_{d-1}, c_0, …, c_{d-1}, d)`` of constraint ``q`` (B,) int, from the
     structure: one flat tuple (its arrays are pinned one by one)."""
-    T, ny = st.T, _ny(st)
+    T, ny = st.T, n_y(st)
     m = data.pa.facets_b.shape[1]
     K = data.pa.facets_A.shape[-1]
     P = st.n_pts
@@ -148,17 +148,17 @@ def _schur_col(G: jnp.ndarray, idx, coef, p):
     n = G.shape[0]
     Gf = G.reshape(-1)
     ia, ca = p
-    return _lin((c, _lin((b, Gf[i * n + a]) for a, b in zip(ia, ca)))
+    return lincomb((c, lincomb((b, Gf[i * n + a]) for a, b in zip(ia, ca)))
                 for i, c in zip(idx, coef))
 
 
-def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
+def _search(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState) -> DualState:
     """The exact point of the multipliers and the violated constraints: sequences with nothing
     violated (and nothing pending) are optimal; the others get the most violated constraint of
     each time window as candidates, most violated first; the pending value is refreshed."""
     nb = s.lam.shape[-1]
     W = s.cand.shape[0]
-    x, u = _trajectory(data, st, s)
+    x, u = dual_trajectory(data, st, s)
     y = jnp.concatenate([x, u], axis=1)  # (T, ny, B)
     yf = y.reshape(-1, nb)
     cols = jnp.arange(nb)
@@ -167,20 +167,20 @@ def _search(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
     tol = 1e-8 * (1.0 + jnp.max(jnp.abs(x), axis=(0, 1)))
     live = ~s.done & ~s.full
     has_pend = jnp.any(s.pend, axis=0)
-    (mf, jf), (mb, jb) = _window_max(vf, W), _window_max(vb, W)
+    (mf, jf), (mb, jb) = window_max(vf, W), window_max(vb, W)
     val = jnp.maximum(mf, mb)
     ids = jnp.where(mb > mf, n_f + jb, jf).astype(jnp.int32)
     cval = jnp.where(val > tol[None], val, -jnp.inf)
     gmax = jnp.max(val, axis=0)
     opt = live & ~has_pend & (gmax <= tol)
     pi = jnp.argmax(s.pend, axis=0)
-    gp = (_lin((c[pi, cols], yf[i[pi, cols], cols]) for i, c in zip(s.idx, s.coef))
+    gp = (lincomb((c[pi, cols], yf[i[pi, cols], cols]) for i, c in zip(s.idx, s.coef))
           - s.d[pi, cols])
     return s._replace(done=s.done | opt, tol=tol, cand=ids, cval=cval,
                       gp=jnp.where(has_pend, gp, s.gp))
 
 
-def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+def _gi_step(data: SolverData, st: SolverStatic, s: DualState) -> DualState:
     """One Goldfarb-Idnani iteration of every live sequence, without a trajectory.
 
     Without a pending constraint, the next candidate ``p`` of the last search enters
@@ -197,7 +197,7 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     n_f = _n_facet_rows(data, st)
     live = ~s.done & ~s.full
     has_pend = jnp.any(s.pend, axis=0)
-    cv, ci = _argmax0(s.cval)  # the most violated untried candidate (at the last search)
+    cv, ci = argmax0(s.cval)  # the most violated untried candidate (at the last search)
     q = s.cand[ci, cols]
     want = live & ~has_pend & (cv > -jnp.inf)
     free = ~s.on
@@ -206,14 +206,14 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     slot = jnp.argmax(free, axis=0)
     K = len(s.idx)
     cq = _coefficients(data, st, s.asg, q, n_f)
-    q, want, full, slot, *cq = _pin(q, want, full, slot, *cq)
+    q, want, full, slot, *cq = pin(q, want, full, slot, *cq)
     ia, ca, dq = tuple(cq[:K]), tuple(cq[K:2 * K]), cq[2 * K]
     S_c = _schur_col(data.Gpos, s.idx, s.coef, (ia, ca))  # (k, B)
     S_cc = _schur_col(data.Gpos, ia, ca, (ia, ca))
     vs = data.vstar
-    g_c = (_lin((b, vs[a]) for a, b in zip(ia, ca)) - dq
+    g_c = (lincomb((b, vs[a]) for a, b in zip(ia, ca)) - dq
            - jnp.sum(jnp.where(s.on, S_c * s.lam, 0.0), axis=0))
-    accept = _pin(want & (g_c > s.tol))
+    accept = pin(want & (g_c > s.tol))
     cval = jnp.where((jnp.arange(W)[:, None] == ci[None]) & want[None], -jnp.inf, s.cval)
     onehot = (jnp.arange(k)[:, None] == slot[None]) & accept[None]
     sel = jnp.where(onehot, q[None], s.sel)
@@ -245,7 +245,7 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     active = active & ~infeas
     t = jnp.minimum(t_f, t_p)
     full_step = t_f <= t_p
-    t, full_step, active, bad = _pin(t, full_step, active, bad)
+    t, full_step, active, bad = pin(t, full_step, active, bad)
     pf = pend.astype(lam.dtype)
     lam_n = jnp.maximum(lam + t[None] * (dl + pf), 0.0)
     drop = (jnp.arange(k)[:, None] == j_blk[None]) & (active & ~full_step)[None]
@@ -260,11 +260,11 @@ def _gi_step(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     coef = jnp.where(full_step, 1.0 / jnp.maximum(s_pp, 1e-300),
                      -1.0 / jnp.where(H_jj != 0, H_jj, 1.0))
     coef = jnp.where(active, coef, 0.0)
-    w, coef, drop = _pin(w, coef, drop)
+    w, coef, drop = pin(w, coef, drop)
     H = s.H + coef[None, None] * w[:, None] * w[None, :]
     H = jnp.where(drop[:, None] | drop[None, :], 0.0, H)
     pend_n = pend & ~(full_step & active)[None]
-    return _Dual(
+    return DualState(
         asg=s.asg, sel=sel, idx=slot_idx, coef=slot_coef, d=d,
         on=jnp.where(a, on & ~drop, on), pend=jnp.where(a, pend_n, pend),
         lam=lam_n, H=H, Sp=Sp, gp=g_p, tol=tol, cand=s.cand, cval=cval,
@@ -285,7 +285,7 @@ def _tiers(k: int) -> tuple[int, ...]:
     return tuple(sorted({t for t in (k // 3, (2 * k) // 3) if t >= 8} | {k}))
 
 
-def _inner(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+def _inner(data: SolverData, st: SolverStatic, s: DualState) -> DualState:
     """``st.opts.inner`` cheap iterations on the first ``t`` slots only, for the smallest tier
     ``t`` that no sequence of the block can outgrow in them: a new constraint takes the lowest
     free slot, so ``inner`` steps after the round starts every used slot is below ``t`` when
@@ -318,6 +318,7 @@ def _inner(data: SolverData, st: _Static, s: _Dual) -> _Dual:
     return lax.switch(which, branches, s)
 
 
-def _round(data: SolverData, st: _Static, reg: _Reg, s: _Dual) -> _Dual:
+def active_set_round(data: SolverData, st: SolverStatic, reg: RegionFacets,
+                     s: DualState) -> DualState:
     """One search and ``st.opts.inner`` cheap iterations (``reg``: the facets of ``s.asg``)."""
     return _inner(data, st, _search(data, st, reg, s))

@@ -1,6 +1,12 @@
-"""The host entry points: :func:`solve_fixed_batch` (SPEC §5: split into chunks, padded,
-sharded over the local devices, results as numpy arrays) and :func:`make_batch_evaluator` (a
-jitted device-side evaluator for inner loops)."""
+"""The host entry points: :func:`solve_fixed_batch` (docs/spec.md §5: split into chunks,
+padded, sharded over the local devices, results as numpy arrays), :class:`BatchSolver` (one
+problem's solver at a fixed batch size, for searches that call it many times, and its queries)
+and :func:`make_batch_evaluator` (a jitted device-side evaluator for inner loops).
+
+Code that runs under ``jax.jit`` calls the device function itself:
+``jaxlns.qp.batched.solver.solve_device(data, static, regions)``, with ``data`` and ``static``
+those of a :class:`BatchSolver` (or :func:`prepared`) and ``regions`` an int32 device array
+(n_assign, B), batch last; it returns the solver's result with every field batch last."""
 
 from __future__ import annotations
 
@@ -8,10 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.assignment import pad_rows
 from jaxlns.problem import Problem
 from jaxlns.qp.batched.options import BatchOptions, BatchResult
 from jaxlns.qp.batched.prepare import prepare
-from jaxlns.qp.batched.solver import _solve, _solve_jit
+from jaxlns.qp.batched.solver import solve_device, solve_jit
 
 
 def _check_regions(problem: Problem, regions) -> np.ndarray:
@@ -52,21 +59,24 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
                            x=np.zeros((0, problem.T, problem.nx)),
                            u=np.zeros((0, problem.T, problem.nu)), converged=zb,
                            iterations=zi, gap=z, lower_bound=z)
-    data, st = _prepared(problem, opts)
+    data, st = prepared(problem, opts)
     ndev = jax.local_device_count() if opts.shard else 1
     chunk = max(1, min(opts.chunk, nb))
     chunk = -(-chunk // ndev) * ndev
-    sharding = _batch_sharding(chunk, opts.shard)
+    return _solve_chunks(data, st, r, chunk, _batch_sharding(chunk, opts.shard))
+
+
+def _solve_chunks(data, st, r: np.ndarray, chunk: int, sharding=None) -> BatchResult:
+    """The rows ``r`` (B, n_assign) in calls of ``chunk`` rows (the last padded): one
+    compiled shape; numpy results, batch first."""
     outs = []
-    for i in range(0, nb, chunk):
+    for i in range(0, len(r), chunk):
         part = r[i : i + chunk]
         n = len(part)
-        if n < chunk:
-            part = np.concatenate([part, np.repeat(part[-1:], chunk - n, axis=0)])
-        s = jnp.asarray(part.T)
+        s = jnp.asarray(pad_rows(part, chunk).T)
         if sharding is not None:
             s = jax.device_put(s, sharding)
-        best = _solve_jit(data, st, s)
+        best = solve_jit(data, st, s)
         outs.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[..., :n], best))
     best = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=-1), *outs)
     return BatchResult(
@@ -75,6 +85,61 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
         converged=best.converged, iterations=best.rounds, gap=best.gap,
         lower_bound=best.lower_bound,
     )
+
+
+class BatchSolver:
+    """The batched solver of one problem at one batch size: its data prepared once
+    (:func:`prepared`), every call split into calls of ``batch`` rows, the last padded, so
+    that one compiled shape serves every call.
+
+    ``options``: fields of :class:`BatchOptions`. :meth:`solve` returns a
+    :class:`BatchResult` (numpy, batch first); :meth:`for_query` gives the solver of the same
+    map with other boundary states (1 ms: nothing prepared again); :attr:`ready` says whether
+    this process has compiled the shape (:mod:`jaxlns.qp.compiled`). :attr:`data` and
+    :attr:`static` are the arguments of the device function (this module's docstring);
+    :attr:`problem` is the map's, the same for every query."""
+
+    def __init__(self, problem: Problem, batch: int = 64, **options):
+        if batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {batch}")
+        self.problem = problem
+        self.batch = int(batch)
+        self.options = dict(options)
+        opts = BatchOptions(**options)
+        self.data, self.static = prepared(problem, opts)
+        self._sharding = _batch_sharding(self.batch, opts.shard)
+        self._basis = None
+
+    @property
+    def ready(self) -> bool:
+        from jaxlns.qp.compiled import is_compiled
+
+        return is_compiled(self.problem, self.batch, self.options)
+
+    def solve(self, regions, data=None) -> BatchResult:
+        """The QPs of ``regions`` (n, n_assign) int; ``data``: other solver data of this
+        shape (another query's, or bnb's virtual regions) instead of the problem's own."""
+        r = _check_regions(self.problem, regions) if data is None \
+            else np.asarray(regions, np.int32).reshape(-1, self.problem.n_assign)
+        if len(r) == 0:
+            return solve_fixed_batch(self.problem, r)
+        return _solve_chunks(self.data if data is None else data, self.static, r, self.batch,
+                             self._sharding)
+
+    def for_query(self, x0, xf) -> BatchSolver:
+        """The solver of the same map (regions, dynamics, horizon) from ``x0`` to ``xf``."""
+        from jaxlns.qp.batched.prepare import boundary_basis, with_boundary
+
+        if self._basis is None:
+            self._basis = boundary_basis(self.data)
+        other = object.__new__(BatchSolver)
+        other.problem = self.problem  # the map's: shapes and compilation do not see x0, xf
+        other.batch, other.options, other.static = self.batch, self.options, self.static
+        other._sharding = self._sharding
+        other.data = with_boundary(self.data, self._basis, np.asarray(x0, float),
+                                   np.asarray(xf, float))
+        other._basis = self._basis
+        return other
 
 
 def make_batch_evaluator(problem: Problem, **options):
@@ -86,7 +151,7 @@ def make_batch_evaluator(problem: Problem, **options):
 
     @jax.jit
     def evaluate(regions: jnp.ndarray):
-        best = _solve(data, st, jnp.asarray(regions).T)
+        best = solve_device(data, st, jnp.asarray(regions).T)
         return best.objective, best.valid
 
     return evaluate
@@ -112,7 +177,7 @@ def _map_key(problem: Problem) -> str:
     return h.hexdigest()
 
 
-def _prepared(problem: Problem, opts: BatchOptions):
+def prepared(problem: Problem, opts: BatchOptions):
     """:func:`prepare` of ``problem``, once per problem object; a second problem of the same
     map (new x0/xf only: the queries of a map policy, batched-lns on each) reuses the first's
     with its own boundary states (:func:`~jaxlns.qp.batched.prepare.with_boundary`: 1 ms

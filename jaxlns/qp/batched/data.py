@@ -1,5 +1,5 @@
 """What the jitted solver knows about one problem: :class:`SolverData` (device arrays) and
-:class:`_Static` (sizes and options, a static argument)."""
+:class:`SolverStatic` (sizes and options, a static argument)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ class SolverData(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Static:
+class SolverStatic:
     T: int
     nx: int
     nu: int
@@ -40,5 +40,5 @@ class _Static:
     reach: bool = False  # the position steps are bounded: screen with the reach test
 
 
-def _ny(st: _Static) -> int:
+def n_y(st: SolverStatic) -> int:
     return st.nx + st.nu

@@ -1,5 +1,5 @@
 """The LQ problem behind every fixed-assignment QP: dynamics and boundary states, no
-inequality. :func:`_riccati` factors it on the host (:class:`Gains`), :func:`_np_pass` is its
+inequality. :func:`riccati` factors it on the host (:class:`Gains`), :func:`np_lq_pass` is its
 numpy solve for the host precomputation, :func:`lq_pass` the same on the device, and
 :func:`base_pass` the device solve for the base gains of :func:`prepare` (no state weight, so
 an LTI recursion run blocked by :func:`_filter` in ~2√T sequential steps)."""
@@ -14,7 +14,7 @@ import numpy as np
 from jax import lax
 
 from jaxlns.qp.arrays import ProblemArrays
-from jaxlns.qp.batched.ops import _mv
+from jaxlns.qp.batched.ops import mat_vec
 
 
 class Gains(NamedTuple):
@@ -40,7 +40,7 @@ class Gains(NamedTuple):
     XVinv: jnp.ndarray
 
 
-def _riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
+def riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
     """Backward Riccati recursion for weights ``W``: (T, nx+nu) on ``y_t = (x_t, u_t)``."""
     M, N, R = pa.M, pa.N, pa.R
     nx, nu = N.shape
@@ -67,7 +67,7 @@ def _riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
     # response to a terminal multiplier: a homogeneous pass (x0 = 0) with h = e_i on x_{T-1}
     hy = np.zeros((T, nx + nu, nx))
     hy[T - 1, :nx] = np.eye(nx)
-    xv, uv = _np_pass(g._replace(c0=0 * c0, x0=0 * pa.x0), hy, terminal=False)
+    xv, uv = np_lq_pass(g._replace(c0=0 * c0, x0=0 * pa.x0), hy, terminal=False)
     # a pseudo-inverse: with (A, B) not controllable (a constant or decaying state no control
     # reaches) the terminal response is singular, and no multiplier acts in those directions;
     # there x_{T-1} = xf either holds by itself or fails the final check (infeasible)
@@ -76,7 +76,7 @@ def _riccati(pa: ProblemArrays, W: np.ndarray) -> Gains:
 
 # a second copy of the pass (STYLE: one way) for the host: 4 ms in numpy for the Green's
 # function against 0.95 s to compile the jitted pass once per shape (bench/qp_layout.py)
-def _np_pass(g: Gains, hy: np.ndarray, terminal: bool = True):
+def np_lq_pass(g: Gains, hy: np.ndarray, terminal: bool = True):
     """numpy twin of :func:`lq_pass` (host precomputation); ``hy``: (T, ny, B)."""
     nx = g.M.shape[0]
     T = hy.shape[0]
@@ -162,14 +162,14 @@ def _filter(A: jnp.ndarray, a: jnp.ndarray, reverse: bool) -> jnp.ndarray:
     P = jnp.stack(P)  # A^0 .. A^L
 
     def local(r, a_l):
-        r = a_l + _mv(A, r)
+        r = a_l + mat_vec(A, r)
         return r, r
 
     _, rho = lax.scan(local, jnp.zeros((nb, n, B), a.dtype), a, reverse=reverse)
     AL = P[L]
 
     def across(c, e):
-        return e + _mv(AL, c), c
+        return e + mat_vec(AL, c), c
 
     _, cin = lax.scan(across, jnp.zeros((n, B), a.dtype), rho[0] if reverse else rho[-1],
                       reverse=reverse)  # carry into each block
@@ -191,12 +191,13 @@ def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     # costate after stage t: p_t = f_x,t+1 + M' p_{t+1}
     p = _filter(g.M.T, jnp.concatenate([fx[1:], jnp.zeros((1, nx, B), f.dtype)]), True)
     # u_t = -Q (N' f_x,t + f_u,t + Bd' p_t) for t >= 1; u_0 = -Q (f_u,0 + N' p_0) (x_0 fixed)
-    qu = fu + jnp.concatenate([_mv(g.N.T, p[:1]), _mv(g.N.T, fx[1:]) + _mv(g.Bd.T, p[1:])])
-    u = -_mv(Q, qu)
-    z0 = g.x0[:, None] - _mv(g.N, u[0])
-    z = _filter(g.M, jnp.concatenate([z0[None], _mv(g.Bd, u[:-1])]), False)
-    x = z + _mv(g.N, u)
-    nu_ = _mv(g.XVinv, g.xf[:, None] - x[-1])
+    qu = fu + jnp.concatenate([mat_vec(g.N.T, p[:1]),
+                               mat_vec(g.N.T, fx[1:]) + mat_vec(g.Bd.T, p[1:])])
+    u = -mat_vec(Q, qu)
+    z0 = g.x0[:, None] - mat_vec(g.N, u[0])
+    z = _filter(g.M, jnp.concatenate([z0[None], mat_vec(g.Bd, u[:-1])]), False)
+    x = z + mat_vec(g.N, u)
+    nu_ = mat_vec(g.XVinv, g.xf[:, None] - x[-1])
     x = x + sum(g.Vx[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
     u = u + sum(g.Vu[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
     return x, u

@@ -12,19 +12,19 @@ from jax import lax
 
 # broadcasts, not jnp.einsum / dot: 0.05 against 0.19 ms for M @ v at B = 256, T = 50
 # (bench/qp_layout.py, 2 CPU cores)
-def _mv(A: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+def mat_vec(A: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
     """``A @ v`` over axis -2 of ``v`` (..., n, B) for a tiny constant ``A`` (m, n), as
     broadcast products (XLA's CPU batched dots are slow for these shapes)."""
     return sum(A[:, j, None] * v[..., j, None, :] for j in range(A.shape[1]))
 
 
-def _mat(M: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
+def mat_apply(M: jnp.ndarray, x: jnp.ndarray) -> jnp.ndarray:
     """``M @ x_t`` for x (T, n, B) with a tiny constant M, as broadcast products (XLA's CPU
     batched dots are slow for these shapes)."""
     return sum(M[None, :, j, None] * x[:, j][:, None] for j in range(M.shape[1]))
 
 
-def _lin(terms):
+def lincomb(terms):
     """``c_0 v_0 + c_1 v_1 + ...`` over the pairs ``(c_k, v_k)`` of ``terms``, summed left to
     right: the linear forms of the position coordinates (one term per axis) and of the
     constraint terms, unrolled over their static count."""
@@ -36,7 +36,7 @@ def _lin(terms):
     return acc
 
 
-def _argmax0(v: jnp.ndarray):
+def argmax0(v: jnp.ndarray):
     """``(max, first argmax)`` over axis 0: two plain reductions (XLA's CPU argmax over a
     major axis is several times slower)."""
     m = jnp.max(v, axis=0)
@@ -44,7 +44,7 @@ def _argmax0(v: jnp.ndarray):
     return m, jnp.minimum(i, v.shape[0] - 1)
 
 
-def _pin(*xs):
+def pin(*xs):
     """The arrays ``xs`` (batch last), computed once and stored. XLA:CPU fuses cheap chains of
     per-sequence scalars into every element of their (k, B) and (k, k, B) consumers, so they
     are recomputed k or k^2 times over, and it drops optimization barriers; a scatter is never
@@ -65,7 +65,7 @@ def _from_key(k: jnp.ndarray) -> jnp.ndarray:
                                     jnp.float64)
 
 
-def _window_max(v: jnp.ndarray, W: int):
+def window_max(v: jnp.ndarray, W: int):
     """Largest value and its row in each of ``W`` consecutive row windows of ``v`` (n, B):
     (W, B) values, (W, B) rows (first maximum).
 
@@ -93,7 +93,7 @@ def _window_max(v: jnp.ndarray, W: int):
             ms.append(_from_key(jnp.where(km < 0, km | low, km & jnp.int64(~low))))
             ids.append((low - (km & low)).astype(jnp.int32) + lo)
         else:
-            m, i = _argmax0(v[lo:hi])
+            m, i = argmax0(v[lo:hi])
             ms.append(m)
             ids.append(i + lo)
     return jnp.stack(ms), jnp.stack(ids)

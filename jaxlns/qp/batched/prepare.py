@@ -14,10 +14,10 @@ import numpy as np
 from jaxlns.graph import overlap_matrix
 from jaxlns.problem import Problem
 from jaxlns.qp.arrays import ProblemArrays, to_arrays
-from jaxlns.qp.batched.data import SolverData, _Static
-from jaxlns.qp.batched.lq import _np_pass, _riccati
+from jaxlns.qp.batched.data import SolverData, SolverStatic
+from jaxlns.qp.batched.lq import np_lq_pass, riccati
 from jaxlns.qp.batched.options import BatchOptions
-from jaxlns.qp.batched.screen import _reach_bounds
+from jaxlns.qp.batched.screen import reach_bounds
 
 
 def prepare(problem: Problem, options: BatchOptions | None = None):
@@ -27,16 +27,16 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     T, nx, nu = problem.T, problem.nx, problem.nu
     ny = nx + nu
     n_pts = 2 if problem.safety == "segment" else 1
-    base = _riccati(pa, np.zeros((T, ny)))
+    base = riccati(pa, np.zeros((T, ny)))
     # no state weight: the gains vanish and the device pass is the LTI recursion of base_pass
     assert not np.any(base.K) and np.allclose(base.Qi[1:], base.G0) and not np.any(base.c0)
     # Green's function of the unconstrained QP: y = vstar - Gpos f for a force f on y
     eye = np.eye(T * ny).reshape(T * ny, T, ny).transpose(1, 2, 0)
     hom = base._replace(c0=0 * base.c0, x0=0 * pa.x0, xf=0 * pa.xf)
-    gx, gu = _np_pass(hom, eye)
+    gx, gu = np_lq_pass(hom, eye)
     Gpos = -np.concatenate([gx, gu], axis=1).transpose(0, 1, 2).reshape(T * ny, T * ny)
     Gpos = 0.5 * (Gpos + Gpos.T)
-    vx, vu = _np_pass(base, np.zeros((T, ny, 1)))
+    vx, vu = np_lq_pass(base, np.zeros((T, ny, 1)))
     vstar = np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1)
     lo = np.full(ny, -np.inf)
     hi = np.full(ny, np.inf)
@@ -45,7 +45,7 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
         lo[d:nx], hi[d:nx] = -pa.v_max, pa.v_max
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
-    step, box_lo, box_hi, reach_tol = _reach_bounds(pa, T)
+    step, box_lo, box_hi, reach_tol = reach_bounds(pa, T)
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
                       step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol)
@@ -55,11 +55,12 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     # batch shape whatever chunk a caller passes (batched-lns passes its batch, a map
     # policy's solver the default)
     opts = dataclasses.replace(opts, chunk=BatchOptions.chunk)
-    return data, _Static(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
+    return data, SolverStatic(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
                          reach=bool(np.all(np.isfinite(step))))
 
 
-def with_regions(data: SolverData, st: _Static, facets_A, facets_b, verts, overlap) -> SolverData:
+def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
+                 overlap) -> SolverData:
     """``data`` of the same problem with another list of regions: ``facets_A`` (N, m, d),
     ``facets_b`` (N, m) (pad with ``0·p <= 1`` rows), ``verts`` (N, V, d) (each region's
     vertices, padded by repeating one), ``overlap`` (N, N) bool (True unless the two regions
@@ -68,7 +69,7 @@ def with_regions(data: SolverData, st: _Static, facets_A, facets_b, verts, overl
     pa = data.pa._replace(facets_A=np.asarray(facets_A, float),
                           facets_b=np.asarray(facets_b, float), verts=np.asarray(verts, float))
     pa_np = jax.tree_util.tree_map(np.asarray, pa)
-    step, box_lo, box_hi, reach_tol = _reach_bounds(pa_np, st.T)
+    step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, st.T)
     return data._replace(
         pa=jax.tree_util.tree_map(jnp.asarray, pa),
         overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
@@ -102,7 +103,7 @@ def boundary_basis(data: SolverData) -> BoundaryBasis:
             e[i] = 1.0
             z = np.zeros(nx)
             gi = g._replace(x0=e if side == "x0" else z, xf=e if side == "xf" else z)
-            vx, vu = _np_pass(gi, np.zeros((T, ny, 1)))
+            vx, vu = np_lq_pass(gi, np.zeros((T, ny, 1)))
             cols.append(np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1))
     V = np.stack(cols, axis=1)
     return BoundaryBasis(V[:, :nx], V[:, nx:], jax.tree_util.tree_map(np.asarray, data.pa), T)
@@ -115,7 +116,7 @@ def with_boundary(data: SolverData, basis: BoundaryBasis, x0, xf) -> SolverData:
     equals :func:`prepare` of the problem with those boundary states, and arrays of unchanged
     shapes reuse the compiled solver."""
     x0, xf = np.asarray(x0, float), np.asarray(xf, float)
-    step, box_lo, box_hi, reach_tol = _reach_bounds(basis.pa._replace(x0=x0, xf=xf), basis.T)
+    step, box_lo, box_hi, reach_tol = reach_bounds(basis.pa._replace(x0=x0, xf=xf), basis.T)
     # the swapped leaves stay numpy: the jitted solver takes them in its dispatch (an eager
     # device_put each took 0.05 ms)
     return data._replace(

@@ -1,4 +1,4 @@
-"""The refactorization of the active set (:func:`_refactor`): the inverse Schur complement
+"""The refactorization of the active set (:func:`refactorize`): the inverse Schur complement
 recomputed from scratch by the sweep operator (:func:`_sweep_inverse`) and the tight
 multipliers moved back onto the tight set, for the long-running sequences of the last
 compaction stage."""
@@ -8,9 +8,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import lax
 
-from jaxlns.qp.batched.active_set import _Dual, _trajectory
-from jaxlns.qp.batched.data import SolverData, _Static
-from jaxlns.qp.batched.ops import _lin
+from jaxlns.qp.batched.active_set import DualState, dual_trajectory
+from jaxlns.qp.batched.data import SolverData, SolverStatic
+from jaxlns.qp.batched.ops import lincomb
 
 #: the refactorization touches only sequences that have taken this many steps (fewer rank-one
 #: updates have not accumulated rounding worth the cost, or the perturbation)
@@ -46,7 +46,7 @@ def _sweep_inverse(M: jnp.ndarray, J: jnp.ndarray) -> jnp.ndarray:
     return -M
 
 
-def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
+def refactorize(data: SolverData, st: SolverStatic, s: DualState) -> DualState:
     """``H`` recomputed from scratch, ``(C_J Gpos C_J')^-1`` on the tight slots, and the tight
     multipliers moved by one Newton step, ``lam_J += H g_J``, so that the tight constraints are
     tight again at the exact trajectory (clipped at 0: the multipliers stay dual feasible).
@@ -63,12 +63,13 @@ def _refactor(data: SolverData, st: _Static, s: _Dual) -> _Dual:
         return Gf[ia[:, None] * n + ib[None]]
 
     terms = list(zip(s.idx, s.coef))  # S_ab = sum_jl c_aj c_bl Gpos[i_aj, i_bl]
-    S = _lin((ca[:, None], _lin((cb[None], g(ia, ib)) for ib, cb in terms)) for ia, ca in terms)
+    S = lincomb((ca[:, None], lincomb((cb[None], g(ia, ib)) for ib, cb in terms))
+                for ia, ca in terms)
     H = _sweep_inverse(S, J)  # hand-written, not jnp.linalg.inv: see its docstring (CPU load)
-    x, u = _trajectory(data, st, s)
+    x, u = dual_trajectory(data, st, s)
     yf = jnp.concatenate([x, u], axis=1).reshape(-1, nb)
     cols = jnp.arange(nb)[None, :]
-    gJ = jnp.where(J, _lin((c, yf[i, cols]) for i, c in zip(s.idx, s.coef)) - s.d, 0.0)
+    gJ = jnp.where(J, lincomb((c, yf[i, cols]) for i, c in zip(s.idx, s.coef)) - s.d, 0.0)
     lam = jnp.where(J, jnp.maximum(s.lam + jnp.sum(H * gJ[None], axis=1), 0.0), s.lam)
     on = (~s.done & ~s.full & (s.steps >= REFACTOR_STEPS))[None]  # live, long-running
     return s._replace(H=jnp.where(on[None], H, s.H), lam=jnp.where(on, lam, s.lam))

@@ -1,5 +1,5 @@
-"""The facets of the assigned regions (:func:`_gather_regions`, one gather per call) and the
-values ``A_i p - b_i`` at the points of every assignment entry (:func:`_facet_values`)."""
+"""The facets of the assigned regions (:func:`gather_regions`, one gather per call) and the
+values ``A_i p - b_i`` at the points of every assignment entry (:func:`facet_values`)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxlns.qp.arrays import ProblemArrays
-from jaxlns.qp.batched.data import _Static
-from jaxlns.qp.batched.ops import _lin
+from jaxlns.qp.batched.data import SolverStatic
+from jaxlns.qp.batched.ops import lincomb
 
 
-class _Reg(NamedTuple):
+class RegionFacets(NamedTuple):
     """Facets of the assigned region of every entry: ``sum_k A[k] p_k <= b`` over the ``d``
     position axes; each ``A[k]`` and ``b`` (n, m, B)."""
 
@@ -20,24 +20,24 @@ class _Reg(NamedTuple):
     b: jnp.ndarray
 
 
-def _gather_regions(pa: ProblemArrays, s: jnp.ndarray) -> _Reg:
+def gather_regions(pa: ProblemArrays, s: jnp.ndarray) -> RegionFacets:
     """``s``: (n_assign, B) int (one gather per call, outside the iterations)."""
 
     def g(a):  # (N, m) -> (n, m, B)
         return jnp.transpose(a[s], (0, 2, 1))
 
     d = pa.facets_A.shape[-1]
-    return _Reg(A=tuple(g(pa.facets_A[:, :, k]) for k in range(d)), b=g(pa.facets_b))
+    return RegionFacets(A=tuple(g(pa.facets_A[:, :, k]) for k in range(d)), b=g(pa.facets_b))
 
 
-def _copies(st: _Static, p: jnp.ndarray) -> jnp.ndarray:
+def _copies(st: SolverStatic, p: jnp.ndarray) -> jnp.ndarray:
     """Position component ``p`` (T, B) at every (entry, point): (n_assign, P, B)."""
     if st.n_pts == 2:
         return jnp.stack([p[:-1], p[1:]], axis=1)
     return p[:, None]
 
 
-def _facet_values(st: _Static, reg: _Reg, x: jnp.ndarray) -> jnp.ndarray:
+def facet_values(st: SolverStatic, reg: RegionFacets, x: jnp.ndarray) -> jnp.ndarray:
     """``A_i p - b_i`` at every (entry, point, facet): (n_assign, P, m, B)."""
     ps = [_copies(st, x[:, k]) for k in range(len(reg.A))]
-    return _lin((a[:, None], p[:, :, None]) for a, p in zip(reg.A, ps)) - reg.b[:, None]
+    return lincomb((a[:, None], p[:, :, None]) for a, p in zip(reg.A, ps)) - reg.b[:, None]

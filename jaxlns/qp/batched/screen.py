@@ -1,7 +1,7 @@
-"""Screens that mark assignments infeasible before any iteration: :func:`_screen` (end points
-outside their regions, consecutive regions that do not overlap) and the reach screen
-(:func:`_reach_screen`, with its bounds from :func:`_reach_bounds`): switch times that leave
-no time to reach a region."""
+"""Screens that mark assignments infeasible before any iteration:
+:func:`screen_infeasible` (end points outside their regions, consecutive regions that do not
+overlap) and the reach screen (:func:`reach_screen`, with its bounds from
+:func:`reach_bounds`): switch times that leave no time to reach a region."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 from jax import lax
 
 from jaxlns.qp.arrays import ProblemArrays
-from jaxlns.qp.batched.data import SolverData, _Static
-from jaxlns.qp.batched.ops import _lin
-from jaxlns.qp.batched.regions import _Reg
+from jaxlns.qp.batched.data import SolverData, SolverStatic
+from jaxlns.qp.batched.ops import lincomb
+from jaxlns.qp.batched.regions import RegionFacets
 
 
-def _reach_bounds(pa: ProblemArrays, T: int):
+def reach_bounds(pa: ProblemArrays, T: int):
     """For the reach screen: a bound on the position step ``|p_{t+1} - p_t|`` per axis, the
     regions' bounding boxes, each widened by a margin that covers rounding, and the slack of
     the test ``L_t <= H_t`` (rounding in ``t * step``).
@@ -42,20 +42,21 @@ def _reach_bounds(pa: ProblemArrays, T: int):
     return step, box_lo, box_hi, np.array(1e-9 * span)
 
 
-def _screen(data: SolverData, st: _Static, reg: _Reg, s: jnp.ndarray) -> jnp.ndarray:
+def screen_infeasible(data: SolverData, st: SolverStatic, reg: RegionFacets,
+                      s: jnp.ndarray) -> jnp.ndarray:
     """(B,) True where the assignment is certainly infeasible: a fixed end point outside its
     region, or (segment mode) consecutive regions that do not overlap."""
     pa = data.pa
     tol = 1e-7 * (1.0 + jnp.max(jnp.abs(pa.x0)) + jnp.max(jnp.abs(pa.xf)))
-    v0 = jnp.max(_lin((a[0], pa.x0[k]) for k, a in enumerate(reg.A)) - reg.b[0], axis=0)
-    vf = jnp.max(_lin((a[-1], pa.xf[k]) for k, a in enumerate(reg.A)) - reg.b[-1], axis=0)
+    v0 = jnp.max(lincomb((a[0], pa.x0[k]) for k, a in enumerate(reg.A)) - reg.b[0], axis=0)
+    vf = jnp.max(lincomb((a[-1], pa.xf[k]) for k, a in enumerate(reg.A)) - reg.b[-1], axis=0)
     bad = (v0 > tol) | (vf > tol)
     if st.n_pts == 2:
         bad = bad | jnp.any(~data.overlap[s[:-1], s[1:]], axis=0)
     return bad
 
 
-def _reach_screen(data: SolverData, st: _Static, s: jnp.ndarray) -> jnp.ndarray:
+def reach_screen(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> jnp.ndarray:
     """(B,) True where no position path can follow the assignment ``s`` (n_assign, B) at all:
     ``p_t`` must lie in the bounding box ``[a_t, b_t]`` of its regions (``x0`` and ``xf`` at
     the ends) and move at most ``step`` per axis and waypoint. Per axis that relaxation is

@@ -1,4 +1,4 @@
-"""One batch on the device (:func:`_solve`, jitted as :func:`_solve_jit`): the screens, the
+"""One batch on the device (:func:`solve_device`, jitted as :func:`solve_jit`): the screens, the
 dual iterations with their compaction stages, and the exact trajectory of the final
 multipliers with its check and duality gap (:func:`_finish`)."""
 
@@ -12,13 +12,20 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxlns.qp.batched.active_set import _Dual, _Final, _trajectory
+from jaxlns.qp.batched.active_set import DualState, FinalState, dual_trajectory
 from jaxlns.qp.batched.check import check_batch, equality_errors
-from jaxlns.qp.batched.data import SolverData, _ny, _Static
-from jaxlns.qp.batched.ops import _lin
-from jaxlns.qp.batched.regions import _gather_regions
-from jaxlns.qp.batched.screen import _reach_screen, _screen
-from jaxlns.qp.batched.stages import _from_blocks, _nblocks, _run, _shrink, _stages, _to_blocks
+from jaxlns.qp.batched.data import SolverData, SolverStatic, n_y
+from jaxlns.qp.batched.ops import lincomb
+from jaxlns.qp.batched.regions import gather_regions
+from jaxlns.qp.batched.screen import reach_screen, screen_infeasible
+from jaxlns.qp.batched.stages import (
+    from_blocks,
+    n_blocks,
+    run_stage,
+    shrink_factor,
+    stage_sizes,
+    to_blocks,
+)
 
 #: "converged" needs a duality gap below this, relative to 1 + objective
 GAP_TOL = 1e-6
@@ -40,19 +47,19 @@ class _Best(NamedTuple):
     lower_bound: jnp.ndarray
 
 
-def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
+def _finish(data: SolverData, st: SolverStatic, fin: FinalState) -> _Best:
     """The exact trajectory of the final multipliers and the check of SPEC §1."""
     nb = fin.lam.shape[-1]
-    T, ny = st.T, _ny(st)
+    T, ny = st.T, n_y(st)
     cols = jnp.arange(nb)[None, :]
-    x, u = _trajectory(data, st, fin)
-    chk = check_batch(data, st, _gather_regions(data.pa, fin.asg), x, u)
+    x, u = dual_trajectory(data, st, fin)
+    chk = check_batch(data, st, gather_regions(data.pa, fin.asg), x, u)
     # duality gap: the trajectory minimises the Lagrangian of the multipliers exactly, so
     # objective - dual value = sum lam_j (d_j - c_j y) bounds the distance to the QP optimum
     # (rounding in the rank-one updates of a nearly dependent active set can break the
     # tightness the iterations assume; then "converged" must not be claimed)
     yf = jnp.concatenate([x, u], axis=1).reshape(T * ny, nb)
-    g = _lin((c, yf[i, cols]) for i, c in zip(fin.idx, fin.coef)) - fin.d
+    g = lincomb((c, yf[i, cols]) for i, c in zip(fin.idx, fin.coef)) - fin.d
     gap = jnp.sum(fin.lam * jnp.abs(g), axis=0)
     tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
     conv = fin.done & ~fin.full & chk.valid & tight
@@ -62,7 +69,7 @@ def _finish(data: SolverData, st: _Static, fin: _Final) -> _Best:
                  lower_bound=lb)
 
 
-def _dual_bound(data: SolverData, st: _Static, x, u, objective, lagr, lagr_abs):
+def _dual_bound(data: SolverData, st: SolverStatic, x, u, objective, lagr, lagr_abs):
     """A lower bound on the QP optimum from the dual function at the final multipliers, for
     every sequence (converged or not): the trajectory of the multipliers minimises the
     Lagrangian ``sum u'Ru + sum lam_j (c_j y - d_j)`` over the dynamics and boundary states
@@ -77,34 +84,35 @@ def _dual_bound(data: SolverData, st: _Static, x, u, objective, lagr, lagr_abs):
     return jnp.where(ok, value - DUAL_MARGIN * (1.0 + jnp.abs(objective) + lagr_abs), -jnp.inf)
 
 
-def _solve(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
+def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
     """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
     o = st.opts
     nb = s.shape[1]
     k = o.k_active
-    bad = _screen(data, st, _gather_regions(data.pa, s[np.array([0, -1])]), s)  # end entries
+    ends = gather_regions(data.pa, s[np.array([0, -1])])  # the end entries
+    bad = screen_infeasible(data, st, ends, s)
     if st.reach:
-        bad = bad | _reach_screen(data, st, s)
-    nblk = _nblocks(st, nb)
+        bad = bad | reach_screen(data, st, s)
+    nblk = n_blocks(st, nb)
     b = nb // nblk
     zi = jnp.zeros((nblk, k, b), jnp.int32)
     zf = jnp.zeros((nblk, k, b), data.vstar.dtype)
     zb = jnp.zeros((nblk, k, b), bool)
     z1 = jnp.zeros((nblk, b), data.vstar.dtype)
-    bad = _to_blocks(bad, nblk)
+    bad = to_blocks(bad, nblk)
     K = data.pa.facets_A.shape[-1]  # one term per position axis
-    s0 = _Dual(asg=_to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K, coef=(zf,) * K,
+    s0 = DualState(asg=to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K, coef=(zf,) * K,
                d=zf, on=zb, pend=zb, lam=zf, H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf,
                gp=z1, tol=z1, cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
                cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
                done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
                steps=jnp.zeros((nblk, b), jnp.int32))
-    _, fin = _run(data, st, s0, jnp.array(0), _stages(nb, _shrink(o, nb)))
-    best = _from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
+    _, fin = run_stage(data, st, s0, jnp.array(0), stage_sizes(nb, shrink_factor(o, nb)))
+    best = from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
     # a screened assignment is infeasible (the screens are sound): no finite bound
-    return best._replace(lower_bound=jnp.where(_from_blocks(bad), jnp.inf, best.lower_bound))
+    return best._replace(lower_bound=jnp.where(from_blocks(bad), jnp.inf, best.lower_bound))
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
-def _solve_jit(data: SolverData, st: _Static, s: jnp.ndarray) -> _Best:
-    return _solve(data, st, s)
+def solve_jit(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
+    return solve_device(data, st, s)

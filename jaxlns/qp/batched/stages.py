@@ -1,6 +1,6 @@
 """How a batch iterates: blocks of ``block`` sequences one after the other
-(:func:`_to_blocks`), rounds while enough sequences are live (:func:`_loop`), and compaction
-stages that move the live sequences to a batch ``shrink`` times smaller (:func:`_run`)."""
+(:func:`to_blocks`), rounds while enough sequences are live (:func:`_loop`), and compaction
+stages that move the live sequences to a batch ``shrink`` times smaller (:func:`run_stage`)."""
 
 from __future__ import annotations
 
@@ -8,18 +8,18 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxlns.qp.batched.active_set import _Dual, _final, _round
-from jaxlns.qp.batched.data import SolverData, _Static
+from jaxlns.qp.batched.active_set import DualState, active_set_round, final_state
+from jaxlns.qp.batched.data import SolverData, SolverStatic
 from jaxlns.qp.batched.options import BatchOptions
-from jaxlns.qp.batched.refactor import REFACTOR_STEPS, _refactor
-from jaxlns.qp.batched.regions import _gather_regions
+from jaxlns.qp.batched.refactor import REFACTOR_STEPS, refactorize
+from jaxlns.qp.batched.regions import gather_regions
 
 
-def _shrink(opts: BatchOptions, nb: int) -> int:
+def shrink_factor(opts: BatchOptions, nb: int) -> int:
     return opts.shrink or (2 if nb >= 1024 else 4)
 
 
-def _stages(nb: int, shrink: int = 2) -> list[int]:
+def stage_sizes(nb: int, shrink: int = 2) -> list[int]:
     """Batch sizes of the compaction stages: B, B/shrink, B/shrink^2, ... (>= 16)."""
     out = [nb]
     while out[-1] // shrink >= 16:
@@ -27,28 +27,28 @@ def _stages(nb: int, shrink: int = 2) -> list[int]:
     return out
 
 
-def _to_blocks(tree, nblk: int):
+def to_blocks(tree, nblk: int):
     """(..., nblk * b) -> (nblk, ..., b) for every leaf."""
     return jax.tree_util.tree_map(
         lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (nblk, -1)), -2, 0), tree)
 
 
-def _from_blocks(tree):
+def from_blocks(tree):
     return jax.tree_util.tree_map(
         lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (-1,)), tree)
 
 
-def _nblocks(st: _Static, nb: int) -> int:
+def n_blocks(st: SolverStatic, nb: int) -> int:
     """Blocks of ``st.opts.block`` sequences that a batch of ``nb`` is cut into (1: whole)."""
     b = st.opts.block
     return nb // b if b and nb > b and nb % b == 0 else 1
 
 
-def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
+def _loop(data: SolverData, st: SolverStatic, s: DualState, it, nxt: int):
     """Rounds while more than ``nxt`` sequences are live (and the round cap allows); in the
-    last stage (``nxt == 0``) every ``refactor``-th search starts from :func:`_refactor`
+    last stage (``nxt == 0``) every ``refactor``-th search starts from :func:`refactorize`
     for the sequences that have taken ``REFACTOR_STEPS`` steps."""
-    reg = _gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
+    reg = gather_regions(data.pa, s.asg)  # loop-invariant: one gather, not one per search
 
     def cond(c):  # the carry: (round counter, dual state), unpacked by name at once
         i, s = c
@@ -60,8 +60,8 @@ def _loop(data: SolverData, st: _Static, s: _Dual, it, nxt: int):
         if r and nxt == 0:  # the last compaction stage: the few long-running sequences
             deep = jnp.any(~s.done & ~s.full & (s.steps >= REFACTOR_STEPS))
             s = lax.cond(deep & ((i // st.opts.inner) % r == r - 1),
-                         lambda s: _refactor(data, st, s), lambda s: s, s)
-        return i + st.opts.inner, _round(data, st, reg, s)
+                         lambda s: refactorize(data, st, s), lambda s: s, s)
+        return i + st.opts.inner, active_set_round(data, st, reg, s)
 
     return lax.while_loop(cond, body, (it, s))
 
@@ -79,27 +79,27 @@ def _take_lanes(a: jnp.ndarray, blk: jnp.ndarray, col: jnp.ndarray) -> jnp.ndarr
                       mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
-def _run(data: SolverData, st: _Static, s: _Dual, it, sizes: list[int]):
+def run_stage(data: SolverData, st: SolverStatic, s: DualState, it, sizes: list[int]):
     """Iterate while more than ``sizes[1]`` sequences are live, then move the live ones to a
     batch of that size and go on there (so a few hard or infeasible sequences run alone).
     The state is stored blocked, (nblk, ..., b) with lane ``blk * b + col``: the blocks of
     ``st.opts.block`` sequences iterate one after the other (each block's working set stays
     in cache; each stops at ``sizes[1] / nblk`` live), and the moves gather straight from
-    one blocked layout into the next. Returns the :class:`_Final` part of the state, blocked
+    one blocked layout into the next. Returns the :class:`FinalState` part of the state, blocked
     (moving results back is a gather: XLA's CPU scatter is slow)."""
     nblk, b = s.done.shape
     nxt = sizes[1] if len(sizes) > 1 else 0
     its, s = lax.map(lambda blk: _loop(data, st, blk, it, nxt // nblk), s)
     it = jnp.max(its)
-    fin = _final(s)
+    fin = final_state(s)
     if nxt:
         nb = nblk * b
         idx = jnp.argsort((s.done | s.full).reshape(-1), stable=True)[:nxt].astype(jnp.int32)
-        nblk2 = _nblocks(st, nxt)
+        nblk2 = n_blocks(st, nxt)
         b2 = nxt // nblk2
         i2 = idx.reshape(nblk2, b2)
         sub = jax.tree_util.tree_map(lambda a: _take_lanes(a, i2 // b, i2 % b), s)
-        it, fsub = _run(data, st, sub, it, sizes[1:])
+        it, fsub = run_stage(data, st, sub, it, sizes[1:])
         pos = jnp.zeros((nb,), jnp.int32).at[idx].set(jnp.arange(nxt, dtype=jnp.int32))
         moved = jnp.zeros((nb,), bool).at[idx].set(True)
         pos, moved = pos.reshape(nblk, b), moved.reshape(nblk, b)

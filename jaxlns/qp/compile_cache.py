@@ -1,6 +1,6 @@
 """When a short-lived process should compile the batched solver, and the detached child that
 compiles for the next run (host side: files and a child process, no JAX here; the compilation
-itself is :mod:`jaxlns.lns.compilation`).
+itself is :mod:`jaxlns.qp.compiled`).
 
 JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 1.5 s
 when JAX's persistent cache (the CLI keeps one) already holds it. A ``jaxlns solve`` that
@@ -136,7 +136,7 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
         fd, path = tempfile.mkstemp(prefix="problem-", suffix=".json", dir=d)
         os.close(fd)
         save_problem(problem, path)
-        subprocess.Popen([sys.executable, "-m", "jaxlns.lns.compilation", path, args],
+        subprocess.Popen([sys.executable, "-m", "jaxlns.qp.compiled", path, args],
                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
         return True

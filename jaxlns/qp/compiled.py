@@ -4,9 +4,9 @@ JAX compiles :func:`jaxlns.solve_fixed_batch` once per problem shape (:func:`sha
 search asks :func:`ready` for the event that is set when its shape is compiled: a shape this
 process has compiled is ready at once, one being compiled shares that compilation's event,
 and a new one starts compiling in a background thread, unless
-:func:`jaxlns.lns.compile_cache.worth_compiling` says that a short run in a process that exits
+:func:`jaxlns.qp.compile_cache.worth_compiling` says that a short run in a process that exits
 after its solve should leave it to the detached child, which ``python -m
-jaxlns.lns.compilation`` runs (:func:`_child`). :func:`wait_compiled` blocks until a shape is
+jaxlns.qp.compiled`` runs (:func:`_child`). :func:`wait_compiled` blocks until a shape is
 compiled (``jaxlns compile``, the child, benchmarks of warm latency).
 
 Only the compilation thread and :func:`solve_batch` import JAX, on first use.
@@ -21,9 +21,9 @@ import threading
 
 import numpy as np
 
-from jaxlns.lns import compile_cache
-from jaxlns.lns.common import default_assignment
+from jaxlns.assignment import default_assignment
 from jaxlns.problem import Problem
+from jaxlns.qp import compile_cache
 
 #: shapes the batched solver has been compiled for in this process (see shape_key), and
 #: those being compiled now (shape -> the event set when done): one compilation per shape
@@ -43,12 +43,13 @@ def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
             tuple(sorted(opts.items())))
 
 
-def solve_batch(problem: Problem, regions: np.ndarray, **options):
-    """:func:`jaxlns.solve_fixed_batch`, imported on the first call (importing JAX takes
-    1.3 s, once per process)."""
-    from jaxlns.qp.batched import solve_fixed_batch
+def solve_batch(problem: Problem, regions: np.ndarray, batch: int, **options):
+    """The QPs of ``regions`` on :class:`jaxlns.qp.batched.BatchSolver` at ``batch`` (every
+    call padded to that one shape), imported on the first call (importing JAX takes 1.3 s,
+    once per process)."""
+    from jaxlns.qp.batched import BatchSolver
 
-    return solve_fixed_batch(problem, regions, **options)
+    return BatchSolver(problem, batch, **options).solve(regions)
 
 
 def ready(problem: Problem, batch: int, opts: dict,
@@ -57,7 +58,7 @@ def ready(problem: Problem, batch: int, opts: dict,
     with the solver options ``opts``; starts that compilation when no one has.
 
     ``time_limit``: the calling search's, for the CLI's short-run rule
-    (:func:`jaxlns.lns.compile_cache.worth_compiling`): when the run is too short to gain from
+    (:func:`jaxlns.qp.compile_cache.worth_compiling`): when the run is too short to gain from
     compiling, the event is never set (the search keeps to Clarabel) and a detached child
     compiles a shape not cached yet for the next run. None always compiles."""
     key = shape_key(problem, batch, opts)
@@ -85,7 +86,7 @@ def _compile(key: tuple, problem: Problem, batch: int, opts: dict,
              done: threading.Event) -> None:
     try:
         a = default_assignment(problem)  # any assignment: the shape is what compiles
-        solve_batch(problem, np.repeat(a[None], batch, axis=0), chunk=batch, **opts)
+        solve_batch(problem, a[None], batch, **opts)
     except Exception as e:  # the batched path is then never used; Clarabel carries on
         with _LOCK:
             _COMPILING.pop(key, None)  # a later search tries again
@@ -120,39 +121,15 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
     return True
 
 
-def compile_problem(problem: Problem, policy=None, timeout: float = 1800.0) -> dict:
-    """Compile, in this process and before any timing matters, every shape that batched-lns
-    and the policy method run on ``problem``'s shape (``jaxlns compile`` is the command's
-    twin): the batched solver at batched-lns's batch (64) and at every batch size of a map
-    policy's fast path (:data:`jaxlns.rl.map.LADDER`); with ``policy`` (a checkpoint's path
-    or a loaded policy), its own: a map policy's beam search and timings
-    (:meth:`jaxlns.rl.map_policy.MapPolicy.compile`), a family policy's sampling rollout.
-    Returns ``{"batches": [...], "seconds": s}``; a later search of this shape compiles
-    nothing (:func:`ready` is set at once)."""
-    import time
-
-    from jaxlns.rl.map import LADDER
-
-    t0 = time.perf_counter()
-    batches = sorted({64, *LADDER})
-    for b in batches:
-        if not wait_compiled(problem, b, timeout=timeout):
-            raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
-    if policy is not None:
-        from jaxlns.rl.map_policy import MapPolicy
-        from jaxlns.rl.policy import load_policy, sample_sequences
-
-        pol = load_policy(policy)
-        if isinstance(pol, MapPolicy):
-            pol.check(problem)
-            pol.compile()
-        else:
-            sample_sequences(problem, pol, 256)
-    return {"batches": batches, "seconds": time.perf_counter() - t0}
+def is_compiled(problem: Problem, batch: int, opts: dict) -> bool:
+    """Whether this process has compiled the batched solver for ``problem``'s shape at
+    ``batch`` with the solver options ``opts`` (a search of that shape waits for nothing)."""
+    with _LOCK:
+        return shape_key(problem, batch, opts) in _COMPILED
 
 
 def _child(path: str, args: str) -> None:
-    """The detached child of :func:`jaxlns.lns.compile_cache.precompile_detached`: at the
+    """The detached child of :func:`jaxlns.qp.compile_cache.precompile_detached`: at the
     lowest priority and holding the child's lock, compile the shape of the problem file
     ``path`` (deleted afterwards) with the batch and options of ``args`` (JSON)."""
     os.nice(19)
