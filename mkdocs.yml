@@ -27,6 +27,7 @@ nav:
   - Reproducing the report: reproducing.md
   - The command line: cli.md
   - API reference: api.md
+  - Architecture: architecture.md
 not_in_nav: |
   /report-quick/report.md
 markdown_extensions:

@@ -112,8 +112,8 @@ def library(pol, labels, q, limit: float, finish: float = 0.002, retimed: bool =
     wall = time.perf_counter() - t0
     if not np.isfinite(obj[j]):
         return None, wall
-    plan = jaxlns.Plan(q.name or "", "library", "feasible", float(obj[j]), None, cands[j],
-                       x[..., j], u[..., j])
+    plan = jaxlns.Plan.found("library", float(obj[j]), cands[j], x[..., j], u[..., j],
+                             problem=q.name or "")
     return plan, wall
 
 

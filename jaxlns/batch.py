@@ -94,7 +94,7 @@ def compilation_cache_env() -> dict[str, str]:
 
 def error_plan(task: Task, error: str) -> Plan:
     """The plan of a task that gave no answer: status ``"error"``, ``stats["error"]``."""
-    return Plan(task.problem.label(), task.method, "error", stats={"error": error})
+    return Plan.empty(task.method, "error", stats={"error": error}, problem=task.problem.label())
 
 
 # ---------------------------------------------------------------------------------------------

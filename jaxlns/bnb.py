@@ -350,7 +350,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         stats = dict(_stats(S, 0, 0, t_inc, t_wait, [], True, opts),
                      reason="the node solver's compilation outlasted the time limit")
         if best is None:
-            return Plan("", "bnb", "no_solution", stats=stats)
+            return Plan.empty("bnb", "no_solution", stats=stats)
         return best.replace(method="bnb", status="feasible",
                             stats=dict(best.stats or {}, **stats))
     U = best.objective if best is not None else np.inf
@@ -378,7 +378,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             q = solve_fixed(problem, assignment)  # the plan's trajectory, exactly
             if q.status == "optimal" and q.objective < U:
                 U = q.objective
-                best = Plan("", "bnb", "feasible", q.objective, None, assignment, q.x, q.u)
+                best = Plan.found("bnb", q.objective, assignment, q.x, q.u)
                 improved += 1
 
     def bound_children(masks: list[np.ndarray], depth: list[int], parent: list[float]) -> None:
@@ -464,8 +464,8 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     if best is None:
         status = "infeasible" if not heap and not stopped and np.isinf(lower) else "no_solution"
         stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)
-        return Plan("", "bnb", status, None, None if np.isinf(lower) else float(lower),
-                    stats=stats)
+        return Plan.empty("bnb", status, lower_bound=None if np.isinf(lower) else float(lower),
+                          stats=stats)
     lower = min(lower, U)
     proven = not heap and not stopped and gap_proven(U, lower, tol)
     stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)

@@ -147,7 +147,7 @@ def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
                 if np.isfinite(s.objective[j]):
                     plan = jaxlns.solve(p, "qp", regions=s.regions[j])
                 else:
-                    plan = jaxlns.Plan("", "policy", "no_solution")
+                    plan = jaxlns.Plan.empty("policy", "no_solution")
                 add(name, plan.replace(method=name), train_s=train_s, plan_s=s.seconds)
             best_ppo = ck[f"PPO({cfg.ppo_iters[1]})"]
             add(f"policy (PPO({cfg.ppo_iters[1]}) + batched-lns)",

@@ -610,7 +610,7 @@ def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) 
         candidates.append((qp.objective, qp.x, qp.u, "clarabel"))
     candidates.append((float(np.einsum("ti,ij,tj->", u, problem.R, u)), x, u, "solver"))
     for obj, xc, uc, src in sorted(candidates, key=lambda c: c[0]):
-        plan = Plan("", "miqp", "feasible", obj, lb, regions, xc, uc)
+        plan = Plan.found("miqp", obj, regions, xc, uc, lower_bound=lb)
         if check_plan(problem, plan).valid:
             stats["trajectory_from"] = src
             if lb is not None and np.isfinite(lb):

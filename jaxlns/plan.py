@@ -70,6 +70,24 @@ class Plan:
             return None
         return relative_gap(self.objective, self.lower_bound)
 
+    @classmethod
+    def found(cls, method: str, objective: float, regions, x, u, *, status: str = "feasible",
+              lower_bound: float | None = None, stats: dict | None = None,
+              problem: str = "") -> Plan:
+        """A plan with a trajectory: ``regions`` (n_assign,), ``x`` (T, nx), ``u`` (T, nu) and
+        its ``objective``; ``status`` "feasible" unless a bound proves it "optimal".
+        ``problem``: the label :func:`jaxlns.solve` fills in when empty."""
+        return cls(problem, method, status, objective, lower_bound, regions, x, u,
+                   stats={} if stats is None else stats)
+
+    @classmethod
+    def empty(cls, method: str, status: str, *, lower_bound: float | None = None,
+              stats: dict | None = None, problem: str = "") -> Plan:
+        """A plan without a trajectory: ``status`` "no_solution", "infeasible" or "error"
+        (with ``stats["reason"]``, ``["proof"]`` or ``["error"]`` saying why)."""
+        return cls(problem, method, status, None, lower_bound,
+                   stats={} if stats is None else stats)
+
     def replace(self, **changes: Any) -> Plan:
         return dataclasses.replace(self, **changes)
 

@@ -88,7 +88,7 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
              "solve_s": res.solve_time, "assignment": "given" if req.regions is not None
              else "shortest graph path"}
     if res.status == "optimal":
-        return Plan("", "qp", "feasible", res.objective, None, regions, res.x, res.u, 0.0, stats)
+        return Plan.found("qp", res.objective, regions, res.x, res.u, stats=stats)
     status = "infeasible" if res.status == "infeasible" else "error"
     return Plan("", "qp", status, None, None, regions, None, None, 0.0, stats)
 
@@ -104,8 +104,9 @@ def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
     if req.regions is not None:
         opts.setdefault("warm_start", req.regions)
     res = solve_miqp(problem, MIQPOptions.from_options(opts, time_limit=req.time_limit))
+    # the solver's own status and fields: with or without a trajectory
     return Plan("", "miqp", res.status, res.objective, res.lower_bound, res.regions, res.x,
-                res.u, 0.0, res.stats)
+                res.u, stats=res.stats)
 
 
 def _miqp_options() -> frozenset:

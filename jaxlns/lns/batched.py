@@ -793,9 +793,9 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             if not inc.found:
                 stats["history"] = list(inc.history)
                 if m.status == "infeasible":
-                    return Plan("", "batched-lns", "infeasible", stats=stats)
-                return Plan("", "batched-lns", "no_solution", lower_bound=m.lower_bound,
-                            stats=stats)
+                    return Plan.empty("batched-lns", "infeasible", stats=stats)
+                return Plan.empty("batched-lns", "no_solution", lower_bound=m.lower_bound,
+                                  stats=stats)
             if m.lower_bound is not None:
                 lower = min(m.lower_bound, inc.objective)
             # "optimal" for the incumbent: the MIQP's proof, re-measured on the incumbent
@@ -804,13 +804,13 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
                     and gap_proven(inc.objective, lower, float(target)):
                 status = "optimal"
         if not inc.found:
-            return Plan("", "batched-lns", "no_solution", stats=stats)
+            return Plan.empty("batched-lns", "no_solution", stats=stats)
         stats["history"] = list(inc.history)
         if lower is not None:
 
             stats["gap"] = relative_gap(inc.objective, lower)
-        return Plan("", "batched-lns", status, inc.objective, lower, inc.regions, inc.x, inc.u,
-                    stats=stats)
+        return Plan.found("batched-lns", inc.objective, inc.regions, inc.x, inc.u, status=status,
+                          lower_bound=lower, stats=stats)
     finally:
         bar.close()
 

@@ -190,7 +190,7 @@ def infeasible_plan(problem: Problem, method: str, **stats):
     why = infeasibility_proof(problem)
     if why is None:
         return None
-    return Plan("", method, "infeasible", stats=dict(stats, proof=why))
+    return Plan.empty(method, "infeasible", stats=dict(stats, proof=why))
 
 
 #: slack of the tolerant graph's tests: twice SPEC §1's 1e-5 (boundary and region rows)

@@ -108,9 +108,8 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     stats = {"interrupted": interrupted, "restarts": restarts, "sub_miqps": subs, "window": window,
              "paths_without_plan": failed_paths, "history": inc.history}
     if not inc.found:
-        return Plan("", "gar-lns", "no_solution", stats=stats)
-    return Plan("", "gar-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
-                stats=stats)
+        return Plan.empty("gar-lns", "no_solution", stats=stats)
+    return Plan.found("gar-lns", inc.objective, inc.regions, inc.x, inc.u, stats=stats)
 
 
 solve.options = GarLNSOptions.names()  # the names jaxlns.solve knows (it warns about others)

@@ -95,9 +95,8 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     stats = {"interrupted": interrupted, "rounds": rounds, "sub_miqps": subs,
              "improvements": improved, "subset_size": size, "history": inc.history}
     if not inc.found:
-        return Plan("", "random-lns", "no_solution", stats=stats)
-    return Plan("", "random-lns", "feasible", inc.objective, None, inc.regions, inc.x, inc.u,
-                stats=stats)
+        return Plan.empty("random-lns", "no_solution", stats=stats)
+    return Plan.found("random-lns", inc.objective, inc.regions, inc.x, inc.u, stats=stats)
 
 
 solve.options = RandomLNSOptions.names()  # the names jaxlns.solve knows (it warns about others)

@@ -512,7 +512,7 @@ class MapPolicy:
         a = default_assignment(q)
         obj, x, u = self.solver.solve(q.x0, q.xf, np.repeat(a[None], k, 0), record=False)
         if np.isfinite(obj[0]):
-            plan = Plan("", "policy", "feasible", float(obj[0]), None, a, x[..., 0], u[..., 0])
+            plan = Plan.found("policy", float(obj[0]), a, x[..., 0], u[..., 0])
             times = []
             for _ in range(3):
                 t = time.perf_counter()
@@ -581,7 +581,7 @@ class MapPolicy:
                 stats["history"] = []
                 return self._refine(problem, clock, None, b, np.zeros((0, self.rcfg.K), int),
                                     stats, seed, progress, lns_options)
-            return Plan("", "policy", "no_solution", stats=stats)
+            return Plan.empty("policy", "no_solution", stats=stats)
         lib_c = self.nearest(problem, k)
         beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
             np.zeros((0, self.rcfg.K), int)
@@ -591,7 +591,7 @@ class MapPolicy:
                      candidates_beam=int(np.sum(src == BEAM)),
                      routes=0 if b is None else int(np.sum(np.isfinite(b.score))))
         if not len(cands):
-            return Plan("", "policy", "no_solution", stats=dict(stats, reason="no route"))
+            return Plan.empty("policy", "no_solution", stats=dict(stats, reason="no route"))
         best = self._solve(problem, cands, k)
         source = None if best is None else SOURCES[int(src[best[4]])]
         stats["first_batch_s"] = clock.elapsed()
@@ -641,11 +641,10 @@ class MapPolicy:
             return self._refine(problem, clock, best, b, cands, stats, seed, progress,
                                 lns_options)
         if best is None:
-            return Plan("", "policy", "no_solution", stats=dict(stats, reason="no proposal "
+            return Plan.empty("policy", "no_solution", stats=dict(stats, reason="no proposal "
                                                                  "passed the check"))
         obj, a, x, u, _ = best
-        return Plan("", "policy", "feasible", obj, None, a, x, u,
-                    stats=dict(stats, source=source))
+        return Plan.found("policy", obj, a, x, u, stats=dict(stats, source=source))
 
     def _solve(self, problem: Problem, cands: np.ndarray, k: int):
         """The best valid candidate of one batched call: (objective, assignment, x, u, its
@@ -707,9 +706,9 @@ class MapPolicy:
                                               if k != "history"}, refined=True))
         if best is not None and (plan.objective is None or best[0] < plan.objective):
             obj, a, x, u, _ = best
-            return Plan("", "policy", "feasible", obj, None, a, x, u,
-                        stats=dict(plan.stats, kept="proposal",
-                                   source=stats.get("proposal_source")))
+            return Plan.found("policy", obj, a, x, u,
+                              stats=dict(plan.stats, kept="proposal",
+                                         source=stats.get("proposal_source")))
         if plan.objective is not None:
             plan = plan.replace(stats=dict(plan.stats, source="batched-lns"))
         return plan.replace(method="policy")

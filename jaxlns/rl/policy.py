@@ -262,14 +262,14 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
                      greedy_objective=float(s.objective[0])
                      if np.isfinite(s.objective[0]) else None)
         if not np.isfinite(s.objective[i]):
-            return Plan("", "policy", "no_solution", stats=stats)
+            return Plan.empty("policy", "no_solution", stats=stats)
         from jaxlns.qp.reference import solve_fixed
 
         r = solve_fixed(problem, s.regions[i])
         if r.status != "optimal":
-            return Plan("", "policy", "no_solution", stats=stats)
-        return Plan("", "policy", "feasible", r.objective, None, s.regions[i], r.x, r.u,
-                    stats=dict(stats, refined=False))
+            return Plan.empty("policy", "no_solution", stats=stats)
+        return Plan.found("policy", r.objective, s.regions[i], r.x, r.u,
+                          stats=dict(stats, refined=False))
     t0 = time.perf_counter()
     warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
     stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm))
