@@ -42,7 +42,7 @@ def instance():
 #: together rather than one of them running the longest file alone at the end
 _LONGEST_FIRST = ("test_notebooks.py", "test_rl.py", "test_batched.py", "test_rl_map.py",
                   "test_experiment.py", "test_3d.py", "test_bound.py", "test_fuzz.py",
-                  "test_audit8.py", "test_lns.py", "test_properties.py", "test_envs.py",
+                  "test_training_inputs.py", "test_lns.py", "test_properties.py", "test_envs.py",
                   "test_miqp.py", "test_compile_cache.py", "test_batch.py")
 
 

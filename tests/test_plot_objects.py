@@ -1,4 +1,4 @@
-"""Figure defects found by the audit: the best seed of a learning curve, readable reward ticks,
+"""Figures of edge cases: the best seed of a learning curve, readable reward ticks,
 invalid and trajectory-less plans, coinciding plans, and the waypoint-safety title.
 
 Every test checks the figure's objects (legend texts, line widths and styles, tick labels,

@@ -1,4 +1,4 @@
-"""Regression tests of an audit's findings: "optimal" without a proof at small scales, the plan's
+"""Statuses at small and large scales ("optimal" only with a proof), the plan's
 problem label, progress output on a non-terminal stderr, SoPlex notes from in-process solves,
 ``generate --T`` below 10 and ``"safety": null``."""
 

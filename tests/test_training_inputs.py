@@ -1,4 +1,4 @@
-"""Regression tests of a newcomer's audit of train / policy / plot / demo / experiment:
+"""Inputs of train / policy / plot / demo / experiment that a newcomer gets wrong, and edge cases:
 a checkpoint overwritten by its own learning curve, PPO on fewer episodes than minibatches,
 odd --steps, the curve's time stamps, waypoint-safety policies, malformed checkpoint headers,
 policy options, unwritable output directories, and plots of plans that are not valid."""
