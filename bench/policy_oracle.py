@@ -40,7 +40,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 import jaxlns
 from jaxlns.envs import generate
 from jaxlns.qp.compiled import wait_compiled
-from jaxlns.rl import env as E
+from jaxlns.rl import family_mdp
 from jaxlns.rl.imitation import expert_windows
 from jaxlns.rl.policy import load_policy, sample_sequences
 
@@ -71,10 +71,10 @@ def _row(p, args) -> dict:
     full_s = _best_time(lambda: sample_sequences(p, args.policy, args.samples))
     jaxlns.solve_fixed_batch(p, oracle[None])
     qp_s = _best_time(lambda: jaxlns.solve_fixed_batch(p, oracle[None]))
-    ecfg, env = E.make_env([p], int(load_policy(args.policy).meta["windows"]),
+    ecfg, env = family_mdp.make_env([p], int(load_policy(args.policy).meta["windows"]),
                             c_star=[1.0], solver_data=False)
     p0 = jax.tree_util.tree_map(lambda x: x[0], env)
-    windowed = np.asarray(E.to_assignment(ecfg, expert_windows(ecfg, p0, oracle)))
+    windowed = np.asarray(family_mdp.to_assignment(ecfg, expert_windows(ecfg, p0, oracle)))
 
     def via_method(start):
         hits = []

@@ -559,7 +559,7 @@ def cmd_experiment(args) -> int:
 def cmd_batch(args) -> int:
     import dataclasses
 
-    from jaxlns import batch as B
+    from jaxlns import batch
     from jaxlns.solve import METHODS, default_method
 
     method = args.method or default_method()
@@ -584,11 +584,11 @@ def cmd_batch(args) -> int:
     if method == "policy" and not args.policy and not args.manifest:
         raise BadInput("--policy: method 'policy' needs --policy CHECKPOINT")
     out = _out_dir(args.out)
-    defaults = B.Task("", method, args.time_limit, args.seed, None, args.policy, options)
+    defaults = batch.Task("", method, args.time_limit, args.seed, None, args.policy, options)
     try:
-        entries = B.read_manifest(args.manifest, defaults) if args.manifest else \
+        entries = batch.read_manifest(args.manifest, defaults) if args.manifest else \
             [dataclasses.replace(defaults, problem=f) for f in args.problems]
-    except B.BatchInputError as e:
+    except batch.BatchInputError as e:
         raise BadInput(str(e)) from None
     if not entries:
         raise BadInput(f"{args.manifest}: no problems: the manifest has no lines")
@@ -596,18 +596,18 @@ def cmd_batch(args) -> int:
         if args.ray is not None else f"{args.workers or 'one per core'} worker process(es)"
     _say(args, f"batch: {len(entries)} problems on {where} -> {out}")
     try:
-        rep = B.run_directory(entries, out, workers=args.workers, ray=ray,
+        rep = batch.run_directory(entries, out, workers=args.workers, ray=ray,
                               retries=args.retries, gpus_per_task=args.gpus_per_task,
                               progress=_progress_enabled(args))
-    except B.BatchInputError as e:
+    except batch.BatchInputError as e:
         raise BadInput(str(e)) from None
     except KeyboardInterrupt:
-        print(f"jaxlns: interrupted: the finished problems' plans and {B.SUMMARY} are kept in "
+        print(f"jaxlns: interrupted: the finished problems' plans and {batch.SUMMARY} are kept in "
               f"{out}", file=sys.stderr)
         return EXIT_INTERRUPTED
     valid = sum(d["status"] in ("optimal", "feasible") for d in rep.lines)
     print(f"batch: {len(rep.lines)} problems: {rep.solved} solved, {rep.skipped} finished "
-          f"earlier, {valid} with a valid plan, {rep.failed} errors -> {out / B.SUMMARY}")
+          f"earlier, {valid} with a valid plan, {rep.failed} errors -> {out / batch.SUMMARY}")
     return EXIT_OK if rep.all_valid else EXIT_NO_PLAN
 
 

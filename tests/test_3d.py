@@ -322,7 +322,7 @@ def test_lns_planners_in_3d(truth, method):
 
 
 def test_policy_features_in_3d(truth):
-    from jaxlns.rl.env import N_REGION_FEATURES, make_env, region_features
+    from jaxlns.rl.family_mdp import N_REGION_FEATURES, make_env, region_features
 
     p = truth["segment"][0]
     f = region_features(p)

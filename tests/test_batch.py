@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 import tests._batch_methods  # noqa: F401  (registers the test-only methods)
-from jaxlns import batch as B
+from jaxlns import batch
 from jaxlns.cli import main
 from jaxlns.envs import generate
 from jaxlns.problem import load_problem, save_problem
@@ -37,7 +37,7 @@ def run(capsys, *argv):
 
 
 def summary(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / B.SUMMARY).read_text().splitlines()]
+    return [json.loads(line) for line in (out / batch.SUMMARY).read_text().splitlines()]
 
 
 def untimed(path: Path) -> str:
@@ -84,7 +84,7 @@ def _no_partial_files(out: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 def test_result_names_are_safe_and_unique():
     sha = "ab" * 32
-    names = B.result_names(["average-s0", sha, "a/b c", "average-s0", "Average-s0",
+    names = batch.result_names(["average-s0", sha, "a/b c", "average-s0", "Average-s0",
                             "average-s0-2", ".hidden", "x" * 300])
     assert names[0] == "average-s0.result.json" and names[1] == f"{sha}.result.json"
     assert names[2].startswith("a_b_c-") and "/" not in names[2]
@@ -93,7 +93,7 @@ def test_result_names_are_safe_and_unique():
     assert names[4].lower() != names[0].lower()
     assert not names[6].startswith(".") and len(names[7]) < 128
     assert len({n.lower() for n in names}) == len(names)
-    assert B.result_names(["a/b", "a_b"])[0] != B.result_names(["a/b", "a_b"])[1]
+    assert batch.result_names(["a/b", "a_b"])[0] != batch.result_names(["a/b", "a_b"])[1]
 
 
 def test_pool_gives_the_plans_of_solve_byte_for_byte(tmp_path, capsys, problems):
@@ -115,7 +115,7 @@ def test_pool_gives_the_plans_of_solve_byte_for_byte(tmp_path, capsys, problems)
     _no_partial_files(out)
     # the library call the bench, the experiment and the labelling share: in order, alike
     ps = [load_problem(p) for p in problems[:3]]
-    here, pool = B.run_many(ps, "qp", workers=1), B.run_many(ps, "qp", workers=2)
+    here, pool = batch.run_many(ps, "qp", workers=1), batch.run_many(ps, "qp", workers=2)
     for a, b in zip(here, pool):
         assert a.problem == b.problem and a.objective == b.objective
         assert (a.x == b.x).all() and (a.u == b.u).all()

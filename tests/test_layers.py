@@ -95,8 +95,6 @@ def test_no_private_names_across_modules():
 
 
 def test_no_import_circle():
-    G = nx.DiGraph((a, b) for a, b, _ in EDGES
-                   # a package's __init__ importing its own modules is no circle
-                   if not b.startswith(a + ".") and b in MODS)
+    G = nx.DiGraph((a, b) for a, b, _ in EDGES if b in MODS)
     cycles = [c for c in nx.simple_cycles(G) if len(c) > 1]
     assert not cycles, cycles[:3]

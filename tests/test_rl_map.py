@@ -23,9 +23,8 @@ import pytest
 
 import jaxlns
 from jaxlns.problem import box, make_problem
-from jaxlns.rl import common as C
+from jaxlns.rl import common, route_mdp
 from jaxlns.rl import map as M
-from jaxlns.rl import route as R
 from jaxlns.rl.networks import NetConfig, init_params, norm_init
 from jaxlns.rl.train import PolicyError
 
@@ -66,7 +65,7 @@ def trained(world, tmp_path_factory):
 
     p, _ = world
     out = tmp_path_factory.mktemp("map") / "ring.ckpt"
-    cfg = C.TrainConfig(algo="imitation", lr=3e-3, episodes=4, net=NET)
+    cfg = common.TrainConfig(algo="imitation", lr=3e-3, episodes=4, net=NET)
     res = train_map(p, cfg, time_limit=1.0, queries=8, label_time=0.5, out=out)
     return res.labels, res, out
 
@@ -117,8 +116,8 @@ def test_query_sampling_uniform_rest_to_rest_seeded(world):
 def _walk_mask(rcfg, sh, q):
     """Every (route, switch times) the factored mask allows, by walking it."""
     q = jax.tree_util.tree_map(jax.numpy.asarray, q)  # a jitted closure's constants
-    masks = jax.jit(lambda s: R.masks(rcfg, sh, q, s))
-    step = jax.jit(lambda s, a: R.step(rcfg, sh, s, a))
+    masks = jax.jit(lambda s: route_mdp.masks(rcfg, sh, q, s))
+    step = jax.jit(lambda s, a: route_mdp.step(rcfg, sh, s, a))
     out = set()
 
     def walk(s, route, sw):
@@ -130,7 +129,7 @@ def _walk_mask(rcfg, sh, q):
             for t in times:
                 walk(step(s, np.array([r, t])), route + [int(r)], sw + ([t] if route else []))
 
-    walk(R.reset(rcfg, q), [], [])
+    walk(route_mdp.reset(rcfg, q), [], [])
     return out
 
 
@@ -142,11 +141,11 @@ def test_factored_mask_allows_exactly_the_walks_that_reach_the_goal(world):
     K, L = 6, 5
     p6 = ring(T=K + 1)
     geo6 = M.MapGeometry.of(p6)
-    rcfg = R.RouteConfig(N=geo6.n, K=K, L=L, d=2)
-    sh = R.shared_of(geo6)
+    rcfg = route_mdp.RouteConfig(N=geo6.n, K=K, L=L, d=2)
+    sh = route_mdp.shared_of(geo6)
     G = nx.Graph(geo6.adj)
     for x0, xf in [([0.5, 0.5], [2.5, 2.5]), ([2.5, 0.5], [2.5, 0.5]), ([0.5, 2.5], [2.9, 1.5])]:
-        q = jax.tree_util.tree_map(np.asarray, R.params_of(geo6, [*x0, 0, 0], [*xf, 0, 0]))
+        q = jax.tree_util.tree_map(np.asarray, route_mdp.params_of(geo6, [*x0, 0, 0], [*xf, 0, 0]))
         starts = np.flatnonzero(q.start)
         goals = set(np.flatnonzero(q.goal).tolist())
         want = set()
@@ -167,20 +166,20 @@ def test_labels_are_expressed_exactly(world, trained):
     mask, and the switch-time target range holds the label's own switch time."""
     p, geo = world
     labels, res, _ = trained
-    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2)
-    sh = R.shared_of(geo)
+    rcfg = route_mdp.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2)
+    sh = route_mdp.shared_of(geo)
     for lab in labels:
-        acts, lo, hi = R.expert_actions(rcfg, geo, lab.regions, lab.x)
-        q = jax.tree_util.tree_map(np.asarray, R.params_of(geo, lab.query.x0, lab.query.xf))
-        s = R.reset(rcfg, q)
+        acts, lo, hi = route_mdp.expert_actions(rcfg, geo, lab.regions, lab.x)
+        q = jax.tree_util.tree_map(np.asarray, route_mdp.params_of(geo, lab.query.x0, lab.query.xf))
+        s = route_mdp.reset(rcfg, q)
         for t, a in enumerate(acts):
-            mask, mlo, mhi = R.masks(rcfg, sh, q, s)
+            mask, mlo, mhi = route_mdp.masks(rcfg, sh, q, s)
             assert bool(mask[a[0]]), (t, a)
             if a[0] < rcfg.N and t > 0:
                 assert mlo <= a[1] <= mhi[a[0]] and lo[t] <= a[1] <= hi[t]
-            s = R.step(rcfg, sh, s, a)
+            s = route_mdp.step(rcfg, sh, s, a)
         assert bool(s.done)
-        np.testing.assert_array_equal(np.asarray(R.to_assignment(rcfg, s)), lab.regions)
+        np.testing.assert_array_equal(np.asarray(route_mdp.to_assignment(rcfg, s)), lab.regions)
 
 
 
@@ -230,10 +229,10 @@ def test_boundary_swap_equals_prepare(world):
         for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
     solver = M.MapSolver(p, ladder=(8,))
-    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=5, d=2, solver=solver.st)
-    sh = R.shared_of(geo, solver)
+    rcfg = route_mdp.RouteConfig(N=geo.n, K=geo.K, L=5, d=2, solver=solver.st)
+    sh = route_mdp.shared_of(geo, solver)
     q = M.sample_queries(p, 1, seed=11)[0]
-    qp = jax.tree_util.tree_map(np.asarray, R.params_of(geo, q.x0, q.xf, 1.0))
+    qp = jax.tree_util.tree_map(np.asarray, route_mdp.params_of(geo, q.x0, q.xf, 1.0))
     route = [int(np.flatnonzero(qp.start)[0])]
     while not qp.goal[route[-1]]:
         route.append(int(np.flatnonzero(geo.adj[route[-1]] & (geo.hops[:, np.flatnonzero(
@@ -241,7 +240,7 @@ def test_boundary_swap_equals_prepare(world):
     from jaxlns.graph import path_to_assignment
 
     a = path_to_assignment(q, route)
-    out = R.evaluate(rcfg, sh, qp, np.repeat(a[None], 8, 0))  # the ladder's shape
+    out = route_mdp.evaluate(rcfg, sh, qp, np.repeat(a[None], 8, 0))  # the ladder's shape
     ref = solve_fixed(q, a)
     assert bool(out.feasible[0]) and ref.status == "optimal"
     assert float(out.objective[0]) == pytest.approx(ref.objective, rel=1e-6)
@@ -273,17 +272,18 @@ def route_rl(world, trained):
     jitted rollout (4 episodes each) shared by the learners."""
     p, geo = world
     labels, res, _ = trained
-    cfg = C.TrainConfig(algo="ppo", episodes=4, lr=3e-3, epochs=1, minibatches=1, net=NET)
+    cfg = common.TrainConfig(algo="ppo", episodes=4, lr=3e-3, epochs=1, minibatches=1, net=NET)
     solver = M.MapSolver(p, ladder=(8,))
-    rcfg = R.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2, solver=solver.st)
-    sh = R.shared_of(geo, solver)
-    env = R.RouteEnv(sh, R.stack([R.params_of(geo, lab.query.x0, lab.query.xf, lab.objective)
-                                  for lab in labels[:6]]))
+    rcfg = route_mdp.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2, solver=solver.st)
+    sh = route_mdp.shared_of(geo, solver)
+    env = route_mdp.RouteEnv(sh, route_mdp.stack([
+        route_mdp.params_of(geo, lab.query.x0, lab.query.xf, lab.objective)
+        for lab in labels[:6]]))
     q0 = jax.tree_util.tree_map(lambda a: a[0], env.query)
-    obs0 = R.observe(rcfg, sh, q0, R.reset(rcfg, q0))
+    obs0 = route_mdp.observe(rcfg, sh, q0, route_mdp.reset(rcfg, q0))
     params = init_params(cfg.net, jax.random.PRNGKey(0), obs0, K=rcfg.K)
     norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
-    ro_fn = jax.jit(lambda prm, key: C.rollout(cfg, rcfg, prm, norm, env, key, cfg.episodes))
+    ro_fn = jax.jit(lambda prm, key: common.rollout(cfg, rcfg, prm, norm, env, key, cfg.episodes))
     return cfg, params, norm, ro_fn
 
 
@@ -302,7 +302,7 @@ def test_policy_gradient_learners_run_on_the_route_mdp(world, route_rl, algo):
     learner = {"reinforce": reinforce, "ppo": ppo, "trpo": trpo}[algo]
     opt = learner.optimizer(cfg).init(params["value"] if algo == "trpo" else params)
     upd = jax.jit(lambda prm, o, ro, k, rw: learner.update(cfg, prm, o, norm, ro, k, rw))
-    lp_fn = jax.jit(lambda prm, ro: C.log_probs(cfg, prm, norm, ro.obs, ro.actions)[0])
+    lp_fn = jax.jit(lambda prm, ro: common.log_probs(cfg, prm, norm, ro.obs, ro.actions)[0])
 
     key = jax.random.PRNGKey(1)
     first = params

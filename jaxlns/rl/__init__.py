@@ -1,9 +1,9 @@
-"""Learned region-sequence policies (the report's §3.5–3.7): a functional MDP (:mod:`.env`),
+"""Learned region-sequence policies (the report's §3.5–3.7): a functional MDP (:mod:`.family_mdp`),
 Flax networks (:mod:`.networks`), REINFORCE, PPO, TRPO and imitation learners, the training
 driver (:mod:`.train`) and the ``policy`` planning method (:mod:`.policy`).
 
 Map policies (one map, many start/goal queries): the map and its queries (:mod:`.map`), the
-route MDP (:mod:`.route`), training on a map (:mod:`.map_train`) and the fast queries
+route MDP (:mod:`.route_mdp`), training on a map (:mod:`.map_train`) and the fast queries
 (:mod:`.map_policy`)::
 
     pol = jaxlns.rl.load_policy("map.ckpt")

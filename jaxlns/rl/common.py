@@ -4,8 +4,8 @@ the log-probabilities, entropies and KL divergences the policy-gradient losses n
 functions on named pytrees.
 
 Two MDPs share this plumbing, picked by the environment's config: the window MDP of the report
-(:class:`jaxlns.rl.env.EnvConfig`, one region per window) and a map's route MDP
-(:class:`jaxlns.rl.route.RouteConfig`, a region and a switch time per region change). Each
+(:class:`jaxlns.rl.family_mdp.EnvConfig`, one region per window) and a map's route MDP
+(:class:`jaxlns.rl.route_mdp.RouteConfig`, a region and a switch time per region change). Each
 policy is a :class:`Factored` categorical distribution (one component for the window MDP, two
 for the route MDP), so REINFORCE, PPO, TRPO and imitation serve both unchanged."""
 
@@ -18,8 +18,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxlns.rl import env as E
-from jaxlns.rl import route as R
+from jaxlns.rl import family_mdp, route_mdp
 from jaxlns.rl.networks import NEG, NetConfig, Norm, PolicyNet, RoutePolicyNet, ValueNet, normalize
 
 ALGOS = ("reinforce", "ppo", "trpo", "imitation")
@@ -63,13 +62,13 @@ class Rollout(NamedTuple):
     """One iteration's experience, time-major: (W, B, ...) with W decisions per episode and
     B = problems × episodes."""
 
-    obs: E.Obs  # or route.RouteObs
+    obs: family_mdp.Obs  # or route.RouteObs
     actions: jnp.ndarray  # (W, B) int32 (window MDP), (W, B, 2) (route MDP: region, switch)
     logp: jnp.ndarray  # (W, B) log-probability under the acting policy
     values: jnp.ndarray  # (W, B)
     rewards: jnp.ndarray  # (W, B): zero but at the last decision
     windows: jnp.ndarray  # (P, E, W) window regions, or (P, E, n_assign) route assignments
-    outcome: E.Outcome  # (P, E)
+    outcome: family_mdp.Outcome  # (P, E)
 
 
 class Factored(NamedTuple):
@@ -125,17 +124,17 @@ def _apply_pe(fn, params, obs):
     return jax.vmap(jax.vmap(lambda o: fn(params, o)))(obs)
 
 
-def policy_logits(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray:
+def policy_logits(cfg: TrainConfig, params: dict, norm: Norm, obs: family_mdp.Obs) -> jnp.ndarray:
     """Masked logits for one observation (vmap for more)."""
     return PolicyNet(cfg.net).apply(params["policy"], normalize(norm, obs))
 
 
-def value(cfg: TrainConfig, params: dict, norm: Norm, obs: E.Obs) -> jnp.ndarray:
+def value(cfg: TrainConfig, params: dict, norm: Norm, obs: family_mdp.Obs) -> jnp.ndarray:
     # float64 like the rewards (the networks compute in float32)
     return ValueNet(cfg.net).apply(params["value"], normalize(norm, obs)).astype(jnp.float64)
 
 
-def _per_episode(env: E.EnvParams, f, xs):
+def _per_episode(env: family_mdp.EnvParams, f, xs):
     """``f(problem, x)`` over the leading (P, E) axes of the pytree ``xs``, ``env`` batched over
     P only. One problem is passed unbatched: XLA then keeps the network's products with the
     shared adjacency as plain matrix products, three times faster on CPU than batched over P."""
@@ -147,12 +146,12 @@ def _per_episode(env: E.EnvParams, f, xs):
     return jax.vmap(lambda p, x: jax.vmap(lambda xi: f(p, xi))(x))(env, xs)
 
 
-def _window_step(cfg: TrainConfig, ecfg: E.EnvConfig, params, norm, env, states, key, tau,
+def _window_step(cfg: TrainConfig, ecfg: family_mdp.EnvConfig, params, norm, env, states, key, tau,
                  greedy: bool, values: bool):
     """One decision of every (problem, episode) of the window MDP: (obs, action, logp, value)."""
 
     def act(p, s):
-        obs = E.observe(ecfg, p, s)
+        obs = family_mdp.observe(ecfg, p, s)
         logits = policy_logits(cfg, params, norm, obs)
         v = value(cfg, params, norm, obs) if values else jnp.zeros((), jnp.float64)
         return obs, logits, v
@@ -167,28 +166,28 @@ def _window_step(cfg: TrainConfig, ecfg: E.EnvConfig, params, norm, env, states,
 
 
 class _WindowMDP:
-    """The window MDP's side of :func:`rollout` (jaxlns.rl.route.RouteMDP is the route's)."""
+    """The window MDP's side of :func:`rollout` (jaxlns.rl.route_mdp.RouteMDP is the route's)."""
 
     @staticmethod
-    def n_steps(ecfg: E.EnvConfig) -> int:
+    def n_steps(ecfg: family_mdp.EnvConfig) -> int:
         return ecfg.W
 
     @staticmethod
-    def reset(ecfg: E.EnvConfig, env: E.EnvParams, episodes: int):
+    def reset(ecfg: family_mdp.EnvConfig, env: family_mdp.EnvParams, episodes: int):
         P = env.feats.shape[0]
-        return _per_episode(env, lambda p, i: E.reset(ecfg, p),
+        return _per_episode(env, lambda p, i: family_mdp.reset(ecfg, p),
                             jnp.broadcast_to(jnp.arange(episodes), (P, episodes)))
 
     step_all = staticmethod(_window_step)
 
     @staticmethod
-    def advance(ecfg: E.EnvConfig, env: E.EnvParams, states, a):
-        return jax.vmap(jax.vmap(lambda s, ai: E.step(ecfg, s, ai)))(states, a)
+    def advance(ecfg: family_mdp.EnvConfig, env: family_mdp.EnvParams, states, a):
+        return jax.vmap(jax.vmap(lambda s, ai: family_mdp.step(ecfg, s, ai)))(states, a)
 
     @staticmethod
-    def finish(ecfg: E.EnvConfig, env: E.EnvParams, states, evaluate: bool):
+    def finish(ecfg: family_mdp.EnvConfig, env: family_mdp.EnvParams, states, evaluate: bool):
         """``(sequences (P, E, ...), outcome or None)``."""
-        out = jax.vmap(lambda p, w: E.evaluate(ecfg, p, w))(env, states.windows) \
+        out = jax.vmap(lambda p, w: family_mdp.evaluate(ecfg, p, w))(env, states.windows) \
             if evaluate else None
         return states.windows, out
 
@@ -206,14 +205,14 @@ def _route_policy(cfg: TrainConfig, params: dict, obs_n, region):
     return logits, sw
 
 
-def _route_step(cfg: TrainConfig, rcfg: R.RouteConfig, params, norm, env: R.RouteEnv, states,
-                key, tau, greedy: bool, values: bool):
+def _route_step(cfg: TrainConfig, rcfg: route_mdp.RouteConfig, params, norm,
+                env: route_mdp.RouteEnv, states, key, tau, greedy: bool, values: bool):
     """One decision of every (query, episode) of the route MDP: sample the region (or STOP),
     then its switch time given it."""
     sh = env.shared
 
     def one(q, s, k, t):
-        obs = R.observe(rcfg, sh, q, s)
+        obs = route_mdp.observe(rcfg, sh, q, s)
         nobs = normalize(norm, obs)
         logits, ctx, net = _route_policy(cfg, params, nobs, None)
         k1, k2 = jax.random.split(k)
@@ -239,39 +238,39 @@ class _RouteMDP:
     """The route MDP's side of :func:`rollout`."""
 
     @staticmethod
-    def n_steps(rcfg: R.RouteConfig) -> int:
+    def n_steps(rcfg: route_mdp.RouteConfig) -> int:
         return rcfg.L
 
     @staticmethod
-    def reset(rcfg: R.RouteConfig, env: R.RouteEnv, episodes: int):
-        return jax.vmap(lambda q: jax.vmap(lambda _: R.reset(rcfg, q))(jnp.arange(episodes)))(
-            env.query)
+    def reset(rcfg: route_mdp.RouteConfig, env: route_mdp.RouteEnv, episodes: int):
+        return jax.vmap(lambda q: jax.vmap(lambda _: route_mdp.reset(rcfg, q))(
+            jnp.arange(episodes)))(env.query)
 
     step_all = staticmethod(_route_step)
 
     @staticmethod
-    def advance(rcfg: R.RouteConfig, env: R.RouteEnv, states, a):
-        return jax.vmap(jax.vmap(lambda s, ai: R.step(rcfg, env.shared, s, ai)))(states, a)
+    def advance(rcfg: route_mdp.RouteConfig, env: route_mdp.RouteEnv, states, a):
+        return jax.vmap(jax.vmap(lambda s, ai: route_mdp.step(rcfg, env.shared, s, ai)))(states, a)
 
     @staticmethod
-    def finish(rcfg: R.RouteConfig, env: R.RouteEnv, states, evaluate: bool):
-        asg = jax.vmap(jax.vmap(lambda s: R.to_assignment(rcfg, s)))(states)
-        out = jax.vmap(lambda q, a: R.evaluate(rcfg, env.shared, q, a))(env.query, asg) \
+    def finish(rcfg: route_mdp.RouteConfig, env: route_mdp.RouteEnv, states, evaluate: bool):
+        asg = jax.vmap(jax.vmap(lambda s: route_mdp.to_assignment(rcfg, s)))(states)
+        out = jax.vmap(lambda q, a: route_mdp.evaluate(rcfg, env.shared, q, a))(env.query, asg) \
             if evaluate else None
         return asg, out
 
 
 def _mdp(ecfg):
     """The MDP side of :func:`rollout` for an environment config."""
-    return _RouteMDP if isinstance(ecfg, R.RouteConfig) else _WindowMDP
+    return _RouteMDP if isinstance(ecfg, route_mdp.RouteConfig) else _WindowMDP
 
 
 def rollout(cfg: TrainConfig, ecfg, params: dict, norm: Norm, env,
             key: jax.Array, episodes: int, greedy: bool = False,
             evaluate: bool = True, temperature=1.0, values: bool = True) -> Rollout:
     """Run the policy for ``episodes`` episodes on every problem of ``env`` (the window MDP's
-    :class:`~jaxlns.rl.env.EnvParams`, leading axis P, or a map's
-    :class:`~jaxlns.rl.route.RouteEnv`, P queries); ``evaluate=False`` leaves out the QPs
+    :class:`~jaxlns.rl.family_mdp.EnvParams`, leading axis P, or a map's
+    :class:`~jaxlns.rl.route_mdp.RouteEnv`, P queries); ``evaluate=False`` leaves out the QPs
     (``outcome`` and ``rewards`` are then None). ``temperature`` (a scalar or one per episode,
     shape ``(episodes,)``) > 1 samples from ``softmax(logits / temperature)`` (more diverse
     sequences; ``logp`` stays the policy's own), 0 takes the argmax; training rollouts use 1.
@@ -323,7 +322,7 @@ def returns_to_go(rewards: jnp.ndarray, gamma: float) -> jnp.ndarray:
     return out
 
 
-def _route_dist(cfg: TrainConfig, params: dict, norm: Norm, obs: R.RouteObs, action):
+def _route_dist(cfg: TrainConfig, params: dict, norm: Norm, obs: route_mdp.RouteObs, action):
     logits, sw = _route_policy(cfg, params, normalize(norm, obs), action[0])
     on = obs.switching & (action[0] < logits.shape[0] - 1)
     return Factored((logits, sw), (action[0], action[1]), (jnp.ones((), bool), on))
@@ -332,7 +331,7 @@ def _route_dist(cfg: TrainConfig, params: dict, norm: Norm, obs: R.RouteObs, act
 def dist(cfg: TrainConfig, params: dict, norm: Norm, obs, actions) -> Factored:
     """The policy's :class:`Factored` distribution at ``obs`` (flat leading axes (W, B)),
     evaluated at ``actions``."""
-    if isinstance(obs, R.RouteObs):
+    if isinstance(obs, route_mdp.RouteObs):
         return jax.vmap(jax.vmap(lambda o, a: _route_dist(cfg, params, norm, o, a)))(obs,
                                                                                     actions)
     logits = jax.vmap(jax.vmap(lambda o: policy_logits(cfg, params, norm, o)))(obs)

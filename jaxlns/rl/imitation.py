@@ -5,7 +5,7 @@ forcing).
 Window MDP: the expert's assignment is cut into the environment's windows
 (:func:`expert_windows`, the region held longest in each window, repaired to satisfy the
 action filter). Route MDP (a map's): the expert's actions are its assignment's own regions and
-switch times (:func:`jaxlns.rl.route.expert_actions`: the action space expresses every label
+switch times (:func:`jaxlns.rl.route_mdp.expert_actions`: the action space expresses every label
 exactly); the switch time's target is the range of switch times the label's trajectory allows
 (each as cheap as the label's own), so its likelihood is the policy's mass on that range."""
 
@@ -18,14 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxlns.rl import common as C
-from jaxlns.rl import env as E
-from jaxlns.rl import route as R
+from jaxlns.rl import common, family_mdp, route_mdp
 
-optimizer = C.clipped_adam  # one optimizer for policy and value
+optimizer = common.clipped_adam  # one optimizer for policy and value
 
 
-def expert_windows(ecfg: E.EnvConfig, params: E.EnvParams, assignment) -> np.ndarray:
+def expert_windows(ecfg: family_mdp.EnvConfig, params: family_mdp.EnvParams,
+                   assignment) -> np.ndarray:
     """(W,) window regions of one expert assignment (n_assign,) for one problem's (unstacked)
     params: in each window the region held longest; where that breaks the action filter, the
     allowed region that comes soonest along the expert's route (else the allowed region nearest
@@ -34,13 +33,13 @@ def expert_windows(ecfg: E.EnvConfig, params: E.EnvParams, assignment) -> np.nda
     b = ecfg.bounds
     cut = np.flatnonzero(np.diff(a)) + 1
     route = list(np.r_[a[0], a[cut]])
-    state = E.reset(ecfg, params)
+    state = family_mdp.reset(ecfg, params)
     out = []
     for t in range(ecfg.W):
         seg = a[b[t] : b[t + 1]]
         vals, counts = np.unique(seg, return_counts=True)
         want = int(vals[np.argmax(counts)])
-        mask = np.asarray(E.action_mask(ecfg, params, state))
+        mask = np.asarray(family_mdp.action_mask(ecfg, params, state))
         if not mask[want]:
             pos = route.index(want) if want in route else 0
             later = [r for r in route[pos:] + route[:pos][::-1] if mask[r]]
@@ -50,37 +49,38 @@ def expert_windows(ecfg: E.EnvConfig, params: E.EnvParams, assignment) -> np.nda
                 d = np.where(mask, np.asarray(params.dist_goal), np.iinfo(np.int32).max)
                 want = int(np.argmin(d))
         out.append(want)
-        state = E.step(ecfg, state, want)
+        state = family_mdp.step(ecfg, state, want)
     return np.array(out, np.int32)
 
 
 def teacher_obs(ecfg, env, expert):
     """The observations along the experts' own sequences, time-major (W, P, ...)."""
-    if isinstance(ecfg, R.RouteConfig):
+    if isinstance(ecfg, route_mdp.RouteConfig):
         def states_of(q, acts):
             def body(s, a):
-                return R.step(ecfg, env.shared, s, a), R.observe(ecfg, env.shared, q, s)
+                return (route_mdp.step(ecfg, env.shared, s, a),
+                        route_mdp.observe(ecfg, env.shared, q, s))
 
-            return jax.lax.scan(body, R.reset(ecfg, q), acts)[1]
+            return jax.lax.scan(body, route_mdp.reset(ecfg, q), acts)[1]
 
         obs = jax.vmap(states_of)(env.query, expert.actions)
     else:
         def states_of(p, w):
             def body(s, a):
-                return E.step(ecfg, s, a), E.observe(ecfg, p, s)
+                return family_mdp.step(ecfg, s, a), family_mdp.observe(ecfg, p, s)
 
-            return jax.lax.scan(body, E.reset(ecfg, p), w)[1]
+            return jax.lax.scan(body, family_mdp.reset(ecfg, p), w)[1]
 
         obs = jax.vmap(states_of)(env, expert)  # (P, W, ...)
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), obs)
 
 
-def log_likelihood(cfg: C.TrainConfig, params, norm, obs, expert):
+def log_likelihood(cfg: common.TrainConfig, params, norm, obs, expert):
     """``(log-likelihood (W, P), counted (W, P) bool, entropy (W, P))`` of the experts'
     actions at the teacher-forced observations ``obs`` (:func:`teacher_obs`)."""
-    if isinstance(obs, R.RouteObs):
+    if isinstance(obs, route_mdp.RouteObs):
         acts = jnp.swapaxes(expert.actions, 0, 1)  # (W, P, 2)
-        d = C.dist(cfg, params, norm, obs, acts)
+        d = common.dist(cfg, params, norm, obs, acts)
         lsm_r = jax.nn.log_softmax(d.logits[0])
         lp_r = jnp.take_along_axis(lsm_r, acts[..., :1], -1)[..., 0]
         lo, hi = expert.lo.T[..., None], expert.hi.T[..., None]
@@ -92,23 +92,23 @@ def log_likelihood(cfg: C.TrainConfig, params, norm, obs, expert):
         # the steps up to the expert's STOP (later ones are no-ops)
         counted = jnp.take_along_axis(obs.mask, acts[..., :1], -1)[..., 0] & \
             (obs.switching | (obs.cur < 0))
-        return lp, counted & jnp.isfinite(lp), C.factored_entropy(d)
+        return lp, counted & jnp.isfinite(lp), common.factored_entropy(d)
     acts = expert.T
     allowed = jnp.take_along_axis(obs.mask, acts[..., None], -1)[..., 0]
-    lp, ent, _ = C.log_probs(cfg, params, norm, obs, acts)
+    lp, ent, _ = common.log_probs(cfg, params, norm, obs, acts)
     return lp, allowed, ent
 
 
 class RouteExpert(NamedTuple):
     """The route MDP's experts: actions (P, L, 2) and the switch-time target ranges
-    ``[lo, hi]`` (P, L) (:func:`jaxlns.rl.route.expert_actions`)."""
+    ``[lo, hi]`` (P, L) (:func:`jaxlns.rl.route_mdp.expert_actions`)."""
 
     actions: jnp.ndarray
     lo: jnp.ndarray
     hi: jnp.ndarray
 
 
-def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards,
+def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards,
            env, ecfg, expert):
     """``expert``: (P, W) window regions (window MDP) or a :class:`RouteExpert` (route MDP).
     ``ro`` is only used for its metrics."""

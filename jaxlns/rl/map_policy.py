@@ -47,8 +47,7 @@ from jaxlns.assignment import (
 )
 from jaxlns.plan import Plan
 from jaxlns.problem import FORMAT, Problem, problem_from_dict
-from jaxlns.rl import common as C
-from jaxlns.rl import route as R
+from jaxlns.rl import common, route_mdp
 from jaxlns.rl.map import MapGeometry, MapSolver, map_fingerprint, map_mismatch
 from jaxlns.rl.networks import NetConfig, Norm, RoutePolicyNet, init_params, normalize
 from jaxlns.rl.train import PolicyError, fit_params, read_checkpoint
@@ -94,21 +93,21 @@ def _gather(tree, idx):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 6))
-def beam(cfg: C.TrainConfig, rcfg: R.RouteConfig, params, norm, sh: R.RouteShared,
-         q: R.RouteParams, width: int):
+def beam(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig, params, norm,
+         sh: route_mdp.RouteShared, q: route_mdp.RouteParams, width: int):
     """Beam search over the route MDP for query ``q``: at each step every beam's regions
     (and STOP) extend it, scored by the sum of the regions' log-probabilities, the best
     ``width`` kept, each new region with its likeliest switch time. Returns the fields of
     :class:`Beam` (device arrays)."""
     net = RoutePolicyNet(cfg.net, rcfg.K)
-    s0 = R.reset(rcfg, q)
+    s0 = route_mdp.reset(rcfg, q)
     states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (width,) + a.shape), s0)
     score = jnp.full((width,), -jnp.inf).at[0].set(0.0)
     alt = jnp.full((width, rcfg.L, 2), -1, jnp.int32)
     n1 = rcfg.N + 1
 
     def one(s):
-        obs = R.observe(rcfg, sh, q, s)
+        obs = route_mdp.observe(rcfg, sh, q, s)
         nobs = normalize(norm, obs)
         logits, ctx = net.apply(params["policy"], nobs, method=RoutePolicyNet.encode)
         return nobs, jax.nn.log_softmax(logits), ctx
@@ -126,13 +125,13 @@ def beam(cfg: C.TrainConfig, rcfg: R.RouteConfig, params, norm, sh: R.RouteShare
         _, best3 = jax.lax.top_k(swl, 3)
         sw = best3[:, 0]
         ps = _gather(states, parent)
-        new = jax.vmap(lambda s, a: R.step(rcfg, sh, s, a))(ps, jnp.stack([r, sw], 1))
+        new = jax.vmap(lambda s, a: route_mdp.step(rcfg, sh, s, a))(ps, jnp.stack([r, sw], 1))
         alt = alt[parent].at[:, t].set(jnp.where((r < rcfg.N)[:, None] & (t > 0),
                                                  best3[:, 1:], -1))
         return (new, top, alt), None
 
     (states, score, alt), _ = jax.lax.scan(body, (states, score, alt), jnp.arange(rcfg.L))
-    asg = jax.vmap(lambda s: R.to_assignment(rcfg, s))(states)
+    asg = jax.vmap(lambda s: route_mdp.to_assignment(rcfg, s))(states)
     return states.route, states.sw, alt, score, asg
 
 
@@ -425,7 +424,7 @@ class MapPolicy:
     search compile on first use or ahead, by :meth:`compile` (``jaxlns.compile(problem,
     policy=pol)``)."""
 
-    def __init__(self, params: dict, norm: Norm, cfg: C.TrainConfig, meta: dict,
+    def __init__(self, params: dict, norm: Norm, cfg: common.TrainConfig, meta: dict,
                  source: str = "<policy>", library: Library | None = None):
         self.params, self.norm, self.cfg, self.meta, self.source = params, norm, cfg, meta, \
             source
@@ -436,8 +435,9 @@ class MapPolicy:
                                                   source=source)
         self.geo = MapGeometry.of(self.problem)
         self._solver: MapSolver | None = None
-        self.rcfg = R.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]), d=self.geo.d)
-        self.shared = R.shared_of(self.geo, None)
+        self.rcfg = route_mdp.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]),
+                                          d=self.geo.d)
+        self.shared = route_mdp.shared_of(self.geo, None)
         self.seconds = {"beam": None, "finish": FINISH_S, "host": HOST_S,
                         "host_library": HOST_S, "moves": MOVES_S}
         self.library = library if library is not None else Library.empty(self.geo.d,
@@ -524,7 +524,7 @@ class MapPolicy:
     # -- proposals ---------------------------------------------------------------------------
     def propose(self, problem: Problem, width: int = WIDTH) -> Beam:
         """The beam search's routes for ``problem`` (a query of the map)."""
-        p = R.params_of(self.geo, problem.x0, problem.xf)
+        p = route_mdp.params_of(self.geo, problem.x0, problem.xf)
         # numpy leaves straight into the jitted search: one transfer in its dispatch, not an
         # eager device_put per leaf (1.2 ms of 2.8 on 2 CPU cores)
         out = beam(self.cfg, self.rcfg, self.params, self.norm, self.shared, p, int(width))
@@ -781,16 +781,16 @@ def load_map_checkpoint(path) -> MapPolicy:
         net = NetConfig(**meta["net"])
     except Exception:
         raise PolicyError(src, "net", "network shape missing or malformed") from None
-    cfg = C.TrainConfig(algo=meta.get("algo", "imitation"), net=net)
+    cfg = common.TrainConfig(algo=meta.get("algo", "imitation"), net=net)
     try:
         pol = MapPolicy({}, None, cfg, meta, source=src)
     except Exception as e:
         raise PolicyError(src, "map", f"the recorded map does not load ({e})") from None
     if map_fingerprint(pol.problem) != meta["fingerprint"]:
         raise PolicyError(src, "fingerprint", "does not match the recorded map")
-    q = jax.tree_util.tree_map(jnp.asarray, R.params_of(pol.geo, pol.problem.x0,
+    q = jax.tree_util.tree_map(jnp.asarray, route_mdp.params_of(pol.geo, pol.problem.x0,
                                                         pol.problem.xf))
-    obs = R.observe(pol.rcfg, pol.shared, q, R.reset(pol.rcfg, q))
+    obs = route_mdp.observe(pol.rcfg, pol.shared, q, route_mdp.reset(pol.rcfg, q))
     if list(meta.get("features", [])) != [obs.regions.shape[-1], obs.glob.shape[-1]]:
         raise PolicyError(src, "features", "feature layout of another jaxlns version")
     want = jax.eval_shape(functools.partial(init_params, net, K=pol.rcfg.K),

@@ -1,5 +1,5 @@
 """Training a policy on one map (``jaxlns train --map P.json``): labels, imitation, then
-REINFORCE, PPO or TRPO on the route MDP (:mod:`jaxlns.rl.route`).
+REINFORCE, PPO or TRPO on the route MDP (:mod:`jaxlns.rl.route_mdp`).
 
 1. **Queries and labels.** Rest-to-rest queries of the map (:func:`jaxlns.rl.map.
    sample_queries`, seeded), each labelled by batched-lns (certification off, its shape
@@ -35,9 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.problem import Problem
-from jaxlns.rl import common as C
-from jaxlns.rl import imitation, ppo, reinforce, trpo
-from jaxlns.rl import route as R
+from jaxlns.rl import common, imitation, ppo, reinforce, route_mdp, trpo
 from jaxlns.rl.map import MapGeometry, MapSolver, map_dict, map_fingerprint, sample_queries
 from jaxlns.rl.networks import init_params, norm_init, norm_update
 from jaxlns.rl.train import learning_rewards
@@ -134,20 +132,20 @@ def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
 class Data(NamedTuple):
     """The labelled queries on the device: params (Q, ...) and experts (Q, L, ...)."""
 
-    query: R.RouteParams
+    query: route_mdp.RouteParams
     expert: imitation.RouteExpert
 
 
-def route_data(geo: MapGeometry, rcfg: R.RouteConfig, labels: list[Label],
+def route_data(geo: MapGeometry, rcfg: route_mdp.RouteConfig, labels: list[Label],
                window: bool = True) -> tuple[Data, list[Label]]:
     """The labels the route MDP expresses (all but a waypoint-mode jump between regions that
     do not overlap, or a route longer than ``L - 1``) as device arrays, and those labels."""
     rows, acts, los, his, kept = [], [], [], [], []
     for lab in labels:
-        e = R.expert_actions(rcfg, geo, lab.regions, lab.x, window=window)
+        e = route_mdp.expert_actions(rcfg, geo, lab.regions, lab.x, window=window)
         if e is None:
             continue
-        rows.append(R.params_of(geo, lab.query.x0, lab.query.xf, lab.objective))
+        rows.append(route_mdp.params_of(geo, lab.query.x0, lab.query.xf, lab.objective))
         acts.append(e[0])
         los.append(e[1])
         his.append(e[2])
@@ -156,13 +154,13 @@ def route_data(geo: MapGeometry, rcfg: R.RouteConfig, labels: list[Label],
         raise RuntimeError("no label fits the route MDP")
     ex = imitation.RouteExpert(jnp.asarray(np.stack(acts)), jnp.asarray(np.stack(los)),
                                jnp.asarray(np.stack(his)))
-    return Data(R.stack(rows), ex), kept
+    return Data(route_mdp.stack(rows), ex), kept
 
 
 def decisions(geo: MapGeometry, labels: list[Label]) -> int:
     """L: the labels' longest route and the graph's longest shortest route, each with a spare
     region, then STOP."""
-    longest = R.route_length(np.stack([lab.regions for lab in labels])) if labels else 1
+    longest = route_mdp.route_length(np.stack([lab.regions for lab in labels])) if labels else 1
     finite = geo.hops[geo.hops < 10_000]
     diameter = int(finite.max()) + 1 if finite.size else 1
     return max(longest, diameter) + 2
@@ -173,13 +171,13 @@ def _take(tree, idx):
 
 
 @functools.lru_cache(maxsize=8)
-def _imitation_chunk(cfg: C.TrainConfig, rcfg: R.RouteConfig):
+def _imitation_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
     """``chunk(params, opt, norm, shared, data, idx (S, P))``: S imitation steps."""
 
     def chunk(params, opt_state, norm, sh, data: Data, idx):
         def one(carry, ix):
             p, o = carry
-            env = R.RouteEnv(sh, _take(data.query, ix))
+            env = route_mdp.RouteEnv(sh, _take(data.query, ix))
             p, o, info = imitation.update(cfg, p, o, norm, None, None, None, env, rcfg,
                                           _take(data.expert, ix))
             return (p, o), info["loss"]
@@ -191,18 +189,18 @@ def _imitation_chunk(cfg: C.TrainConfig, rcfg: R.RouteConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _teacher_norm(cfg: C.TrainConfig, rcfg: R.RouteConfig):
+def _teacher_norm(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
     """The observation statistics of the labels' own sequences."""
 
     def f(norm, sh, data: Data):
-        env = R.RouteEnv(sh, data.query)
+        env = route_mdp.RouteEnv(sh, data.query)
         return norm_update(norm, imitation.teacher_obs(rcfg, env, data.expert))
 
     return jax.jit(f)
 
 
 @functools.lru_cache(maxsize=8)
-def _rl_chunk(cfg: C.TrainConfig, rcfg: R.RouteConfig):
+def _rl_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
     """``chunk(params, opt, norm, key, shared, data, idx (S, P))``: S iterations of rollout
     (``cfg.episodes`` per query), QPs and the learner's update; metrics per iteration."""
     learner = _LEARNERS[cfg.algo]
@@ -211,8 +209,8 @@ def _rl_chunk(cfg: C.TrainConfig, rcfg: R.RouteConfig):
         def one(carry, ix):
             p, o, nm, k = carry
             k, k1, k2 = jax.random.split(k, 3)
-            env = R.RouteEnv(sh, _take(data.query, ix))
-            ro = C.rollout(cfg, rcfg, p, nm, env, k1, cfg.episodes)
+            env = route_mdp.RouteEnv(sh, _take(data.query, ix))
+            ro = common.rollout(cfg, rcfg, p, nm, env, k1, cfg.episodes)
             rw = learning_rewards(cfg, ro.rewards)
             p, o, info = learner.update(cfg, p, o, nm, ro, k2, rw)
             nm = norm_update(nm, ro.obs)
@@ -231,13 +229,13 @@ def _rl_chunk(cfg: C.TrainConfig, rcfg: R.RouteConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _sample_metrics(cfg: C.TrainConfig, rcfg: R.RouteConfig):
+def _sample_metrics(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
     """Reward, valid rate and median ratio to the labels of the policy's samples (for the
     learning curve of imitation)."""
 
-    def f(params, norm, key, sh, query: R.RouteParams):
-        ro = C.rollout(cfg, rcfg, params, norm, R.RouteEnv(sh, query), key, cfg.episodes,
-                       values=False)
+    def f(params, norm, key, sh, query: route_mdp.RouteParams):
+        ro = common.rollout(cfg, rcfg, params, norm, route_mdp.RouteEnv(sh, query), key,
+                            cfg.episodes, values=False)
         ratio = ro.outcome.objective / query.c_star[:, None]
         return dict(reward=ro.outcome.reward.mean(), valid=ro.outcome.feasible.mean(),
                     ratio_median=jnp.nanmedian(jnp.where(jnp.isfinite(ratio), ratio, jnp.nan)),
@@ -259,7 +257,7 @@ class MapTrainResult:
 
 def train_map(
     problem: Problem,
-    cfg: C.TrainConfig,
+    cfg: common.TrainConfig,
     *,
     time_limit: float = 600.0,
     queries: int = 4000,
@@ -299,8 +297,8 @@ def train_map(
                                     label_time=label_time, seed=seed, workers=workers, ray=ray,
                                     say=say)
     L = decisions(geo, labels)
-    rcfg = R.make_config(geo, L, solver.st)
-    sh = R.shared_of(geo, solver)
+    rcfg = route_mdp.make_config(geo, L, solver.st)
+    sh = route_mdp.shared_of(geo, solver)
     data, kept = route_data(geo, rcfg, labels)
     Q = len(kept)
     from jaxlns.rl.map_policy import Library
@@ -310,7 +308,7 @@ def train_map(
     val = rng.permutation(Q)[: max(1, min(Q // 10, batch))]
     train_ix = np.setdiff1d(np.arange(Q), val) if Q > len(val) else np.arange(Q)
     q0 = _take(data.query, 0)
-    obs0 = R.observe(rcfg, sh, q0, R.reset(rcfg, q0))
+    obs0 = route_mdp.observe(rcfg, sh, q0, route_mdp.reset(rcfg, q0))
     key = jax.random.PRNGKey(seed)
     key, k0 = jax.random.split(key)
     params = init_params(cfg.net, k0, obs0, K=rcfg.K)

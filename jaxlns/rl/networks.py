@@ -8,7 +8,7 @@ linear read-out of its code, so one network serves problems with any number of r
 ``mlp``: the flattened padded observation through an MLP (fixed region count).
 The value network has the same body and reads out from the pooled region codes.
 
-A map's route MDP (:mod:`jaxlns.rl.route`) has a factored action: :class:`RoutePolicyNet`
+A map's route MDP (:mod:`jaxlns.rl.route_mdp`) has a factored action: :class:`RoutePolicyNet`
 gives the logits of the next region and of STOP (the body's read-out, as above) and, for a
 chosen region, those of its switch time: every entry is scored by a small MLP of its offset
 from the geometric estimate (``obs.heur``) and of the allowed range, added to a context code of
@@ -24,7 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxlns.rl.env import Obs
+from jaxlns.rl.family_mdp import Obs
 
 NEG = -1e9  # logit of a masked action
 

@@ -24,8 +24,7 @@ from jaxlns.lns.batched import solve as batched_lns
 from jaxlns.options import BadValue, MethodOptions, SolveRequest, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
-from jaxlns.rl import common as C
-from jaxlns.rl import env as E
+from jaxlns.rl import common, family_mdp
 from jaxlns.rl.train import PolicyError, load_checkpoint
 
 
@@ -33,7 +32,7 @@ class Loaded(NamedTuple):
     params: dict
     norm: object
     meta: dict
-    cfg: C.TrainConfig
+    cfg: common.TrainConfig
 
 
 @functools.lru_cache(maxsize=4)
@@ -42,7 +41,7 @@ def _load(path: str, mtime: float) -> Loaded:
     from jaxlns.rl.networks import Norm
 
     ck, meta = load_checkpoint(path)
-    cfg = C.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
+    cfg = common.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
     return Loaded(ck["params"], Norm(**ck["norm"]), meta, cfg)
 
 
@@ -106,9 +105,9 @@ def _sample(cfg, ecfg, params, norm, env, samples, key, temperatures):
     batched solver runs outside, at the shape batched-lns compiles anyway)."""
     per = -(-samples // len(temperatures))
     tau = [0.0] + [temperatures[i // per] for i in range(samples)]  # 0: greedy
-    ro = C.rollout(cfg, ecfg, params, norm, env, key, 1 + samples, evaluate=False,
+    ro = common.rollout(cfg, ecfg, params, norm, env, key, 1 + samples, evaluate=False,
                    temperature=jnp.asarray(tau), values=False)
-    return E.to_assignment(ecfg, ro.windows[0])
+    return family_mdp.to_assignment(ecfg, ro.windows[0])
 
 
 class Samples(NamedTuple):
@@ -134,7 +133,7 @@ def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: in
     pol = load_policy(policy)
     _compatible(pol, problem, str(policy))
     n_pad = pol.meta["n_regions"]  # load_checkpoint has checked it
-    ecfg, env = E.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
+    ecfg, env = family_mdp.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
     return np.asarray(_sample(pol.cfg, ecfg, pol.params, pol.norm, env, int(samples),
                               jax.random.PRNGKey(seed), temps))

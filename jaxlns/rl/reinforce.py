@@ -7,19 +7,19 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxlns.rl import common as C
+from jaxlns.rl import common
 
-optimizer = C.clipped_adam  # one optimizer for policy and value
+optimizer = common.clipped_adam  # one optimizer for policy and value
 
 
-def update(cfg: C.TrainConfig, params, opt_state, norm, ro: C.Rollout, key, rewards):
+def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards):
     del key
-    G = C.returns_to_go(rewards, cfg.gamma)
+    G = common.returns_to_go(rewards, cfg.gamma)
 
     def loss_fn(p):
-        lp, ent, _ = C.log_probs(cfg, p, norm, ro.obs, ro.actions)
-        v = C.values_of(cfg, p, norm, ro.obs)
-        adv = C.normalise_adv(jax.lax.stop_gradient(G - v))
+        lp, ent, _ = common.log_probs(cfg, p, norm, ro.obs, ro.actions)
+        v = common.values_of(cfg, p, norm, ro.obs)
+        adv = common.normalise_adv(jax.lax.stop_gradient(G - v))
         pg = -jnp.mean(lp * adv)
         vl = jnp.mean((v - G) ** 2)
         return pg + cfg.vf_coef * vl - cfg.ent_coef * ent.mean(), (pg, vl, ent.mean())

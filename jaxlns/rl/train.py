@@ -25,9 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.problem import ProblemError
-from jaxlns.rl import common as C
-from jaxlns.rl import env as E
-from jaxlns.rl import imitation, ppo, reinforce, trpo
+from jaxlns.rl import common, family_mdp, imitation, ppo, reinforce, trpo
 from jaxlns.rl.networks import NetConfig, Norm, init_params, norm_init, norm_update
 
 TRAIN_SEED0 = 100_000
@@ -48,15 +46,19 @@ class TrainState(NamedTuple):
     key: jax.Array
     it: jnp.ndarray
 
+#: the observation's feature counts a checkpoint records: per region, global
+_FEATURES = [family_mdp.N_REGION_FEATURES + family_mdp.N_DYNAMIC_FEATURES,
+             family_mdp.N_GLOBAL_FEATURES]
 
-def learning_rewards(cfg: C.TrainConfig, rewards: jnp.ndarray) -> jnp.ndarray:
+
+def learning_rewards(cfg: common.TrainConfig, rewards: jnp.ndarray) -> jnp.ndarray:
     """What the learner sees. The environment's reward is the report's, in [-1000, 0]; the
     learner gets its symmetric log, ``-log(1 - R)``: the same order, but an infeasible
     sequence (-6.9) does not drown the 1e-2-sized differences between feasible ones."""
     return -jnp.log1p(-rewards)
 
 
-def make_train(cfg: C.TrainConfig, ecfg: E.EnvConfig):
+def make_train(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
     """``init(key, env) -> TrainState`` and ``chunk(state, env, expert) -> (state, metrics)``
     (pure; jit and vmap over seeds at the call site). ``expert``: (P, W) window regions (used
     by imitation only)."""
@@ -65,7 +67,7 @@ def make_train(cfg: C.TrainConfig, ecfg: E.EnvConfig):
 
     def first_obs(env):
         p0 = jax.tree_util.tree_map(lambda x: x[0], env)
-        return E.observe(ecfg, p0, E.reset(ecfg, p0))
+        return family_mdp.observe(ecfg, p0, family_mdp.reset(ecfg, p0))
 
     def init(key, env):
         k0, k1 = jax.random.split(key)
@@ -76,10 +78,10 @@ def make_train(cfg: C.TrainConfig, ecfg: E.EnvConfig):
         return TrainState(params, opt.init(opt_params), norm, env.c_star, k1,
                           jnp.array(0, jnp.int32))
 
-    def iteration(ts: TrainState, env: E.EnvParams, expert):
+    def iteration(ts: TrainState, env: family_mdp.EnvParams, expert):
         key, k1, k2 = jax.random.split(ts.key, 3)
         env_c = env._replace(c_star=ts.c_star)
-        ro = C.rollout(cfg, ecfg, ts.params, ts.norm, env_c, k1, cfg.episodes)
+        ro = common.rollout(cfg, ecfg, ts.params, ts.norm, env_c, k1, cfg.episodes)
         rw = learning_rewards(cfg, ro.rewards)
         if cfg.algo == "imitation":
             params, o, info = imitation.update(cfg, ts.params, ts.opt, ts.norm, ro, k2, rw,
@@ -108,18 +110,18 @@ def make_train(cfg: C.TrainConfig, ecfg: E.EnvConfig):
 # host side
 # ---------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=8)
-def _compiled_chunk(cfg: C.TrainConfig, ecfg: E.EnvConfig):
+def _compiled_chunk(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
     """The jitted chunk, vmapped over seeds; one per (config, environment shape) and process,
     so a second ``train`` of the same shape does not compile again."""
     return jax.jit(jax.vmap(make_train(cfg, ecfg)[1], in_axes=(0, None, None)))
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_eval(ecfg: E.EnvConfig):
-    return jax.jit(jax.vmap(lambda d, a: E.evaluate_assignments(ecfg, d, a)))
+def _compiled_eval(ecfg: family_mdp.EnvConfig):
+    return jax.jit(jax.vmap(lambda d, a: family_mdp.evaluate_assignments(ecfg, d, a)))
 
 
-def quick_best(ecfg: E.EnvConfig, env: E.EnvParams, problems, n_paths: int = 8,
+def quick_best(ecfg: family_mdp.EnvConfig, env: family_mdp.EnvParams, problems, n_paths: int = 8,
                per_path: int = 8, seed: int = 0):
     """(P,) best cost and (P, n_assign) assignment of a sample of graph paths × jittered
     switch times per problem, solved in one batched call (one compilation for all problems)."""
@@ -164,7 +166,7 @@ def training_problems(family: str, n: int, T: int, safety: str = "segment"):
 
 def train(
     family: str,
-    cfg: C.TrainConfig,
+    cfg: common.TrainConfig,
     *,
     T: int = 50,
     safety: str = "segment",
@@ -206,7 +208,7 @@ def train(
     if steps is not None and steps % cfg.iters_per_chunk:
         cfg = dataclasses.replace(cfg, iters_per_chunk=1)
     probs = training_problems(family, problems, T, safety)
-    ecfg, env = E.make_env(probs, windows)
+    ecfg, env = family_mdp.make_env(probs, windows)
     c_star, best_a = quick_best(ecfg, env, probs, seed=seed)
     expert = np.zeros((len(probs), windows), np.int32)
     if cfg.algo == "imitation":
@@ -224,7 +226,7 @@ def train(
     if not np.all(np.isfinite(c_star)):
         bad = [TRAIN_SEED0 + i for i in np.flatnonzero(~np.isfinite(c_star))]
         raise RuntimeError(f"no feasible sample found for training seeds {bad}")
-    env = E.with_c_star(env, c_star)
+    env = family_mdp.with_c_star(env, c_star)
     init, _ = make_train(cfg, ecfg)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
     state = jax.vmap(init, in_axes=(0, None))(keys, env)
@@ -243,8 +245,7 @@ def train(
             "net": dataclasses.asdict(cfg.net), "algo": cfg.algo,
             "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "net"},
             "train_seeds": [TRAIN_SEED0, TRAIN_SEED0 + problems - 1], "seed": seed,
-            "seeds": seeds, "features": [E.N_REGION_FEATURES + E.N_DYNAMIC_FEATURES,
-                                         E.N_GLOBAL_FEATURES]}
+            "seeds": seeds, "features": _FEATURES}
     curves: list[list[dict]] = [[] for _ in range(seeds)]
     bar = None
     if progress:
@@ -383,8 +384,7 @@ def load_checkpoint(path: str | Path, family: str | None = None,
         raise PolicyError(src, "net", "network shape missing or malformed") from None
     if net is not None and rec != net:
         raise PolicyError(src, "net", f"network {rec} does not match the requested {net}")
-    if list(meta.get("features", [])) != [E.N_REGION_FEATURES + E.N_DYNAMIC_FEATURES,
-                                          E.N_GLOBAL_FEATURES]:
+    if list(meta.get("features", [])) != _FEATURES:
         raise PolicyError(src, "features", "feature layout of another jaxlns version")
     for field in ("windows", "n_regions"):
         v = meta.get(field)
@@ -395,7 +395,7 @@ def load_checkpoint(path: str | Path, family: str | None = None,
     N = meta["n_regions"]
     # shapes only, no computation (an eager init took ~3.5 s in a fresh process)
     sds = jax.ShapeDtypeStruct
-    obs = E.Obs(regions=sds((N, n_feat), jnp.float32), glob=sds((n_glob,), jnp.float32),
+    obs = family_mdp.Obs(regions=sds((N, n_feat), jnp.float32), glob=sds((n_glob,), jnp.float32),
                 adj=sds((N, N), bool), valid=sds((N,), bool), mask=sds((N,), bool))
     want = jax.eval_shape(functools.partial(init_params, rec), sds((2,), jnp.uint32), obs)
     params = fit_params(src, want, blob.get("params"), rec)

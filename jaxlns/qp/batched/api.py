@@ -94,8 +94,9 @@ class BatchSolver:
 
     ``options``: fields of :class:`BatchOptions`. :meth:`solve` returns a
     :class:`BatchResult` (numpy, batch first); :meth:`for_query` gives the solver of the same
-    map with other boundary states (1 ms: nothing prepared again); :attr:`ready` says whether
-    this process has compiled the shape (:mod:`jaxlns.qp.compiled`). :attr:`data` and
+    map with other boundary states (1 ms: nothing prepared again). Whether this process has
+    compiled the shape, and compiling it in the background, is host-side work that needs no
+    JAX: :mod:`jaxlns.qp.compiled` (``is_compiled``, ``ready``). :attr:`data` and
     :attr:`static` are the arguments of the device function (this module's docstring);
     :attr:`problem` is the map's, the same for every query."""
 
@@ -109,12 +110,6 @@ class BatchSolver:
         self.data, self.static = prepared(problem, opts)
         self._sharding = _batch_sharding(self.batch, opts.shard)
         self._basis = None
-
-    @property
-    def ready(self) -> bool:
-        from jaxlns.qp.compiled import is_compiled
-
-        return is_compiled(self.problem, self.batch, self.options)
 
     def solve(self, regions, data=None) -> BatchResult:
         """The QPs of ``regions`` (n, n_assign) int; ``data``: other solver data of this

@@ -305,7 +305,7 @@ def evaluate(cfg: RouteConfig, sh: RouteShared, p: RouteParams, assignments) -> 
     """Solve the QPs of ``assignments`` (E, K) for one query and score them (the window
     MDP's reward: ``clip((C* - Ĉ)/C*, -1000, 0)``, -1000 when infeasible)."""
     from jaxlns.qp.batched.solver import solve_jit  # inlined under jit; alone, the
-    from jaxlns.rl.env import reward  # map solver's compilation of its shape
+    from jaxlns.rl.family_mdp import reward  # map solver's compilation of its shape
 
     best = solve_jit(query_data(sh, p), cfg.solver, jnp.asarray(assignments, jnp.int32).T)
     return Outcome(objective=best.objective, feasible=best.valid,
