@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
-from jaxlns.cli import _compilation_cache
+from jaxlns.cli import compilation_cache
 from jaxlns.qp import compile_cache
 
 OUT = Path(__file__).parent / "results"
@@ -60,7 +60,7 @@ def main():
     ap.add_argument("--time-limit", type=float, default=10.0)
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
-    _compilation_cache()  # the CLI's cache location, where the children's lock lives
+    compilation_cache()  # the CLI's cache location, where the children's lock lives
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -1,0 +1,3 @@
+from jaxlns.cli import entry
+
+entry()
