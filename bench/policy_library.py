@@ -2,14 +2,14 @@
 
 For each map: training queries labelled by warm batched-lns (certification off, at most
 ``--label-time`` s each) for ``--label-s`` seconds, as ``bench/policy_map.py`` labels them,
-each label also as its reverse (``jaxlns.rl.map_policy.both_ways``, as the policies' library);
+each label also as its reverse (``jaxlns.rl.strategies.both_ways``, as the policies' library);
 then unseen queries (seed 0), each answered by one batched QP call on candidates built from the
 labels (the best valid kept), at batch sizes 8, 16, 32 and 64, against warm batched-lns's
 converged objective (``--ref-limit`` s, certification off). The candidate rules:
 
 * ``as-is``: the distinct assignments of the training queries nearest by start/goal distance
   (the k-nearest-neighbour baseline of ``bench/policy_map.py``);
-* ``retimed``: the same strategies retimed to the query (``jaxlns.rl.map_policy.
+* ``retimed``: the same strategies retimed to the query (``jaxlns.rl.strategies.
   retime_rows``: the label's own progress profile), the nearest also as it is (what
   ``MapPolicy.nearest`` gives the fast path);
 * ``smoothstep``: retimed with the straight-line minimum-energy profile ``3s^2 - 2s^3`` in place
@@ -39,15 +39,15 @@ from policy_map import map_of, record  # bench/ is on sys.path when run as a scr
 import jaxlns
 from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.map import MapSolver, dim, sample_queries
-from jaxlns.rl.map_policy import (
-    _HASH,
+from jaxlns.rl.map_train import label_map
+from jaxlns.rl.strategies import (
+    ROW_HASH,
     Library,
-    _first_of_each,
     both_ways,
+    first_of_each,
     retime_rows,
     switch_table,
 )
-from jaxlns.rl.map_train import label_map
 
 OUT = Path(__file__).parent / "results"
 BATCHES = (8, 16, 32, 64)
@@ -109,7 +109,7 @@ def candidates(rule: str, lib: dict, rows64, x0, xf, K: int) -> np.ndarray:
         length = (np.linalg.norm(o[:, 0] - x0[:d], axis=1) + tab.mid[rows64, last]
                   + np.linalg.norm(o[ar, last] - xf[:d], axis=1))
         c = retime_rows(tab, rows64[np.argsort(length, kind="stable")], x0, xf, K)
-    return _first_of_each(c)[:64]
+    return first_of_each(c)[:64]
 
 
 def run_map(spec: str, args) -> dict:
@@ -132,7 +132,7 @@ def run_map(spec: str, args) -> dict:
                                                   (n, P)))
     lib = {"tab": tab, "smooth": smooth, "assignment": assignment,
            "ends": positions[:, [0, -1]]}
-    hashes = assignment.astype(np.int64) @ _HASH[:K]
+    hashes = assignment.astype(np.int64) @ ROW_HASH[:K]
     ratios = {r: {b: [] for b in BATCHES} for r in RULES}
     for q in sample_queries(p, args.test, seed=0, prefix=spec):
         ref = jaxlns.solve(q, "batched-lns", time_limit=args.ref_limit, certify=False)

@@ -250,7 +250,7 @@ def test_boundary_swap_equals_prepare(world):
 def test_imitation_learns_the_labels_routes(world, trained):
     """After the short imitation run the beam's best route is the label's on most training
     queries, and the learning curve is finite."""
-    from jaxlns.rl.map_policy import load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     labels, res, out = trained
     assert res.meta["labels"] == len(labels) and res.meta["fingerprint"] == \
@@ -403,7 +403,7 @@ def _infeasible_library(pol, q):
     """A library of strategies infeasible for ``q`` (0.5, 0.5 to 2.5, 2.5), recorded at
     ``q``'s own start and goal: a jump between boxes 0 and 2 (which do not overlap) and every
     single box (none holds both ends)."""
-    from jaxlns.rl.map_policy import Library
+    from jaxlns.rl.strategies import Library
 
     K = pol.rcfg.K
     rows = [np.r_[np.zeros(K // 2, int), np.full(K - K // 2, 2)]] + \
@@ -416,7 +416,7 @@ def _infeasible_library(pol, q):
 def test_library_round_trips_through_the_checkpoint(world, trained):
     """The checkpoint carries the kept labels' start/goal positions and assignments, and the
     loaded policy's library equals them."""
-    from jaxlns.rl.map_policy import load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     labels, res, out = trained
     lib = res.library
@@ -436,7 +436,7 @@ def test_library_round_trips_through_the_checkpoint(world, trained):
 def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained, tmp_path):
     from flax import serialization
 
-    from jaxlns.rl.map_policy import load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     blob = serialization.msgpack_restore(trained[2].read_bytes())
     old = {k: v for k, v in blob.items() if k != "library"}
@@ -468,7 +468,7 @@ def test_retime_moves_switches_with_the_legs():
     polyline, so the switch moves to waypoint 15; the trajectory's own query keeps it; no
     switch, nothing to move; on random strategies the route is kept and the switch times stay
     strictly increasing within 1..K-1."""
-    from jaxlns.rl.map_policy import retime
+    from jaxlns.rl.strategies import retime
 
     P, K = 21, 20
     pos = np.c_[np.linspace(0, 10, P), np.zeros(P)]
@@ -496,10 +496,10 @@ def test_nearest_retimes_with_positions(trained):
     """With the trajectories' positions, the library's candidates are the nearest strategies
     retimed to the query, the nearest one also as it is (second); the same rows without
     positions give the assignments as they are."""
-    from jaxlns.rl.map_policy import _HASH, Library, nearest, retime
+    from jaxlns.rl.strategies import ROW_HASH, Library, nearest, retime
 
     lib = trained[1].library
-    h = lib.assignment.astype(np.int64) @ _HASH[: lib.assignment.shape[1]]
+    h = lib.assignment.astype(np.int64) @ ROW_HASH[: lib.assignment.shape[1]]
     q = M.sample_queries(trained[0][0].query, 1, seed=77)[0]
     plain = nearest(Library(lib.features, lib.assignment), h, q.x0, q.xf, 6, 2)
     got = nearest(lib, h, q.x0, q.xf, 6, 2)
@@ -515,7 +515,7 @@ def test_nearest_retimes_with_positions(trained):
 def test_nearest_and_merge():
     """nearest: distinct assignments of the nearest training queries, nearest first; merge:
     library and beam alternate (library first), repeats once, the longer kind fills up."""
-    from jaxlns.rl.map_policy import BEAM, LIBRARY, Library, merge, nearest
+    from jaxlns.rl.strategies import BEAM, LIBRARY, Library, merge, nearest
 
     a = np.array([[0, 0, 1], [0, 1, 1], [0, 0, 1], [2, 2, 2]], np.int16)
     f = np.array([[0, 0, 5, 5], [1, 0, 5, 5], [0.1, 0, 5, 5], [9, 9, 9, 9]], np.float32)
@@ -612,7 +612,7 @@ def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monk
     """Measured times that admit a batch of 64 without the beam and 8 with it: a library of
     20 distinct strategies (40 with their reverses) fills more than 8, so the beam is skipped
     and the batch is 64; a library of 3 (6) does not, so the beam runs."""
-    from jaxlns.rl.map_policy import Library
+    from jaxlns.rl.strategies import Library
 
     pol = policy
     K = pol.rcfg.K
@@ -656,7 +656,7 @@ def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
     them valid for the query (a jump between boxes that do not overlap, or a start outside
     the first box): the beam search runs after the first call and its candidates go in a
     second; whatever is returned passes the check."""
-    from jaxlns.rl.map_policy import Library
+    from jaxlns.rl.strategies import Library
 
     pol = policy
     K = pol.rcfg.K
@@ -742,7 +742,7 @@ def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained
     """A freshly loaded policy (nothing compiled or timed, as in a new process) does not
     compile the beam search inside a query's limit: batched-lns answers, warm-started from the
     library's nearest strategies, with a checked plan at most the label's objective."""
-    from jaxlns.rl.map_policy import load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     labels, _, ckpt = trained
     pol = load_map_checkpoint(ckpt)  # a new object (load_policy's is cached, compiled)
@@ -834,7 +834,7 @@ def test_cli_train_map_then_solve(tmp_path, world, trained, capsys):
     code, so, se = _main(capsys, "train", "--map", f, *CLI_TRAIN, "--quiet", "--out", ck)
     assert code == 0, se
     assert "trained imitation on the map" in so and ck.with_suffix(".png").exists()
-    from jaxlns.rl.map_policy import load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     assert load_map_checkpoint(ck).fingerprint == M.map_fingerprint(p)
     q = tmp_path / "q.json"

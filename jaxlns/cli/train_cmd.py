@@ -155,7 +155,7 @@ def _train_map(args) -> int:
         raise BadInput(f"train: {e}") from None
     init = None
     if args.init:
-        from jaxlns.rl.map_policy import load_map_checkpoint
+        from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
         pol = load_map_checkpoint(args.init)
         pol.check(problem)

@@ -14,10 +14,10 @@ REINFORCE, PPO or TRPO on the route MDP (:mod:`jaxlns.rl.route_mdp`).
    sampled sequence its QP's cost against the label's (the window MDP's reward).
 
 The time limit counts everything (labels, compilation, training). The checkpoint
-(:func:`jaxlns.rl.map_policy.save_map_checkpoint`) records the map and its fingerprint, and
+(:func:`jaxlns.rl.map_checkpoint.save_map_checkpoint`) records the map and its fingerprint, and
 the labels' strategies as the policy's strategy library
-(:class:`jaxlns.rl.map_policy.Library`: each label's start and goal positions and its
-assignment; the first :data:`jaxlns.rl.map_policy.LIBRARY_MAX`), which the fast path
+(:class:`jaxlns.rl.strategies.Library`: each label's start and goal positions and its
+assignment; the first :data:`jaxlns.rl.strategies.LIBRARY_MAX`), which the fast path
 searches beside the policy's own proposals.
 """
 
@@ -252,7 +252,7 @@ class MapTrainResult:
     curves: list[dict]
     labels: list[Label]
     interrupted: bool = False
-    library: object = None  # jaxlns.rl.map_policy.Library of the kept labels
+    library: object = None  # jaxlns.rl.strategies.Library of the kept labels
 
 
 def train_map(
@@ -301,7 +301,7 @@ def train_map(
     sh = route_mdp.shared_of(geo, solver)
     data, kept = route_data(geo, rcfg, labels)
     Q = len(kept)
-    from jaxlns.rl.map_policy import Library
+    from jaxlns.rl.strategies import Library
 
     library = Library.of(kept, geo.d, geo.K)
     rng = np.random.default_rng(seed)
@@ -362,7 +362,7 @@ def train_map(
     def checkpoint(force=False):
         nonlocal last_ckpt
         if out is not None and (force or time.perf_counter() - last_ckpt >= checkpoint_every_s):
-            from jaxlns.rl.map_policy import save_map_checkpoint
+            from jaxlns.rl.map_checkpoint import save_map_checkpoint
 
             save_map_checkpoint(out, result.params, result.norm, result.meta, library)
             last_ckpt = time.perf_counter()

@@ -47,7 +47,7 @@ def _load(path: str, mtime: float) -> Loaded:
 
 @functools.lru_cache(maxsize=4)
 def _load_any(path: str, mtime: float):
-    from jaxlns.rl.map_policy import is_map_checkpoint, load_map_checkpoint
+    from jaxlns.rl.map_checkpoint import is_map_checkpoint, load_map_checkpoint
 
     try:
         with open(path, "rb") as f:
