@@ -706,7 +706,7 @@ def test_calls_around_the_best_reach_its_routes_best_switch_time(policy, monkeyp
     tried = rows[start - 1][None]
     more, n_slack = pol._moves(q, first, tried, 64)
     assert len(more) and not any(np.array_equal(m, tried[0]) for m in more)
-    assert len(MP._first_of_each(more)) == len(more)
+    assert len(MP.first_of_each(more)) == len(more)
     assert all(set(np.unique(m)) <= {0, 1} and np.all(np.diff(m) >= 0) for m in more)
     if n_slack:
         obj = pol.solver.solve(q.x0, q.xf, np.concatenate(

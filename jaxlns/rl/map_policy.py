@@ -31,6 +31,7 @@ its fingerprint.
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -76,6 +77,17 @@ HOST_S = 0.0005
 MOVES_S = 0.001
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
+
+
+class Proposal(NamedTuple):
+    """The best candidate of one batched call: its objective, assignment (K,), trajectory
+    ``x`` (T, nx) and ``u`` (T, nu), and its index in the call's candidates."""
+
+    objective: float
+    regions: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    index: int
 
 
 class MapPolicy:
@@ -254,7 +266,7 @@ class MapPolicy:
         if not len(cands):
             return Plan.empty("policy", "no_solution", stats=dict(stats, reason="no route"))
         best = self._solve(problem, cands, k)
-        source = None if best is None else SOURCES[int(src[best[4]])]
+        source = None if best is None else SOURCES[int(src[best.index])]
         stats["first_batch_s"] = clock.elapsed()
         # none of the library's strategies valid and the beam skipped for a larger batch:
         # the beam's routes in a second call, if one fits after the beam search
@@ -270,7 +282,7 @@ class MapPolicy:
                 best = self._solve(problem, more, k3)
                 source = None if best is None else "beam"
                 cands = np.concatenate([cands, more])
-        stats["history"] = [(clock.elapsed(), best[0])] if best is not None else []
+        stats["history"] = [(clock.elapsed(), best.objective)] if best is not None else []
         # further calls around the best, while one fits: the switch times its trajectory
         # already allows, then its switches moved (:meth:`_moves`); one call when
         # batched-lns will refine after them, else until the moves run out
@@ -292,11 +304,11 @@ class MapPolicy:
             if calls == 0:
                 stats["second_batch"] = k2
             calls += 1
-            if again is not None and again[0] < best[0]:
+            if again is not None and again.objective < best.objective:
                 best, source = again, "slack" if again[4] < n_slack else "moves"
-                stats["history"].append((clock.elapsed(), best[0]))
+                stats["history"].append((clock.elapsed(), best.objective))
         stats["move_calls"] = calls
-        stats["proposal_objective"] = None if best is None else best[0]
+        stats["proposal_objective"] = None if best is None else best.objective
         stats["proposal_source"] = source
         if refine and clock.left() >= REFINE_AFTER_S:
             return self._refine(problem, clock, best, b, cands, stats, seed, progress,
@@ -304,18 +316,18 @@ class MapPolicy:
         if best is None:
             return Plan.empty("policy", "no_solution", stats=dict(stats, reason="no proposal "
                                                                  "passed the check"))
-        obj, a, x, u, _ = best
+        obj, a, x, u = best.objective, best.regions, best.x, best.u
         return Plan.found("policy", obj, a, x, u, stats=dict(stats, source=source))
 
-    def _solve(self, problem: Problem, cands: np.ndarray, k: int):
-        """The best valid candidate of one batched call: (objective, assignment, x, u, its
-        index in ``cands``); None when none passed the batched solver's check."""
+    def _solve(self, problem: Problem, cands: np.ndarray, k: int) -> Proposal | None:
+        """The best valid candidate of one batched call; None when none passed the batched
+        solver's check."""
         obj, x, u = self.solver.solve(problem.x0, problem.xf, pad_rows(cands, k))
         obj = obj[: len(cands)]
         j = int(np.argmin(obj))
         if not np.isfinite(obj[j]):
             return None
-        return float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy(), j
+        return Proposal(float(obj[j]), cands[j].copy(), x[..., j].copy(), u[..., j].copy(), j)
 
     def _moves(self, problem: Problem, best, tried: np.ndarray, k: int) -> tuple[np.ndarray,
                                                                              int]:
@@ -328,10 +340,10 @@ class MapPolicy:
 
         K = self.rcfg.K
         none = np.zeros((0, K), int), 0
-        c = from_regions(best[1])
+        c = from_regions(best.regions)
         if c is None:
             return none
-        slack = [to_regions(problem, m) for m in slack_moves(problem, c, best[2])]
+        slack = [to_regions(problem, m) for m in slack_moves(problem, c, best.x)]
         sw = np.asarray(c.sw, int)
         moves = switch_moves(sw, np.stack([sw, sw], axis=1), K)
         route = np.asarray(c.path, int)
@@ -350,7 +362,7 @@ class MapPolicy:
         from jaxlns.lns.batched import solve as batched_lns
         from jaxlns.options import SolveRequest
 
-        warm = ([best[1]] if best is not None else []) + \
+        warm = ([best.regions] if best is not None else []) + \
             ([a for a, s in zip(b.assignment, b.score) if np.isfinite(s)] if b is not None
              else [])
         if not warm:  # the beam skipped or empty: the library's nearest
@@ -365,8 +377,8 @@ class MapPolicy:
         st["stages"] = [dict(g, start_s=g["start_s"] + offset) for g in st.get("stages", [])]
         plan = plan.replace(stats=dict(st, **{k: v for k, v in stats.items()
                                               if k != "history"}, refined=True))
-        if best is not None and (plan.objective is None or best[0] < plan.objective):
-            obj, a, x, u, _ = best
+        if best is not None and (plan.objective is None or best.objective < plan.objective):
+            obj, a, x, u = best.objective, best.regions, best.x, best.u
             return Plan.found("policy", obj, a, x, u,
                               stats=dict(plan.stats, kept="proposal",
                                          source=stats.get("proposal_source")))
