@@ -157,6 +157,17 @@ class MapPolicy:
                           f"problem's {field!r} differs (a map policy answers queries of its "
                           f"own map: new x0/xf only)")
 
+    def warm_up(self, problem: Problem) -> None:
+        """:meth:`compile` (every query of the map runs the same shapes)."""
+        del problem
+        self.compile()
+
+    def answer(self, problem: Problem, req, opts, lns: dict, clock) -> Plan:
+        """The policy method's plan (:class:`jaxlns.rl.policy.Policy`): :meth:`plan`, the
+        family policy's ``samples`` ignored."""
+        return self.plan(problem, req.time_limit, clock=clock, refine=opts.refine,
+                         seed=req.seed, progress=req.progress, lns_options=lns)
+
     def compile(self) -> None:
         """Compile and time everything the fast path runs: the beam search, the batched QP
         solver at every ladder size, the host's building of the first batch, the plan's

@@ -13,7 +13,7 @@ import dataclasses
 import functools
 import time
 from pathlib import Path
-from typing import ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -28,21 +28,51 @@ from jaxlns.rl import common, family_mdp
 from jaxlns.rl.train import PolicyError, load_checkpoint
 
 
-class Loaded(NamedTuple):
+class Policy(Protocol):
+    """What a loaded policy answers, whichever kind it is (:class:`FamilyPolicy` or
+    :class:`jaxlns.rl.map_policy.MapPolicy`): the policy method needs nothing else."""
+
+    def check(self, problem: Problem) -> None:
+        """Raise :class:`PolicyError`, naming the field, for a problem the policy cannot plan."""
+
+    def warm_up(self, problem: Problem) -> None:
+        """Compile what answering ``problem`` (a problem it passed :meth:`check` for) runs."""
+
+    def answer(self, problem: Problem, req: SolveRequest, opts: PolicyOptions, lns: dict,
+               clock) -> Plan:
+        """The policy method's plan: ``opts`` its options, ``lns`` batched-lns's, ``clock``
+        counting from the method's start."""
+
+
+class FamilyPolicy(NamedTuple):
+    """A policy for the problems of one family (``jaxlns train --family``): its parameters,
+    observation statistics, checkpoint header and training configuration."""
+
     params: dict
     norm: object
     meta: dict
     cfg: common.TrainConfig
+    source: str = "<policy>"  # the checkpoint's path, for error messages
+
+    def check(self, problem: Problem) -> None:
+        _compatible(self, problem, self.source)
+
+    def warm_up(self, problem: Problem) -> None:
+        sample_sequences(problem, self, 256)
+
+    def answer(self, problem: Problem, req: SolveRequest, opts: PolicyOptions, lns: dict,
+               clock) -> Plan:
+        return _family_plan(self, problem, req, opts, lns, clock)
 
 
 @functools.lru_cache(maxsize=4)
-def _load(path: str, mtime: float) -> Loaded:
+def _load(path: str, mtime: float) -> FamilyPolicy:
     del mtime  # part of the cache key: a rewritten checkpoint is read again
     from jaxlns.rl.networks import Norm
 
     ck, meta = load_checkpoint(path)
     cfg = common.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
-    return Loaded(ck["params"], Norm(**ck["norm"]), meta, cfg)
+    return FamilyPolicy(ck["params"], Norm(**ck["norm"]), meta, cfg, source=path)
 
 
 @functools.lru_cache(maxsize=4)
@@ -61,14 +91,12 @@ def _load_any(path: str, mtime: float):
 
 def load_policy(path):
     """The policy of a checkpoint written by ``jaxlns train``: a family policy
-    (:class:`Loaded`) or a map policy (:class:`jaxlns.rl.map_policy.MapPolicy`, from
+    (:class:`FamilyPolicy`) or a map policy (:class:`jaxlns.rl.map_policy.MapPolicy`, from
     ``jaxlns train --map``); read once per file version and process. A loaded policy is
     returned as it is. Raises :class:`PolicyError` for a file that is not a checkpoint."""
     import os
 
-    from jaxlns.rl.map_policy import MapPolicy
-
-    if isinstance(path, (Loaded, MapPolicy)):
+    if hasattr(path, "answer"):  # loaded already (the Policy protocol)
         return path
     try:
         mtime = os.path.getmtime(path)
@@ -77,7 +105,7 @@ def load_policy(path):
     return _load_any(str(path), mtime)
 
 
-def _compatible(pol: Loaded, problem: Problem, source: str) -> None:
+def _compatible(pol: FamilyPolicy, problem: Problem, source: str) -> None:
     meta = pol.meta
     if problem.family is not None and meta.get("family") not in (None, problem.family):
         raise PolicyError(source, "family", f"trained on family {meta['family']!r}, the "
@@ -123,7 +151,7 @@ def _temperatures(temperatures) -> tuple[float, ...]:
     return temps
 
 
-def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
+def sample_sequences(problem: Problem, policy, samples: int = 256, seed: int = 0,
                      temperatures=TEMPERATURES) -> np.ndarray:
     """``(1 + samples, n_assign)`` assignments: the policy's greedy sequence, then
     ``samples`` sampled ones split evenly over ``temperatures`` (a float or a sequence of
@@ -131,7 +159,7 @@ def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: in
     an unusable checkpoint."""
     temps = _temperatures(temperatures)
     pol = load_policy(policy)
-    _compatible(pol, problem, str(policy))
+    _compatible(pol, problem, pol.source)
     n_pad = pol.meta["n_regions"]  # load_checkpoint has checked it
     ecfg, env = family_mdp.make_env([problem], int(pol.meta["windows"]), c_star=[1.0],
                            n_regions=max(n_pad, problem.n_regions), solver_data=False)
@@ -139,7 +167,7 @@ def sample_sequences(problem: Problem, policy: str, samples: int = 256, seed: in
                               jax.random.PRNGKey(seed), temps))
 
 
-def sample_plans(problem: Problem, policy: str, samples: int = 256, seed: int = 0,
+def sample_plans(problem: Problem, policy, samples: int = 256, seed: int = 0,
                  chunk: int = 64, temperatures=TEMPERATURES) -> Samples:
     """:func:`sample_sequences`, each solved by :func:`jaxlns.solve_fixed_batch` (each
     distinct sequence once, ``chunk`` per call: 64 is batched-lns's batch, so the
@@ -203,18 +231,14 @@ def warm_up(problem: Problem, policy=None, timeout: float = 1800.0) -> list[int]
     sampling rollout. The batches compiled; RuntimeError if one takes over ``timeout`` s."""
     from jaxlns.qp.compiled import wait_compiled
     from jaxlns.rl.map import LADDER
-    from jaxlns.rl.map_policy import MapPolicy
 
     for b in LADDER:
         if not wait_compiled(problem, b, timeout=timeout):
             raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
     if policy is not None:
         pol = load_policy(policy)
-        if isinstance(pol, MapPolicy):
-            pol.check(problem)
-            pol.compile()
-        else:
-            sample_sequences(problem, pol, 256)
+        pol.check(problem)
+        pol.warm_up(problem)
     return list(LADDER)
 
 
@@ -242,18 +266,19 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     lns = {k: v for k, v in req.options.items() if k in passed_on}  # batched-lns's options
     BatchedLNSOptions(**lns)  # checked here, before the rollout
     clock = Clock(req.time_limit)
-    samples, refine, n_warm, temps = opts.samples, opts.refine, opts.warm, opts.temperatures
-    from jaxlns.rl.map_policy import MapPolicy
-
     pol = load_policy(req.policy)
-    if isinstance(pol, MapPolicy):  # a map's policy: its fast path (samples ignored)
-        pol.check(problem)
-        return pol.plan(problem, req.time_limit, clock=clock, refine=refine, seed=req.seed,
-                        progress=req.progress, lns_options=lns)
+    pol.check(problem)
+    return pol.answer(problem, req, opts, lns, clock)
+
+
+def _family_plan(pol: FamilyPolicy, problem: Problem, req: SolveRequest, opts: PolicyOptions,
+                 lns: dict, clock) -> Plan:
+    """A family policy's answer (:func:`solve`'s docstring)."""
+    samples, refine, n_warm, temps = opts.samples, opts.refine, opts.warm, opts.temperatures
     stats = {"policy": str(req.policy) if isinstance(req.policy, (str, Path)) else "<loaded>",
              "samples": samples}
     if not refine:
-        s = sample_plans(problem, req.policy, samples, req.seed, temperatures=temps)
+        s = sample_plans(problem, pol, samples, req.seed, temperatures=temps)
         i = int(np.argmin(s.objective))
         stats.update(sample_s=s.seconds, samples_feasible=int(np.isfinite(s.objective).sum()),
                      policy_objective=float(s.objective[i])
@@ -270,7 +295,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
         return Plan.found("policy", r.objective, s.regions[i], r.x, r.u,
                           stats=dict(stats, refined=False))
     t0 = time.perf_counter()
-    warm = _by_frequency(sample_sequences(problem, req.policy, samples, req.seed, temps))
+    warm = _by_frequency(sample_sequences(problem, pol, samples, req.seed, temps))
     stats.update(sample_s=time.perf_counter() - t0, samples_distinct=len(warm))
     warm = warm if n_warm is None else warm[:n_warm]
     offset = clock.elapsed()  # batched-lns's times count from its own start: shift them
