@@ -104,12 +104,17 @@ def run_fpp(S, p, lo, hi) -> dict:
     durations = np.linalg.norm(traj[1:] - traj[:-1], axis=1)
     durations *= horizon / durations.sum()
     zero = np.zeros(2)
-    path, _ = optimize_bezier_with_retiming(L, U, durations, {3: 1.0}, {0: p0, 1: zero},
-                                            {0: pf, 1: zero}, verbose=False)
+    try:
+        path, _ = optimize_bezier_with_retiming(L, U, durations, {3: 1.0}, {0: p0, 1: zero},
+                                                {0: pf, 1: zero}, verbose=False)
+        points, smooth = sample_curve(path), "solved"
+    except Exception as e:  # its smoothing's solver returned no solution: the route stands,
+        # the geometry is then its polygonal path's
+        points, smooth = np.asarray(traj, float), f"failed ({type(e).__name__})"
     t_smooth = time.perf_counter() - t0
     return {"route": [int(i) for i in seq], "route_s": t_route, "polygonal_s": t_poly,
-            "smooth_s": t_smooth, "query_s": t_route + t_poly + t_smooth,
-            "polyline_length": float(length), "points": sample_curve(path)}
+            "smooth_s": t_smooth, "query_s": t_route + t_poly + t_smooth, "smooth": smooth,
+            "polyline_length": float(length), "points": points}
 
 
 def _gcs_child(lo, hi, p0, pf, horizon, v_max, conn) -> None:
@@ -337,12 +342,22 @@ def main() -> None:
     ap.add_argument("--cold-limit", type=float, default=10.0)
     ap.add_argument("--maps-dir", default=str(ROOT.parent / "shared" / "maps"))
     ap.add_argument("--tag", default="")
+    ap.add_argument("--resume", action="store_true", help="keep the maps already in the "
+                    "results file and run the others")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
     t0 = time.time()
     results = []
+    tag = f"_{args.tag}" if args.tag else ""
+    if args.resume and (OUT / f"peers{tag}.json").exists():
+        old = json.loads((OUT / f"peers{tag}.json").read_text())
+        results = [r for r in old["maps"] if r["map"] in args.maps]
+        t0 -= old["seconds"]
     for name in args.maps:
+        if any(r["map"] == name for r in results):
+            continue
         results.append(one_map(name, args))
+        results.sort(key=lambda r: args.maps.index(r["map"]))
         _write(results, args, t0)
     print(table(results))
 
