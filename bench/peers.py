@@ -92,12 +92,16 @@ def run_fpp(S, p, lo, hi) -> dict:
     p0, pf = np.asarray(p.x0[:2]), np.asarray(p.xf[:2])
     horizon = p.dt * (p.T - 1)
     t0 = time.perf_counter()
-    planner, _ = S.G.shortest_path(pf)
-    seq, _, _ = planner(p0)
-    t_route = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    seq, traj, length, _ = iterative_planner(S.B, p0, pf, seq, verbose=False)
-    t_poly = time.perf_counter() - t0
+    try:
+        planner, _ = S.G.shortest_path(pf)
+        seq, _, _ = planner(p0)
+        t_route = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        seq, traj, length, _ = iterative_planner(S.B, p0, pf, seq, verbose=False)
+        t_poly = time.perf_counter() - t0
+    except Exception as e:  # its route or polygonal phase raised: no route to judge
+        return {"status": f"failed ({type(e).__name__}: {str(e)[:80]})",
+                "query_s": time.perf_counter() - t0}
     t0 = time.perf_counter()
     L = np.array([S.B.boxes[i].l for i in seq])
     U = np.array([S.B.boxes[i].u for i in seq])
@@ -245,9 +249,11 @@ def one_map(name: str, args) -> dict:
             row["jaxlns"].update(geometry(m, plan.x[:, :2], eroded, octile))
         f = run_fpp(S, p, lo, hi)
         row["fpp"] = {k2: v for k2, v in f.items() if k2 != "points"}
-        row["fpp"].update(geometry(m, f["points"], eroded, octile))
-        row["fpp"]["judged"] = judge(m, p, f["route"], overlap, args.route_time, eroded,
-                                     octile)
+        row["fpp"]["judged"] = {}
+        if "route" in f:
+            row["fpp"].update(geometry(m, f["points"], eroded, octile))
+            row["fpp"]["judged"] = judge(m, p, f["route"], overlap, args.route_time, eroded,
+                                         octile)
         g = None
         if gcs_on or k < args.gcs_big_queries:
             g = run_gcs(p, lo, hi, args.gcs_timeout)
@@ -276,8 +282,10 @@ def _figure(p, plan, f, g, name: str) -> None:
         def __init__(self, x, method):
             self.x, self.method, self.objective = x, method, None
 
-    plans = [plan, Path_(f["points"], "FPP (Bézier, its own objective)")]
-    labels = [f"jaxlns batched-lns (energy {plan.objective:.4g})", "FPP"]
+    plans, labels = [plan], [f"jaxlns batched-lns (energy {plan.objective:.4g})"]
+    if "points" in f:
+        plans.append(Path_(f["points"], "FPP (Bézier, its own objective)"))
+        labels.append("FPP")
     if g is not None and g.get("status") == "solved":
         plans.append(Path_(g["points"], "Drake GCS"))
         labels.append("Drake GCS (time + length)")
