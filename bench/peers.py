@@ -319,12 +319,13 @@ def table(results: list[dict]) -> str:
                      x["jaxlns"]["objective"]) for x in q]
         no_worse_f = sum(1 for v in fr if v is not None and v >= 1 - 1e-6)
         no_worse_g = sum(1 for v in gr if v is not None and v >= 1 - 1e-6)
+        n_f = sum(1 for v in fr if v is not None)  # the peer's route planned by jaxlns
         n_g = sum(1 for v in gr if v is not None)
         lines.append(
             f"| {r['map']} | {r['regions']} | {f(r['fpp_preprocess_s'])} s | {f(med(fq))} / "
             f"{f(mx(fq))} s | {f(med(gq))} s | {f(med(jf))} / {f(mx(jf))} s | "
             f"{f(mx([c['first_s'] for c in r['cold']]), 1)} s | {f(med(fr), 3)} | "
-            f"{f(med(gr), 3)} | {no_worse_f}/{len(q)}, {no_worse_g}/{n_g} | "
+            f"{f(med(gr), 3)} | {no_worse_f}/{n_f}, {no_worse_g}/{n_g} | "
             f"{f(med([x['jaxlns'].get('length_over_octile') for x in q]), 3)}, "
             f"{f(med([x['fpp'].get('length_over_octile') for x in q]), 3)}, "
             f"{f(med([x.get('gcs', {}).get('length_over_octile') for x in q]), 3)} | "
@@ -352,7 +353,15 @@ def main() -> None:
     ap.add_argument("--tag", default="")
     ap.add_argument("--resume", action="store_true", help="keep the maps already in the "
                     "results file and run the others")
+    ap.add_argument("--table-only", action="store_true", help="rewrite the table from the "
+                    "results file")
     args = ap.parse_args()
+    if args.table_only:
+        tag = f"_{args.tag}" if args.tag else ""
+        doc = json.loads((OUT / f"peers{tag}.json").read_text())
+        (OUT / f"peers{tag}.md").write_text(_markdown(doc))
+        print(table(doc["maps"]))
+        return
     OUT.mkdir(exist_ok=True)
     t0 = time.time()
     results = []
@@ -376,9 +385,12 @@ def _write(results, args, t0) -> None:
            "seconds": time.time() - t0, "maps": results}
     tag = f"_{args.tag}" if args.tag else ""
     (OUT / f"peers{tag}.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
-    (OUT / f"peers{tag}.md").write_text(
-        f"# jaxlns beside Fast Path Planning and Drake's GCS\n\n`{doc['command']}`, "
-        f"{doc['date']}, {doc['machine']}.\n\n" + table(results) + "\n")
+    (OUT / f"peers{tag}.md").write_text(_markdown(doc))
+
+
+def _markdown(doc: dict) -> str:
+    return (f"# jaxlns beside Fast Path Planning and Drake's GCS\n\n`{doc['command']}`, "
+            f"{doc['date']}, {doc['machine']}.\n\n" + table(doc["maps"]) + "\n")
 
 
 if __name__ == "__main__":
