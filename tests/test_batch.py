@@ -220,7 +220,9 @@ def test_ctrl_c_stops_the_pool_keeps_the_finished_and_exits_130(tmp_path, proble
          "options": {"markers": str(marks), "seconds": 120}},
         {"problem": str(problems[1])}, {"problem": str(problems[2])}])
     out = tmp_path / "out"
-    code = "import tests._batch_methods; from jaxlns.cli import entry; entry()"
+    # Ctrl-C live in the child even when this runs in a background job (which ignores SIGINT)
+    code = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "import tests._batch_methods; from jaxlns.cli import entry; entry()")
     proc = subprocess.Popen([sys.executable, "-c", code, "batch", "--manifest", str(m),
                              "--method", "qp", "--workers", "2", "--out", str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -430,7 +430,10 @@ def test_interrupted_train_keeps_its_last_checkpoint(tmp_path):
     import time
 
     out = tmp_path / "run.ckpt"
-    proc = subprocess.Popen([sys.executable, "-m", "jaxlns", "train", "--family", "simple",
+    # Ctrl-C live in the child even when this runs in a background job (which ignores SIGINT)
+    boot = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "runpy.run_module('jaxlns', run_name='__main__', alter_sys=True)")
+    proc = subprocess.Popen([sys.executable, "-c", boot, "train", "--family", "simple",
                              "--T", str(T), "--windows", str(W), "--problems", "2",
                              "--episodes", "4", "--hidden", "16", "--layers", "1",
                              "--time-limit", "300", "--checkpoint-every", "0.1", "--quiet",
