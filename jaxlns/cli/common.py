@@ -49,13 +49,16 @@ def integer(name: str, minimum: int | None = None):
     return parse
 
 
-def region_list(s: str) -> list[int]:
+def _integers(s: str, expected: str) -> list[int]:
+    """The comma-separated integers of ``s``; ``expected`` says what the option takes."""
     try:
-        out = [int(t) for t in s.replace(" ", "").split(",") if t != ""]
+        return [int(t) for t in s.replace(" ", "").split(",") if t != ""]
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--regions must be comma-separated integers like 0,0,1,2, got {s[:40]!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(f"{expected}, got {s[:40]!r}") from None
+
+
+def region_list(s: str) -> list[int]:
+    out = _integers(s, "--regions must be comma-separated integers like 0,0,1,2")
     big = [v for v in out if abs(v) >= 2**31]  # numpy would make an object array of them
     if big:
         raise argparse.ArgumentTypeError(f"{str(big[0])[:20]} is not a region index")
@@ -63,12 +66,7 @@ def region_list(s: str) -> list[int]:
 
 
 def route_list(s: str) -> list[int]:
-    try:
-        out = [int(t) for t in s.replace(" ", "").split(",") if t != ""]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--route must be comma-separated region indices like 3,7,12, got {s[:40]!r}"
-        ) from None
+    out = _integers(s, "--route must be comma-separated region indices like 3,7,12")
     if not out:
         raise argparse.ArgumentTypeError("--route: no region given")
     if any(abs(v) >= 2**31 for v in out):
