@@ -10,6 +10,8 @@ The JAX parts (``solve_fixed_batch``) are imported on first use, so that host-on
 (loading, checking, the MIQP in its child process) does not pay for importing JAX.
 """
 
+import importlib
+
 from jaxlns.plan import Plan, check_plan, load_plan
 from jaxlns.problem import Problem, ProblemError, load_problem, make_problem, save_problem
 from jaxlns.solve import METHODS, solve
@@ -43,8 +45,6 @@ _LAZY = {
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         module, attr = _LAZY[name]
         value = getattr(importlib.import_module(module), attr)
         globals()[name] = value

@@ -33,16 +33,26 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.util
 import json
+import logging
 import math
+import multiprocessing
 import os
 import re
+import signal
+import sys
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from jaxlns.plan import Plan
-from jaxlns.problem import Problem
+from jaxlns.io import atomic_write_text
+from jaxlns.plan import Plan, check_plan, load_plan
+from jaxlns.problem import Problem, ProblemError, load_problem
+from jaxlns.solve import METHODS, default_method, solve
 
 #: re-runs of a task whose worker died, by default
 RETRIES = 2
@@ -104,7 +114,6 @@ def _custom_methods(tasks: Sequence[Task]) -> dict[str, str]:
     """``{name: "module:function"}`` of the methods the tasks use that a fresh process does not
     have (registered with :func:`jaxlns.solve.register` outside jaxlns): a worker imports
     their module."""
-    from jaxlns.solve import METHODS
 
     out = {}
     for name in {t.method for t in tasks}:
@@ -116,7 +125,6 @@ def _custom_methods(tasks: Sequence[Task]) -> dict[str, str]:
 
 def _solve(task: Task) -> Plan:
     """``jaxlns.solve`` of one task; an exception becomes an ``"error"`` plan."""
-    from jaxlns.solve import solve
 
     try:
         return solve(task.problem, task.method, time_limit=task.time_limit,
@@ -131,7 +139,6 @@ def _solve_in_worker(task: Task, env: dict[str, str] | None, methods: dict[str, 
     JAX is imported (``env``; None: this machine's own default), the custom methods known."""
     for k, v in (env if env is not None else compilation_cache_env()).items():
         os.environ.setdefault(k, v)
-    from jaxlns.solve import METHODS
 
     for name, spec in methods.items():
         METHODS.setdefault(name, spec)
@@ -141,8 +148,6 @@ def _solve_in_worker(task: Task, env: dict[str, str] | None, methods: dict[str, 
 def _init_pool_worker() -> None:
     """A pool worker: its own process group (so that stopping it stops what it started: the
     MIQP's solver process), deaf to the terminal's Ctrl-C (the main process stops it)."""
-    import signal
-
     os.setpgrp()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -173,8 +178,6 @@ def run_tasks(tasks: Sequence[Task], *, workers: int | None = 1,
         return []
     bar = None
     if progress:
-        import sys
-
         from tqdm import tqdm
 
         bar = tqdm(total=len(tasks), desc="batch", unit="problem", file=sys.stderr,
@@ -211,7 +214,6 @@ def run_many(problems: Sequence[Problem], method: str | None = None, *,
     """``[jaxlns.solve(p, method, time_limit=, seed=, **options) for p in problems]`` on
     ``workers`` processes or Ray (see :func:`run_tasks`); a solve that raises gives an
     ``"error"`` plan."""
-    from jaxlns.solve import default_method
 
     method = method or default_method()
     tasks = [Task(p, method, float(time_limit), int(seed), options=dict(options or {}))
@@ -233,11 +235,6 @@ def _died(times: int) -> str:
 
 def _run_pool(tasks: Sequence[Task], n: int, retries: int,
               emit: Callable[[int, Plan], None]) -> None:
-    import multiprocessing
-    from collections import deque
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
     ctx = multiprocessing.get_context("spawn")
     env, methods = compilation_cache_env(), _custom_methods(tasks)
 
@@ -304,8 +301,6 @@ def _run_pool(tasks: Sequence[Task], n: int, retries: int,
 
 def _kill_workers(pool) -> None:
     """SIGKILL each worker's process group (the worker and what it started)."""
-    import signal
-
     for proc in list(getattr(pool, "_processes", {}).values()):
         try:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -320,7 +315,6 @@ def _kill_workers(pool) -> None:
 
 def ray_available() -> bool:
     """Whether Ray can be imported (``pip install -e '.[ray]'``)."""
-    import importlib.util
 
     try:
         return importlib.util.find_spec("ray") is not None
@@ -330,8 +324,6 @@ def ray_available() -> bool:
 
 def _run_ray(tasks: Sequence[Task], address: str | bool, workers: int | None, retries: int,
              gpus: float, emit: Callable[[int, Plan], None]) -> None:
-    import logging
-
     try:
         import ray
     except ImportError:
@@ -401,7 +393,6 @@ def read_manifest(path: str | Path, defaults: Task) -> list[Task]:
     optionally ``"method"``, ``"time_limit"``, ``"seed"``, ``"regions"``, ``"policy"`` (a path,
     relative likewise) and ``"options"`` (merged over ``defaults.options``); what a line leaves
     out comes from ``defaults``. A bad line raises :class:`BatchInputError` naming it."""
-    from jaxlns.solve import METHODS
 
     path = Path(path)
     try:
@@ -491,8 +482,6 @@ def result_names(labels: Sequence[str]) -> list[str]:
 def _finished(path: Path, label: str, method: str, problem: Problem) -> Plan | None:
     """The plan in ``path`` when it is a complete answer: a valid ``jaxlns.result/1`` of this
     problem and method, not ``"error"``, a trajectory that passes the plan check."""
-    from jaxlns.plan import check_plan, load_plan
-    from jaxlns.problem import ProblemError
 
     if not path.is_file():
         return None
@@ -543,7 +532,7 @@ class BatchReport:
 
 def _lock(out: Path):
     """An exclusive lock on ``out`` (one batch writes a folder at a time)."""
-    import fcntl
+    import fcntl  # POSIX only
 
     f = open(out / ".batch.lock", "a")
     try:
@@ -577,8 +566,6 @@ def run_directory(entries: Sequence[Task], out: str | Path, *, workers: int | No
     are solved again. A task whose problem file is bad input, or whose solve raises, is
     recorded with its error and the batch goes on. On KeyboardInterrupt the summary of what is
     finished is written, then it is raised again."""
-    from jaxlns.io import atomic_write_text
-    from jaxlns.problem import ProblemError, load_problem
 
     out = Path(out)
     out.mkdir(exist_ok=True)

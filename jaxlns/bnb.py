@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from jaxlns.options import MethodOptions, boolean, integer, number, option
-from jaxlns.plan import Plan
+from jaxlns.options import MethodOptions, SolveRequest, boolean, integer, number, option
+from jaxlns.plan import Plan, check_plan, gap_proven, relative_gap
 from jaxlns.problem import Problem
 
 if TYPE_CHECKING:
@@ -318,7 +318,6 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """Branch-and-bound (see the module docstring). ``req.options``: the fields of
     :class:`BnBOptions`."""
     from jaxlns.lns.common import infeasible_plan
-    from jaxlns.plan import check_plan, gap_proven, relative_gap
 
     opts = BnBOptions.from_options(req.options)
     proof = infeasible_plan(problem, "bnb")
@@ -334,7 +333,6 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     best = None
     if opts.incumbent:
         from jaxlns.lns.batched import search
-        from jaxlns.options import SolveRequest
 
         sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
                            seed=req.seed, regions=req.regions,
@@ -485,7 +483,6 @@ def _too_large(problem: Problem, req: SolveRequest) -> Plan:
     """bnb on a problem of more than :data:`MAX_ENTRIES` entries x regions: batched-lns
     (certification off) for the whole limit, the reason in ``stats["bnb"]``."""
     from jaxlns.lns.batched import search
-    from jaxlns.options import SolveRequest
 
     sub = SolveRequest(time_limit=req.time_limit, seed=req.seed, regions=req.regions,
                        progress=req.progress, options={"certify": False})

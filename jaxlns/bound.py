@@ -38,6 +38,8 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.linalg import splu
 
 from jaxlns.dynamics import bound_rows, dynamics_rows, energy_bound
 from jaxlns.problem import Problem
@@ -133,8 +135,6 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
             or not np.allclose(problem.A[: problem.dim, problem.dim:], np.eye(problem.dim)) \
             or np.any(problem.A[: problem.dim, : problem.dim]):
         return None
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import dijkstra
 
     from jaxlns.graph import bounding_boxes, goal_regions, overlap_points, start_regions
 
@@ -424,7 +424,6 @@ def _dual_value(problem: Problem, lay: _Layout, ex: dict, z_eq: np.ndarray,
     >= 0) of the dualised rows, minimised exactly: over ``u`` in closed form, over ``x`` through
     the kept dynamics, over the other variables on their boxes. ``ray``: the value per unit of a
     certificate of infeasibility, the best multiple of which is taken."""
-    from scipy.sparse.linalg import splu
 
     T, nx, nu = lay.T, lay.nx, lay.nu
     z_in = np.maximum(z_in, 0.0)

@@ -15,11 +15,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+import jaxlns
+from jaxlns.batch import Task, run_tasks
+from jaxlns.problem import box, make_problem
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,11 +66,8 @@ def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
     ``ray``: where the four method solves of each environment (MIQP, GAR LNS, random-lns,
     batched-lns) run (:func:`jaxlns.batch.run_tasks`); beside each other they share the
     cores, which their runtimes then show (1, the default: one after another, here)."""
-    import jaxlns
     from jaxlns import plot
-    from jaxlns.batch import Task, run_tasks
     from jaxlns.envs import generate
-    from jaxlns.problem import box, make_problem
     from jaxlns.rl.common import TrainConfig
     from jaxlns.rl.policy import sample_plans
     from jaxlns.rl.train import train
@@ -178,7 +180,6 @@ def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
     finally:
         if bar is not None:
             bar.close()
-    import platform
 
     import jax
 

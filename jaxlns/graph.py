@@ -24,6 +24,7 @@ import itertools
 import networkx as nx
 import numpy as np
 from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 from jaxlns.problem import INSIDE_TOL, Problem, Region
 
@@ -85,7 +86,6 @@ def _polytope_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     dual convex hull of :class:`scipy.spatial.HalfspaceIntersection` (Qhull) from the Chebyshev
     centre, an interior point. Vertices closer than 1e-9 (scaled) are merged (Qhull reports a
     vertex once per facet triple through it). Empty for a set without interior."""
-    from scipy.spatial import HalfspaceIntersection, QhullError
 
     d = A.shape[1]
     keep = np.linalg.norm(A, axis=1) > 0
@@ -116,7 +116,6 @@ def region_measure(vertices: np.ndarray) -> float:
         return polygon_area(v)
     if len(v) <= v.shape[1]:
         return 0.0
-    from scipy.spatial import ConvexHull, QhullError
 
     try:
         return float(ConvexHull(v).volume)

@@ -37,9 +37,16 @@ Clarabel (which can only lower the objective) and passed through :func:`jaxlns.p
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
+import pickle
 import signal
+import subprocess
+import sys
+import tempfile
 import time
+import warnings
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -56,7 +63,7 @@ from jaxlns.options import (
     region_mask,
     text,
 )
-from jaxlns.plan import GAP_FLOOR, gap_proven, relative_gap
+from jaxlns.plan import GAP_FLOOR, Plan, check_plan, gap_proven, relative_gap
 from jaxlns.problem import Problem, problem_from_dict
 
 FORMULATIONS = ("hull", "bigm")
@@ -150,7 +157,6 @@ def resolve_solver(name: str) -> str:
 def big_m(problem: Problem) -> list[np.ndarray]:
     """Per region, per facet: ``max (a p - b)`` over the bounding box of all regions (>= 0),
     the maximum of a linear function over a box: at one of its ``2^d`` corners."""
-    import itertools
 
     from jaxlns.graph import region_vertices
 
@@ -353,7 +359,6 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
                 in_child: bool = False) -> dict:
     """Solve in this process; returns plain data (picklable). ``deadline``: wall-clock time
     (``time.time()``) by which the solver must stop."""
-    import warnings
 
     import cvxpy as cp
 
@@ -480,8 +485,6 @@ def _worker_main(in_path: str, out_path: str) -> None:
     """The child process: ``python -m jaxlns.miqp IN OUT`` reads the pickled request, solves,
     writes the pickled answer. A plain interpreter, not multiprocessing, so the caller's
     ``__main__`` is never re-imported (scripts without a main guard work)."""
-    import pickle
-    import warnings
 
     warnings.filterwarnings("ignore", module="cvxpy")
     # Ctrl-C reaches the child too; only SCIP should act on it (it installs its own handler
@@ -503,12 +506,6 @@ def _worker_main(in_path: str, out_path: str) -> None:
 
 
 def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> dict:
-    import pickle
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
-
     with tempfile.TemporaryDirectory(prefix="jaxlns-miqp-") as d:
         inp, out, err = Path(d) / "in.pkl", Path(d) / "out.pkl", Path(d) / "stderr.txt"
         started = Path(d) / "started"
@@ -577,7 +574,6 @@ def _solve_isolated(problem: Problem, options: MIQPOptions, deadline: float) -> 
 
 def solve_miqp(problem: Problem, options: MIQPOptions | None = None, **kw: Any) -> MIQPResult:
     """Solve the MIQP of ``problem``. Keyword arguments override fields of ``options``."""
-    from jaxlns.plan import Plan, check_plan
     from jaxlns.qp.reference import solve_fixed
 
     options = dataclasses.replace(options or MIQPOptions(), **kw)  # checks the values of kw

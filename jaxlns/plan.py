@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxlns.io import atomic_write_text
 from jaxlns.problem import Problem, ProblemError, objective, read_json, trapezoid_residual
 
 FORMAT = "jaxlns.result/1"
@@ -110,8 +111,6 @@ class Plan:
         return json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
 
     def save(self, path: str | Path) -> None:
-        from jaxlns.io import atomic_write_text
-
         atomic_write_text(path, self.to_json())
 
 

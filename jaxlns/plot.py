@@ -26,6 +26,7 @@ from pathlib import Path
 import matplotlib
 import networkx as nx
 import numpy as np
+from matplotlib.colors import to_rgb, to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from matplotlib.ticker import (
@@ -35,9 +36,13 @@ from matplotlib.ticker import (
     NullFormatter,
     SymmetricalLogLocator,
 )
+from matplotlib.transforms import Affine2D
+from scipy.spatial import ConvexHull, QhullError
 
 from jaxlns import graph
 from jaxlns.io import atomic_write_bytes
+from jaxlns.maps.boxes import erode
+from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import Problem
 
 _OBSTACLE = "#d62728"
@@ -68,7 +73,6 @@ def fails_check(problem: Problem, plan) -> bool:
     """Whether ``plan`` is a :class:`jaxlns.plan.Plan` with a trajectory that fails
     :func:`jaxlns.plan.check_plan` (a check that raises counts as failed); other objects, and
     plans without a trajectory, are not checked (False)."""
-    from jaxlns.plan import Plan, check_plan
 
     if not isinstance(plan, Plan) or not plan.has_trajectory:
         return False
@@ -152,9 +156,7 @@ def _grid_image(problem: Problem):
     grid = mp.get("grid") if isinstance(mp, dict) else None
     if not isinstance(grid, dict) or not grid.get("rows"):
         return None
-    from matplotlib.colors import to_rgb
 
-    from jaxlns.maps.boxes import erode
 
     rows = grid["rows"]
     img = np.frombuffer("".join(rows).encode("ascii"), np.uint8).reshape(len(rows), -1)
@@ -177,7 +179,6 @@ def _draw_grid(ax, problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     got = _grid_image(problem)
     if got is None:
         return None
-    from matplotlib.transforms import Affine2D
 
     rgb, res, (ox, oy, yaw) = got
     h, w = rgb.shape[:2]
@@ -304,7 +305,6 @@ _OBSTACLE_3D = "#8c564b"
 def _faces(vertices: np.ndarray) -> list[np.ndarray]:
     """The facets of the convex hull of ``vertices`` (V, 3) as polygons, vertices in order
     around each (the hull's triangles merged by plane, so a box has 6 faces, not 12)."""
-    from scipy.spatial import ConvexHull, QhullError
 
     try:
         hull = ConvexHull(vertices)
@@ -337,7 +337,6 @@ def _box_vertices(b) -> np.ndarray:
 
 def _draw_3d(ax, problem: Problem, plans: list, labels, invalid, show_graph: bool,
              verts: list[np.ndarray], G, show_labels: bool = True) -> None:
-    from matplotlib.colors import to_rgba
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     ax.computed_zorder = False  # drawn in zorder: the paths stay on top of the faces

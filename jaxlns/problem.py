@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxlns.io import atomic_write_text
+
 FORMAT = "jaxlns.problem/1"
 SAFETY_MODES = ("segment", "waypoint")
 #: positions of x0/xf may lie this far outside a region and still count as inside it
@@ -583,6 +585,5 @@ def load_problem(path: str | Path) -> Problem:
 
 def save_problem(problem: Problem, path: str | Path) -> None:
     """Write the problem's canonical JSON atomically."""
-    from jaxlns.io import atomic_write_text
 
     atomic_write_text(path, problem.to_json())

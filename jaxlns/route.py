@@ -19,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from jaxlns import graph as _graph
 from jaxlns.problem import Problem
@@ -54,7 +56,6 @@ def line_graph(problem: Problem) -> LineGraph:
     joined when they share a region (every pair of overlaps of one region: a clique), the
     start to the overlaps of each region holding it, the goal likewise, and the start to the
     goal when one region holds both."""
-    import scipy.sparse as sp
 
     centres = _graph.overlap_points(problem)
     d = problem.dim
@@ -133,7 +134,6 @@ def shortest_routes(problem: Problem, k: int = 1, L: LineGraph | None = None,
     > 0, every edge length is also scaled by an independent ``exp(spread · N(0, 1))``: random
     routes, shortest-first in expectation. ``max_regions`` drops longer routes. Empty when
     start and goal are not joined."""
-    from scipy.sparse.csgraph import dijkstra
 
     L = line_graph(problem) if L is None else L
     W = L.length.copy()
@@ -168,7 +168,6 @@ def polyline(problem: Problem, route) -> tuple[np.ndarray, float]:
     route): ``(points (k+2, d), length)``. A second-order cone program (Clarabel); the overlap
     centres when it fails."""
     import clarabel
-    import scipy.sparse as sp
 
     route = [int(r) for r in route]
     d = problem.dim

@@ -8,14 +8,17 @@ every plan that claims a trajectory: a plan that fails the SPEC §1 rule is neve
 
 from __future__ import annotations
 
+import importlib
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from jaxlns.miqp import MIQPOptions, solve_miqp
 from jaxlns.options import SolveRequest
-from jaxlns.plan import Plan, check_plan
+from jaxlns.plan import Plan, check_plan, relative_gap
 from jaxlns.problem import Problem
 
 Method = Callable[[Problem, SolveRequest], Plan]
@@ -32,8 +35,6 @@ METHODS: dict[str, Method | str] = {
 def _resolve(name: str) -> Method:
     fn = METHODS[name]
     if isinstance(fn, str):
-        import importlib
-
         module, attr = fn.split(":")
         fn = METHODS[name] = getattr(importlib.import_module(module), attr)
     return fn
@@ -98,8 +99,6 @@ _solve_qp.options = frozenset()  # the QP of one assignment has no options
 
 @register("miqp")
 def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
-    from jaxlns.miqp import MIQPOptions, solve_miqp
-
     opts = dict(req.options)
     if req.regions is not None:
         opts.setdefault("warm_start", req.regions)
@@ -110,8 +109,6 @@ def _solve_miqp(problem: Problem, req: SolveRequest) -> Plan:
 
 
 def _miqp_options() -> frozenset:
-    from jaxlns.miqp import MIQPOptions  # numpy only: cvxpy is imported when a model is built
-
     return MIQPOptions.names() - {"time_limit"}
 
 
@@ -132,8 +129,6 @@ def _with_bound(problem: Problem, plan: Plan, time_left: float) -> Plan:
     stats = dict(plan.stats, lower_bound_source=source,
                  lower_bound_s=round(time.perf_counter() - t, 4))
     if "gap" in stats or plan.lower_bound is None:
-        from jaxlns.plan import relative_gap
-
         stats["gap"] = relative_gap(plan.objective, lb)
     return plan.replace(lower_bound=lb, stats=stats)
 
@@ -174,7 +169,6 @@ def solve(
     known = getattr(fn, "options", None)  # the option names a method declares, if it does
     unknown = sorted(set(options) - set(known)) if known is not None else []
     if unknown:  # a warning, not an error: a loop over methods may pass one set of options
-        import warnings
 
         warnings.warn(f"method {method!r} ignores option(s) {', '.join(unknown)} (it knows: "
                       f"{', '.join(sorted(known)) or 'none'})", stacklevel=2)

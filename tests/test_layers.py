@@ -98,3 +98,75 @@ def test_no_import_circle():
     G = nx.DiGraph((a, b) for a, b, _ in EDGES if b in MODS)
     cycles = [c for c in nx.simple_cycles(G) if len(c) > 1]
     assert not cycles, cycles[:3]
+
+
+#: what a function may import lazily: libraries that take long to import, optional ones, and
+#: the POSIX-only fcntl
+SLOW = {"fcntl", "jax", "jaxlib", "cvxpy", "flax", "optax", "matplotlib", "pyscipopt", "clarabel",
+        "ray", "scipy", "highspy", "networkx", "gurobipy", "PIL", "yaml", "orbax", "tqdm", "pydot",
+        "fastpathplanning", "pydrake", "mpl_toolkits"}
+
+
+def _targets(node, m):
+    """The jaxlns modules and third-party top-level packages an import statement names."""
+    if isinstance(node, ast.ImportFrom):
+        if node.level or not node.module:
+            return []
+        if node.module.split(".")[0] != "jaxlns":
+            return [node.module.split(".")[0]]
+        return [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in MODS else node.module
+                for a in node.names]
+    return [a.name if a.name.split(".")[0] == "jaxlns" else a.name.split(".")[0]
+            for a in node.names]
+
+
+def _slow_at_import() -> dict[str, set[str]]:
+    """For each module, the slow libraries that importing it imports (module-level imports,
+    followed through jaxlns modules and their parent packages)."""
+    direct = {}
+    for m, f in MODS.items():
+        tree = ast.parse(f.read_text())
+        names = set()
+        for node in tree.body:
+            stmts = [node] if isinstance(node, ast.Import | ast.ImportFrom) else \
+                [n for n in ast.walk(node) if isinstance(n, ast.Import | ast.ImportFrom)] \
+                if isinstance(node, ast.Try) else []
+            for s in stmts:
+                names.update(_targets(s, m))
+        direct[m] = names
+    out = {}
+    for m in MODS:
+        seen, todo, slow = set(), [m], set()
+        while todo:
+            x = todo.pop()
+            if x in seen:
+                continue
+            seen.add(x)
+            if "." in x and x.rsplit(".", 1)[0] in MODS:
+                todo.append(x.rsplit(".", 1)[0])
+            for d in direct.get(x, ()):
+                if d in MODS:
+                    todo.append(d)
+                elif d in SLOW:
+                    slow.add(d)
+        out[m] = slow
+    return out
+
+
+def test_imports_inside_functions_save_import_time():
+    """An import inside a function must keep a slow library out of its module's import (JAX,
+    cvxpy...): anything else belongs at the top of the module."""
+    slow = _slow_at_import()
+    lazy = []
+    for m, f in MODS.items():
+        for fn in ast.walk(ast.parse(f.read_text())):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                if not isinstance(node, ast.Import | ast.ImportFrom):
+                    continue
+                for t in _targets(node, m):
+                    gain = (slow[t] if t in MODS else {t} & SLOW) - slow[m]
+                    if not gain and (t in MODS or t not in SLOW):
+                        lazy.append(f"{m}:{node.lineno} imports {t} inside a function")
+    assert not lazy, "\n".join(sorted(set(lazy)))

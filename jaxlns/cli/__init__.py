@@ -9,9 +9,13 @@ line; set JAXLNS_DEBUG=1 for the traceback); 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
+import signal
 import sys
+import threading
 
+from jaxlns.batch import compilation_cache_env
 from jaxlns.cli import (
     batch_cmd,
     bound_cmd,
@@ -34,6 +38,9 @@ from jaxlns.cli.common import (
     BadInput,
     Parser,
 )
+from jaxlns.options import OptionError
+from jaxlns.problem import ProblemError
+from jaxlns.qp import compile_cache
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_NO_PLAN", "EXIT_OK",
            "build_parser", "entry", "main"]
@@ -63,7 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _unraisable(frame) -> bool:
     """True when ``frame`` runs where Python ignores exceptions ("Exception ignored in"): a gc
     callback (JAX registers one) or a ``__del__``. A KeyboardInterrupt raised there is lost."""
-    import gc
 
     codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
@@ -78,8 +84,6 @@ def _on_interrupt(signum, frame):
     their incumbent. Never raised inside a gc callback or ``__del__`` (it would be swallowed
     and the run would go on to its time limit): re-delivered 50 ms later instead."""
     if _unraisable(frame):
-        import threading
-
         # a real signal again, 50 ms later (it also wakes a blocking sleep)
         threading.Timer(0.05, os.kill, args=(os.getpid(), signum)).start()
         return
@@ -93,7 +97,6 @@ _EXITS_AFTER_COMMAND = False
 def compilation_cache() -> None:
     """JAX's persistent compilation cache: a second run of the same shape does not compile
     (``jaxlns batch``'s workers share it)."""
-    from jaxlns.batch import compilation_cache_env
 
     for k, v in compilation_cache_env().items():
         os.environ.setdefault(k, v)
@@ -105,10 +108,6 @@ def _one_line(msg: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import signal
-
-    from jaxlns.options import OptionError
-    from jaxlns.problem import ProblemError
 
     compilation_cache()
     try:
@@ -121,8 +120,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if _EXITS_AFTER_COMMAND and args.command in ("solve", "demo"):
-            from jaxlns.qp import compile_cache
-
             # one solve, then the process ends: a compilation it cannot finish is lost
             # (train and experiment solve many times in one process and compile as the API)
             compile_cache.EXITS_AFTER_SOLVE = True

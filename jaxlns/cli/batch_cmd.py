@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
+from jaxlns import batch
 from jaxlns.cli.common import (
     EXIT_INTERRUPTED,
     EXIT_NO_PLAN,
@@ -19,14 +21,10 @@ from jaxlns.cli.common import (
     ray_arg,
     say,
 )
+from jaxlns.solve import METHODS, default_method
 
 
 def cmd_batch(args) -> int:
-    import dataclasses
-
-    from jaxlns import batch
-    from jaxlns.solve import METHODS, default_method
-
     method = args.method or default_method()
     if method not in METHODS:
         raise BadInput(f"--method: {method!r} is not available in this build "

@@ -11,12 +11,12 @@ from jaxlns.cli.common import (
     positive_float,
     say,
 )
+from jaxlns.io import atomic_write_text
+from jaxlns.problem import load_problem
 
 
 def cmd_bound(args) -> int:
     from jaxlns.bound import lower_bound
-    from jaxlns.io import atomic_write_text
-    from jaxlns.problem import load_problem
 
     out = out_path(args.out) if args.out else None
     problem = load_problem(args.problem)

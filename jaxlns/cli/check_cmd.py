@@ -6,12 +6,11 @@ from jaxlns.cli.common import (
     EXIT_NO_PLAN,
     EXIT_OK,
 )
+from jaxlns.plan import check_plan, load_plan
+from jaxlns.problem import load_problem
 
 
 def cmd_check(args) -> int:
-    from jaxlns.plan import check_plan, load_plan
-    from jaxlns.problem import load_problem
-
     problem = load_problem(args.problem)
     plan = load_plan(args.result)
     report = check_plan(problem, plan)

@@ -7,7 +7,10 @@ import argparse
 import math
 import os
 import sys
+import tempfile
 from pathlib import Path
+
+from jaxlns.batch import ray_available
 
 EXIT_OK, EXIT_NO_PLAN, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
@@ -89,8 +92,6 @@ def out_path(path: str, flag: str = "--out") -> Path:
 def writable(directory: Path) -> bool:
     """Whether a file can be created in ``directory``: tried, not asked (``os.access`` says
     yes to root everywhere, even in /proc, and the write would fail after a long run)."""
-    import tempfile
-
     if not os.access(directory, os.W_OK):
         return False
     try:
@@ -154,7 +155,6 @@ def add_pool_options(parser: argparse.ArgumentParser, what: str, workers: int | 
 def ray_arg(args) -> str | bool | None:
     """The ``ray`` argument of :func:`jaxlns.batch.run_tasks` from --ray; bad input when Ray
     is not installed."""
-    from jaxlns.batch import ray_available
 
     if args.ray is None:
         return None

@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import time
+
 from jaxlns.cli.common import (
     EXIT_OK,
     integer,
 )
+from jaxlns.problem import load_problem
+from jaxlns.qp import compile_cache
 
 
 def cmd_compile(args) -> int:
-    import time
-
-    from jaxlns.problem import load_problem
-    from jaxlns.qp import compile_cache, compiled
+    from jaxlns.qp import compiled  # its solver imports JAX
 
     problems = [load_problem(f) for f in args.problems]  # all read before any compiles
     for f, problem in zip(args.problems, problems):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jaxlns
 from jaxlns.cli.common import (
     EXIT_NO_PLAN,
     EXIT_OK,
@@ -12,13 +13,12 @@ from jaxlns.cli.common import (
     progress_enabled,
     summary,
 )
+from jaxlns.solve import default_method
 
 
 def cmd_demo(args) -> int:
-    import jaxlns
     from jaxlns.envs import FAMILIES, generate
     from jaxlns.plot import plot_problem, save_figure
-    from jaxlns.solve import default_method
 
     out = out_path(args.out)
     if out.suffix.lower() != ".png":

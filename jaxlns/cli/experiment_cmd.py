@@ -10,11 +10,10 @@ from jaxlns.cli.common import (
     ray_arg,
     say,
 )
+from jaxlns.experiment import run_report
 
 
 def cmd_experiment(args) -> int:
-    from jaxlns.experiment import run_report
-
     out = out_dir(args.out)
     doc = run_report(out, quick=args.quick, progress=progress_enabled(args),
                      log=lambda m: say(args, m), workers=args.workers, ray=ray_arg(args))

@@ -8,11 +8,11 @@ from jaxlns.cli.common import (
     integer,
     out_path,
 )
+from jaxlns.problem import save_problem
 
 
 def cmd_generate(args) -> int:
     from jaxlns.envs import FAMILIES, generate
-    from jaxlns.problem import save_problem
 
     if args.family not in FAMILIES:
         raise BadInput(f"--family: must be one of {', '.join(FAMILIES)}, got {args.family!r}")

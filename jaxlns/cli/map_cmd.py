@@ -12,6 +12,8 @@ from jaxlns.cli.common import (
     positive_float,
     say,
 )
+from jaxlns.maps import import_map, load_map, query, read_scen, save_map, scen_problems
+from jaxlns.problem import save_problem
 
 
 def cmd_map(args) -> int:
@@ -19,8 +21,6 @@ def cmd_map(args) -> int:
 
 
 def cmd_map_import(args) -> int:
-    from jaxlns.maps import import_map, save_map
-
     out = out_path(args.out)
     origin = floats("--origin", (2, 3))(args.origin) if args.origin is not None else None
     say(args, f"importing {args.source} (robot radius {args.robot_radius:g})")
@@ -37,9 +37,6 @@ def cmd_map_import(args) -> int:
 
 
 def cmd_map_query(args) -> int:
-    from jaxlns.maps import load_map, query
-    from jaxlns.problem import save_problem
-
     out = out_path(args.out)
     m = load_map(args.map)
     start = floats("--start", (m.dim,))(args.start)
@@ -54,9 +51,6 @@ def cmd_map_query(args) -> int:
 
 
 def cmd_map_scen(args) -> int:
-    from jaxlns.maps import load_map, read_scen, scen_problems
-    from jaxlns.problem import save_problem
-
     out = out_dir(args.out)
     m = load_map(args.map)
     scen = read_scen(args.scen)

@@ -9,12 +9,12 @@ from jaxlns.cli.common import (
     BadInput,
     out_path,
 )
+from jaxlns.plan import load_plan
+from jaxlns.problem import load_problem
 
 
 def cmd_plot(args) -> int:
-    from jaxlns.plan import load_plan
     from jaxlns.plot import fails_check, plot_problem, save_figure
-    from jaxlns.problem import load_problem
 
     out = out_path(args.out)
     if out.suffix.lower() != ".png":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import jaxlns
 from jaxlns.cli.common import (
     EXIT_INTERRUPTED,
     EXIT_NO_PLAN,
@@ -19,13 +20,11 @@ from jaxlns.cli.common import (
     say,
     summary,
 )
+from jaxlns.problem import load_problem
+from jaxlns.solve import METHODS, check_regions, default_method
 
 
 def cmd_solve(args) -> int:
-    import jaxlns
-    from jaxlns.problem import load_problem
-    from jaxlns.solve import METHODS, check_regions, default_method
-
     method = args.method or default_method()
     if method not in METHODS:
         raise BadInput(

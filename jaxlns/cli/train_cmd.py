@@ -17,6 +17,9 @@ from jaxlns.cli.common import (
     ray_arg,
     say,
 )
+from jaxlns.maps import load_map
+from jaxlns.maps.query import template
+from jaxlns.problem import load_problem, read_json
 
 #: the family-only options of ``jaxlns train`` and their defaults
 _FAMILY_TRAIN = {"T": 50, "safety": "segment", "windows": 10, "problems": 16,
@@ -114,7 +117,6 @@ def cmd_train(args) -> int:
 
 def _train_map(args) -> int:
     """``jaxlns train --map P.json``: a policy for the queries of one map."""
-    from jaxlns.problem import load_problem, read_json
 
     doc = read_json(args.map, "map or problem file")
     is_map = isinstance(doc, dict) and doc.get("format") == "jaxlns.map/1"
@@ -132,9 +134,6 @@ def _train_map(args) -> int:
     limit = 600.0 if args.time_limit is None else args.time_limit
     out, curve = _train_outputs(args)
     if is_map:
-        from jaxlns.maps import load_map
-        from jaxlns.maps.query import template
-
         problem = template(load_map(args.map), T=args.T, horizon=args.horizon)
         h = args.horizon if args.horizon is not None else float(
             f"{problem.dt * (problem.T - 1):.4g}")

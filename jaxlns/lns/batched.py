@@ -31,6 +31,7 @@ import dataclasses
 import itertools
 import threading
 from collections.abc import Callable
+from math import comb
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import networkx as nx
@@ -47,16 +48,21 @@ from jaxlns.assignment import (
 )
 from jaxlns.graph import (
     augmented_graph,
+    goal_regions,
+    overlap_matrix,
     random_path,
     region_graph,
     simple_paths,
+    start_regions,
 )
 from jaxlns.lns.common import Clock, Incumbent, Progress, infeasible_plan
-from jaxlns.options import MethodOptions, assignments, boolean, integer, option
+from jaxlns.miqp import solve_miqp
+from jaxlns.options import MethodOptions, OptionError, assignments, boolean, integer, option
 from jaxlns.options import route as route_check
 from jaxlns.plan import Plan, gap_proven, relative_gap
 from jaxlns.problem import Problem
 from jaxlns.qp import compiled
+from jaxlns.route import line_graph, shortcut, shortest_routes, timed_routes
 
 if TYPE_CHECKING:
     from jaxlns.options import SolveRequest
@@ -227,15 +233,12 @@ class _Search:
             return len(self.route)
         if self.p.n_regions <= SPARSE_ROUTE_REGIONS:  # no route can be that long
             return 0
-        from jaxlns.route import shortest_routes
 
         routes = shortest_routes(self.p, 1, self.line_graph())
         return len(routes[0][0]) if routes else 0
 
     def line_graph(self):
         if self._line is None:
-            from jaxlns.route import line_graph
-
             self._line = line_graph(self.p)
         return self._line
 
@@ -249,8 +252,6 @@ class _Search:
         if self.route is not None:
             return [self.route]
         if self.large:
-            from jaxlns.route import shortest_routes
-
             L = self.line_graph()
             paths = [tuple(r) for r, _ in shortest_routes(self.p, max(1, n_paths // 4), L,
                                                           max_regions=self.K)]
@@ -272,14 +273,10 @@ class _Search:
         """The shortest routes by length and alternatives to them (:func:`jaxlns.route.
         shortest_routes`), each timed by its geometry (:func:`jaxlns.route.timed_routes`:
         both speed profiles along the shortest polyline and along the overlaps' centres)."""
-        from jaxlns.route import shortest_routes, timed_routes
 
         if self.route is not None:
             routes = [self.route]
         else:
-            from jaxlns.graph import overlap_matrix
-            from jaxlns.route import shortcut
-
             ov = overlap_matrix(self.p)
             routes = []
             for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
@@ -308,7 +305,6 @@ class _Search:
         jump, which needs no overlap), every choice of its switch times, nearest the default
         first, when there are at most ``per_path``, else ``per_path`` uniformly random ones;
         the paths take turns."""
-        from math import comb
 
         K = self.K
         paths = self.paths(n_paths)
@@ -533,8 +529,6 @@ def check_route(problem: Problem, route) -> tuple[int, ...]:
     ``n_assign`` of them, the first holding the start and the last the goal, and (segment mode)
     each overlapping the next. Raises :class:`jaxlns.options.OptionError` naming what is
     wrong."""
-    from jaxlns.graph import goal_regions, overlap_matrix, start_regions
-    from jaxlns.options import OptionError
 
     r = tuple(int(v) for v in route)
 
@@ -774,8 +768,6 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
             stats["miqp"] = {"status": "skipped", "reason": f"{problem.n_assign} entries x "
                              f"{problem.n_regions} regions exceed {MIQP_MAX_BINARIES} binaries"}
         if certify and miqp_fits and left >= MIQP_MIN_S and not interrupted:
-            from jaxlns.miqp import solve_miqp
-
             bar.update(clock.elapsed(), best=inc.objective, QPs=finder.qps, phase="MIQP")
             try:
                 m = solve_miqp(problem, time_limit=left, warm_start=inc.regions)

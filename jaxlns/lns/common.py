@@ -4,12 +4,23 @@ FIX_AND_OPTIMIZE (a sub-MIQP over some assignment entries, the others fixed)."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import sys
 import time
 
+import networkx as nx
 import numpy as np
 
 from jaxlns.assignment import default_assignment
+from jaxlns.graph import (
+    chebyshev_centre,
+    path_to_assignment,
+    random_path,
+    region_graph,
+    region_vertices,
+    simple_paths,
+)
+from jaxlns.miqp import solve_miqp
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 
@@ -141,7 +152,6 @@ def fix_and_optimize(
     (bool (n_assign,) or indices), every other entry fixed to ``current``; warm-started from
     ``current`` when ``warm``. Runs in this process (no child start-up per call: LNS makes many
     small calls; SCIP's NLP path stays disabled). Returns a :class:`jaxlns.miqp.MIQPResult`."""
-    from jaxlns.miqp import solve_miqp
 
     K, N = problem.n_assign, problem.n_regions
     mask = np.zeros(K, bool)
@@ -168,7 +178,6 @@ def infeasibility_proof(problem: Problem) -> str | None:
     with margin), so that no plan passing the check is ruled out by rounding."""
     if problem.safety != "segment":
         return None
-    from jaxlns.graph import simple_paths
 
     K = problem.n_assign
     paths = simple_paths(problem, max_paths=1)  # fewest regions first
@@ -200,11 +209,8 @@ _PROOF_TOL = 2e-5
 def _tolerant_path_length(problem: Problem) -> int | None:
     """Fewest regions of a start→goal walk of the region graph, with overlap and start/goal
     containment relaxed to what a plan passing SPEC §1's check could use; None if none."""
-    import itertools
 
-    import networkx as nx
 
-    from jaxlns.graph import chebyshev_centre, region_graph, region_vertices
 
     regs = problem.regions
     N = len(regs)
@@ -249,7 +255,6 @@ def initial_assignment(problem: Problem, rng: np.random.Generator, tries: int = 
     ones, each with distance-proportional switch times, solved by Clarabel. Returns
     ``(regions, QPResult)``; the QP is infeasible when no try succeeded (then ``regions`` is
     the first try, or :func:`default_assignment` when no region path fits ``n_assign``)."""
-    from jaxlns.graph import path_to_assignment, random_path, simple_paths
     from jaxlns.qp.reference import solve_fixed
 
     paths = simple_paths(problem, max_paths=tries)

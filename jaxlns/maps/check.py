@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from jaxlns.maps.formats import to_local
+from jaxlns.maps.formats import to_local, to_world
 from jaxlns.maps.mapfile import Map
 
 
@@ -65,8 +65,6 @@ def grid_clearance(m: Map, points: np.ndarray, step: float | None = None,
     bad = ~ok
     first = None
     if bad.any():
-        from jaxlns.maps.formats import to_world
-
         first = to_world(q[int(np.argmax(bad))] * g.resolution, g.origin)
     return Clearance(len(q), int(bad.sum()), float(bad.mean()), first)
 

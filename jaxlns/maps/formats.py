@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxlns.problem import MAX_ABS, ProblemError
+from jaxlns.problem import MAX_ABS, ProblemError, read_json
 
 __all__ = [
     "FREE", "OCCUPIED", "UNKNOWN", "MapError", "Obstacles", "Occupancy", "read_source",
@@ -344,7 +344,6 @@ def read_npy(path: Path, resolution: float = 1.0, origin=(0.0, 0.0, 0.0)) -> Occ
 def read_obstacles(path: Path) -> Obstacles:
     """A ``jaxlns.obstacles/1`` JSON file: ``bounds`` [[lo...], [hi...]] and ``polygons``
     [[[x, y], ...], ...] (2-D) or ``boxes`` [[[lo...], [hi...]], ...] (3-D)."""
-    from jaxlns.problem import read_json
 
     src = str(path)
     try:

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxlns.io import atomic_write_text
 from jaxlns.maps import boxes as _boxes
 from jaxlns.maps.formats import (
     FREE,
@@ -30,7 +31,8 @@ from jaxlns.maps.formats import (
     read_source,
     to_world,
 )
-from jaxlns.problem import MAX_ABS, ProblemError, Region
+from jaxlns.maps.iris import iris_regions
+from jaxlns.problem import MAX_ABS, ProblemError, Region, read_json, regions_from_list
 
 FORMAT = "jaxlns.map/1"
 _ROUND = 9  # decimals kept of every world coordinate (0.05 * 7 is 0.35, not 0.35000000000000003)
@@ -112,14 +114,12 @@ class Map:
 
 def save_map(m: Map, path: str | Path) -> None:
     """Write ``jaxlns.map/1`` atomically."""
-    from jaxlns.io import atomic_write_text
 
     atomic_write_text(path, m.to_json())
 
 
 def load_map(path: str | Path) -> Map:
     """Read and validate a ``jaxlns.map/1`` file; bad content raises :class:`MapError`."""
-    from jaxlns.problem import read_json
 
     try:
         d = read_json(path, "map file")
@@ -168,7 +168,6 @@ def _regions(raw: Any, source: str) -> tuple:
     """The regions of a map document, validated as a problem's are (SPEC §2)."""
     if not isinstance(raw, list) or not raw:
         raise MapError(source, "regions", "must be a non-empty list")
-    from jaxlns.problem import regions_from_list
 
     try:
         return regions_from_list(raw, source)
@@ -229,8 +228,6 @@ def import_map(source: str | Path | Occupancy | Obstacles, robot_radius: float =
     elif src.dim == 3:
         m = _box_world_map(src, float(robot_radius), label, where)
     else:
-        from jaxlns.maps.iris import iris_regions
-
         regions, stats = iris_regions(src, float(robot_radius), where, coverage=coverage,
                                       seed=seed)
         m = Map(label, regions, {}, float(robot_radius), None, src, None, stats)

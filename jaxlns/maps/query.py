@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxlns.maps.formats import MapError
+from jaxlns.maps.formats import MapError, to_world
 from jaxlns.maps.mapfile import Map
 from jaxlns.problem import Problem, double_integrator, make_problem
 
@@ -96,7 +96,6 @@ def cell_centre(m: Map, cell: tuple[int, int], height: int) -> np.ndarray:
     """The world point of a Moving AI cell (column x, row y from the top) of a map ``height``
     rows high: the centre of ``[x, x+1] × [H-1-y, H-y]`` (SPEC §4.2), placed by the map's
     frame."""
-    from jaxlns.maps.formats import to_world
 
     x, y = cell
     local = np.array([x + 0.5, height - 1 - y + 0.5], float)

@@ -24,7 +24,10 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from importlib import metadata
+
+from jaxlns.problem import save_problem
 
 #: set by the CLI: the process ends when its solve does, so an unfinished compilation is lost
 EXITS_AFTER_SOLVE = False
@@ -86,7 +89,7 @@ def _lock_path(d: str) -> str:
 
 def try_lock(d: str):
     """An open file holding the child's lock, or None if another child holds it."""
-    import fcntl
+    import fcntl  # POSIX only (the caller catches its ImportError)
 
     os.makedirs(d, exist_ok=True)
     f = open(_lock_path(d), "a")
@@ -101,7 +104,6 @@ def try_lock(d: str):
 def wait_for_child(timeout: float = 600.0) -> bool:
     """Block until no detached child is compiling (benchmarks call this between runs, so a
     run does not start beside one); False if ``timeout`` seconds pass first."""
-    import time
 
     d = marker_dir()
     if d is None:
@@ -131,7 +133,6 @@ def precompile_detached(key: tuple, problem, batch: int, options: dict) -> bool:
         if held is None:  # a child is compiling another shape: no second one
             return False
         held.close()
-        from jaxlns.problem import save_problem
 
         fd, path = tempfile.mkstemp(prefix="problem-", suffix=".json", dir=d)
         os.close(fd)

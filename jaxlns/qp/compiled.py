@@ -18,11 +18,12 @@ import json
 import os
 import sys
 import threading
+import time
 
 import numpy as np
 
 from jaxlns.assignment import default_assignment
-from jaxlns.problem import Problem
+from jaxlns.problem import Problem, load_problem
 from jaxlns.qp import compile_cache
 
 #: shapes the batched solver has been compiled for in this process (see shape_key), and
@@ -107,7 +108,6 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
     child call this); False if ``timeout`` seconds pass first; RuntimeError (at once, not
     after ``timeout``) if the compilation raises. A search started before then runs on
     Clarabel while it waits, so benchmarks of warm latency call this first."""
-    import time
 
     done = ready(problem, batch, options)
     key = shape_key(problem, batch, options)
@@ -138,7 +138,6 @@ def _child(path: str, args: str) -> None:
     try:
         if held is None:
             return
-        from jaxlns.problem import load_problem
 
         problem = load_problem(path)
         a = json.loads(args)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 
-from jaxlns.graph import goal_regions, region_graph, region_vertices, start_regions
+from jaxlns.graph import goal_regions, overlap_matrix, region_graph, region_vertices, start_regions
 from jaxlns.problem import Problem
 from jaxlns.qp import batched as qpb
 from jaxlns.qp.arrays import vertex_rows
@@ -208,8 +208,6 @@ def make_env(problems: list[Problem], windows: int, c_star=None, n_regions: int 
             data, st = qpb.prepare(p, opts)
             overlap = np.asarray(data.overlap)
         else:
-            from jaxlns.graph import overlap_matrix
-
             data, st, overlap = None, st0, overlap_matrix(p)
         if st0 is None:
             st0 = st

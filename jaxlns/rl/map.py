@@ -26,8 +26,11 @@ from typing import NamedTuple
 import networkx as nx
 import numpy as np
 
-from jaxlns.graph import sample_points, union_box
+from jaxlns.assignment import default_assignment
+from jaxlns.graph import region_geometry, region_graph, sample_points, union_box
+from jaxlns.lns.common import infeasibility_proof
 from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
+from jaxlns.qp.compiled import wait_compiled
 
 #: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
 QUERY_FIELDS = ("x0", "xf")
@@ -109,7 +112,6 @@ def sample_queries(problem: Problem, n: int, seed: int = 0,
     (:func:`sample_points`), seeded; pairs the region graph proves infeasible
     (:func:`jaxlns.lns.common.infeasibility_proof`: no path of overlapping regions short
     enough) are drawn again. Named ``{prefix}-q{i}`` when ``prefix`` is given."""
-    from jaxlns.lns.common import infeasibility_proof
 
     rng = np.random.default_rng(seed)
     out: list[Problem] = []
@@ -189,8 +191,6 @@ class MapGeometry:
 
     @staticmethod
     def of(problem: Problem) -> MapGeometry:
-        from jaxlns.graph import region_geometry, region_graph
-
         geo = region_geometry(problem)
         G = region_graph(problem)
         n, d = problem.n_regions, dim(problem)
@@ -291,8 +291,6 @@ class MapSolver:
     def compile(self, timeout: float = 1800.0) -> None:
         """Compile every batch size of the ladder (in this thread; a shape this process has
         compiled is not compiled again) and time each: the median of three warm calls."""
-        from jaxlns.assignment import default_assignment
-        from jaxlns.qp.compiled import wait_compiled
 
         a = default_assignment(self.problem)
         for k in self.ladder:

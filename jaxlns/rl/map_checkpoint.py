@@ -10,7 +10,9 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
+from jaxlns.io import atomic_write_bytes
 from jaxlns.rl import common, route_mdp
 from jaxlns.rl.map import map_fingerprint
 from jaxlns.rl.map_policy import MapPolicy
@@ -27,9 +29,7 @@ def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict,
     """One msgpack file: the JSON header ``meta`` (format, map, fingerprint, network, …), the
     parameters, the observation statistics and the strategy ``library`` (its features and
     assignments; none: no library entry), written atomically."""
-    from flax import serialization
 
-    from jaxlns.io import atomic_write_bytes
 
     blob = {"meta": json.dumps(dict(meta, format=MAP_FORMAT), allow_nan=True),
             "params": serialization.to_state_dict(jax.tree_util.tree_map(np.asarray, params)),
@@ -65,8 +65,6 @@ def _read_library(src: str, raw, d: int, K: int, n_regions: int) -> Library:
 
 
 def is_map_checkpoint(raw: bytes) -> bool:
-    from flax import serialization
-
     try:
         return json.loads(serialization.msgpack_restore(raw)["meta"]).get("format") == MAP_FORMAT
     except Exception:

@@ -42,7 +42,11 @@ from jaxlns.assignment import (
     slack_moves,
     to_regions,
 )
-from jaxlns.plan import Plan
+from jaxlns.bound import plan_bound
+from jaxlns.lns.batched import solve as batched_lns
+from jaxlns.lns.common import Clock
+from jaxlns.options import SolveRequest
+from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import FORMAT, Problem, problem_from_dict
 from jaxlns.rl import common, route_mdp
 from jaxlns.rl.beam import Beam, beam, candidates
@@ -172,8 +176,6 @@ class MapPolicy:
         """Compile and time everything the fast path runs: the beam search, the batched QP
         solver at every ladder size, the host's building of the first batch, the plan's
         check and bound."""
-        from jaxlns.bound import plan_bound
-        from jaxlns.plan import check_plan
 
         self.solver.compile()
         q = self.problem
@@ -229,7 +231,6 @@ class MapPolicy:
         ``rescue_batch``, the batch of the beam's candidates solved after a first batch of
         library strategies none of which was valid; ``second_batch`` and ``move_calls``, the
         batch of the first call around the best and how many such calls ran."""
-        from jaxlns.lns.common import Clock
 
         clock = clock or Clock(time_limit)
         stats: dict = {"policy": self.source, "map_policy": True}
@@ -370,8 +371,6 @@ class MapPolicy:
                 progress, lns_options):
         """batched-lns from the proposals (the best, the beam's routes, the first call's
         library candidates), in the time left."""
-        from jaxlns.lns.batched import solve as batched_lns
-        from jaxlns.options import SolveRequest
 
         warm = ([best.regions] if best is not None else []) + \
             ([a for a, s in zip(b.assignment, b.score) if np.isfinite(s)] if b is not None

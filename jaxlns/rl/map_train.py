@@ -34,10 +34,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.batch import run_many
 from jaxlns.problem import Problem
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl import common, imitation, ppo, reinforce, route_mdp, trpo
 from jaxlns.rl.map import MapGeometry, MapSolver, map_dict, map_fingerprint, sample_queries
+from jaxlns.rl.map_checkpoint import save_map_checkpoint
 from jaxlns.rl.networks import init_params, norm_init, norm_update
+from jaxlns.rl.strategies import Library
 from jaxlns.rl.train import learning_rewards
 
 _LEARNERS = {"reinforce": reinforce, "ppo": ppo, "trpo": trpo, "imitation": imitation}
@@ -62,7 +66,6 @@ def label_queries(queries: list[Problem], time_limit: float = 3.0, seed: int = 0
     """batched-lns (certification off) on each query, in this process one after another
     (``workers=1``), on a pool of ``workers`` processes or on Ray (:func:`jaxlns.batch.
     run_many`); None where it found no plan."""
-    from jaxlns.batch import run_many
 
     plans = run_many(queries, "batched-lns", time_limit=time_limit, seed=seed,
                      options={"certify": False}, workers=workers, ray=ray)
@@ -106,7 +109,6 @@ def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
     objective long before its search has converged: on hard-T50 in a median 0.14 s of 0.8 s,
     and at 0.5 s each of 48 queries was labelled within 1% of its 2 s label; docs/policies.md).
     Returns the labels and the seconds spent."""
-    from jaxlns.qp.compiled import wait_compiled
 
     t0 = time.perf_counter()
     say = say or (lambda s: None)
@@ -301,7 +303,6 @@ def train_map(
     sh = route_mdp.shared_of(geo, solver)
     data, kept = route_data(geo, rcfg, labels)
     Q = len(kept)
-    from jaxlns.rl.strategies import Library
 
     library = Library.of(kept, geo.d, geo.K)
     rng = np.random.default_rng(seed)
@@ -362,8 +363,6 @@ def train_map(
     def checkpoint(force=False):
         nonlocal last_ckpt
         if out is not None and (force or time.perf_counter() - last_ckpt >= checkpoint_every_s):
-            from jaxlns.rl.map_checkpoint import save_map_checkpoint
-
             save_map_checkpoint(out, result.params, result.norm, result.meta, library)
             last_ckpt = time.perf_counter()
 

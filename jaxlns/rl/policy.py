@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import time
 from pathlib import Path
 from typing import ClassVar, NamedTuple, Protocol
@@ -21,10 +22,16 @@ import numpy as np
 
 from jaxlns.lns.batched import BatchedLNSOptions
 from jaxlns.lns.batched import solve as batched_lns
+from jaxlns.lns.common import Clock
 from jaxlns.options import BadValue, MethodOptions, SolveRequest, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
+from jaxlns.qp.batched import solve_fixed_batch
+from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl import common, family_mdp
+from jaxlns.rl.map import LADDER
+from jaxlns.rl.map_checkpoint import is_map_checkpoint, load_map_checkpoint
+from jaxlns.rl.networks import Norm
 from jaxlns.rl.train import PolicyError, load_checkpoint
 
 
@@ -68,7 +75,6 @@ class FamilyPolicy(NamedTuple):
 @functools.lru_cache(maxsize=4)
 def _load(path: str, mtime: float) -> FamilyPolicy:
     del mtime  # part of the cache key: a rewritten checkpoint is read again
-    from jaxlns.rl.networks import Norm
 
     ck, meta = load_checkpoint(path)
     cfg = common.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
@@ -77,8 +83,6 @@ def _load(path: str, mtime: float) -> FamilyPolicy:
 
 @functools.lru_cache(maxsize=4)
 def _load_any(path: str, mtime: float):
-    from jaxlns.rl.map_checkpoint import is_map_checkpoint, load_map_checkpoint
-
     try:
         with open(path, "rb") as f:
             head = f.read()
@@ -94,7 +98,6 @@ def load_policy(path):
     (:class:`FamilyPolicy`) or a map policy (:class:`jaxlns.rl.map_policy.MapPolicy`, from
     ``jaxlns train --map``); read once per file version and process. A loaded policy is
     returned as it is. Raises :class:`PolicyError` for a file that is not a checkpoint."""
-    import os
 
     if hasattr(path, "answer"):  # loaded already (the Policy protocol)
         return path
@@ -173,7 +176,6 @@ def sample_plans(problem: Problem, policy, samples: int = 256, seed: int = 0,
     distinct sequence once, ``chunk`` per call: 64 is batched-lns's batch, so the
     compilation serves both). A policy trained to near-determinism (PPO often is) still
     proposes varied sequences at temperature 4, while those at 1 follow it."""
-    from jaxlns.qp.batched import solve_fixed_batch
 
     t0 = time.perf_counter()
     regions = sample_sequences(problem, policy, samples, seed, temperatures)
@@ -229,8 +231,6 @@ def warm_up(problem: Problem, policy=None, timeout: float = 1800.0) -> list[int]
     ``policy`` (a checkpoint's path or a loaded policy), the policy's own: a map policy's beam
     search and timings (:meth:`jaxlns.rl.map_policy.MapPolicy.compile`), a family policy's
     sampling rollout. The batches compiled; RuntimeError if one takes over ``timeout`` s."""
-    from jaxlns.qp.compiled import wait_compiled
-    from jaxlns.rl.map import LADDER
 
     for b in LADDER:
         if not wait_compiled(problem, b, timeout=timeout):
@@ -257,7 +257,6 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     with ``warm_first`` (its local search starts from the best of them; its own global sample
     comes after): batched-lns evaluates them in its batches, or with Clarabel while its batch
     compiles in the background, so a fresh process does not wait for the compilation."""
-    from jaxlns.lns.common import Clock
 
     if req.policy is None:
         raise ValueError("method 'policy' needs a checkpoint (policy=..., --policy CKPT)")

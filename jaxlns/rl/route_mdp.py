@@ -33,6 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlns.assignment import Candidate, switch_windows
+from jaxlns.qp.batched.solver import solve_jit
+from jaxlns.rl.family_mdp import reward
 from jaxlns.rl.map import FAR, N_STATIC, MapGeometry, QueryFeatures
 
 #: features of each region that the query adds (start, goal, hop, distances)
@@ -189,8 +192,6 @@ def expert_actions(cfg: RouteConfig, geo: MapGeometry, assignment, x=None,
     acts[: len(route), 0], acts[: len(route), 1] = route, sw
     lo, hi = acts[:, 1].copy(), acts[:, 1].copy()
     if x is not None and window and len(route) > 1:
-        from jaxlns.assignment import Candidate, switch_windows
-
         c = Candidate(tuple(int(r) for r in route), tuple(int(v) for v in sw[1:]))
         early, late = switch_windows(geo.problem, c, np.asarray(x, float))
         lo[1 : len(route)], hi[1 : len(route)] = early, late
@@ -304,9 +305,6 @@ def query_data(sh: RouteShared, p: RouteParams):
 def evaluate(cfg: RouteConfig, sh: RouteShared, p: RouteParams, assignments) -> Outcome:
     """Solve the QPs of ``assignments`` (E, K) for one query and score them (the window
     MDP's reward: ``clip((C* - Ĉ)/C*, -1000, 0)``, -1000 when infeasible)."""
-    from jaxlns.qp.batched.solver import solve_jit  # inlined under jit; alone, the
-    from jaxlns.rl.family_mdp import reward  # map solver's compilation of its shape
-
     best = solve_jit(query_data(sh, p), cfg.solver, jnp.asarray(assignments, jnp.int32).T)
     return Outcome(objective=best.objective, feasible=best.valid,
                    reward=reward(p.c_star, best.objective, best.valid))

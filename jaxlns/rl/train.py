@@ -23,7 +23,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
+from jaxlns.batch import run_many
+from jaxlns.graph import path_to_assignment, simple_paths
+from jaxlns.io import atomic_write_bytes
 from jaxlns.problem import ProblemError
 from jaxlns.rl import common, family_mdp, imitation, ppo, reinforce, trpo
 from jaxlns.rl.networks import NetConfig, Norm, init_params, norm_init, norm_update
@@ -125,7 +129,6 @@ def quick_best(ecfg: family_mdp.EnvConfig, env: family_mdp.EnvParams, problems, 
                per_path: int = 8, seed: int = 0):
     """(P,) best cost and (P, n_assign) assignment of a sample of graph paths × jittered
     switch times per problem, solved in one batched call (one compilation for all problems)."""
-    from jaxlns.graph import path_to_assignment, simple_paths
 
     rng = np.random.default_rng(seed)
     K = n_paths * per_path
@@ -212,8 +215,6 @@ def train(
     c_star, best_a = quick_best(ecfg, env, probs, seed=seed)
     expert = np.zeros((len(probs), windows), np.int32)
     if cfg.algo == "imitation":
-        from jaxlns.batch import run_many
-
         say(f"imitation: batched-lns experts, {expert_time:g} s per training problem")
         plans = run_many(probs, "batched-lns", time_limit=expert_time, seed=seed,
                          options={"certify": False}, workers=workers, ray=ray)
@@ -317,9 +318,7 @@ def _best_seed(curves) -> int:
 def save_checkpoint(path: str | Path, result: TrainResult) -> None:
     """The best seed's parameters and observation statistics, the metadata and every seed's
     learning curve, written atomically."""
-    from flax import serialization
 
-    from jaxlns.io import atomic_write_bytes
 
     sd = result.best_seed
     pick = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x[sd]), t)  # noqa: E731
@@ -334,7 +333,6 @@ def save_checkpoint(path: str | Path, result: TrainResult) -> None:
 def read_checkpoint(path: str | Path, fmt: str) -> tuple[dict, dict]:
     """``(blob, meta)`` of a policy checkpoint of format ``fmt`` (its msgpack blob and the
     header's JSON); :class:`PolicyError` for a file that cannot be read or is not one."""
-    from flax import serialization
 
     src = str(path)
     try:
@@ -356,7 +354,6 @@ def read_checkpoint(path: str | Path, fmt: str) -> tuple[dict, dict]:
 def fit_params(src: str, want, got, net: NetConfig):
     """The stored parameters ``got`` as the pytree ``want`` (shapes of the recorded network
     ``net``, from ``jax.eval_shape``); :class:`PolicyError` where any shape differs."""
-    from flax import serialization
 
     shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), t)  # noqa: E731
     try:

@@ -10,6 +10,8 @@ those of a :class:`BatchSolver` (or :func:`prepared`) and ``regions`` an int32 d
 
 from __future__ import annotations
 
+import hashlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +19,7 @@ import numpy as np
 from jaxlns.assignment import pad_rows
 from jaxlns.problem import Problem
 from jaxlns.qp.batched.options import BatchOptions, BatchResult
-from jaxlns.qp.batched.prepare import prepare
+from jaxlns.qp.batched.prepare import boundary_basis, prepare, with_boundary
 from jaxlns.qp.batched.solver import solve_device, solve_jit
 
 
@@ -123,7 +125,6 @@ class BatchSolver:
 
     def for_query(self, x0, xf) -> BatchSolver:
         """The solver of the same map (regions, dynamics, horizon) from ``x0`` to ``xf``."""
-        from jaxlns.qp.batched.prepare import boundary_basis, with_boundary
 
         if self._basis is None:
             self._basis = boundary_basis(self.data)
@@ -159,7 +160,6 @@ _MAPS: dict = {}
 
 def _map_key(problem: Problem) -> str:
     """What :func:`prepare` depends on but the boundary states."""
-    import hashlib
 
     h = hashlib.sha1()
     for r in problem.regions:
@@ -177,7 +177,6 @@ def prepared(problem: Problem, opts: BatchOptions):
     map (new x0/xf only: the queries of a map policy, batched-lns on each) reuses the first's
     with its own boundary states (:func:`~jaxlns.qp.batched.prepare.with_boundary`: 1 ms
     instead of 30-50 ms at T = 100)."""
-    from jaxlns.qp.batched.prepare import boundary_basis, with_boundary
 
     key = (id(problem), opts)
     hit = _CACHE.get(key)
