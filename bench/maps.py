@@ -131,9 +131,9 @@ def one_map(name: str, args) -> dict:
     eroded = m.eroded()
     rows = []
     for k, (p, octile) in enumerate(qs):
-        from jaxlns.lns.batched import _Search
+        from jaxlns.lns.candidates import CandidateSearch
 
-        sparse = _Search(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
+        sparse = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
         compile_s = None
         if not sparse:
             t = time.perf_counter()

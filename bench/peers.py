@@ -210,7 +210,7 @@ def one_map(name: str, args) -> dict:
 
     import jaxlns
     from jaxlns.graph import box_frame, overlap_matrix
-    from jaxlns.lns.batched import _Search
+    from jaxlns.lns.candidates import CandidateSearch
     from jaxlns.maps import import_map
     from jaxlns.plan import check_plan
     from jaxlns.qp.compiled import wait_compiled
@@ -231,7 +231,7 @@ def one_map(name: str, args) -> dict:
     rows = []
     for k, (p, octile) in enumerate(qs):
         row = {"query": p.name, "T": p.T, "octile": octile}
-        sparse = _Search(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
+        sparse = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
         if not sparse:
             t = time.perf_counter()
             wait_compiled(p, 64, timeout=900)

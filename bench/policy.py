@@ -42,7 +42,7 @@ import jaxlns
 from jaxlns.envs import generate
 from jaxlns.plot import plot_learning_curves, save_figure
 from jaxlns.qp.compiled import wait_compiled
-from jaxlns.rl.common import TrainConfig
+from jaxlns.rl.learning import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans
 from jaxlns.rl.train import load_checkpoint, train
 

@@ -47,7 +47,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 import jaxlns
 from jaxlns.problem import box, make_problem
 from jaxlns.qp.compiled import wait_compiled
-from jaxlns.rl.common import TrainConfig
+from jaxlns.rl.learning import TrainConfig
 from jaxlns.rl.map import dim, sample_queries
 from jaxlns.rl.map_train import label_map, train_map
 from jaxlns.rl.networks import NetConfig

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from jaxlns.lns.incumbent import Progress
 from jaxlns.options import MethodOptions, SolveRequest, boolean, integer, number, option
 from jaxlns.plan import Plan, check_plan, gap_proven, relative_gap
 from jaxlns.problem import Problem
@@ -276,7 +277,7 @@ class _Search:
     def lns_evaluator(self, ready: threading.Event):
         """The node solver as batched-lns's evaluator of real assignments (indices < N are the
         regions): the first incumbent and the proof share one compilation."""
-        from jaxlns.lns.batched import Evaluator
+        from jaxlns.lns.candidates import Evaluator
 
         return Evaluator(ready, self.run)
 
@@ -317,7 +318,7 @@ class _Node:
 def solve(problem: Problem, req: SolveRequest) -> Plan:
     """Branch-and-bound (see the module docstring). ``req.options``: the fields of
     :class:`BnBOptions`."""
-    from jaxlns.lns.common import infeasible_plan
+    from jaxlns.infeasibility import infeasible_plan
 
     opts = BnBOptions.from_options(req.options)
     proof = infeasible_plan(problem, "bnb")
@@ -420,7 +421,6 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             branch = (k, int(viol[j, k].argmin()), leaf)
             heapq.heappush(heap, _Node(b, -depth[j], next(seq), pack(M[j]), branch))
 
-    from jaxlns.lns.common import Progress
 
     progress = Progress(req.progress, "bnb", req.time_limit)
     bound_children([S.root], [0], [-np.inf])

@@ -68,7 +68,7 @@ def run_report(out_dir: str | Path, quick: bool = False, progress: bool = False,
     cores, which their runtimes then show (1, the default: one after another, here)."""
     from jaxlns import plot
     from jaxlns.envs import generate
-    from jaxlns.rl.common import TrainConfig
+    from jaxlns.rl.learning import TrainConfig
     from jaxlns.rl.policy import sample_plans
     from jaxlns.rl.train import train
 

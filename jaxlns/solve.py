@@ -76,7 +76,7 @@ def _solve_qp(problem: Problem, req: SolveRequest) -> Plan:
 
     if req.regions is None:
         from jaxlns.assignment import default_assignment
-        from jaxlns.lns.common import infeasible_plan
+        from jaxlns.infeasibility import infeasible_plan
 
         proof = infeasible_plan(problem, "qp", assignment=None)
         if proof is not None:  # no assignment at all can be feasible: the MIQP is infeasible

@@ -6,6 +6,7 @@ trajectory passes :func:`jaxlns.plan.check_plan` (never a false "feasible")."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -232,12 +233,37 @@ def test_chunking_matches_one_call(instance):
     assert _agree(a, b) >= 3
     # the chunk is the host's: a batch of 4 at chunk 4 and at the default chunk is one
     # compilation (batched-lns passes its batch as the chunk, a map policy's solver does not)
+    from jaxlns.qp import compiled
     from jaxlns.qp.batched.solver import solve_jit
 
+    compiled.wait_all()  # a search of an earlier test may still compile in the background
     n = solve_jit._cache_size()
     c = solve_fixed_batch(p, S[:4])
     assert solve_jit._cache_size() == n
     np.testing.assert_array_equal(c.objective, b.objective[:4])
+
+
+@pytest.mark.numeric
+def test_for_query_matches_a_fresh_problem(instance):
+    """BatchSolver.for_query swaps the boundary states into the prepared data: its QPs are
+    those of the problem with the new start and goal, as Clarabel solves them."""
+    from jaxlns.qp.batched import BatchSolver
+
+    p = instance("cross6-T30")
+    S = _random_assignments(p, np.random.default_rng(5), 6)
+    x0, xf = p.x0.copy(), p.xf.copy()
+    x0[: p.dim] += 0.05
+    xf[: p.dim] -= 0.05
+    q = dataclasses.replace(p, x0=x0, xf=xf)
+    res = BatchSolver(p, 8).for_query(x0, xf).solve(S)
+    checked = 0
+    for i, s in enumerate(S):
+        ref = solve_fixed(q, s)
+        assert bool(res.feasible[i]) == (ref.status == "optimal") or not res.converged[i]
+        if ref.status == "optimal" and res.converged[i]:
+            assert abs(res.objective[i] - ref.objective) <= REL * ref.objective
+            checked += 1
+    assert checked >= 2
 
 
 @pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)

@@ -145,3 +145,26 @@ def test_console_script_and_help():
     r = subprocess.run([sys.executable, "-m", "jaxlns", "solve", "/no/file.json", "--out",
                         "x.json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such" in r.stderr
+
+
+def test_train_family_and_train_map_are_train_apart():
+    """`train-family FAMILY` and `train-map MAP.json` parse to what `train --family` and
+    `train --map` do, each with its own options only."""
+    from jaxlns.cli import build_parser
+    from jaxlns.cli.common import BadInput
+
+    parser = build_parser()
+
+    def parsed(argv):
+        ns = vars(parser.parse_args(argv))
+        ns.pop("func")
+        return {k: v for k, v in ns.items() if k != "command"}
+
+    assert parsed(["train-map", "m.json", "--T", "30", "--queries", "9", "--out", "a.ckpt"]) \
+        == parsed(["train", "--map", "m.json", "--T", "30", "--queries", "9", "--out", "a.ckpt"])
+    assert parsed(["train-family", "hard", "--windows", "3", "--steps", "2", "--out", "a"]) \
+        == parsed(["train", "--family", "hard", "--windows", "3", "--steps", "2", "--out", "a"])
+    with pytest.raises(BadInput, match="--windows"):  # a family option is no map option
+        parser.parse_args(["train-map", "m.json", "--windows", "3", "--out", "a"])
+    with pytest.raises(BadInput, match="--queries"):
+        parser.parse_args(["train-family", "hard", "--queries", "3", "--out", "a"])

@@ -17,6 +17,7 @@ LAYERS = {
     #    options and request every method reads
     "jaxlns.io": 1, "jaxlns.problem": 1, "jaxlns.plan": 1, "jaxlns.options": 1,
     "jaxlns.dynamics": 1, "jaxlns.graph": 1, "jaxlns.assignment": 1, "jaxlns.route": 1,
+    "jaxlns.infeasibility": 1,
     "jaxlns.maps": 1,
     # 2. the solvers: fixed-assignment QPs (Clarabel, batched JAX), the MIQP, the bound;
     #    the problem generators, which check their problems with Clarabel

@@ -127,7 +127,7 @@ def test_sub_budget_starts_no_sub_miqp_its_overhead_would_overrun():
     deadline (less the hand-back margin)."""
     from types import SimpleNamespace
 
-    from jaxlns.lns.common import SubBudget
+    from jaxlns.lns.incumbent import SubBudget
 
     class FakeClock:
         def __init__(self, left):

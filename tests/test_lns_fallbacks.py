@@ -93,7 +93,7 @@ def test_batched_lns_warm_first_goes_on_after_infeasible_warm_starts():
 
 
 def test_infeasibility_proof():
-    from jaxlns.lns.common import infeasibility_proof
+    from jaxlns.infeasibility import infeasibility_proof
 
     assert "no path" in infeasibility_proof(disconnected())
     assert "3 regions" in infeasibility_proof(chain3())

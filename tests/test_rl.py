@@ -17,7 +17,7 @@ import pytest
 import jaxlns
 from jaxlns.graph import goal_regions, region_graph, start_regions
 from jaxlns.qp.reference import solve_fixed
-from jaxlns.rl import common, family_mdp, imitation, trpo
+from jaxlns.rl import family_mdp, imitation, learning, trpo
 from jaxlns.rl import train as TR
 from jaxlns.rl.networks import NetConfig, init_params, norm_init
 
@@ -110,7 +110,7 @@ def test_environment_costs_match_clarabel(bank):
 def test_gae_matches_a_plain_loop():
     rng = np.random.default_rng(1)
     r, v = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
-    adv, ret = common.gae(jnp.asarray(r), jnp.asarray(v), 0.9, 0.8)
+    adv, ret = learning.gae(jnp.asarray(r), jnp.asarray(v), 0.9, 0.8)
     want = np.zeros_like(r)
     for b in range(3):
         a = 0.0
@@ -120,14 +120,14 @@ def test_gae_matches_a_plain_loop():
             want[t, b] = a
     np.testing.assert_allclose(adv, want, rtol=1e-12)
     np.testing.assert_allclose(ret, want + v, rtol=1e-12)
-    g = common.returns_to_go(jnp.asarray(r), 1.0)
+    g = learning.returns_to_go(jnp.asarray(r), 1.0)
     np.testing.assert_allclose(g, np.cumsum(r[::-1], 0)[::-1], rtol=1e-12)
 
 
 @functools.cache
 def _compiled_rollout(cfg, ecfg, episodes, kw):
     """One jitted rollout per (config, options): the tests that share them compile once."""
-    return jax.jit(lambda p, n, env, k, temperature=1.0: common.rollout(
+    return jax.jit(lambda p, n, env, k, temperature=1.0: learning.rollout(
         cfg, ecfg, p, n, env, k, episodes, temperature=temperature, **dict(kw)))
 
 
@@ -143,14 +143,14 @@ def _rollout(bank, cfg, key=0, temperature=1.0, **kw):
 
 
 def test_rollout_sequences_obey_the_filter_and_logp_is_consistent(bank):
-    cfg = common.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    cfg = learning.TrainConfig(net=NetConfig(hidden=16, layers=1))
     probs, ecfg, _ = bank
     env, params, norm, ro = _rollout(bank, cfg)
     for i, _p in enumerate(probs):
         allowed = _masked_sequences(ecfg, _sub(env, i))
         for w in np.asarray(ro.windows[i]):
             assert tuple(int(a) for a in w) in allowed
-    lp, _, _ = common.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    lp, _, _ = learning.log_probs(cfg, params, norm, ro.obs, ro.actions)
     np.testing.assert_allclose(lp, ro.logp, rtol=1e-5, atol=1e-6)  # float32 networks
     assert np.all(np.asarray(ro.rewards[:-1]) == 0)
     assert np.all(np.asarray(ro.rewards[-1]) <= 0) and np.all(np.asarray(ro.rewards[-1]) >= -1000)
@@ -160,7 +160,7 @@ def test_one_problem_rollout_matches_the_batched_one(bank):
     """A single problem takes its own (unbatched) path through the rollout: greedy sequences,
     log-probabilities, values and observations equal those of the same problem in a batch;
     per-episode temperatures, 0 meaning greedy, sample only where positive."""
-    cfg = common.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    cfg = learning.TrainConfig(net=NetConfig(hidden=16, layers=1))
     probs, ecfg, _ = bank
     env, params, norm, ro = _rollout(bank, cfg, greedy=True, evaluate=False)
     for i in range(len(probs)):
@@ -181,19 +181,19 @@ def test_one_problem_rollout_matches_the_batched_one(bank):
 
 
 def test_trpo_step_respects_the_trust_region(bank):
-    base = common.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    base = learning.TrainConfig(net=NetConfig(hidden=16, layers=1))
     cfg = dataclasses.replace(base, algo="trpo", max_kl=0.005)
     env, params, norm, ro = _rollout(bank, base, key=3)
     rw = TR.learning_rewards(cfg, ro.rewards)
     opt = trpo.optimizer(cfg).init(params["value"])
     new, _, info = jax.jit(lambda p, o: trpo.update(cfg, p, o, norm, ro, None, rw))(params, opt)
-    lp0, _, d0 = common.log_probs(cfg, params, norm, ro.obs, ro.actions)
-    lp1, _, d1 = common.log_probs(cfg, new, norm, ro.obs, ro.actions)
+    lp0, _, d0 = learning.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    lp1, _, d1 = learning.log_probs(cfg, new, norm, ro.obs, ro.actions)
     l0, l1 = jax.nn.log_softmax(d0.logits[0]), jax.nn.log_softmax(d1.logits[0])
     kl = float(jnp.mean(jnp.sum(jnp.where(ro.obs.mask, jnp.exp(l0) * (l0 - l1), 0.0), -1)))
     assert kl <= cfg.max_kl * (1 + 1e-6)
     assert kl == pytest.approx(float(info["kl"]), rel=1e-4, abs=1e-9)  # float32 networks
-    adv = common.normalise_adv(common.gae(rw, ro.values, cfg.gamma, cfg.gae_lambda)[0])
+    adv = learning.normalise_adv(learning.gae(rw, ro.values, cfg.gamma, cfg.gae_lambda)[0])
     sur = lambda lp: float(jnp.mean(jnp.exp(lp - lp0) * adv))  # noqa: E731
     if kl > 0:  # a step was taken: it improved the surrogate
         assert sur(lp1) > sur(lp0)
@@ -203,7 +203,7 @@ def test_trpo_step_respects_the_trust_region(bank):
 def trained(tmp_path_factory):
     """A short PPO run (fixed seed) and its checkpoint."""
     path = tmp_path_factory.mktemp("rl") / "ppo.ckpt"
-    cfg = common.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
+    cfg = learning.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
                         net=NetConfig(hidden=32, layers=1))
     res = TR.train("average", cfg, steps=30, seeds=2, out=path, **SMALL)
     return res, path
@@ -253,7 +253,7 @@ def test_checkpoint_round_trip_and_refusals(trained, tmp_path):
 
 def test_training_is_deterministic(trained):
     res, _ = trained
-    cfg = common.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
+    cfg = learning.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
                         net=NetConfig(hidden=32, layers=1))
     again = TR.train("average", cfg, steps=5, seeds=2, **SMALL)
     for a, b in zip(again.curves[0], res.curves[0][:5]):
@@ -264,7 +264,7 @@ def test_init_from_a_checkpoint_starts_where_it_ended(trained):
     """--init: a run started from the checkpoint begins at the trained policy's level, far
     better than a fresh start (same seed, same compiled chunk)."""
     res, path = trained
-    cfg = common.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
+    cfg = learning.TrainConfig(algo="ppo", episodes=16, lr=3e-3, iters_per_chunk=5,
                         net=NetConfig(hidden=32, layers=1))
     warm = TR.train("average", cfg, steps=5, seeds=2, init_from=path, **SMALL)
     fresh = res.curves[0][0]["ratio_median"]
@@ -272,7 +272,7 @@ def test_init_from_a_checkpoint_starts_where_it_ended(trained):
     end = res.curves[res.best_seed][-1]["ratio_median"]
     assert start < fresh and start <= 1.5 * end, (fresh, start, end)
     with pytest.raises(TR.PolicyError, match="net"):
-        TR.train("average", common.TrainConfig(algo="ppo", net=NetConfig(hidden=8, layers=1)),
+        TR.train("average", learning.TrainConfig(algo="ppo", net=NetConfig(hidden=8, layers=1)),
                  steps=1, init_from=path, **SMALL)
 
 
@@ -326,15 +326,15 @@ def test_sampling_temperatures(trained, bank):
     for bad in (0.0, -1.0, (), (1.0, np.nan)):
         with pytest.raises(ValueError, match="temperatures"):
             sample_plans(p, str(path), 4, temperatures=bad)
-    cfg = common.TrainConfig(net=NetConfig(hidden=16, layers=1))
+    cfg = learning.TrainConfig(net=NetConfig(hidden=16, layers=1))
     _, params, norm, ro = _rollout(bank, cfg, key=1, evaluate=False, temperature=3.0)
-    lp, _, _ = common.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    lp, _, _ = learning.log_probs(cfg, params, norm, ro.obs, ro.actions)
     np.testing.assert_allclose(lp, ro.logp, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("algo", ["reinforce", "trpo"])
 def test_other_learners_improve(algo):
-    cfg = common.TrainConfig(algo=algo, episodes=16, lr=3e-3, iters_per_chunk=5, max_kl=0.02,
+    cfg = learning.TrainConfig(algo=algo, episodes=16, lr=3e-3, iters_per_chunk=5, max_kl=0.02,
                         net=NetConfig(hidden=32, layers=1))
     res = TR.train("average", cfg, steps=20, **SMALL)
     c = res.curves[0]
@@ -346,14 +346,14 @@ def test_other_learners_improve(algo):
 def test_imitation_reproduces_its_expert(bank):
     """Expert windows obey the filter; after imitation the greedy policy picks the expert's
     window regions on (nearly) every training window."""
-    cfg = common.TrainConfig(algo="imitation", episodes=4, lr=1e-2, epochs=20, iters_per_chunk=5,
+    cfg = learning.TrainConfig(algo="imitation", episodes=4, lr=1e-2, epochs=20, iters_per_chunk=5,
                         net=NetConfig(hidden=32, layers=1))
     res = TR.train("average", cfg, steps=10, expert_time=1.0, **SMALL)
     probs = TR.training_problems("average", SMALL["problems"], T)
     ecfg, env = family_mdp.make_env(probs, W)
     params = jax.tree_util.tree_map(lambda x: x[0], res.state.params)
     norm = jax.tree_util.tree_map(lambda x: x[0], res.state.norm)
-    greedy = common.rollout(cfg, ecfg, params, norm, env, jax.random.PRNGKey(0), 1, greedy=True,
+    greedy = learning.rollout(cfg, ecfg, params, norm, env, jax.random.PRNGKey(0), 1, greedy=True,
                        evaluate=False).windows[:, 0]
     experts = []
     for i, p in enumerate(probs):

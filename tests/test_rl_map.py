@@ -23,7 +23,7 @@ import pytest
 
 import jaxlns
 from jaxlns.problem import box, make_problem
-from jaxlns.rl import common, route_mdp
+from jaxlns.rl import learning, route_mdp
 from jaxlns.rl import map as M
 from jaxlns.rl.networks import NetConfig, init_params, norm_init
 from jaxlns.rl.train import PolicyError
@@ -65,7 +65,7 @@ def trained(world, tmp_path_factory):
 
     p, _ = world
     out = tmp_path_factory.mktemp("map") / "ring.ckpt"
-    cfg = common.TrainConfig(algo="imitation", lr=3e-3, episodes=4, net=NET)
+    cfg = learning.TrainConfig(algo="imitation", lr=3e-3, episodes=4, net=NET)
     res = train_map(p, cfg, time_limit=1.0, queries=8, label_time=0.5, out=out)
     return res.labels, res, out
 
@@ -272,7 +272,7 @@ def route_rl(world, trained):
     jitted rollout (4 episodes each) shared by the learners."""
     p, geo = world
     labels, res, _ = trained
-    cfg = common.TrainConfig(algo="ppo", episodes=4, lr=3e-3, epochs=1, minibatches=1, net=NET)
+    cfg = learning.TrainConfig(algo="ppo", episodes=4, lr=3e-3, epochs=1, minibatches=1, net=NET)
     solver = M.MapSolver(p, ladder=(8,))
     rcfg = route_mdp.RouteConfig(N=geo.n, K=geo.K, L=res.meta["L"], d=2, solver=solver.st)
     sh = route_mdp.shared_of(geo, solver)
@@ -283,7 +283,7 @@ def route_rl(world, trained):
     obs0 = route_mdp.observe(rcfg, sh, q0, route_mdp.reset(rcfg, q0))
     params = init_params(cfg.net, jax.random.PRNGKey(0), obs0, K=rcfg.K)
     norm = norm_init(obs0.regions.shape[-1], obs0.glob.shape[-1])
-    ro_fn = jax.jit(lambda prm, key: common.rollout(cfg, rcfg, prm, norm, env, key, cfg.episodes))
+    ro_fn = jax.jit(lambda prm, key: learning.rollout(cfg, rcfg, prm, norm, env, key, cfg.episodes))
     return cfg, params, norm, ro_fn
 
 
@@ -302,7 +302,7 @@ def test_policy_gradient_learners_run_on_the_route_mdp(world, route_rl, algo):
     learner = {"reinforce": reinforce, "ppo": ppo, "trpo": trpo}[algo]
     opt = learner.optimizer(cfg).init(params["value"] if algo == "trpo" else params)
     upd = jax.jit(lambda prm, o, ro, k, rw: learner.update(cfg, prm, o, norm, ro, k, rw))
-    lp_fn = jax.jit(lambda prm, ro: common.log_probs(cfg, prm, norm, ro.obs, ro.actions)[0])
+    lp_fn = jax.jit(lambda prm, ro: learning.log_probs(cfg, prm, norm, ro.obs, ro.actions)[0])
 
     key = jax.random.PRNGKey(1)
     first = params

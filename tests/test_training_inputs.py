@@ -12,7 +12,7 @@ import pytest
 
 import jaxlns
 from jaxlns.graph import goal_regions, start_regions
-from jaxlns.rl import common
+from jaxlns.rl import learning
 from jaxlns.rl import train as TR
 from jaxlns.rl.networks import NetConfig
 from tests._reliability import cli
@@ -26,7 +26,7 @@ def waypoint_ppo(tmp_path_factory):
     """PPO on one waypoint-safety problem, one episode per iteration (fewer episodes than PPO's
     4 minibatches), for 3 steps (not a multiple of the 2 iterations per compiled chunk)."""
     path = tmp_path_factory.mktemp("a8") / "way.ckpt"
-    res = TR.train("average", common.TrainConfig(algo="ppo", episodes=1, net=TINY), T=T,
+    res = TR.train("average", learning.TrainConfig(algo="ppo", episodes=1, net=TINY), T=T,
                    safety="waypoint", windows=W, problems=1, steps=3, out=path)
     return res, path
 

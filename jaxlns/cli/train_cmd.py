@@ -62,7 +62,7 @@ def cmd_train(args) -> int:
         raise BadInput(f"--windows: at most T-1 = {args.T - 1} windows, got {args.windows}")
     ray = ray_arg(args)
     from jaxlns.plot import plot_learning_curves, save_figure
-    from jaxlns.rl.common import TrainConfig
+    from jaxlns.rl.learning import TrainConfig
     from jaxlns.rl.networks import NetConfig
     from jaxlns.rl.train import train
 
@@ -143,7 +143,7 @@ def _train_map(args) -> int:
         problem = load_problem(args.map)
     ray = ray_arg(args)
     from jaxlns.plot import plot_learning_curves, save_figure
-    from jaxlns.rl.common import TrainConfig
+    from jaxlns.rl.learning import TrainConfig
     from jaxlns.rl.map_train import train_map
     from jaxlns.rl.networks import NetConfig
 
@@ -199,7 +199,9 @@ def _train_map(args) -> int:
 
 
 def add_parser(sub) -> None:
-    """The command's parser, its options beside its handler."""
+    """The commands' parsers, their options beside their handler: ``train`` (``--family`` or
+    ``--map``, as the contract has it) and its two kinds apart, ``train-family FAMILY`` and
+    ``train-map MAP.json``, each with its own options."""
     t = sub.add_parser("train", help="train a region-sequence policy (REINFORCE, PPO, TRPO, "
                        "imitation)",
                        description="Train a policy that proposes region sequences for problems "
@@ -223,58 +225,128 @@ def add_parser(sub) -> None:
                       "queries unless --T/--horizon give them), or a problem file whose x0/xf "
                       "are ignored (regions, dynamics, T, bounds, safety); it answers new "
                       "start/goal queries of that map of its T and dt (the route MDP)")
-    t.add_argument("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
-                   help="learner (default ppo); imitation clones batched-lns plans of the "
-                   "training problems; with --map the other learners start from imitation "
-                   "(half the training time)")
-    t.add_argument("--steps", type=integer("--steps", 1), default=None,
-                   help="training iterations (each: every problem x --episodes episodes; "
-                   "--family only)")
-    t.add_argument("--time-limit", type=positive_float("--time-limit"), default=None,
-                   help="seconds of training, set-up included (default 600 when --steps is "
-                   "not given; with --map labelling included)")
-    t.add_argument("--T", type=integer("--T", 5), default=None, help="waypoints of the training "
-                   "problems (default 50; the generated families need T >= 5); with --map "
-                   "MAP.json the queries' T")
-    t.add_argument("--horizon", type=positive_float("--horizon"), default=None,
-                   help="--map MAP.json: the queries' horizon in seconds (default: 3 x the "
-                   "95th percentile route length / v_max)")
-    t.add_argument("--safety", choices=("segment", "waypoint"), default=None,
-                   help="safety mode of the training problems (SPEC §1; default segment): a "
-                   "policy plans problems of its own mode only (--family only)")
-    t.add_argument("--windows", type=integer("--windows", 1), default=None,
-                   help="windows (decisions) per episode (default 10; --family only)")
-    t.add_argument("--problems", type=integer("--problems", 1), default=None,
-                   help="training problems (default 16; --family only)")
-    t.add_argument("--queries", type=integer("--queries", 1), default=4000,
-                   help="--map: at most this many training queries (rest-to-rest start/goal "
-                   "pairs drawn uniformly over the regions) are labelled by batched-lns, for "
-                   "at most 60%% of the time limit (default 4000)")
-    t.add_argument("--label-time", type=positive_float("--label-time"), default=None,
-                   help="--map: batched-lns seconds per training query at most (default: the "
-                   "first 8 queries at 2 s, the rest at 4 times their median time to their "
-                   "final objective, at least 0.25 s)")
-    t.add_argument("--episodes", type=integer("--episodes", 1), default=None,
-                   help="episodes per problem (query) and iteration (default 32; 8 with --map)")
-    t.add_argument("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "
-                   "passing over the region graph, any region count (default); mlp: flat")
-    t.add_argument("--hidden", type=integer("--hidden", 1), default=32, help="hidden width "
-                   "(default 32)")
-    t.add_argument("--layers", type=integer("--layers", 1), default=2, help="layers (default 2)")
-    t.add_argument("--lr", type=positive_float("--lr"), default=3e-4,
-                   help="learning rate (default 3e-4)")
-    t.add_argument("--seed", type=integer("--seed", 0), default=0, help="random seed (default 0)")
-    t.add_argument("--seeds", type=integer("--seeds", 1), default=1, help="train this many seeds "
-                   "at once (vmapped); the checkpoint keeps the best (default 1)")
-    t.add_argument("--init", default=None, help="start from this checkpoint's parameters "
-                   "(e.g. an imitation policy, then PPO)")
-    t.add_argument("--expert-time", type=positive_float("--expert-time"), default=None,
-                   help="imitation: batched-lns seconds per training problem (default 2; "
-                   "--family only)")
-    add_pool_options(t, "imitation's batched-lns experts (--map: the labels)", 1)
-    t.add_argument("--checkpoint-every", type=positive_float("--checkpoint-every"),
-                   default=30.0, help="seconds between checkpoints (default 30)")
-    t.add_argument("--curve", default=None, help="learning-curve PNG (default: --out with .png)")
-    t.add_argument("--quiet", action="store_true", help="no progress output")
-    t.add_argument("--out", required=True, help="checkpoint file to write")
+    _options(t, None)
     t.set_defaults(func=cmd_train)
+    f = sub.add_parser("train-family", help="train a policy for a problem family (jaxlns train "
+                       "--family)", description="Train a policy that proposes region sequences "
+                       "for problems of one generated family (the report's §3.5-3.7, the window "
+                       "MDP), as `jaxlns train --family FAMILY` does, with its options alone. "
+                       + _TAIL)
+    f.add_argument("family", metavar="FAMILY", help="a generate family (simple, average, hard, "
+                   "building3d, forest3d)")
+    _options(f, "family")
+    f.set_defaults(func=cmd_train, map=None)
+    m = sub.add_parser("train-map", help="train a policy for one map's start/goal queries "
+                       "(jaxlns train --map)", description="Train a policy that answers new "
+                       "start/goal queries of one map (the route MDP, labelled by batched-lns), "
+                       "as `jaxlns train --map MAP.json` does, with its options alone. " + _TAIL)
+    m.add_argument("map", metavar="MAP.json", help="a map file (jaxlns.map/1, from jaxlns map "
+                   "import; T and the horizon from its long queries unless --T/--horizon give "
+                   "them), or a problem file whose x0/xf are ignored (regions, dynamics, T, "
+                   "bounds, safety)")
+    _options(m, "map")
+    m.set_defaults(func=cmd_train, family=None)
+
+
+#: what both kinds' descriptions end with
+_TAIL = ("Writes a checkpoint (for `jaxlns solve --method policy --policy CKPT`) every "
+         "--checkpoint-every seconds and at the end, and a learning-curve PNG. Exit 0 with a "
+         "checkpoint, 2 on bad input, 130 on Ctrl-C (the last checkpoint and the curve so far "
+         "are kept).")
+#: the options of one kind of policy only (the others are both kinds')
+_SCOPE = {"--steps": "family", "--horizon": "map", "--safety": "family",
+          "--windows": "family", "--problems": "family", "--queries": "map",
+          "--label-time": "map", "--expert-time": "family"}
+def _options(t, kind: str | None) -> None:
+    """The options of ``jaxlns train`` (``kind`` None: all of them, with the notes that say
+    which kind each is for) or of ``train-family`` / ``train-map`` (``kind``: theirs alone,
+    with their own help text where ``train``'s speaks of both)."""
+
+    def add(name, family=None, map=None, **kw):  # noqa: A002 (the kinds' own help texts)
+        if kind is not None:
+            if _SCOPE.get(name, kind) != kind:  # the other kind's: its default, for cmd_train
+                t.set_defaults(**{name.lstrip("-").replace("-", "_"): kw.get("default")})
+                return
+            kw["help"] = {"family": family, "map": map}[kind] or kw["help"]
+        t.add_argument(name, **kw)
+
+    add("--algo", default="ppo", choices=("reinforce", "ppo", "trpo", "imitation"),
+        help="learner (default ppo); imitation clones batched-lns plans of the "
+        "training problems; with --map the other learners start from imitation "
+        "(half the training time)",
+        family="learner (default ppo); imitation clones batched-lns plans of the training problems",
+        map="learner (default ppo); imitation clones the batched-lns labels, the others start from"
+            " imitation (half the training time)")
+    add("--steps", type=integer("--steps", 1), default=None,
+        help="training iterations (each: every problem x --episodes episodes; "
+        "--family only)",
+        family="training iterations (each: every problem x --episodes episodes)")
+    add("--time-limit", type=positive_float("--time-limit"), default=None,
+        help="seconds of training, set-up included (default 600 when --steps is "
+        "not given; with --map labelling included)",
+        family="seconds of training, set-up included (default 600 when --steps is not given)",
+        map="seconds of training, set-up and labelling included (default 600)")
+    add("--T", type=integer("--T", 5), default=None, help="waypoints of the training "
+        "problems (default 50; the generated families need T >= 5); with --map "
+        "MAP.json the queries' T",
+        family="waypoints of the training problems (default 50; the generated families need T >= "
+               "5)",
+        map="waypoints of the queries (default: a map file's from its long queries, a problem "
+            "file's own)")
+    add("--horizon", type=positive_float("--horizon"), default=None,
+        help="--map MAP.json: the queries' horizon in seconds (default: 3 x the "
+        "95th percentile route length / v_max)",
+        map="the queries' horizon in seconds (default: 3 x the 95th percentile route length / "
+            "v_max)")
+    add("--safety", choices=("segment", "waypoint"), default=None,
+        help="safety mode of the training problems (SPEC §1; default segment): a "
+        "policy plans problems of its own mode only (--family only)",
+        family="safety mode of the training problems (SPEC §1; default segment): a policy plans "
+               "problems of its own mode only")
+    add("--windows", type=integer("--windows", 1), default=None,
+        help="windows (decisions) per episode (default 10; --family only)",
+        family="windows (decisions) per episode (default 10)")
+    add("--problems", type=integer("--problems", 1), default=None,
+        help="training problems (default 16; --family only)",
+        family="training problems (default 16)")
+    add("--queries", type=integer("--queries", 1), default=4000,
+        help="--map: at most this many training queries (rest-to-rest start/goal "
+        "pairs drawn uniformly over the regions) are labelled by batched-lns, for "
+        "at most 60%% of the time limit (default 4000)",
+        map="at most this many training queries (rest-to-rest start/goal pairs drawn uniformly "
+            "over the regions) are labelled by batched-lns, for at most 60%% of the time limit "
+            "(default 4000)")
+    add("--label-time", type=positive_float("--label-time"), default=None,
+        help="--map: batched-lns seconds per training query at most (default: the "
+        "first 8 queries at 2 s, the rest at 4 times their median time to their "
+        "final objective, at least 0.25 s)",
+        map="batched-lns seconds per training query at most (default: the first 8 queries at 2 s, "
+            "the rest at 4 times their median time to their final objective, at least 0.25 s)")
+    add("--episodes", type=integer("--episodes", 1), default=None,
+        help="episodes per problem (query) and iteration (default 32; 8 with --map)",
+        family="episodes per problem and iteration (default 32)",
+        map="episodes per query and iteration (default 8)")
+    add("--net", choices=("gnn", "mlp"), default="gnn", help="gnn: message "
+        "passing over the region graph, any region count (default); mlp: flat")
+    add("--hidden", type=integer("--hidden", 1), default=32, help="hidden width "
+        "(default 32)")
+    add("--layers", type=integer("--layers", 1), default=2, help="layers (default 2)")
+    add("--lr", type=positive_float("--lr"), default=3e-4,
+        help="learning rate (default 3e-4)")
+    add("--seed", type=integer("--seed", 0), default=0, help="random seed (default 0)")
+    add("--seeds", type=integer("--seeds", 1), default=1, help="train this many seeds "
+        "at once (vmapped); the checkpoint keeps the best (default 1)")
+    add("--init", default=None, help="start from this checkpoint's parameters "
+        "(e.g. an imitation policy, then PPO)")
+    add("--expert-time", type=positive_float("--expert-time"), default=None,
+        help="imitation: batched-lns seconds per training problem (default 2; "
+        "--family only)",
+        family="imitation: batched-lns seconds per training problem (default 2)")
+    add_pool_options(t, {None: "imitation's batched-lns experts (--map: the labels)",
+                         "family": "imitation's batched-lns experts",
+                         "map": "the batched-lns labels"}[kind], 1)
+    add("--checkpoint-every", type=positive_float("--checkpoint-every"),
+        default=30.0, help="seconds between checkpoints (default 30)")
+    add("--curve", default=None, help="learning-curve PNG (default: --out with .png)")
+    add("--quiet", action="store_true", help="no progress output")
+    add("--out", required=True, help="checkpoint file to write")

@@ -19,14 +19,9 @@ import numpy as np
 
 from jaxlns.assignment import default_assignment
 from jaxlns.graph import path_to_assignment, random_path, region_graph
-from jaxlns.lns.common import (
-    Clock,
-    Incumbent,
-    Progress,
-    SubBudget,
-    fix_and_optimize,
-    infeasible_plan,
-)
+from jaxlns.infeasibility import infeasible_plan
+from jaxlns.lns.fix_and_optimize import fix_and_optimize
+from jaxlns.lns.incumbent import Clock, Incumbent, Progress, SubBudget
 from jaxlns.options import MethodOptions, integer, number, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem

@@ -15,15 +15,9 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from jaxlns.lns.common import (
-    Clock,
-    Incumbent,
-    Progress,
-    SubBudget,
-    fix_and_optimize,
-    infeasible_plan,
-    initial_assignment,
-)
+from jaxlns.infeasibility import infeasible_plan
+from jaxlns.lns.fix_and_optimize import fix_and_optimize, initial_assignment
+from jaxlns.lns.incumbent import Clock, Incumbent, Progress, SubBudget
 from jaxlns.options import MethodOptions, number, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem

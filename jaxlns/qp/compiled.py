@@ -121,6 +121,15 @@ def wait_compiled(problem: Problem, batch: int = 64, timeout: float = 600.0,
     return True
 
 
+def wait_all(timeout: float = 600.0) -> bool:
+    """Block until no background compilation of this process is running (those started
+    before the call); False if ``timeout`` seconds pass first."""
+    end = time.monotonic() + timeout
+    with _LOCK:
+        events = list(_COMPILING.values())
+    return all(e.wait(max(0.0, end - time.monotonic())) for e in events)
+
+
 def is_compiled(problem: Problem, batch: int, opts: dict) -> bool:
     """Whether this process has compiled the batched solver for ``problem``'s shape at
     ``batch`` with the solver options ``opts`` (a search of that shape waits for nothing)."""

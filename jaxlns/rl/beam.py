@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlns.rl import common, route_mdp
+from jaxlns.rl import learning, route_mdp
 from jaxlns.rl.networks import RoutePolicyNet, normalize
 from jaxlns.rl.strategies import first_of_each, switch_moves
 
@@ -34,7 +34,7 @@ def _gather(tree, idx):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 6))
-def beam(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig, params, norm,
+def beam(cfg: learning.TrainConfig, rcfg: route_mdp.RouteConfig, params, norm,
          sh: route_mdp.RouteShared, q: route_mdp.RouteParams, width: int):
     """Beam search over the route MDP for query ``q``: at each step every beam's regions
     (and STOP) extend it, scored by the sum of the regions' log-probabilities, the best

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxlns.rl import common, family_mdp, route_mdp
+from jaxlns.rl import distributions, family_mdp, learning, route_mdp
 
-optimizer = common.clipped_adam  # one optimizer for policy and value
+optimizer = learning.clipped_adam  # one optimizer for policy and value
 
 
 def expert_windows(ecfg: family_mdp.EnvConfig, params: family_mdp.EnvParams,
@@ -75,12 +75,12 @@ def teacher_obs(ecfg, env, expert):
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), obs)
 
 
-def log_likelihood(cfg: common.TrainConfig, params, norm, obs, expert):
+def log_likelihood(cfg: learning.TrainConfig, params, norm, obs, expert):
     """``(log-likelihood (W, P), counted (W, P) bool, entropy (W, P))`` of the experts'
     actions at the teacher-forced observations ``obs`` (:func:`teacher_obs`)."""
     if isinstance(obs, route_mdp.RouteObs):
         acts = jnp.swapaxes(expert.actions, 0, 1)  # (W, P, 2)
-        d = common.dist(cfg, params, norm, obs, acts)
+        d = learning.dist(cfg, params, norm, obs, acts)
         lsm_r = jax.nn.log_softmax(d.logits[0])
         lp_r = jnp.take_along_axis(lsm_r, acts[..., :1], -1)[..., 0]
         lo, hi = expert.lo.T[..., None], expert.hi.T[..., None]
@@ -92,10 +92,10 @@ def log_likelihood(cfg: common.TrainConfig, params, norm, obs, expert):
         # the steps up to the expert's STOP (later ones are no-ops)
         counted = jnp.take_along_axis(obs.mask, acts[..., :1], -1)[..., 0] & \
             (obs.switching | (obs.cur < 0))
-        return lp, counted & jnp.isfinite(lp), common.factored_entropy(d)
+        return lp, counted & jnp.isfinite(lp), distributions.factored_entropy(d)
     acts = expert.T
     allowed = jnp.take_along_axis(obs.mask, acts[..., None], -1)[..., 0]
-    lp, ent, _ = common.log_probs(cfg, params, norm, obs, acts)
+    lp, ent, _ = learning.log_probs(cfg, params, norm, obs, acts)
     return lp, allowed, ent
 
 
@@ -108,7 +108,7 @@ class RouteExpert(NamedTuple):
     hi: jnp.ndarray
 
 
-def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards,
+def update(cfg: learning.TrainConfig, params, opt_state, norm, ro: learning.Rollout, key, rewards,
            env, ecfg, expert):
     """``expert``: (P, W) window regions (window MDP) or a :class:`RouteExpert` (route MDP).
     ``ro`` is only used for its metrics."""

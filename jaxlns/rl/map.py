@@ -28,7 +28,7 @@ import numpy as np
 
 from jaxlns.assignment import default_assignment
 from jaxlns.graph import region_geometry, region_graph, sample_points, union_box
-from jaxlns.lns.common import infeasibility_proof
+from jaxlns.infeasibility import infeasibility_proof
 from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
 from jaxlns.qp.compiled import wait_compiled
 
@@ -110,7 +110,7 @@ def sample_queries(problem: Problem, n: int, seed: int = 0,
     """``n`` rest-to-rest queries of ``problem``'s map (zero velocity at both ends), start and
     goal drawn independently and uniformly over the union of the regions
     (:func:`sample_points`), seeded; pairs the region graph proves infeasible
-    (:func:`jaxlns.lns.common.infeasibility_proof`: no path of overlapping regions short
+    (:func:`jaxlns.infeasibility.infeasibility_proof`: no path of overlapping regions short
     enough) are drawn again. Named ``{prefix}-q{i}`` when ``prefix`` is given."""
 
     rng = np.random.default_rng(seed)

@@ -13,7 +13,7 @@ import numpy as np
 from flax import serialization
 
 from jaxlns.io import atomic_write_bytes
-from jaxlns.rl import common, route_mdp
+from jaxlns.rl import learning, route_mdp
 from jaxlns.rl.map import map_fingerprint
 from jaxlns.rl.map_policy import MapPolicy
 from jaxlns.rl.networks import NetConfig, Norm, init_params
@@ -84,7 +84,7 @@ def load_map_checkpoint(path) -> MapPolicy:
         net = NetConfig(**meta["net"])
     except Exception:
         raise PolicyError(src, "net", "network shape missing or malformed") from None
-    cfg = common.TrainConfig(algo=meta.get("algo", "imitation"), net=net)
+    cfg = learning.TrainConfig(algo=meta.get("algo", "imitation"), net=net)
     try:
         pol = MapPolicy({}, None, cfg, meta, source=src)
     except Exception as e:

@@ -44,11 +44,11 @@ from jaxlns.assignment import (
 )
 from jaxlns.bound import plan_bound
 from jaxlns.lns.batched import solve as batched_lns
-from jaxlns.lns.common import Clock
+from jaxlns.lns.incumbent import Clock
 from jaxlns.options import SolveRequest
 from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import FORMAT, Problem, problem_from_dict
-from jaxlns.rl import common, route_mdp
+from jaxlns.rl import learning, route_mdp
 from jaxlns.rl.beam import Beam, beam, candidates
 from jaxlns.rl.map import MapGeometry, MapSolver, map_fingerprint, map_mismatch
 from jaxlns.rl.networks import Norm
@@ -101,7 +101,7 @@ class MapPolicy:
     search compile on first use or ahead, by :meth:`compile` (``jaxlns.compile(problem,
     policy=pol)``)."""
 
-    def __init__(self, params: dict, norm: Norm, cfg: common.TrainConfig, meta: dict,
+    def __init__(self, params: dict, norm: Norm, cfg: learning.TrainConfig, meta: dict,
                  source: str = "<policy>", library: Library | None = None):
         self.params, self.norm, self.cfg, self.meta, self.source = params, norm, cfg, meta, \
             source

@@ -37,7 +37,7 @@ import numpy as np
 from jaxlns.batch import run_many
 from jaxlns.problem import Problem
 from jaxlns.qp.compiled import wait_compiled
-from jaxlns.rl import common, imitation, ppo, reinforce, route_mdp, trpo
+from jaxlns.rl import imitation, learning, ppo, reinforce, route_mdp, trpo
 from jaxlns.rl.map import MapGeometry, MapSolver, map_dict, map_fingerprint, sample_queries
 from jaxlns.rl.map_checkpoint import save_map_checkpoint
 from jaxlns.rl.networks import init_params, norm_init, norm_update
@@ -173,7 +173,7 @@ def _take(tree, idx):
 
 
 @functools.lru_cache(maxsize=8)
-def _imitation_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
+def _imitation_chunk(cfg: learning.TrainConfig, rcfg: route_mdp.RouteConfig):
     """``chunk(params, opt, norm, shared, data, idx (S, P))``: S imitation steps."""
 
     def chunk(params, opt_state, norm, sh, data: Data, idx):
@@ -191,7 +191,7 @@ def _imitation_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _teacher_norm(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
+def _teacher_norm(cfg: learning.TrainConfig, rcfg: route_mdp.RouteConfig):
     """The observation statistics of the labels' own sequences."""
 
     def f(norm, sh, data: Data):
@@ -202,7 +202,7 @@ def _teacher_norm(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _rl_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
+def _rl_chunk(cfg: learning.TrainConfig, rcfg: route_mdp.RouteConfig):
     """``chunk(params, opt, norm, key, shared, data, idx (S, P))``: S iterations of rollout
     (``cfg.episodes`` per query), QPs and the learner's update; metrics per iteration."""
     learner = _LEARNERS[cfg.algo]
@@ -212,7 +212,7 @@ def _rl_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
             p, o, nm, k = carry
             k, k1, k2 = jax.random.split(k, 3)
             env = route_mdp.RouteEnv(sh, _take(data.query, ix))
-            ro = common.rollout(cfg, rcfg, p, nm, env, k1, cfg.episodes)
+            ro = learning.rollout(cfg, rcfg, p, nm, env, k1, cfg.episodes)
             rw = learning_rewards(cfg, ro.rewards)
             p, o, info = learner.update(cfg, p, o, nm, ro, k2, rw)
             nm = norm_update(nm, ro.obs)
@@ -231,12 +231,12 @@ def _rl_chunk(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _sample_metrics(cfg: common.TrainConfig, rcfg: route_mdp.RouteConfig):
+def _sample_metrics(cfg: learning.TrainConfig, rcfg: route_mdp.RouteConfig):
     """Reward, valid rate and median ratio to the labels of the policy's samples (for the
     learning curve of imitation)."""
 
     def f(params, norm, key, sh, query: route_mdp.RouteParams):
-        ro = common.rollout(cfg, rcfg, params, norm, route_mdp.RouteEnv(sh, query), key,
+        ro = learning.rollout(cfg, rcfg, params, norm, route_mdp.RouteEnv(sh, query), key,
                             cfg.episodes, values=False)
         ratio = ro.outcome.objective / query.c_star[:, None]
         return dict(reward=ro.outcome.reward.mean(), valid=ro.outcome.feasible.mean(),
@@ -259,7 +259,7 @@ class MapTrainResult:
 
 def train_map(
     problem: Problem,
-    cfg: common.TrainConfig,
+    cfg: learning.TrainConfig,
     *,
     time_limit: float = 600.0,
     queries: int = 4000,

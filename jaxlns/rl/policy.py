@@ -22,13 +22,13 @@ import numpy as np
 
 from jaxlns.lns.batched import BatchedLNSOptions
 from jaxlns.lns.batched import solve as batched_lns
-from jaxlns.lns.common import Clock
+from jaxlns.lns.incumbent import Clock
 from jaxlns.options import BadValue, MethodOptions, SolveRequest, boolean, integer, option
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.qp.batched import solve_fixed_batch
 from jaxlns.qp.compiled import wait_compiled
-from jaxlns.rl import common, family_mdp
+from jaxlns.rl import family_mdp, learning
 from jaxlns.rl.map import LADDER
 from jaxlns.rl.map_checkpoint import is_map_checkpoint, load_map_checkpoint
 from jaxlns.rl.networks import Norm
@@ -58,7 +58,7 @@ class FamilyPolicy(NamedTuple):
     params: dict
     norm: object
     meta: dict
-    cfg: common.TrainConfig
+    cfg: learning.TrainConfig
     source: str = "<policy>"  # the checkpoint's path, for error messages
 
     def check(self, problem: Problem) -> None:
@@ -77,7 +77,7 @@ def _load(path: str, mtime: float) -> FamilyPolicy:
     del mtime  # part of the cache key: a rewritten checkpoint is read again
 
     ck, meta = load_checkpoint(path)
-    cfg = common.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
+    cfg = learning.TrainConfig(algo=meta.get("algo", "ppo"), net=ck["config"])
     return FamilyPolicy(ck["params"], Norm(**ck["norm"]), meta, cfg, source=path)
 
 
@@ -136,7 +136,7 @@ def _sample(cfg, ecfg, params, norm, env, samples, key, temperatures):
     batched solver runs outside, at the shape batched-lns compiles anyway)."""
     per = -(-samples // len(temperatures))
     tau = [0.0] + [temperatures[i // per] for i in range(samples)]  # 0: greedy
-    ro = common.rollout(cfg, ecfg, params, norm, env, key, 1 + samples, evaluate=False,
+    ro = learning.rollout(cfg, ecfg, params, norm, env, key, 1 + samples, evaluate=False,
                    temperature=jnp.asarray(tau), values=False)
     return family_mdp.to_assignment(ecfg, ro.windows[0])
 

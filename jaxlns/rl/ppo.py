@@ -12,13 +12,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxlns.rl import common
+from jaxlns.rl import learning
 
-optimizer = common.clipped_adam  # one optimizer for policy and value
+optimizer = learning.clipped_adam  # one optimizer for policy and value
 
 
-def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards):
-    adv, ret = common.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
+def update(cfg: learning.TrainConfig, params, opt_state, norm, ro: learning.Rollout, key, rewards):
+    adv, ret = learning.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
     B = ro.actions.shape[1]
     n_mb = min(cfg.minibatches, B)  # fewer episodes than minibatches: one episode each
     mb = B // n_mb
@@ -27,9 +27,9 @@ def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout,
     def loss_fn(p, idx):
         take = lambda x: x[:, idx]  # noqa: E731
         obs = jax.tree_util.tree_map(take, ro.obs)
-        lp, ent, _ = common.log_probs(cfg, p, norm, obs, take(ro.actions))
-        v = common.values_of(cfg, p, norm, obs)
-        a = common.normalise_adv(take(adv))
+        lp, ent, _ = learning.log_probs(cfg, p, norm, obs, take(ro.actions))
+        v = learning.values_of(cfg, p, norm, obs)
+        a = learning.normalise_adv(take(adv))
         ratio = jnp.exp(lp - take(ro.logp))
         pg = -jnp.mean(jnp.minimum(ratio * a, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * a))
         vl = jnp.mean((v - take(ret)) ** 2)

@@ -7,19 +7,19 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxlns.rl import common
+from jaxlns.rl import learning
 
-optimizer = common.clipped_adam  # one optimizer for policy and value
+optimizer = learning.clipped_adam  # one optimizer for policy and value
 
 
-def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards):
+def update(cfg: learning.TrainConfig, params, opt_state, norm, ro: learning.Rollout, key, rewards):
     del key
-    G = common.returns_to_go(rewards, cfg.gamma)
+    G = learning.returns_to_go(rewards, cfg.gamma)
 
     def loss_fn(p):
-        lp, ent, _ = common.log_probs(cfg, p, norm, ro.obs, ro.actions)
-        v = common.values_of(cfg, p, norm, ro.obs)
-        adv = common.normalise_adv(jax.lax.stop_gradient(G - v))
+        lp, ent, _ = learning.log_probs(cfg, p, norm, ro.obs, ro.actions)
+        v = learning.values_of(cfg, p, norm, ro.obs)
+        adv = learning.normalise_adv(jax.lax.stop_gradient(G - v))
         pg = -jnp.mean(lp * adv)
         vl = jnp.mean((v - G) ** 2)
         return pg + cfg.vf_coef * vl - cfg.ent_coef * ent.mean(), (pg, vl, ent.mean())

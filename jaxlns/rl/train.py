@@ -29,7 +29,7 @@ from jaxlns.batch import run_many
 from jaxlns.graph import path_to_assignment, simple_paths
 from jaxlns.io import atomic_write_bytes
 from jaxlns.problem import ProblemError
-from jaxlns.rl import common, family_mdp, imitation, ppo, reinforce, trpo
+from jaxlns.rl import family_mdp, imitation, learning, ppo, reinforce, trpo
 from jaxlns.rl.networks import NetConfig, Norm, init_params, norm_init, norm_update
 
 TRAIN_SEED0 = 100_000
@@ -55,14 +55,14 @@ _FEATURES = [family_mdp.N_REGION_FEATURES + family_mdp.N_DYNAMIC_FEATURES,
              family_mdp.N_GLOBAL_FEATURES]
 
 
-def learning_rewards(cfg: common.TrainConfig, rewards: jnp.ndarray) -> jnp.ndarray:
+def learning_rewards(cfg: learning.TrainConfig, rewards: jnp.ndarray) -> jnp.ndarray:
     """What the learner sees. The environment's reward is the report's, in [-1000, 0]; the
     learner gets its symmetric log, ``-log(1 - R)``: the same order, but an infeasible
     sequence (-6.9) does not drown the 1e-2-sized differences between feasible ones."""
     return -jnp.log1p(-rewards)
 
 
-def make_train(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
+def make_train(cfg: learning.TrainConfig, ecfg: family_mdp.EnvConfig):
     """``init(key, env) -> TrainState`` and ``chunk(state, env, expert) -> (state, metrics)``
     (pure; jit and vmap over seeds at the call site). ``expert``: (P, W) window regions (used
     by imitation only)."""
@@ -85,7 +85,7 @@ def make_train(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
     def iteration(ts: TrainState, env: family_mdp.EnvParams, expert):
         key, k1, k2 = jax.random.split(ts.key, 3)
         env_c = env._replace(c_star=ts.c_star)
-        ro = common.rollout(cfg, ecfg, ts.params, ts.norm, env_c, k1, cfg.episodes)
+        ro = learning.rollout(cfg, ecfg, ts.params, ts.norm, env_c, k1, cfg.episodes)
         rw = learning_rewards(cfg, ro.rewards)
         if cfg.algo == "imitation":
             params, o, info = imitation.update(cfg, ts.params, ts.opt, ts.norm, ro, k2, rw,
@@ -114,7 +114,7 @@ def make_train(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
 # host side
 # ---------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=8)
-def _compiled_chunk(cfg: common.TrainConfig, ecfg: family_mdp.EnvConfig):
+def _compiled_chunk(cfg: learning.TrainConfig, ecfg: family_mdp.EnvConfig):
     """The jitted chunk, vmapped over seeds; one per (config, environment shape) and process,
     so a second ``train`` of the same shape does not compile again."""
     return jax.jit(jax.vmap(make_train(cfg, ecfg)[1], in_axes=(0, None, None)))
@@ -169,7 +169,7 @@ def training_problems(family: str, n: int, T: int, safety: str = "segment"):
 
 def train(
     family: str,
-    cfg: common.TrainConfig,
+    cfg: learning.TrainConfig,
     *,
     T: int = 50,
     safety: str = "segment",

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from jaxlns.rl import common
+from jaxlns.rl import distributions, learning
 
 
 class _CG(NamedTuple):
@@ -26,28 +26,28 @@ class _CG(NamedTuple):
     rr: jnp.ndarray
 
 
-def optimizer(cfg: common.TrainConfig) -> optax.GradientTransformation:
+def optimizer(cfg: learning.TrainConfig) -> optax.GradientTransformation:
     """The value function's optimizer (the policy moves by the natural-gradient step)."""
     return optax.adam(cfg.value_lr)
 
 
-def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout, key, rewards):
+def update(cfg: learning.TrainConfig, params, opt_state, norm, ro: learning.Rollout, key, rewards):
     del key
-    adv, ret = common.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
-    adv = common.normalise_adv(adv)
+    adv, ret = learning.gae(rewards, ro.values, cfg.gamma, cfg.gae_lambda)
+    adv = learning.normalise_adv(adv)
     flat0, unravel = ravel_pytree(params["policy"])
 
     def dist(flat):
-        return common.dist(cfg, dict(params, policy=unravel(flat)), norm, ro.obs, ro.actions)
+        return learning.dist(cfg, dict(params, policy=unravel(flat)), norm, ro.obs, ro.actions)
 
     d_old = jax.lax.stop_gradient(dist(flat0))
-    lp_old = common.factored_log_prob(d_old)
+    lp_old = distributions.factored_log_prob(d_old)
 
     def surrogate(flat):
-        return jnp.mean(jnp.exp(common.factored_log_prob(dist(flat)) - lp_old) * adv)
+        return jnp.mean(jnp.exp(distributions.factored_log_prob(dist(flat)) - lp_old) * adv)
 
     def kl(flat):
-        return jnp.mean(common.factored_kl(d_old, dist(flat)))
+        return jnp.mean(distributions.factored_kl(d_old, dist(flat)))
 
     g = jax.grad(surrogate)(flat0)
 
@@ -77,7 +77,7 @@ def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout,
     opt = optimizer(cfg)
 
     def vloss(vp):
-        v = common.values_of(cfg, dict(params, value=vp), norm, ro.obs)
+        v = learning.values_of(cfg, dict(params, value=vp), norm, ro.obs)
         return jnp.mean((v - ret) ** 2)
 
     def vstep(carry, _):
@@ -89,6 +89,6 @@ def update(cfg: common.TrainConfig, params, opt_state, norm, ro: common.Rollout,
     (vp, opt_state), vl = jax.lax.scan(vstep, (params["value"], opt_state), None,
                                        length=cfg.value_epochs)
     params = dict(params, value=vp)
-    _, ent, _ = common.log_probs(cfg, params, norm, ro.obs, ro.actions)
+    _, ent, _ = learning.log_probs(cfg, params, norm, ro.obs, ro.actions)
     return params, opt_state, {"loss": -L0, "policy_loss": -L0, "value_loss": vl[-1],
                                "entropy": ent.mean(), "kl": kl_taken}

@@ -1,13 +1,14 @@
 """What every learner shares: the training configuration, the rollout of the policy in an
 environment (one ``lax.scan`` over the decisions, every problem and episode at once), GAE, and
-the log-probabilities, entropies and KL divergences the policy-gradient losses need. Pure
-functions on named pytrees.
+the policy's distribution (:mod:`jaxlns.rl.distributions`) and value at the visited states,
+and the optimiser. Pure functions on named pytrees.
 
 Two MDPs share this plumbing, picked by the environment's config: the window MDP of the report
 (:class:`jaxlns.rl.family_mdp.EnvConfig`, one region per window) and a map's route MDP
 (:class:`jaxlns.rl.route_mdp.RouteConfig`, a region and a switch time per region change). Each
-policy is a :class:`Factored` categorical distribution (one component for the window MDP, two
-for the route MDP), so REINFORCE, PPO, TRPO and imitation serve both unchanged."""
+policy is a :class:`~jaxlns.rl.distributions.Factored` categorical distribution (one
+component for the window MDP, two for the route MDP), so REINFORCE, PPO, TRPO and imitation
+serve both unchanged."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ import jax.numpy as jnp
 import optax
 
 from jaxlns.rl import family_mdp, route_mdp
-from jaxlns.rl.networks import NEG, NetConfig, Norm, PolicyNet, RoutePolicyNet, ValueNet, normalize
+from jaxlns.rl.distributions import Factored, factored_entropy, factored_log_prob
+from jaxlns.rl.networks import NetConfig, Norm, PolicyNet, RoutePolicyNet, ValueNet, normalize
 
 ALGOS = ("reinforce", "ppo", "trpo", "imitation")
 
@@ -69,54 +71,6 @@ class Rollout(NamedTuple):
     rewards: jnp.ndarray  # (W, B): zero but at the last decision
     windows: jnp.ndarray  # (P, E, W) window regions, or (P, E, n_assign) route assignments
     outcome: family_mdp.Outcome  # (P, E)
-
-
-class Factored(NamedTuple):
-    """A policy's distribution at a batch of states, evaluated at given actions: a product of
-    categorical components (each ``(..., n_c)`` logits, masked entries at
-    :data:`jaxlns.rl.networks.NEG`), the action's index in each, and whether the component
-    is part of the action (the route MDP's switch time is not, at the first decision or at
-    STOP). Later components may be conditioned on earlier ones: each ``logits`` entry is the
-    one for the action's own earlier choices."""
-
-    logits: tuple
-    index: tuple
-    active: tuple
-
-
-def _component_lsm(logits):
-    return jax.nn.log_softmax(logits)
-
-
-def factored_log_prob(d: Factored) -> jnp.ndarray:
-    """log π(a|s), (...)."""
-    out = 0.0
-    for lg, i, on in zip(d.logits, d.index, d.active):
-        lp = jnp.take_along_axis(_component_lsm(lg), i[..., None], -1)[..., 0]
-        out = out + jnp.where(on, lp, 0.0)
-    return out
-
-
-def factored_entropy(d: Factored) -> jnp.ndarray:
-    """The entropy of each active component, summed (the later components' at the action's
-    earlier choices: an unbiased sample of the conditional entropy), (...)."""
-    out = 0.0
-    for lg, on in zip(d.logits, d.active):
-        lsm = _component_lsm(lg)
-        h = -jnp.sum(jnp.where(lg > NEG / 2, jnp.exp(lsm) * lsm, 0.0), -1)
-        out = out + jnp.where(on, h, 0.0)
-    return out
-
-
-def factored_kl(old: Factored, new: Factored) -> jnp.ndarray:
-    """KL(old || new) of each active component, summed (a sample of the KL of the joint at
-    the old policy's actions), (...)."""
-    out = 0.0
-    for lo, ln, on in zip(old.logits, new.logits, old.active):
-        a, b = _component_lsm(lo), _component_lsm(ln)
-        k = jnp.sum(jnp.where(lo > NEG / 2, jnp.exp(a) * (a - b), 0.0), -1)
-        out = out + jnp.where(on, k, 0.0)
-    return out
 
 
 def _apply_pe(fn, params, obs):
