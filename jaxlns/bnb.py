@@ -317,8 +317,10 @@ class _Node:
 
 def solve(problem: Problem, req: SolveRequest) -> Plan:
     """Branch-and-bound (see the module docstring). ``req.options``: the fields of
-    :class:`BnBOptions`."""
-    from jaxlns.infeasibility import infeasible_plan
+    :class:`BnBOptions`. Two phases: :func:`first_incumbent` (batched-lns while the node
+    solver compiles), then :meth:`Tree.search` (best-first over the masks), and the plan of
+    what the tree proved (:meth:`Tree.plan`)."""
+    from jaxlns.infeasibility import infeasible_plan  # networkx
 
     opts = BnBOptions.from_options(req.options)
     proof = infeasible_plan(problem, "bnb")
@@ -330,17 +332,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     deadline = t0 + req.time_limit
     S = _Search(problem, opts)
     ready = S.compile_in_background()  # the node solver compiles while batched-lns starts
-    # 1. the first incumbent: batched-lns, on Clarabel until the node solver is compiled
-    best = None
-    if opts.incumbent:
-        from jaxlns.lns.batched import search
-
-        sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
-                           seed=req.seed, regions=req.regions,
-                           options={"certify": False, "batch": opts.batch})
-        inc = search(problem, sub, evaluator=S.lns_evaluator(ready))
-        if inc.status in ("optimal", "feasible") and check_plan(problem, inc).valid:
-            best = inc
+    best = first_incumbent(problem, req, opts, S, ready)
     t_inc = time.perf_counter() - t0
     t_wait = time.perf_counter()
     ready.wait(timeout=max(0.0, deadline - time.perf_counter()))
@@ -352,65 +344,101 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
             return Plan.empty("bnb", "no_solution", stats=stats)
         return best.replace(method="bnb", status="feasible",
                             stats=dict(best.stats or {}, **stats))
-    U = best.objective if best is not None else np.inf
-    # 2. the search
-    K, N = S.K, S.N
-    tol = opts.mip_gap
-    seq = itertools.count()
-    heap: list[_Node] = []
-    pruned_min = np.inf  # smallest bound of a discarded node (each >= (1 - tol) U then)
-    nodes = 0
-    improved = 0
-    stopped = False
+    tree = Tree(problem, S, opts, best)
+    progress = Progress(req.progress, "bnb", req.time_limit)
+    try:
+        tree.search(deadline, lambda: progress.update(
+            time.perf_counter() - t0, objective=tree.U, nodes=tree.nodes, open=len(tree.heap)))
+    finally:
+        progress.close()
+    return tree.plan(_stats(S, tree.nodes, tree.improved, t_inc, t_wait, tree.heap,
+                            tree.stopped, opts))
 
-    def pack(m: np.ndarray) -> bytes:
+
+def first_incumbent(problem: Problem, req: SolveRequest, opts: BnBOptions, S: _Search,
+                    ready: threading.Event) -> Plan | None:
+    """The first phase: batched-lns (no certification) for ``incumbent_share`` of the limit,
+    on Clarabel until the node solver is compiled (``ready``), then on it; its plan if valid."""
+    if not opts.incumbent:
+        return None
+    from jaxlns.lns.batched import search  # the search imports JAX's compile threads
+
+    sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
+                       seed=req.seed, regions=req.regions,
+                       options={"certify": False, "batch": opts.batch})
+    inc = search(problem, sub, evaluator=S.lns_evaluator(ready))
+    if inc.status in ("optimal", "feasible") and check_plan(problem, inc).valid:
+        return inc
+    return None
+
+
+class Tree:
+    """The second phase: the open nodes (a heap by bound, then depth), the incumbent ``U``
+    (its plan ``best``), the smallest bound of a discarded node (each >= (1 - tol) U then),
+    and the counts the stats report."""
+
+    def __init__(self, problem: Problem, S: _Search, opts: BnBOptions, best: Plan | None):
+        self.problem, self.S, self.opts = problem, S, opts
+        self.best = best
+        self.U = best.objective if best is not None else np.inf
+        self.tol = opts.mip_gap
+        self.seq = itertools.count()
+        self.heap: list[_Node] = []
+        self.pruned_min = np.inf
+        self.nodes = self.improved = 0
+        self.stopped = False
+
+    def pack(self, m: np.ndarray) -> bytes:
         return np.packbits(m).tobytes()
 
-    def unpack(b: bytes) -> np.ndarray:
+    def unpack(self, b: bytes) -> np.ndarray:
+        K, N = self.S.K, self.S.N
         return np.unpackbits(np.frombuffer(b, np.uint8), count=K * N).reshape(K, N).astype(bool)
 
-    def consider(assignment: np.ndarray, objective: float) -> None:
-        nonlocal U, best, improved
-        if objective < U:
-            from jaxlns.qp.reference import solve_fixed
+    def consider(self, assignment: np.ndarray, objective: float) -> None:
+        """A real assignment of objective below the incumbent's: re-solved exactly by
+        Clarabel, it becomes the incumbent when it stays below."""
+        if objective < self.U:
+            from jaxlns.qp.reference import solve_fixed  # cvxpy
 
-            q = solve_fixed(problem, assignment)  # the plan's trajectory, exactly
-            if q.status == "optimal" and q.objective < U:
-                U = q.objective
-                best = Plan.found("bnb", q.objective, assignment, q.x, q.u)
-                improved += 1
+            q = solve_fixed(self.problem, assignment)  # the plan's trajectory, exactly
+            if q.status == "optimal" and q.objective < self.U:
+                self.U = q.objective
+                self.best = Plan.found("bnb", q.objective, assignment, q.x, q.u)
+                self.improved += 1
 
-    def bound_children(masks: list[np.ndarray], depth: list[int], parent: list[float]) -> None:
+    def bound_children(self, masks: list[np.ndarray], depth: list[int],
+                       parent: list[float]) -> None:
         """Bound the masks in batched calls and push those not discarded. A child holds a
         subset of its parent's assignments: its bound is at least the parent's."""
-        nonlocal pruned_min, nodes
         if not masks:
             return
+        S, U_tol = self.S, lambda: self.U * (1 - self.tol)
         M = np.array(masks)
         rows = np.array([S.virtual(m) for m in M])
         lb, obj, feas, conv, pos = S.evaluate(rows)
-        nodes += len(M)
-        real = np.all(rows < N, axis=1)
+        self.nodes += len(M)
+        real = np.all(rows < S.N, axis=1)
         viol = S.violations(pos, M)
         vk = viol.min(axis=2)  # (n, K): violation of each entry's best region
         for j in range(len(M)):
             b = max(float(lb[j]), parent[j])
             if real[j]:  # a real assignment: nothing to branch; its bound closes it
                 if feas[j]:
-                    consider(rows[j], float(obj[j]))
-                if b < U * (1 - tol):  # not discarded yet: a rigorous bound by Clarabel
+                    self.consider(rows[j], float(obj[j]))
+                if b < U_tol():  # not discarded yet: a rigorous bound by Clarabel
                     b2, o2 = S.clarabel_bound(rows[j])
                     b = max(b, b2)
                     if o2 is not None:
-                        consider(rows[j], o2)
-                pruned_min = min(pruned_min, b)
+                        self.consider(rows[j], o2)
+                self.pruned_min = min(self.pruned_min, b)
                 continue
-            if b < U * (1 - tol) and not conv[j] and lb[j] <= parent[j]:
+            if b < U_tol() and not conv[j] and lb[j] <= parent[j]:
                 # the batched QP stopped without adding to the parent's bound (mostly an
                 # infeasible node, whose multipliers diverged): Clarabel bounds it
                 b = max(b, S.clarabel_bound(rows[j])[0])
-            if b >= U * (1 - tol):
-                pruned_min = min(pruned_min, b)
+            if b >= U_tol():
+                self.pruned_min = min(self.pruned_min, b)
                 continue
             multi = M[j].sum(axis=1) > 1  # entries that can still branch
             k = int(np.argmax(np.where(multi, vk[j], -np.inf)))
@@ -419,58 +447,71 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
                 # the relaxed trajectory fits a real assignment: evaluate that one first
                 leaf = viol[j].argmin(axis=1).astype(np.int32)
             branch = (k, int(viol[j, k].argmin()), leaf)
-            heapq.heappush(heap, _Node(b, -depth[j], next(seq), pack(M[j]), branch))
+            heapq.heappush(self.heap, _Node(b, -depth[j], next(self.seq), self.pack(M[j]),
+                                            branch))
 
-
-    progress = Progress(req.progress, "bnb", req.time_limit)
-    bound_children([S.root], [0], [-np.inf])
-    while heap:
-        if time.perf_counter() >= deadline or (opts.max_nodes is not None
-                                               and nodes >= opts.max_nodes):
-            stopped = True
-            break
+    def children(self) -> tuple[list, list, list]:
+        """Pop up to ``batch`` open nodes and branch each: its leaf first when the relaxed
+        trajectory fits one (the node goes back without it), else on its entry ``k`` into
+        region ``i*`` and the rest. ``(masks, depths, parent bounds)``."""
         kids, depth, parent = [], [], []
-        while heap and len(kids) < opts.batch:
-            nd = heapq.heappop(heap)
-            if nd.bound >= U * (1 - tol):
-                pruned_min = min(pruned_min, nd.bound)
+        K = self.S.K
+        while self.heap and len(kids) < self.opts.batch:
+            nd = heapq.heappop(self.heap)
+            if nd.bound >= self.U * (1 - self.tol):
+                self.pruned_min = min(self.pruned_min, nd.bound)
                 continue
-            m = unpack(nd.mask)
+            m = self.unpack(nd.mask)
             k, istar, leaf = nd.branch
-            if leaf is not None:  # the assignment the relaxed trajectory fits, then the node again
+            if leaf is not None:  # the assignment the relaxed trajectory fits, then the node
                 one = np.zeros_like(m)
                 one[np.arange(K), leaf] = True
                 kids.append(one)
                 depth.append(-nd.depth + 1)
                 parent.append(nd.bound)
-                heapq.heappush(heap, dataclasses.replace(nd, branch=(k, istar, None)))
+                heapq.heappush(self.heap, dataclasses.replace(nd, branch=(k, istar, None)))
                 continue
             for part in ([istar], [i for i in np.flatnonzero(m[k]) if i != istar]):
                 c = m.copy()
                 c[k] = False
                 c[k, part] = True
-                c = S.propagate(c)
+                c = self.S.propagate(c)
                 if c.any(axis=1).all():  # else no assignment is left: discarded
                     kids.append(c)
                     depth.append(-nd.depth + 1)
                     parent.append(nd.bound)
-        bound_children(kids, depth, parent)
-        progress.update(time.perf_counter() - t0, objective=U, nodes=nodes, open=len(heap))
-    progress.close()
-    open_min = min((h.bound for h in heap), default=np.inf)
-    lower = min(open_min, pruned_min)
-    if best is None:
-        status = "infeasible" if not heap and not stopped and np.isinf(lower) else "no_solution"
-        stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)
-        return Plan.empty("bnb", status, lower_bound=None if np.isinf(lower) else float(lower),
-                          stats=stats)
-    lower = min(lower, U)
-    proven = not heap and not stopped and gap_proven(U, lower, tol)
-    stats = _stats(S, nodes, improved, t_inc, t_wait, heap, stopped, opts)
-    stats.update(gap=relative_gap(U, lower), mip_gap_target=tol,
-                 incumbent=("batched-lns" if improved == 0 else "bnb"))
-    return best.replace(method="bnb", status="optimal" if proven else "feasible",
-                        lower_bound=float(lower), stats=dict(best.stats or {}, **stats))
+        return kids, depth, parent
+
+    def search(self, deadline: float, on_round=lambda: None) -> None:
+        """Best-first from the root until no node is open, the deadline passes or
+        ``max_nodes`` are bounded (``stopped``)."""
+        self.bound_children([self.S.root], [0], [-np.inf])
+        while self.heap:
+            if time.perf_counter() >= deadline or (self.opts.max_nodes is not None
+                                                   and self.nodes >= self.opts.max_nodes):
+                self.stopped = True
+                break
+            self.bound_children(*self.children())
+            on_round()
+
+    def plan(self, stats: dict) -> Plan:
+        """The plan of what the tree proved: the incumbent, the smallest bound of an open or
+        discarded node as its lower bound, "optimal" when the tree closed within the gap;
+        "infeasible" when it closed with no incumbent and no finite bound."""
+        open_min = min((h.bound for h in self.heap), default=np.inf)
+        lower = min(open_min, self.pruned_min)
+        closed = not self.heap and not self.stopped
+        if self.best is None:
+            status = "infeasible" if closed and np.isinf(lower) else "no_solution"
+            return Plan.empty("bnb", status,
+                              lower_bound=None if np.isinf(lower) else float(lower), stats=stats)
+        lower = min(lower, self.U)
+        proven = closed and gap_proven(self.U, lower, self.tol)
+        stats.update(gap=relative_gap(self.U, lower), mip_gap_target=self.tol,
+                     incumbent=("batched-lns" if self.improved == 0 else "bnb"))
+        return self.best.replace(method="bnb", status="optimal" if proven else "feasible",
+                                 lower_bound=float(lower),
+                                 stats=dict(self.best.stats or {}, **stats))
 
 
 #: above this many (entry, region) pairs the search's masks, hulls and node QPs outgrow the

@@ -314,7 +314,6 @@ def _build(problem: Problem, g: TimeGraph, polys: Polytopes):
     """The relaxation as Clarabel data, plus what the dual evaluation needs."""
     import clarabel
 
-
     T, nx, nu = problem.T, problem.nx, problem.nu
     d = polys.A[0].shape[1]
     K = problem.n_assign

@@ -358,17 +358,45 @@ def _warm_scip_class():
 def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None = None,
                 in_child: bool = False) -> dict:
     """Solve in this process; returns plain data (picklable). ``deadline``: wall-clock time
-    (``time.time()``) by which the solver must stop."""
-
-    import cvxpy as cp
-
+    (``time.time()``) by which the solver must stop. Two phases: the model and its warm start
+    (:func:`_model_and_warm_start`), then the solver's run (:func:`_run_scip`,
+    :func:`_run_gurobi`, :func:`_run_cvxpy`: whether it has a solution, its lower bound,
+    whether it proved the optimum or infeasibility)."""
     t0 = time.perf_counter()
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     solver = resolve_solver(options.solver)
+    model, scaling, warm_vals = _model_and_warm_start(problem, options)
+    build_s = time.perf_counter() - t0
+    solver_gap = float(options.mip_gap) * SOLVER_GAP_SHARE
+    stats: dict[str, Any] = {"solver": solver, "formulation": options.formulation,
+                             "build_s": build_s, "mip_gap_target": options.mip_gap,
+                             "gap_floor": GAP_FLOOR, "solver_gap_limit": solver_gap,
+                             "scaling": {"length": scaling.length,
+                                         "objective": scaling.objective}}
+    run = {"SCIP": _run_scip, "GUROBI": _run_gurobi}.get(solver, _run_cvxpy)
+    has_sol, lb, proven, infeasible = run(model, options, warm_vals, stats, solver=solver,
+                                          deadline=deadline, in_child=in_child)
+    if lb is not None:
+        lb *= scaling.objective
+    out = {"lower_bound": lb, "proven": proven, "infeasible": infeasible, "stats": stats,
+           "x": None, "u": None, "z": None}
+    x = model.x
+    if has_sol and x.value is not None:
+        out.update(x=np.asarray(x.value) * scaling.length,
+                   u=np.asarray(model.u.value) * scaling.length, z=np.asarray(model.z.value))
+    stats["solve_s"] = time.perf_counter() - t0 - build_s
+    return out
+
+
+def _model_and_warm_start(problem: Problem, options: MIQPOptions):
+    """The scaled cvxpy model and its warm start: ``(model, scaling, [(variable, value)] or
+    None)``. A warm-start assignment is solved by Clarabel first: its trajectory scales the
+    model and starts the solver; an infeasible one gives the assignment alone (the solver may
+    still repair it)."""
     K = problem.n_assign
     qp = w = None
     if options.warm_start is not None:
-        from jaxlns.qp.reference import solve_fixed
+        from jaxlns.qp.reference import solve_fixed  # cvxpy
 
         w = np.asarray(options.warm_start, int)
         if w.shape != (K,):
@@ -377,108 +405,115 @@ def _solve_here(problem: Problem, options: MIQPOptions, deadline: float | None =
     scaling = model_scaling(problem, qp.objective if qp is not None and qp.status == "optimal"
                             else None)
     model = build_model(problem, options, scaling)
-    prob, x, u, z = model.prob, model.x, model.u, model.z
-    build_s = time.perf_counter() - t0
-    warm_vals = None  # [(variable, value)] of a warm start
+    warm_vals = None
     if qp is not None:
         if qp.status == "optimal":
             warm_vals = model.values_for(problem, w, qp.x, qp.u)
-        else:  # only the assignment: the solver may still repair it
+        else:
             warm_vals = model.values_for(problem, w, np.zeros((problem.T, problem.nx)),
                                          np.zeros((problem.T, problem.nu)))[2:3]
-    warm = warm_vals is not None
-    solver_gap = float(options.mip_gap) * SOLVER_GAP_SHARE
-    stats: dict[str, Any] = {"solver": solver, "formulation": options.formulation,
-                             "build_s": build_s, "mip_gap_target": options.mip_gap,
-                             "gap_floor": GAP_FLOOR, "solver_gap_limit": solver_gap,
-                             "scaling": {"length": scaling.length,
-                                         "objective": scaling.objective}}
-    if solver == "SCIP":
-        params = {
-            "limits/time": max(1.0, float(options.time_limit) - build_s),
-            "limits/gap": solver_gap,
-            "limits/absgap": 0.0,
-            "parallel/maxnthreads": int(options.threads),
-            **SCIP_SAFE_PARAMS,
-            # in this process Ctrl-C belongs to Python (the CLI's handler, or the disposition
-            # the process was started with): SCIP's own handler, installed and restored around
-            # every sub-solve, would take SIGINT even where it is ignored; Python raises
-            # KeyboardInterrupt once SCIP returns (at most a sub-MIQP's limit later). The child
-            # process keeps SCIP's handler: its parent stops it with SIGINT for its incumbent
-            **({} if in_child else {"misc/catchctrlc": False}),
-            **options.solver_params,
-        }
-        inst = _warm_scip_class()(
-            None if not warm
-            else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals},
-            deadline,
-        )
-        try:
-            prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
-            model = prob.solver_stats.extra_stats["model"]
-        except cp.error.SolverError:
-            # cvxpy raises when SCIP stops without a solution (time limit, interrupt); the
-            # SCIP model still says what happened
-            model = inst.last_model
-            if model is None:
-                raise
-        scip_status = model.getStatus()
-        stats["solver_status"] = scip_status
-        stats["nodes"] = int(model.getNNodes())
-        stats["scip_s"] = float(model.getSolvingTime())  # SCIP's clock: presolve included
-        stats["presolve_s"] = float(model.getPresolvingTime())
-        # when each incumbent was found (SCIP's clock, from the start of its solve)
-        try:
-            sols = sorted((model.getSolTime(q), model.getSolObjVal(q)) for q in model.getSols())
-            stats["incumbents"] = [(build_s + t, v * scaling.objective) for t, v in sols]
-        except Exception:  # not every SCIP build keeps them
-            pass
-        has_sol = model.getNSols() > 0 and x.value is not None
-        lb = float(model.getDualbound()) if scip_status != "infeasible" else None
-        if lb is not None:  # SCIP's infinity means no bound; u'Ru >= 0 bounds it below
-            lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 \
-                else max(lb, 0.0) * scaling.objective
-        proven = scip_status in ("optimal", "gaplimit")
-        infeasible = scip_status == "infeasible"
-        if scip_status == "userinterrupt" and not in_child:
-            # SCIP took this process's Ctrl-C for itself; the caller must see it too
-            raise KeyboardInterrupt
-    elif solver == "GUROBI":
-        left = float(options.time_limit) - build_s if deadline is None else deadline - time.time()
-        kw = {"TimeLimit": max(0.2, left),
-              "MIPGap": solver_gap, "MIPGapAbs": 0.0, "Threads": int(options.threads),
-              **options.solver_params}
-        for v, val in warm_vals or ():
-            v.value = val
-        prob.solve(solver="GUROBI", verbose=options.verbose, warm_start=warm, **kw)
-        model = prob.solver_stats.extra_stats
-        stats["solver_status"] = prob.status
-        has_sol = x.value is not None
-        try:
-            lb = max(float(model.ObjBound), 0.0) * scaling.objective
-        except Exception:
-            lb = None
-        proven = prob.status == cp.OPTIMAL
-        infeasible = prob.status == cp.INFEASIBLE
-    else:
-        for v, val in warm_vals or ():
-            v.value = val
-        prob.solve(solver=solver, verbose=options.verbose, warm_start=warm,
-                   **options.solver_params)
-        stats["solver_status"] = prob.status
-        has_sol = x.value is not None
-        proven = prob.status == cp.OPTIMAL
-        # no dual bound from a generic cvxpy solver: its proven optimum is the bound
-        lb = max(float(prob.value), 0.0) * scaling.objective \
-            if proven and prob.value is not None and np.isfinite(prob.value) else None
-        infeasible = prob.status == cp.INFEASIBLE
-    out = {"lower_bound": lb, "proven": proven, "infeasible": infeasible, "stats": stats,
-           "x": None, "u": None, "z": None}
-    if has_sol and x.value is not None:
-        out.update(x=np.asarray(x.value) * scaling.length,
-                   u=np.asarray(u.value) * scaling.length, z=np.asarray(z.value))
-    stats["solve_s"] = time.perf_counter() - t0 - build_s
-    return out
+    return model, scaling, warm_vals
+
+
+def _run_scip(model, options: MIQPOptions, warm_vals, stats: dict, *, solver: str,
+              deadline: float | None, in_child: bool):
+    """SCIP through cvxpy, warm-started and stopped at ``deadline`` by the class of
+    :func:`_warm_scip_class`. ``(has_solution, scaled lower bound, proven, infeasible)``;
+    its status, nodes, times and incumbents in ``stats``."""
+    import cvxpy as cp
+
+    build_s = stats["build_s"]
+    params = {
+        "limits/time": max(1.0, float(options.time_limit) - build_s),
+        "limits/gap": stats["solver_gap_limit"],
+        "limits/absgap": 0.0,
+        "parallel/maxnthreads": int(options.threads),
+        **SCIP_SAFE_PARAMS,
+        # in this process Ctrl-C belongs to Python (the CLI's handler, or the disposition
+        # the process was started with): SCIP's own handler, installed and restored around
+        # every sub-solve, would take SIGINT even where it is ignored; Python raises
+        # KeyboardInterrupt once SCIP returns (at most a sub-MIQP's limit later). The child
+        # process keeps SCIP's handler: its parent stops it with SIGINT for its incumbent
+        **({} if in_child else {"misc/catchctrlc": False}),
+        **options.solver_params,
+    }
+    inst = _warm_scip_class()(
+        None if warm_vals is None
+        else {v.id: np.asarray(val, float).flatten(order="F") for v, val in warm_vals},
+        deadline,
+    )
+    prob = model.prob
+    try:
+        prob.solve(solver=inst, verbose=options.verbose, scip_params=params)
+        scip = prob.solver_stats.extra_stats["model"]
+    except cp.error.SolverError:
+        # cvxpy raises when SCIP stops without a solution (time limit, interrupt); the
+        # SCIP model still says what happened
+        scip = inst.last_model
+        if scip is None:
+            raise
+    status = scip.getStatus()
+    stats["solver_status"] = status
+    stats["nodes"] = int(scip.getNNodes())
+    stats["scip_s"] = float(scip.getSolvingTime())  # SCIP's clock: presolve included
+    stats["presolve_s"] = float(scip.getPresolvingTime())
+    # when each incumbent was found (SCIP's clock, from the start of its solve)
+    try:
+        sols = sorted((scip.getSolTime(q), scip.getSolObjVal(q)) for q in scip.getSols())
+        stats["incumbents"] = [(build_s + t, v * stats["scaling"]["objective"])
+                               for t, v in sols]
+    except Exception:  # not every SCIP build keeps them
+        pass
+    has_sol = scip.getNSols() > 0 and model.x.value is not None
+    lb = float(scip.getDualbound()) if status != "infeasible" else None
+    if lb is not None:  # SCIP's infinity means no bound; u'Ru >= 0 bounds it below
+        lb = None if not np.isfinite(lb) or abs(lb) >= 1e19 else max(lb, 0.0)
+    if status == "userinterrupt" and not in_child:
+        # SCIP took this process's Ctrl-C for itself; the caller must see it too
+        raise KeyboardInterrupt
+    return has_sol, lb, status in ("optimal", "gaplimit"), status == "infeasible"
+
+
+def _run_gurobi(model, options: MIQPOptions, warm_vals, stats: dict, *, solver: str,
+                deadline: float | None, in_child: bool):
+    """Gurobi through cvxpy, its time limit what is left of ``deadline``; as
+    :func:`_run_scip`."""
+    import cvxpy as cp
+
+    left = float(options.time_limit) - stats["build_s"] if deadline is None \
+        else deadline - time.time()
+    kw = {"TimeLimit": max(0.2, left), "MIPGap": stats["solver_gap_limit"], "MIPGapAbs": 0.0,
+          "Threads": int(options.threads), **options.solver_params}
+    for v, val in warm_vals or ():
+        v.value = val
+    prob = model.prob
+    prob.solve(solver="GUROBI", verbose=options.verbose, warm_start=warm_vals is not None,
+               **kw)
+    stats["solver_status"] = prob.status
+    try:
+        lb = max(float(prob.solver_stats.extra_stats.ObjBound), 0.0)
+    except Exception:
+        lb = None
+    return model.x.value is not None, lb, prob.status == cp.OPTIMAL, \
+        prob.status == cp.INFEASIBLE
+
+
+def _run_cvxpy(model, options: MIQPOptions, warm_vals, stats: dict, *, solver: str,
+               deadline: float | None, in_child: bool):
+    """Any other MIQP-capable cvxpy solver; as :func:`_run_scip`, its proven optimum the
+    bound (a generic cvxpy solver reports no dual bound)."""
+    import cvxpy as cp
+
+    for v, val in warm_vals or ():
+        v.value = val
+    prob = model.prob
+    prob.solve(solver=solver, verbose=options.verbose, warm_start=warm_vals is not None,
+               **options.solver_params)
+    stats["solver_status"] = prob.status
+    proven = prob.status == cp.OPTIMAL
+    lb = max(float(prob.value), 0.0) \
+        if proven and prob.value is not None and np.isfinite(prob.value) else None
+    return model.x.value is not None, lb, proven, prob.status == cp.INFEASIBLE
 
 
 def _worker_main(in_path: str, out_path: str) -> None:

@@ -157,7 +157,6 @@ def _grid_image(problem: Problem):
     if not isinstance(grid, dict) or not grid.get("rows"):
         return None
 
-
     rows = grid["rows"]
     img = np.frombuffer("".join(rows).encode("ascii"), np.uint8).reshape(len(rows), -1)
     frame = mp.get("frame") or {}

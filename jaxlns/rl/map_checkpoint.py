@@ -30,7 +30,6 @@ def save_map_checkpoint(path, params: dict, norm: Norm, meta: dict,
     parameters, the observation statistics and the strategy ``library`` (its features and
     assignments; none: no library entry), written atomically."""
 
-
     blob = {"meta": json.dumps(dict(meta, format=MAP_FORMAT), allow_nan=True),
             "params": serialization.to_state_dict(jax.tree_util.tree_map(np.asarray, params)),
             "norm": {k: np.asarray(v) for k, v in norm._asdict().items()}}

@@ -319,7 +319,6 @@ def save_checkpoint(path: str | Path, result: TrainResult) -> None:
     """The best seed's parameters and observation statistics, the metadata and every seed's
     learning curve, written atomically."""
 
-
     sd = result.best_seed
     pick = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x[sd]), t)  # noqa: E731
     meta = dict(result.meta, best_seed=sd, curves=result.curves,
