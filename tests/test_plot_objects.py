@@ -181,7 +181,6 @@ def test_invalid_plan_is_dashed_and_marked(simple):
 
 
 def test_plan_of_wrong_shape_or_raising_check_is_invalid(simple, monkeypatch):
-    from jaxlns import plan as plan_mod
     from jaxlns import plot
 
     p, good = simple
@@ -192,7 +191,7 @@ def test_plan_of_wrong_shape_or_raising_check_is_invalid(simple, monkeypatch):
     def boom(problem, plan):
         raise RuntimeError("the check broke")
 
-    monkeypatch.setattr(plan_mod, "check_plan", boom)
+    monkeypatch.setattr(plot, "check_plan", boom)
     ax = plot.plot_problem(p, [good]).axes[0]
     label = f"qp ({good.objective:.4g}) INVALID"
     assert label in _legend_texts(ax)

@@ -744,16 +744,50 @@ def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained
     library's nearest strategies, with a checked plan at most the label's objective."""
     from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
+    from jaxlns.qp import compile_cache
+
     labels, _, ckpt = trained
     pol = load_map_checkpoint(ckpt)  # a new object (load_policy's is cached, compiled)
     assert pol.seconds["beam"] is None and not pol.solver.seconds
     monkeypatch.setattr(pol, "propose", _no_beam)
+    # as in the CLI, whose process exits after the query: nothing compiles in the background
+    monkeypatch.setattr(compile_cache, "EXITS_AFTER_SOLVE", True)
     lab = labels[0]
     plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=1.0, certify=False)
     assert plan.status == "feasible" and plan.stats.get("refined"), plan.stats
     assert "not compiled" in plan.stats["reason"]
     assert jaxlns.check_plan(lab.query, plan).valid
     assert plan.objective <= lab.objective * (1 + 1e-6)
+    assert not pol.compiled and pol._compiling is None
+
+
+def test_a_fresh_policy_answers_short_limits_while_it_compiles(trained):
+    """A freshly loaded policy compiles its fast path in the background from its first query;
+    meanwhile a 50 ms query is answered from the library by Clarabel (a checked plan no worse
+    than the training label it retimes), and once compiled by the fast path's batched call."""
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
+
+    labels, _, ckpt = trained
+    pol = load_map_checkpoint(ckpt)
+    answered = []
+    for lab in labels[:4]:
+        plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
+        if pol.compiled:
+            break
+        assert plan.status == "feasible", plan.stats
+        assert plan.stats["evaluator"] == "clarabel" and plan.stats["source"] == "library"
+        assert "compiling in the background" in plan.stats["reason"]
+        assert jaxlns.check_plan(lab.query, plan).valid
+        assert plan.objective <= lab.objective * (1 + 1e-6)
+        answered.append(plan)
+    assert answered, "the background compilation ended before the first query"
+    pol.compile()  # waits for the background thread; compiles nothing again
+    assert pol.compiled and pol.compile_error is None and pol.seconds["beam"] is not None
+    lab = labels[0]
+    plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
+    assert plan.status == "feasible" and plan.stats.get("batch") in pol.solver.ladder, \
+        str({k: v for k, v in plan.stats.items() if k != "history"})
+    assert jaxlns.check_plan(lab.query, plan).valid
 
 
 def test_compile_ahead_then_no_compilation(policy):

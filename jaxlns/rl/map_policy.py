@@ -30,6 +30,7 @@ its fingerprint.
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import NamedTuple
 
@@ -48,6 +49,7 @@ from jaxlns.lns.incumbent import Clock
 from jaxlns.options import SolveRequest
 from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import FORMAT, Problem, problem_from_dict
+from jaxlns.qp import compile_cache
 from jaxlns.rl import learning, route_mdp
 from jaxlns.rl.beam import Beam, beam, candidates
 from jaxlns.rl.map import MapGeometry, MapSolver, map_fingerprint, map_mismatch
@@ -81,6 +83,11 @@ HOST_S = 0.0005
 MOVES_S = 0.001
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
+#: while the fast path compiles: the library's nearest strategies Clarabel may solve, at most
+COLD_CANDIDATES = 8
+#: while the fast path compiles: seconds of one Clarabel solve assumed before the first is
+#: timed (a running estimate after it)
+CLARABEL_S = 0.02
 
 
 class Proposal(NamedTuple):
@@ -119,6 +126,11 @@ class MapPolicy:
                         "host_library": HOST_S, "moves": MOVES_S}
         self.library = library if library is not None else Library.empty(self.geo.d,
                                                                           self.geo.K)
+        self._state_lock = threading.Lock()  # guards _compiling (held for microseconds)
+        self._run_lock = threading.Lock()  # held while compile runs
+        self._compiling: threading.Thread | None = None
+        self.compiled = False  # the fast path compiled and timed (:meth:`compile`)
+        self.compile_error: str | None = None  # why a background compilation failed
 
     @property
     def library(self) -> Library:
@@ -147,9 +159,10 @@ class MapPolicy:
     # -- set-up ------------------------------------------------------------------------------
     @property
     def solver(self) -> MapSolver:
-        if self._solver is None:
-            self._solver = MapSolver(self.problem)
-        return self._solver
+        with self._state_lock:  # one solver, whichever thread asks first
+            if self._solver is None:
+                self._solver = MapSolver(self.problem)
+            return self._solver
 
     def check(self, problem: Problem) -> None:
         """Raise :class:`PolicyError` naming the field when ``problem`` is not a query of the
@@ -172,10 +185,45 @@ class MapPolicy:
         return self.plan(problem, req.time_limit, clock=clock, refine=opts.refine,
                          seed=req.seed, progress=req.progress, lns_options=lns)
 
+    def compile_in_background(self) -> bool:
+        """Start :meth:`compile` in a background thread, unless it has run or is running; True
+        when it started one. Until it is done, :meth:`plan` answers from the strategy library
+        with Clarabel (or batched-lns, given the time), and each batch size is used as soon
+        as it is compiled. Not in a process that exits after one solve (the CLI): there the
+        compilation would outlast the query, and the persistent cache serves the next run."""
+        if compile_cache.EXITS_AFTER_SOLVE:
+            return False
+        with self._state_lock:
+            if self.compiled or self._compiling is not None:
+                return False
+            # not a daemon: a daemon thread inside XLA at interpreter exit aborts the process
+            self._compiling = threading.Thread(target=self._compile_quietly,
+                                               name="map-policy-compile", daemon=False)
+            self._compiling.start()
+        return True
+
+    def _compile_quietly(self) -> None:
+        try:
+            self.compile()
+        except Exception as e:  # noqa: BLE001 - the cold path keeps answering; said in stats
+            self.compile_error = f"{type(e).__name__}: {e}"
+
     def compile(self) -> None:
         """Compile and time everything the fast path runs: the beam search, the batched QP
         solver at every ladder size, the host's building of the first batch, the plan's
-        check and bound."""
+        check and bound. Once per policy: a later call (or one while
+        :meth:`compile_in_background` runs) waits for the first."""
+        with self._state_lock:
+            running = self._compiling
+        if running is not None and running is not threading.current_thread():
+            running.join()
+        with self._run_lock:
+            if not self.compiled:
+                self._compile()
+                self.compiled = True
+
+    def _compile(self) -> None:
+        import jaxlns.qp.reference  # noqa: F401 (cvxpy: the cold path's, before it needs it)
 
         self.solver.compile()
         q = self.problem
@@ -234,6 +282,8 @@ class MapPolicy:
 
         clock = clock or Clock(time_limit)
         stats: dict = {"policy": self.source, "map_policy": True}
+        if not self.compiled:
+            self.compile_in_background()
         finish = self.seconds["finish"]
         solver = self.solver
         beam_s = self.seconds["beam"]
@@ -250,22 +300,26 @@ class MapPolicy:
                 and (k_beam is None or (k_beam < k_lib and self._lib_distinct > k_beam)))
         # no batch in time and no refinement after it: the beam would only cost time
         idle = not fits and not (refine and clock.left() >= REFINE_AFTER_S)
-        # not compiled (a fresh process): its first call compiles for seconds, and the
-        # library's strategies warm-start batched-lns without it
-        cold = beam_s is None and self.library.n > 0
+        # not compiled (a fresh process): its first call compiles for seconds (in the
+        # background, :meth:`compile_in_background`); the library answers without it
+        cold = beam_s is None
         b = None if skip or idle or cold else self.propose(problem, width)
         stats["beam_skipped"] = skip
         stats["beam_s"] = clock.elapsed()
         k = solver.fit(clock.left() - finish - (host_lib if skip else host))
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
             solver.relax()
-            stats["reason"] = ("the fast path is not compiled (jaxlns.compile(problem, "
-                               "policy=...))" if not solver.seconds else
-                               "no batch of the ladder fits the time left")
+            stats["reason"] = ("no batch of the ladder fits the time left" if solver.seconds
+                               else "the fast path is compiling in the background"
+                               if self._compiling is not None and self.compile_error is None
+                               else "the fast path is not compiled (jaxlns.compile(problem, "
+                               "policy=...))")
             if refine and clock.left() >= REFINE_AFTER_S:
                 stats["history"] = []
                 return self._refine(problem, clock, None, b, np.zeros((0, self.rcfg.K), int),
                                     stats, seed, progress, lns_options)
+            if not solver.seconds:  # the library's strategies, solved by Clarabel meanwhile
+                return self._clarabel_plan(problem, clock, stats)
             return Plan.empty("policy", "no_solution", stats=stats)
         lib_c = self.nearest(problem, k)
         beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
@@ -330,6 +384,40 @@ class MapPolicy:
                                                                  "passed the check"))
         obj, a, x, u = best.objective, best.regions, best.x, best.u
         return Plan.found("policy", obj, a, x, u, stats=dict(stats, source=source))
+
+    def _clarabel_plan(self, problem: Problem, clock, stats: dict) -> Plan:
+        """While the fast path compiles: the library's nearest strategies (retimed to the
+        query), nearest first, solved by Clarabel one at a time while another solve fits the
+        time left (a running estimate per policy; the first is always tried); the best
+        optimal one. ``no_solution`` when none is feasible in time (or the library is
+        empty)."""
+        from jaxlns.qp.reference import solve_fixed  # cvxpy
+
+        finish = self.seconds["finish"]
+        cands = self.nearest(problem, COLD_CANDIDATES) if self.library.n else []
+        best, tried = None, 0
+        for a in cands:
+            est = self.seconds.get("clarabel", CLARABEL_S)
+            if tried and clock.left() < est + finish:
+                break
+            t = time.perf_counter()
+            r = solve_fixed(problem, a)
+            took = time.perf_counter() - t
+            self.seconds["clarabel"] = took if "clarabel" not in self.seconds else \
+                0.7 * self.seconds["clarabel"] + 0.3 * took
+            tried += 1
+            if r.status == "optimal" and (best is None or r.objective < best[0]):
+                best = (float(r.objective), np.asarray(a).copy(), r.x, r.u)
+        stats.update(evaluator="clarabel", candidates=tried,
+                     candidates_library=tried, history=[] if best is None
+                     else [(clock.elapsed(), best[0])])
+        if best is None:
+            why = "the strategy library is empty" if not self.library.n else \
+                "none of the library's nearest strategies was feasible in time"
+            return Plan.empty("policy", "no_solution",
+                              stats=dict(stats, reason=f"{stats['reason']}; {why}"))
+        obj, a, x, u = best
+        return Plan.found("policy", obj, a, x, u, stats=dict(stats, source="library"))
 
     def _solve(self, problem: Problem, cands: np.ndarray, k: int) -> Proposal | None:
         """The best valid candidate of one batched call; None when none passed the batched

@@ -89,7 +89,9 @@ def _load_any(path: str, mtime: float):
     except OSError as e:
         raise PolicyError(path, "file", e.strerror or str(e)) from None
     if is_map_checkpoint(head):
-        return load_map_checkpoint(path)
+        pol = load_map_checkpoint(path)
+        pol.compile_in_background()  # the fast path, while the first queries answer without
+        return pol
     return _load(path, mtime)
 
 
@@ -97,7 +99,13 @@ def load_policy(path):
     """The policy of a checkpoint written by ``jaxlns train``: a family policy
     (:class:`FamilyPolicy`) or a map policy (:class:`jaxlns.rl.map_policy.MapPolicy`, from
     ``jaxlns train --map``); read once per file version and process. A loaded policy is
-    returned as it is. Raises :class:`PolicyError` for a file that is not a checkpoint."""
+    returned as it is. Raises :class:`PolicyError` for a file that is not a checkpoint.
+
+    A map policy starts compiling its fast path in the background
+    (:meth:`~jaxlns.rl.map_policy.MapPolicy.compile_in_background`; seconds to a minute):
+    queries meanwhile are answered from its strategy library by Clarabel, or by batched-lns
+    when their limit allows, and short limits work once it is done. ``jaxlns.compile(problem,
+    policy=pol)`` waits for it."""
 
     if hasattr(path, "answer"):  # loaded already (the Policy protocol)
         return path
