@@ -742,9 +742,8 @@ def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained
     """A freshly loaded policy (nothing compiled or timed, as in a new process) does not
     compile the beam search inside a query's limit: batched-lns answers, warm-started from the
     library's nearest strategies, with a checked plan at most the label's objective."""
-    from jaxlns.rl.map_checkpoint import load_map_checkpoint
-
     from jaxlns.qp import compile_cache
+    from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     labels, _, ckpt = trained
     pol = load_map_checkpoint(ckpt)  # a new object (load_policy's is cached, compiled)
