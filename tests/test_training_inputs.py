@@ -204,3 +204,23 @@ def test_unknown_options_are_reported_not_silently_dropped():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert jaxlns.solve(p, "qp").status == "feasible"
+
+
+@pytest.mark.slow
+def test_demo_draws_its_first_plan_then_certifies_it(tmp_path):
+    """`jaxlns demo` in a fresh process: the search's plan, checked and drawn, then the MIQP's
+    certificate of it within the limit (a bound at most the objective)."""
+    import re
+
+    fig = tmp_path / "demo.png"
+    code, so, se = cli("demo", "--T", 20, "--time-limit", 20, "--quiet", "--out", fig)
+    assert code == 0, se
+    first = re.search(r"first plan after ([\d.]+) s: batched-lns: feasible, objective ([\d.e+-]+)",
+                      so)
+    assert first, so
+    assert "plan check (docs/spec.md §1): valid" in so and fig.stat().st_size > 10_000
+    final = re.search(r"after [\d.]+ s: batched-lns: (optimal|feasible), objective ([\d.e+-]+)"
+                      r", lower bound ([\d.e+-]+)", so)
+    assert final, so
+    assert float(final.group(3)) <= float(final.group(2)) * (1 + 1e-9)
+    assert float(final.group(2)) <= float(first.group(2)) * (1 + 1e-9)

@@ -128,6 +128,7 @@ class MapPolicy:
                                                                           self.geo.K)
         self._state_lock = threading.Lock()  # guards _compiling (held for microseconds)
         self._run_lock = threading.Lock()  # held while compile runs
+        self._solver_lock = threading.Lock()  # held while the solver's data are prepared
         self._compiling: threading.Thread | None = None
         self.compiled = False  # the fast path compiled and timed (:meth:`compile`)
         self.compile_error: str | None = None  # why a background compilation failed
@@ -159,7 +160,7 @@ class MapPolicy:
     # -- set-up ------------------------------------------------------------------------------
     @property
     def solver(self) -> MapSolver:
-        with self._state_lock:  # one solver, whichever thread asks first
+        with self._solver_lock:  # one solver, whichever thread asks first
             if self._solver is None:
                 self._solver = MapSolver(self.problem)
             return self._solver
@@ -284,6 +285,9 @@ class MapPolicy:
         stats: dict = {"policy": self.source, "map_policy": True}
         if not self.compiled:
             self.compile_in_background()
+            if self._solver is None or not self._solver.seconds:  # no batch size ready yet
+                return self._cold_plan(problem, clock, stats, refine, seed, progress,
+                                       lns_options)
         finish = self.seconds["finish"]
         solver = self.solver
         beam_s = self.seconds["beam"]
@@ -309,17 +313,11 @@ class MapPolicy:
         k = solver.fit(clock.left() - finish - (host_lib if skip else host))
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
             solver.relax()
-            stats["reason"] = ("no batch of the ladder fits the time left" if solver.seconds
-                               else "the fast path is compiling in the background"
-                               if self._compiling is not None and self.compile_error is None
-                               else "the fast path is not compiled (jaxlns.compile(problem, "
-                               "policy=...))")
+            stats["reason"] = "no batch of the ladder fits the time left"
             if refine and clock.left() >= REFINE_AFTER_S:
                 stats["history"] = []
                 return self._refine(problem, clock, None, b, np.zeros((0, self.rcfg.K), int),
                                     stats, seed, progress, lns_options)
-            if not solver.seconds:  # the library's strategies, solved by Clarabel meanwhile
-                return self._clarabel_plan(problem, clock, stats)
             return Plan.empty("policy", "no_solution", stats=stats)
         lib_c = self.nearest(problem, k)
         beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
@@ -384,6 +382,22 @@ class MapPolicy:
                                                                  "passed the check"))
         obj, a, x, u = best.objective, best.regions, best.x, best.u
         return Plan.found("policy", obj, a, x, u, stats=dict(stats, source=source))
+
+    def _cold_plan(self, problem: Problem, clock, stats: dict, refine: bool, seed: int,
+                   progress: bool, lns_options: dict | None) -> Plan:
+        """A query before any batch size of the fast path is compiled: batched-lns from the
+        library's nearest strategies given :data:`REFINE_AFTER_S` and ``refine``, else those
+        strategies solved by Clarabel (:meth:`_clarabel_plan`)."""
+        stats["reason"] = ("the fast path is compiling in the background"
+                           if self._compiling is not None and self.compile_error is None
+                           else "the fast path is not compiled (jaxlns.compile(problem, "
+                           "policy=...))")
+        stats["beam_skipped"] = True
+        if refine and clock.left() >= REFINE_AFTER_S:
+            stats["history"] = []
+            return self._refine(problem, clock, None, None, np.zeros((0, self.rcfg.K), int),
+                                stats, seed, progress, lns_options)
+        return self._clarabel_plan(problem, clock, stats)
 
     def _clarabel_plan(self, problem: Problem, clock, stats: dict) -> Plan:
         """While the fast path compiles: the library's nearest strategies (retimed to the
