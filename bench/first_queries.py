@@ -33,10 +33,15 @@ N_REF = 200
 N_QUERIES = 3000
 
 
-def child(ckpt: str, limit: float, seconds: float, n_min: int, out: str) -> None:
+def child(ckpt: str, limit: float, seconds: float, n_min: int, out: str, cache: bool) -> None:
     """The fresh process: import, load, answer queries until ``seconds`` after the load and at
-    least ``n_min`` queries; then wait for the compilation and answer the same queries again."""
+    least ``n_min`` queries; then wait for the compilation and answer the same queries again.
+    ``cache``: with JAX's persistent compilation cache (as the CLI has it)."""
     t_import = time.perf_counter()
+    if cache:
+        from jaxlns.cli import compilation_cache
+
+        compilation_cache()  # before JAX is imported
     import jaxlns
     from jaxlns.rl.map import sample_queries
     from jaxlns.rl.map_checkpoint import load_map_checkpoint
@@ -92,16 +97,18 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0, help="the stream's length (s)")
     ap.add_argument("--queries", type=int, default=100, help="queries at least")
     ap.add_argument("--ref-limit", type=float, default=2.0, help="batched-lns's limit (s)")
+    ap.add_argument("--cache", action="store_true", help="the fresh process uses JAX's "
+                    "persistent compilation cache (run once before, to fill it)")
     ap.add_argument("--tag", default=None)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        return child(a.policy, a.limit, a.seconds, a.queries, a.child)
+        return child(a.policy, a.limit, a.seconds, a.queries, a.child, a.cache)
     tmp = OUT / ".first_queries_child.json"
     t = time.perf_counter()
     subprocess.run([sys.executable, __file__, "--policy", a.policy, "--limit", str(a.limit),
                     "--seconds", str(a.seconds), "--queries", str(a.queries),
-                    "--child", str(tmp)], check=True)
+                    "--child", str(tmp)] + (["--cache"] if a.cache else []), check=True)
     wall = time.perf_counter() - t
     res = json.loads(tmp.read_text())
     tmp.unlink()
@@ -144,7 +151,7 @@ def main() -> None:
                 "by_clarabel": sum(r["evaluator"] == "clarabel" for r in part)}
 
     out = {"benchmark": "first_queries", "policy": a.policy, "map": pol.problem.name,
-           "regions": pol.problem.n_regions, "T": pol.problem.T, "limit_s": a.limit,
+           "regions": pol.problem.n_regions, "T": pol.problem.T, "limit_s": a.limit, "persistent_cache": a.cache,
            "seconds": a.seconds, "ref_limit_s": a.ref_limit, "child_wall_s": wall,
            "import_s": res["import_s"], "load_s": res["load_s"],
            "compiled_at_s": res["compiled_at_s"],

@@ -30,6 +30,8 @@ its fingerprint.
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import time
 from typing import NamedTuple
@@ -83,6 +85,11 @@ HOST_S = 0.0005
 MOVES_S = 0.001
 #: time left after the fast path from which batched-lns continues from its proposals
 REFINE_AFTER_S = 0.25
+#: the background compilation's nice increment (Linux: per thread, inherited by the threads it
+#: starts), so that the queries it runs beside keep their time
+COMPILE_NICE = 10
+#: the interpreter's switch interval (s) while the fast path compiles in the background
+COMPILE_SWITCH_S = 0.0005
 #: while the fast path compiles: the library's nearest strategies Clarabel may solve, at most
 COLD_CANDIDATES = 8
 #: while the fast path compiles: seconds of one Clarabel solve assumed before the first is
@@ -204,10 +211,20 @@ class MapPolicy:
         return True
 
     def _compile_quietly(self) -> None:
+        try:  # below the queries' priority: the cold path's Clarabel keeps its core
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), COMPILE_NICE)
+        except (AttributeError, OSError):  # not Linux, or not allowed: the same priority
+            pass
+        # JAX's tracing holds the GIL: a query's thread waits at most this long for it
+        # (the interpreter's default is 5 ms), until the compilation is done
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(interval, COMPILE_SWITCH_S))
         try:
             self.compile()
         except Exception as e:  # noqa: BLE001 - the cold path keeps answering; said in stats
             self.compile_error = f"{type(e).__name__}: {e}"
+        finally:
+            sys.setswitchinterval(interval)
 
     def compile(self) -> None:
         """Compile and time everything the fast path runs: the beam search, the batched QP
