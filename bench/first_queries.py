@@ -151,7 +151,8 @@ def main() -> None:
                 "by_clarabel": sum(r["evaluator"] == "clarabel" for r in part)}
 
     out = {"benchmark": "first_queries", "policy": a.policy, "map": pol.problem.name,
-           "regions": pol.problem.n_regions, "T": pol.problem.T, "limit_s": a.limit, "persistent_cache": a.cache,
+           "regions": pol.problem.n_regions, "T": pol.problem.T, "limit_s": a.limit,
+           "persistent_cache": a.cache,
            "seconds": a.seconds, "ref_limit_s": a.ref_limit, "child_wall_s": wall,
            "import_s": res["import_s"], "load_s": res["load_s"],
            "compiled_at_s": res["compiled_at_s"],
