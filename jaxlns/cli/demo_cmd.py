@@ -61,7 +61,8 @@ def cmd_demo(args) -> int:
             status=cert.status if cert.status == "optimal" else plan.status,
             lower_bound=None if cert.lower_bound is None
             else min(cert.lower_bound, plan.objective))
-        print(f"after {time.perf_counter() - clock:.1f} s: {summary(final)}"
+        final = final.replace(runtime_s=time.perf_counter() - clock)
+        print(f"after {final.runtime_s:.1f} s: {summary(final)}"
               + (" (the MIQP found a better plan)" if better else ""))
         if better:
             _describe(problem, final)
