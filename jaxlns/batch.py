@@ -27,6 +27,9 @@ again), as a ``jaxlns solve`` that exits drops it.
 :func:`run_directory` is ``jaxlns batch``: problem files in, one ``jaxlns.result/1`` file per
 problem and ``summary.jsonl`` out, resumable; :func:`read_manifest` reads its manifest. JAX
 is imported only where a solve needs it (in the worker).
+
+One module beyond 500 lines: the process pool and Ray share the task, the result files, the
+manifest and the handling of Ctrl-C and of workers that die.
 """
 
 from __future__ import annotations

@@ -28,6 +28,9 @@ and all children are bounded in one batched call. An assignment whose batched QP
 converged nor was screened out gets its bound from Clarabel (:func:`jaxlns.bound.relax` on its
 single-vertex graph: the dual function at Clarabel's multipliers, or along its infeasibility
 certificate), so the search always ends.
+
+One module beyond 500 lines: the node bound, the branching and the tree share the node's mask
+encoding and its virtual regions.
 """
 
 from __future__ import annotations

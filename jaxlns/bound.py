@@ -29,6 +29,9 @@ that holds every feasible value of the flows (``[0, 1]``) and of the copies (the
 region, or 0); a relative ``1e-9`` of the terms' magnitude covers the rounding of that
 evaluation. A relaxation Clarabel proves infeasible is bounded the same way along its
 certificate (the dual ray).
+
+One module beyond 500 lines: the time-expanded graph's construction and its relaxation's solve
+are one computation, shared by ``jaxlns bound``, every plan's bound and bnb.
 """
 
 from __future__ import annotations

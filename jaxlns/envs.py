@@ -21,6 +21,9 @@ horizon of 20 s (``dt = 20 / (T - 1)``).
 ``np.random.default_rng(seed)`` and rounds every coordinate, so ``problem.to_json()`` is the same
 bytes in every process. Every problem it returns is feasible: a fixed-assignment QP along a
 region path was solved to optimality by :func:`jaxlns.qp.reference.solve_fixed`.
+
+One module beyond 500 lines: the 2-D families share the world drawing, the region cover and its
+Clarabel check; the 3-D families are :mod:`jaxlns.envs3d`.
 """
 
 from __future__ import annotations

@@ -13,6 +13,10 @@ further apart than the tolerance are disjoint without an LP.
 A region path ``[r_0, …, r_k]`` becomes an assignment (SPEC §1) by choosing ``k`` switch
 positions: entries ``[sw_{j-1}, sw_j)`` of the assignment hold ``r_j``; in segment mode the
 waypoint ``sw_j`` is then shared by ``r_j`` and ``r_{j+1}`` and must lie in their overlap.
+
+One module beyond 500 lines: the region graph and the region geometry it is built from (overlap
+LPs, closed forms for boxes, vertices, centres, sampled points) are used together by every layer
+above, and each half would import the other.
 """
 
 from __future__ import annotations

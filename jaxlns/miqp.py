@@ -32,6 +32,10 @@ Solver calls run in a child process (``isolate=True``, default) so that a solver
 Ipopt path can corrupt the heap on large MIQPs - is reported as ``status="error"`` instead of
 taking the caller down. Every returned trajectory is re-solved as the fixed-assignment QP by
 Clarabel (which can only lower the objective) and passed through :func:`jaxlns.plan.check_plan`.
+
+One module beyond 500 lines: the model, its two formulations, each solver's run and the child
+process that a time limit can stop are one solve, sharing the model's scaling and its warm
+start.
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ importing this module changes no global backend and PNGs are rendered by Agg.
 - :func:`plot_learning_curves`: reward, valid-plan rate and objective ratio per training
   iteration (the report's Figure 6), one colour per learner, one line per seed.
 - :func:`save_figure`: a PNG, written atomically.
+
+One module beyond 500 lines: every figure shares the drawing of the world (regions, obstacles,
+the region graph, paths, the 3-D views).
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ or 3: the problem's dimension is its regions' column count (all regions alike, S
 report writes the state as a point of R²; a double integrator needs position *and* velocity, so
 the state here is ``x = (p, v)`` of ``2d`` entries by default (any ``nx >= d`` whose first ``d``
 entries are the position).
+
+One module beyond 500 lines: the problem and its file format are one contract (docs/spec.md
+§1-2), each field's validation beside the field.
 """
 
 from __future__ import annotations

@@ -26,6 +26,10 @@ Checkpoints: one msgpack file, ``jaxlns.map-policy/1`` (:mod:`jaxlns.rl.map_chec
 the parameters, observation statistics, the strategy library (absent from older files: an
 empty library) and a JSON header with the map itself (so the policy needs no other file) and
 its fingerprint.
+
+One module beyond 500 lines because it is one concept, how a query's time limit is spent (the
+fast path's scheduler and its cold path); what it schedules lives in :mod:`jaxlns.rl.beam`,
+:mod:`jaxlns.rl.strategies` and :mod:`jaxlns.rl.map_checkpoint`.
 """
 
 from __future__ import annotations
