@@ -360,8 +360,9 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
 
 def first_incumbent(problem: Problem, req: SolveRequest, opts: BnBOptions, S: _Search,
                     ready: threading.Event) -> Plan | None:
-    """The first phase: batched-lns (no certification) for ``incumbent_share`` of the limit,
-    on Clarabel until the node solver is compiled (``ready``), then on it; its plan if valid."""
+    """The first phase: batched-lns (no certification) on Clarabel until the node solver is
+    compiled (``ready``), for at most ``incumbent_share`` of the limit, ending when the node
+    solver is ready and a plan is found; its plan if valid."""
     if not opts.incumbent:
         return None
     from jaxlns.lns.batched import search  # the search imports JAX's compile threads
@@ -369,7 +370,8 @@ def first_incumbent(problem: Problem, req: SolveRequest, opts: BnBOptions, S: _S
     sub = SolveRequest(time_limit=max(0.5, opts.incumbent_share * req.time_limit),
                        seed=req.seed, regions=req.regions,
                        options={"certify": False, "batch": opts.batch})
-    inc = search(problem, sub, evaluator=S.lns_evaluator(ready))
+    # until the node solver is ready: then the tree, which finds better plans itself, starts
+    inc = search(problem, sub, evaluator=S.lns_evaluator(ready), until=ready.is_set)
     if inc.status in ("optimal", "feasible") and check_plan(problem, inc).valid:
         return inc
     return None

@@ -28,6 +28,7 @@ Every batch has the same size (padded), so the batched solver compiles once per 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -160,9 +161,12 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     return search(problem, req)
 
 
-def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = None) -> Plan:
+def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = None,
+           until: Callable[[], bool] | None = None) -> Plan:
     """``req.options``: the fields of :class:`BatchedLNSOptions`; ``evaluator``: the batched
-    evaluator to use (default: :func:`jaxlns.solve_fixed_batch` on the problem's shape).
+    evaluator to use (default: :func:`jaxlns.solve_fixed_batch` on the problem's shape);
+    ``until``: once it returns True and a plan is found, the search ends as at its time limit
+    (bnb ends its first incumbent's search when its node solver is ready).
 
     Three phases: :func:`global_search` (each stage's candidates, each followed by
     :func:`local_search`), then :func:`certify` (Clarabel re-solves the incumbent, the MIQP
@@ -189,7 +193,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
     reserve = certify_ and miqp_fits and 0.3 * req.time_limit - _LEFT_MARGIN_S >= MIQP_MIN_S
     state = SearchState(problem, finder, clock, Incumbent(t0=clock.t0),
                         Progress(req.progress, "batched-lns", req.time_limit), pool_n=opts.pool,
-                        budget=req.time_limit * (0.7 if reserve else 0.95))
+                        budget=req.time_limit * (0.7 if reserve else 0.95), until=until)
     # warm starts first: the given assignment, then any ``warm`` ones (the policy method's)
     warm = ([] if req.regions is None else [req.regions]) + list(opts.warm)
     warm = [c for c in map(from_regions, warm) if c is not None]
@@ -217,9 +221,11 @@ class SearchState:
     traj: dict = dataclasses.field(default_factory=dict)  # Candidate -> its trajectory x
     inc_rank: tuple | None = None
     rounds: int = 0
+    until: Callable[[], bool] | None = None  # an end besides the budget, once a plan is found
 
     def out_of_time(self) -> bool:
-        return self.clock.elapsed() >= self.budget
+        return self.clock.elapsed() >= self.budget or (
+            self.until is not None and self.inc.found and self.until())
 
     def take(self, results) -> None:
         """Record a batch of results ``[(objective, candidate, x, u)]``: the incumbent, the
