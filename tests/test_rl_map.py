@@ -512,6 +512,62 @@ def test_nearest_retimes_with_positions(trained):
     assert len({r.astype(np.int16).tobytes() for r in got}) == len(got) <= 6
 
 
+def test_graft_reroutes_a_neighbours_strategy_onto_the_querys_ends():
+    """graft: a corridor of six boxes along x; a label's strategy through boxes 2 -> 3, and
+    another 1 -> 2 -> 3; a query from box 0 to box 5 gets the route 0..5 (networkx's shortest
+    region path, which the labels' parts lie on), its switch times strictly increasing, and
+    Clarabel finds the QP of each grafted assignment feasible; a strategy the other way
+    (3 -> 2 -> 1) keeps nothing and is left out; one that already starts and ends in the
+    query's regions is not touched."""
+    from jaxlns.graph import region_graph
+    from jaxlns.qp.reference import solve_fixed
+    from jaxlns.rl.strategies import (
+        ROW_HASH,
+        Library,
+        graft_table,
+        nearest,
+        region_paths,
+        retime_rows,
+        switch_table,
+    )
+
+    K = 29
+    regions = [box(2 * i, 0, 2 * i + 3, 1) for i in range(6)]
+    p = make_problem(regions, x0=[0.5, 0.5, 0, 0], xf=[12.5, 0.5, 0, 0], T=K + 1, dt=0.5,
+                     u_max=20.0, v_max=10.0, name="corridor")
+    geo = M.MapGeometry.of(p)
+    paths = region_paths(geo.adj, geo.centres, geo.points)
+    P = K + 1
+    a1 = np.r_[np.full(15, 2), np.full(K - 15, 3)]  # x from 4.5 to 7.5, switching at 5.5
+    x1 = np.c_[np.linspace(4.5, 7.5, P), np.full(P, 0.5)]
+    a2 = np.r_[np.full(10, 1), np.full(10, 2), np.full(K - 20, 3)]  # x from 2.5 to 7.5
+    x2 = np.c_[np.linspace(2.5, 7.5, P), np.full(P, 0.5)]
+    a3 = np.r_[np.zeros(10, int), np.full(K - 10, 1)]
+    x3 = np.c_[np.linspace(0.5, 2.5, P), np.full(P, 0.5)]
+    tab = switch_table(np.array([a1, a2, a3, a2[::-1]]), np.array([x1, x2, x3, x2[::-1]]))
+    start, goal = geo.inside(p.x0[:2]), geo.inside(p.xf[:2])
+    gt, which = graft_table(tab, [0, 1, 3], p.x0, p.xf, K, start, goal, paths)
+    assert which.tolist() == [0, 1]
+    want = nx.shortest_path(region_graph(p), 0, 5)
+    got = retime_rows(gt, np.arange(2), p.x0, p.xf, K)
+    for row in got:
+        cut = np.flatnonzero(np.diff(row)) + 1
+        assert row[np.r_[0, cut]].tolist() == want
+        assert np.all(np.diff(cut) > 0) and cut.min() >= 1 and cut.max() <= K - 1
+        assert solve_fixed(p, row).status == "optimal"
+    # the query from box 0 to box 1: the third label fits as it is, the others are grafted
+    q = M.query(p, [0.5, 0.5, 0, 0], [2.5, 0.5, 0, 0])
+    gt, which = graft_table(tab, [0, 1, 2], q.x0, q.xf, K, geo.inside(q.x0[:2]),
+                            geo.inside(q.xf[:2]), paths)
+    assert 2 not in which.tolist()
+    lib = Library(np.zeros((3, 4), np.float32), np.array([a1, a2, a3], np.int16),
+                  np.array([x1, x2, x3], np.float32))
+    h = lib.assignment.astype(np.int64) @ ROW_HASH[:K]
+    ends = (geo.inside(q.x0[:2]), geo.inside(q.xf[:2]), paths)
+    rows = nearest(lib, h, q.x0, q.xf, 8, 2, ends=ends)
+    assert len(rows) >= 2 and all(r[0] == 0 and r[-1] in (0, 1) for r in rows)
+
+
 def test_nearest_and_merge():
     """nearest: distinct assignments of the nearest training queries, nearest first; merge:
     library and beam alternate (library first), repeats once, the longer kind fills up."""

@@ -70,6 +70,7 @@ from jaxlns.rl.strategies import (
     first_of_each,
     merge,
     nearest,
+    region_paths,
     switch_moves,
     switch_table,
 )
@@ -129,6 +130,7 @@ class MapPolicy:
         self.problem: Problem = problem_from_dict(dict(self.map, format=FORMAT, **anchor),
                                                   source=source)
         self.geo = MapGeometry.of(self.problem)
+        self._paths = region_paths(self.geo.adj, self.geo.centres, self.geo.points)
         self._solver: MapSolver | None = None
         self.rcfg = route_mdp.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]),
                                           d=self.geo.d)
@@ -164,9 +166,12 @@ class MapPolicy:
     def nearest(self, problem: Problem, k: int) -> np.ndarray:
         """The library's candidates for ``problem``: at most ``k`` distinct assignments of the
         nearest training queries, each label also as its reverse (:func:`both_ways`),
-        nearest first, retimed to the query (:func:`nearest`)."""
-        return nearest(self._search, self._lib_hash, problem.x0, problem.xf, k, self.geo.d,
-                       self._switches)
+        nearest first, their routes grafted onto the query's start and goal regions where
+        they begin or end elsewhere and retimed to the query (:func:`nearest`)."""
+        d = self.geo.d
+        ends = (self.geo.inside(problem.x0[:d]), self.geo.inside(problem.xf[:d]), self._paths)
+        return nearest(self._search, self._lib_hash, problem.x0, problem.xf, k, d,
+                       self._switches, ends)
 
     # -- set-up ------------------------------------------------------------------------------
     @property

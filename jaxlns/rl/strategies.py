@@ -1,6 +1,8 @@
 """The strategy library of a map policy: the training labels' whole assignments (:class:`Library`,
 each label also reversed in time by :func:`both_ways`), the nearest to a query
-(:func:`nearest`), their switch times moved to the query (:func:`retime_rows`), the moves of a
+(:func:`nearest`), their ends re-routed to the query's start and goal regions where they lie
+elsewhere (:func:`graft_table`), their switch times moved to the query (:func:`retime_rows`),
+the moves of a
 route's switch times (:func:`switch_moves`), and the merge of the library's candidates with the
 beam's (:func:`merge`)."""
 
@@ -10,6 +12,8 @@ import functools
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 #: most strategies a checkpoint's library holds (the first labels, in training order)
 LIBRARY_MAX = 8192
@@ -227,16 +231,147 @@ def retime(assignment, positions, x0, xf) -> np.ndarray:
                        a.shape[1])[0]
 
 
+class RegionPaths(NamedTuple):
+    """Shortest region paths of a map between region centres (host arrays, :func:`region_paths`):
+    ``dist`` (N, N) their lengths (inf: not joined), ``pred`` (N, N) each path's predecessor
+    (negative at its source), ``centres`` (N, d), ``points`` (N, N, d) the overlap point of each
+    pair of regions (where two routes' regions switch)."""
+
+    dist: np.ndarray
+    pred: np.ndarray
+    centres: np.ndarray
+    points: np.ndarray
+
+    def path(self, a: int, b: int) -> list[int]:
+        """The regions from ``a`` to ``b`` (both included)."""
+        out = [int(b)]
+        while out[-1] != a:
+            out.append(int(self.pred[a, out[-1]]))
+        return out[::-1]
+
+
+def region_paths(adj: np.ndarray, centres: np.ndarray, points: np.ndarray) -> RegionPaths:
+    """:class:`RegionPaths` of the overlap graph ``adj`` (N, N) bool, each edge as long as the
+    distance of its regions' ``centres`` (one Dijkstra search from every region)."""
+    c = np.asarray(centres, float)
+    i, j = np.nonzero(np.triu(adj, 1))
+    w = np.maximum(np.linalg.norm(c[i] - c[j], axis=1), 1e-12)
+    n = len(c)
+    g = sp.csr_matrix((w, (i, j)), shape=(n, n))
+    dist, pred = dijkstra(g, directed=False, return_predecessors=True)
+    return RegionPaths(dist, pred, c, np.asarray(points, float))
+
+
+def _joins(paths: RegionPaths, route: np.ndarray, n: np.ndarray, p, ends: np.ndarray,
+           head: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where routes ``route`` (m, S+1), padded past their ``n`` (m,) regions, best join the
+    shortest region path from the position ``p`` (through one of the regions ``ends``,
+    indices; ``head``) or to it (else): the route region that makes the whole shortest
+    (region centres measured). ``(end region (m,), route index (m,), finite (m,))``."""
+    c = paths.centres
+    m, S1 = route.shape
+    valid = np.arange(S1)[None] < n[:, None]
+    r = np.where(valid, route, route[:, :1])
+    step = np.linalg.norm(np.diff(c[r], axis=1), axis=2) * valid[:, 1:]
+    leg = np.c_[np.zeros(m), np.cumsum(step, axis=1)]  # (m, S+1) along the route from its start
+    to_end = np.linalg.norm(c[ends] - np.asarray(p, float), axis=1)  # (E,)
+    via = to_end[:, None, None] + paths.dist[ends][:, r]  # (E, m, S+1)
+    rest = (leg[np.arange(m), n - 1][:, None] - leg) if head else leg
+    cost = np.where(valid[None], via + rest[None], np.inf)
+    flat = cost.transpose(1, 0, 2).reshape(m, -1)
+    k = np.argmin(flat, axis=1)
+    e, i = np.divmod(k, S1)
+    return ends[e], i, np.isfinite(flat[np.arange(m), k])
+
+
+def _cut_loops(route: list[int], pts: list) -> tuple[list[int], list]:
+    """A region visited twice keeps its first visit and goes on from its last (with the switch
+    points between them dropped)."""
+    i = 0
+    while i < len(route):
+        last = len(route) - 1 - route[::-1].index(route[i])
+        if last > i:
+            route, pts = route[:i] + route[last:], pts[:i] + pts[last:]
+        i += 1
+    return route, pts
+
+
+def graft_table(tab: Switches, rows: np.ndarray, x0, xf, K: int, start: np.ndarray,
+                goal: np.ndarray, paths: RegionPaths) -> tuple[Switches, np.ndarray]:
+    """Strategies ``rows`` of ``tab`` whose route does not begin in a region of ``start`` (N,
+    bool, the regions holding the query's start) or does not end in one of ``goal``, re-routed
+    there: a label of another query near this one shares most of its route, but on a map of
+    hundreds of regions rarely its first and last regions. Each end joins the route through
+    the shortest region path where that makes the whole route shortest (:func:`_joins`), what
+    the route had before (after) it dropped. ``(table, which)``: the grafted strategies as a
+    :class:`Switches` table that :func:`retime_rows` times to the query with each label's own
+    progress profile, and the positions in ``rows`` they replace. A route that cannot be
+    grafted (no start or goal region, one not joined, or longer than ``K``) is left out."""
+    d = tab.point.shape[2]
+    rows = np.asarray(rows, int)
+    s_idx, g_idx = np.flatnonzero(start), np.flatnonzero(goal)
+    n = tab.n_sw[rows] + 1
+    route = tab.route[rows]
+    need = ~(start[route[:, 0]] & goal[route[np.arange(len(rows)), n - 1]])
+    out, which = [], []
+    if len(s_idx) and len(g_idx) and need.any():
+        sub = np.flatnonzero(need)
+        a, i, ok_a = _joins(paths, route[sub], n[sub], np.asarray(x0, float)[:d], s_idx, True)
+        b, j, ok_b = _joins(paths, route[sub], n[sub], np.asarray(xf, float)[:d], g_idx, False)
+        for q, pos in enumerate(sub):
+            r = rows[pos]
+            if not (ok_a[q] and ok_b[q]):
+                continue
+            rt = [int(v) for v in tab.route[r, : n[pos]]]
+            pts = [tab.point[r, t] for t in range(n[pos] - 1)]
+            i0, j0 = (0, n[pos] - 1) if start[rt[0]] else (int(i[q]), None)
+            j0 = n[pos] - 1 if goal[rt[-1]] else int(j[q])
+            if i0 > j0:  # the ends join the route in the wrong order: nothing of it is kept
+                continue
+            head = paths.path(int(a[q]), rt[i0]) if not start[rt[0]] else [rt[0]]
+            tail = paths.path(rt[j0], int(b[q])) if not goal[rt[-1]] else [rt[-1]]
+            reg = head[:-1] + rt[i0:j0] + tail
+            sw = ([paths.points[u, v] for u, v in zip(head[:-1], head[1:])] + pts[i0:j0]
+                  + [paths.points[u, v] for u, v in zip(tail[:-1], tail[1:])])
+            reg, sw = _cut_loops(reg, sw)
+            if len(reg) > K:
+                continue
+            out.append((reg, sw, r))
+            which.append(pos)
+    m = len(out)
+    S = max([1] + [len(rt) - 1 for rt, _, _ in out])
+    route = np.full((m, S + 1), -1, int)
+    point = np.zeros((m, S, d))
+    n_sw = np.zeros(m, int)
+    for q, (rt, pt, _) in enumerate(out):
+        route[q, : len(rt)] = rt
+        n_sw[q] = len(rt) - 1
+        if pt:
+            point[q, : len(pt)] = np.array(pt)[:, :d]
+    seg = np.linalg.norm(np.diff(point, axis=1), axis=2) * (np.arange(1, S) < n_sw[:, None])
+    mid = np.c_[np.zeros(m), np.cumsum(seg, axis=1)]
+    src = np.array([r for _, _, r in out], int)
+    # the fallback times (a route the horizon cannot retime): switches spread evenly
+    even = np.rint(np.arange(1, S + 1)[None] * K / np.maximum(n_sw + 1, 1)[:, None]).astype(int)
+    cut = np.where(np.arange(S)[None] < n_sw[:, None], np.clip(even, 1, K - 1), K)
+    table = Switches(route, cut, n_sw, point, mid, tab.profile[src], tab.moving[src])
+    return table, np.array(which, int)
+
+
 def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int,
-            table: Switches | None = None) -> np.ndarray:
+            table: Switches | None = None,
+            ends: tuple[np.ndarray, np.ndarray, RegionPaths] | None = None) -> np.ndarray:
     """``(m, K)`` int, m <= k: the library's candidates for the query ``x0 -> xf``, from the
     training queries nearest to it (Euclidean distance of the stacked start and goal
     positions), nearest first, one per distinct assignment. With the trajectories' positions
     (``lib.positions``; ``table`` their :func:`switch_table`, built here when not given),
     each strategy retimed to the query (:func:`retime_rows`), and the nearest one also as it
     is, right after its retimed self (so a training query's own strategy is among its
-    candidates); without them, the assignments as they are. Each candidate once.
-    ``hashes``: the rows' :func:`first_of_each` projections (precomputed)."""
+    candidates); without them, the assignments as they are. With ``ends`` (the start and
+    goal regions of the query, (N,) bool each, and the map's :class:`RegionPaths`), a
+    strategy whose route begins or ends elsewhere is grafted onto them first
+    (:func:`graft_table`). Each candidate once. ``hashes``: the rows' :func:`first_of_each`
+    projections (precomputed)."""
     if not lib.n or k <= 0:
         return np.zeros((0, lib.assignment.shape[1]), int)
     me = np.r_[np.asarray(x0, float)[:d], np.asarray(xf, float)[:d]]
@@ -248,8 +383,16 @@ def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int,
         return lib.assignment[rows].astype(int)
     if table is None:
         table = switch_table(lib.assignment, lib.positions)
-    out = retime_rows(table, rows, x0, xf, lib.assignment.shape[1])
-    out = np.insert(out, 1, lib.assignment[rows[0]], axis=0)
+    K = lib.assignment.shape[1]
+    out = retime_rows(table, rows, x0, xf, K)
+    grafted = np.zeros(len(rows), bool)
+    if ends is not None:
+        gt, which = graft_table(table, rows, x0, xf, K, *ends)
+        if len(which):
+            out[which] = retime_rows(gt, np.arange(len(which)), x0, xf, K)
+            grafted[which] = True
+    if not grafted[0]:
+        out = np.insert(out, 1, lib.assignment[rows[0]], axis=0)
     return first_of_each(out)[:k]
 
 

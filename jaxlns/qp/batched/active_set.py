@@ -1,6 +1,6 @@
 """The dual active-set method (Goldfarb-Idnani) on the Green's function of the base LQ
 problem: its state (:class:`DualState`), the exact trajectory of the multipliers
-(:func:`dual_trajectory`), the search for violated constraints (:func:`_search`), one iteration
+(:func:`dual_trajectory`), the search for violated constraints (:func:`search`), one iteration
 without a trajectory (:func:`_gi_step`), and the cheap iterations of a round on the smallest
 slot tier that fits (:func:`_inner`, :func:`active_set_round`)."""
 
@@ -152,7 +152,7 @@ def _schur_col(G: jnp.ndarray, idx, coef, p):
                 for i, c in zip(idx, coef))
 
 
-def _search(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState) -> DualState:
+def search(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState) -> DualState:
     """The exact point of the multipliers and the violated constraints: sequences with nothing
     violated (and nothing pending) are optimal; the others get the most violated constraint of
     each time window as candidates, most violated first; the pending value is refreshed."""
@@ -280,7 +280,7 @@ _SLOTTED = ("sel", "idx", "coef", "d", "on", "pend", "lam", "Sp")
 _TIER_LANES = 256
 
 
-def _tiers(k: int) -> tuple[int, ...]:
+def slot_tiers(k: int) -> tuple[int, ...]:
     """Slot counts the cheap iterations may run on: thirds of ``k`` (``k`` itself last)."""
     return tuple(sorted({t for t in (k // 3, (2 * k) // 3) if t >= 8} | {k}))
 
@@ -297,7 +297,7 @@ def _inner(data: SolverData, st: SolverStatic, s: DualState) -> DualState:
     def steps(s):
         return lax.fori_loop(0, n, lambda _, s: _gi_step(data, st, s), s)
 
-    tiers = _tiers(k)
+    tiers = slot_tiers(k)
     if len(tiers) == 1 or s.lam.shape[1] < _TIER_LANES:  # small blocks: not worth compiling
         return steps(s)
     top = jnp.max(jnp.where(s.on, jnp.arange(1, k + 1)[:, None], 0))  # highest used slot + 1
@@ -321,4 +321,4 @@ def _inner(data: SolverData, st: SolverStatic, s: DualState) -> DualState:
 def active_set_round(data: SolverData, st: SolverStatic, reg: RegionFacets,
                      s: DualState) -> DualState:
     """One search and ``st.opts.inner`` cheap iterations (``reg``: the facets of ``s.asg``)."""
-    return _inner(data, st, _search(data, st, reg, s))
+    return _inner(data, st, search(data, st, reg, s))

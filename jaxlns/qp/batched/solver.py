@@ -1,6 +1,7 @@
-"""One batch on the device (:func:`solve_device`, jitted as :func:`solve_jit`): the screens, the
-dual iterations with their compaction stages, and the exact trajectory of the final
-multipliers with its check and duality gap (:func:`_finish`)."""
+"""One batch on the device (:func:`solve_device`, jitted as :func:`solve_jit`), in its phases:
+the screens (:func:`screens`), the starting state (:func:`initial_state`), the dual iterations
+with their compaction stages (:func:`iterate`), and the exact trajectory of the final
+multipliers with its check and duality gap (:func:`finish`)."""
 
 from __future__ import annotations
 
@@ -84,15 +85,24 @@ def _dual_bound(data: SolverData, st: SolverStatic, x, u, objective, lagr, lagr_
     return jnp.where(ok, value - DUAL_MARGIN * (1.0 + jnp.abs(objective) + lagr_abs), -jnp.inf)
 
 
-def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
-    """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static."""
-    o = st.opts
-    nb = s.shape[1]
-    k = o.k_active
+def screens(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> jnp.ndarray:
+    """(B,) bool: the assignments ``s`` (n_assign, B) that the screens prove infeasible (a jump
+    between regions that do not overlap, an end point outside its region, and with
+    ``st.reach`` no position path within the speed bound)."""
     ends = gather_regions(data.pa, s[np.array([0, -1])])  # the end entries
     bad = screen_infeasible(data, st, ends, s)
     if st.reach:
         bad = bad | reach_screen(data, st, s)
+    return bad
+
+
+def initial_state(data: SolverData, st: SolverStatic, s: jnp.ndarray,
+                  bad: jnp.ndarray) -> DualState:
+    """The dual state every sequence starts from (the unconstrained optimum, no active
+    constraint; a screened one stopped), blocked as :func:`run_stage` iterates it."""
+    o = st.opts
+    nb = s.shape[1]
+    k = o.k_active
     nblk = n_blocks(st, nb)
     b = nb // nblk
     zi = jnp.zeros((nblk, k, b), jnp.int32)
@@ -101,16 +111,38 @@ def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
     z1 = jnp.zeros((nblk, b), data.vstar.dtype)
     bad = to_blocks(bad, nblk)
     K = data.pa.facets_A.shape[-1]  # one term per position axis
-    s0 = DualState(asg=to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K, coef=(zf,) * K,
-               d=zf, on=zb, pend=zb, lam=zf, H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf,
-               gp=z1, tol=z1, cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
-               cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
-               done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
-               steps=jnp.zeros((nblk, b), jnp.int32))
-    _, fin = run_stage(data, st, s0, jnp.array(0), stage_sizes(nb, shrink_factor(o, nb)))
+    return DualState(asg=to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K,
+                     coef=(zf,) * K, d=zf, on=zb, pend=zb, lam=zf,
+                     H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf, gp=z1, tol=z1,
+                     cand=jnp.zeros((nblk, o.candidates, b), jnp.int32),
+                     cval=jnp.full((nblk, o.candidates, b), -jnp.inf, zf.dtype),
+                     done=jnp.zeros((nblk, b), bool), full=bad, bad=bad,
+                     steps=jnp.zeros((nblk, b), jnp.int32))
+
+
+def iterate(data: SolverData, st: SolverStatic, s0: DualState):
+    """The dual iterations with their compaction stages (:func:`run_stage`): ``(fin,
+    searches)``, the final state (blocked) and the searches each stage ran."""
+    nb = s0.done.size
+    _, fin, searches = run_stage(data, st, s0, jnp.array(0),
+                                 stage_sizes(nb, shrink_factor(st.opts, nb)))
+    return fin, searches
+
+
+def finish(data: SolverData, st: SolverStatic, fin: FinalState, bad: jnp.ndarray) -> _Best:
+    """The check of every sequence's final multipliers (:func:`_finish`, block by block),
+    batch last; a screened assignment is infeasible (the screens are sound): no finite
+    bound."""
     best = from_blocks(lax.map(lambda f: _finish(data, st, f), fin))
-    # a screened assignment is infeasible (the screens are sound): no finite bound
-    return best._replace(lower_bound=jnp.where(from_blocks(bad), jnp.inf, best.lower_bound))
+    return best._replace(lower_bound=jnp.where(bad, jnp.inf, best.lower_bound))
+
+
+def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
+    """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static. The phases:
+    :func:`screens`, :func:`initial_state`, :func:`iterate`, :func:`finish`."""
+    bad = screens(data, st, s)
+    fin, _ = iterate(data, st, initial_state(data, st, s, bad))
+    return finish(data, st, fin, bad)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))

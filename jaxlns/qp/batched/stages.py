@@ -85,11 +85,14 @@ def run_stage(data: SolverData, st: SolverStatic, s: DualState, it, sizes: list[
     The state is stored blocked, (nblk, ..., b) with lane ``blk * b + col``: the blocks of
     ``st.opts.block`` sequences iterate one after the other (each block's working set stays
     in cache; each stops at ``sizes[1] / nblk`` live), and the moves gather straight from
-    one blocked layout into the next. Returns the :class:`FinalState` part of the state, blocked
-    (moving results back is a gather: XLA's CPU scatter is slow)."""
+    one blocked layout into the next. Returns ``(it, fin, searches)``: the round counter, the
+    :class:`FinalState` part of the state, blocked (moving results back is a gather: XLA's CPU
+    scatter is slow), and (len(sizes),) the searches each stage ran, summed over its blocks
+    (what a profile of the iterations counts; unused, it costs nothing)."""
     nblk, b = s.done.shape
     nxt = sizes[1] if len(sizes) > 1 else 0
     its, s = lax.map(lambda blk: _loop(data, st, blk, it, nxt // nblk), s)
+    searches = (jnp.sum(its - it) // st.opts.inner)[None]
     it = jnp.max(its)
     fin = final_state(s)
     if nxt:
@@ -99,7 +102,8 @@ def run_stage(data: SolverData, st: SolverStatic, s: DualState, it, sizes: list[
         b2 = nxt // nblk2
         i2 = idx.reshape(nblk2, b2)
         sub = jax.tree_util.tree_map(lambda a: _take_lanes(a, i2 // b, i2 % b), s)
-        it, fsub = run_stage(data, st, sub, it, sizes[1:])
+        it, fsub, more = run_stage(data, st, sub, it, sizes[1:])
+        searches = jnp.concatenate([searches, more])
         pos = jnp.zeros((nb,), jnp.int32).at[idx].set(jnp.arange(nxt, dtype=jnp.int32))
         moved = jnp.zeros((nb,), bool).at[idx].set(True)
         pos, moved = pos.reshape(nblk, b), moved.reshape(nblk, b)
@@ -109,4 +113,4 @@ def run_stage(data: SolverData, st: SolverStatic, s: DualState, it, sizes: list[
             return jnp.where(m, _take_lanes(c, pos // b2, pos % b2), a)
 
         fin = jax.tree_util.tree_map(back, fin, fsub)
-    return it, fin
+    return it, fin, searches
