@@ -40,12 +40,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from qp_batch import assignments  # bench/ is on sys.path when run as a script
 
 from jaxlns import envs
 from jaxlns.qp.batched import solve_fixed_batch
 from jaxlns.qp.batched.active_set import active_set_round, search, slot_tiers
 from jaxlns.qp.batched.data import n_y
+from jaxlns.qp.batched.options import BatchOptions
 from jaxlns.qp.batched.prepare import prepare
 from jaxlns.qp.batched.regions import gather_regions
 from jaxlns.qp.batched.solver import finish, initial_state, iterate, screens, solve_jit
@@ -110,13 +112,15 @@ def main() -> None:
     problem = envs.generate(a.family, seed=0, T=a.T)
     rng = np.random.default_rng(0)
     regions = assignments(problem, a.B, rng)
-    s = jnp.asarray(regions.T.astype(np.int32))
+    # the phases of one device call of the shape the API runs (batches over ``chunk`` are
+    # split into chunks of it)
+    s = jnp.asarray(regions[: BatchOptions().chunk].T.astype(np.int32))
 
     t = time.perf_counter()
     data, st = prepare(problem)
     t_prepare = time.perf_counter() - t
     o = st.opts
-    nb = a.B
+    nb = int(s.shape[1])
     print(f"{a.family} T={a.T} B={a.B}: prepare {t_prepare:.3f} s", flush=True)
 
     j_screens = jax.jit(screens, static_argnums=1)
@@ -148,22 +152,37 @@ def main() -> None:
     blk = jax.tree_util.tree_map(lambda v: v[0], s0)  # one block of the first stage
     reg = gather_regions(data.pa, blk.asg)
     j_round = jax.jit(active_set_round, static_argnums=1)
-    j_search = jax.jit(search, static_argnums=1)
     for _ in range(3):  # the state a few rounds in: candidates found, constraints active
         blk = j_round(data, st, reg, blk)
+
+    def repeated(f, n):
+        """n calls of f inside one jitted loop (no state copied between them); the
+        multipliers are multiplied by ``1 + 0 * i`` each time, so that XLA cannot hoist a
+        search (which does not change them) out of the loop."""
+        def run(d, rg, b):
+            def body(i, b):
+                return f(d, st, rg, b._replace(lam=b.lam * (1.0 + 0.0 * i)))
+            return lax.fori_loop(0, n, body, b)
+        return jax.jit(run)
+
+    def per_call(f, sub, sreg):  # (11 calls - 1 call) / 10: the dispatch and copies cancel
+        one, eleven = repeated(f, 1), repeated(f, 11)
+        jax.block_until_ready(one(data, sreg, sub))
+        jax.block_until_ready(eleven(data, sreg, sub))
+        return max(best_time(lambda: eleven(data, sreg, sub), 5)
+                   - best_time(lambda: one(data, sreg, sub), 5), 0.0) / 10
+
     stages = []
     for size, n_search in zip(sizes, searches.tolist()):
         nblk = n_blocks(st, size)
         b = size // nblk
         sub = jax.tree_util.tree_map(lambda v, b=b: v[..., :b], blk)
         sreg = gather_regions(data.pa, sub.asg)
-        jax.block_until_ready(j_round(data, st, sreg, sub))
-        jax.block_until_ready(j_search(data, st, sreg, sub))
-        t_round = best_time(lambda sub=sub, sreg=sreg: j_round(data, st, sreg, sub), 5)
-        t_search = best_time(lambda sub=sub, sreg=sreg: j_search(data, st, sreg, sub), 5)
+        t_round = per_call(active_set_round, sub, sreg)
+        t_search = per_call(search, sub, sreg)
         stages.append({"batch": size, "blocks": nblk, "block_width": b, "searches": n_search,
                        "search_s": t_search, "cheap_round_s": max(t_round - t_search, 0.0),
-                       "model_s": n_search * t_round})
+                       "model_s": n_search * max(t_round, t_search)})
         print(f"stage B={size}: {n_search} searches of blocks of {b}, search "
               f"{1e3 * t_search:.2f} ms, cheap iterations {1e3 * (t_round - t_search):.2f} ms "
               f"a round", flush=True)
@@ -221,7 +240,9 @@ def main() -> None:
         "prepare_s": t_prepare, "compile_s": t_compile,
         "phases_s": phases, "device_call_s": t_device, "api_call_s": t_api,
         "host_s": max(t_api - t_device, 0.0),
-        "qps": nb / t_api, "clarabel_qps": clarabel_qps, "ratio": nb / t_api / clarabel_qps,
+        "device_call_batch": nb,
+        "qps": a.B / t_api, "clarabel_qps": clarabel_qps,
+        "ratio": a.B / t_api / clarabel_qps,
         "iterations": {"stages": stages, "model_s": model, "search_s": search_s,
                        "cheap_s": cheap_s, "searches_total": total_searches,
                        "steps_histogram": {"edges": edges.tolist(), "counts": hist.tolist()},
@@ -245,8 +266,8 @@ def main() -> None:
     tot = sum(phases.values())
     print(f"device call {t_device:.3f} s (phases {tot:.3f} s: "
           + ", ".join(f"{k} {v:.3f}" for k, v in phases.items())
-          + f"); API {t_api:.3f} s = {nb / t_api:.0f} QP/s; Clarabel {clarabel_qps:.1f} QP/s "
-          f"-> {nb / t_api / clarabel_qps:.1f}x")
+          + f") for {nb}; API {t_api:.3f} s for {a.B} = {a.B / t_api:.0f} QP/s; Clarabel "
+          f"{clarabel_qps:.1f} QP/s -> {a.B / t_api / clarabel_qps:.1f}x")
     print(f"iterations {t_iter:.3f} s, model {model:.3f} s (searches {search_s:.3f}, cheap "
           f"{cheap_s:.3f}); {total_searches} block searches, {width_searches / nb:.1f} "
           f"sequence-searches per QP; GI steps mean {steps.mean():.1f} max {steps.max()}; "

@@ -279,6 +279,20 @@ def switch_times(problem: Problem, route, points: np.ndarray | None = None,
     return sw
 
 
+def cut_loops(route: list[int], points: list) -> tuple[list[int], list]:
+    """A route that visits a region twice keeps its first visit and goes on from its last;
+    ``points[j]`` is the switch point between ``route[j]`` and ``route[j+1]`` (those between
+    the two visits are dropped with them)."""
+    route, points = list(route), list(points)
+    i = 0
+    while i < len(route):
+        last = len(route) - 1 - route[::-1].index(route[i])
+        if last > i:
+            route, points = route[:i] + route[last:], points[:i] + points[last:]
+        i += 1
+    return route, points
+
+
 def shortcut(route, overlap: np.ndarray) -> list[int]:
     """``route`` with every region whose neighbours in the route overlap each other dropped,
     first to last, until none is left (``overlap``: :func:`jaxlns.graph.overlap_matrix`). The
@@ -328,6 +342,6 @@ def route_length(problem: Problem) -> tuple[list[int], float] | None:
     return route, polyline(problem, route)[1]
 
 
-__all__ = ["LineGraph", "line_graph", "min_energy_time", "polyline", "route_length",
+__all__ = ["LineGraph", "cut_loops", "line_graph", "min_energy_time", "polyline", "route_length",
            "shortcut", "shortest_routes", "switch_times", "timed_routes"]
 

@@ -10,7 +10,7 @@ import numpy as np
 import jaxlns
 from jaxlns.experiment import Budget, markdown, run_report
 
-TINY = Budget(T=20, miqp_time=4.0, lns_time=3.0, rl_T=20, rl_problems=2, rl_episodes=4,
+TINY = Budget(T=20, miqp_time=2.0, lns_time=1.5, rl_T=20, rl_problems=2, rl_episodes=4,
               trpo_iters=2, ppo_iters=(2, 4), samples=8, families=("simple",))
 
 

@@ -379,7 +379,8 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
 
 def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
     """A policy whose proposals are all infeasible (a jump between regions that do not overlap,
-    a start outside its region) gives no_solution, not a plan."""
+    a start outside its region: from the beam, the library and the routes) gives no_solution,
+    not a plan."""
     from jaxlns.rl import map_policy as MP
 
     pol = policy
@@ -393,10 +394,17 @@ def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
 
     monkeypatch.setattr(MP, "candidates", bad)
     monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
+    monkeypatch.setattr(pol, "routes", lambda problem, n: bad(None, n, K))
     for limit in (0.02, 0.1):
         plan = jaxlns.solve(q, "policy", policy=pol, time_limit=limit, certify=False,
                             refine=False)
         assert plan.status == "no_solution" and plan.x is None
+
+
+def _no_routes(problem, n):
+    """A policy's ``routes`` that finds none (the tests of the library's and the beam's
+    mechanisms)."""
+    return np.zeros((0, problem.n_assign), int)
 
 
 def _infeasible_library(pol, q):
@@ -568,6 +576,35 @@ def test_graft_reroutes_a_neighbours_strategy_onto_the_querys_ends():
     assert len(rows) >= 2 and all(r[0] == 0 and r[-1] in (0, 1) for r in rows)
 
 
+def test_map_routes_are_the_line_graphs_shortest(world):
+    """MapGeometry.routes: on the ring (the start in boxes 0 and 3, the goal in 1 and 2) the
+    shortest as long as jaxlns.route's own line-graph shortest route (an independent Dijkstra
+    search) and none shorter, every route distinct, from a start region to a goal region
+    through overlapping regions; one region that
+    holds both ends gives the one-region route; three boxes whose overlaps share one point
+    (links of zero length between them) still end at the goal."""
+    from jaxlns.route import shortest_routes
+
+    p, geo = world
+    got = geo.routes(p.x0, p.xf, 4)
+    assert len(got) >= 2 and len({tuple(r) for r, _ in got}) == len(got)
+    length = [float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) for _, pts in got]
+    best = shortest_routes(p, 1)[0][1]
+    assert np.isclose(length[0], best) and min(length) >= best - 1e-9
+    for route, pts in got:
+        assert geo.inside(p.x0[:2])[route[0]] and geo.inside(p.xf[:2])[route[-1]]
+        assert all(geo.adj[a, b] for a, b in zip(route[:-1], route[1:]))
+        assert len(pts) == len(route) + 1
+    one = geo.routes([0.5, 0.5, 0, 0], [2.5, 0.5, 0, 0], 2)
+    assert one[0][0] == [0]
+    tri = make_problem([box(0, 0, 2, 2), box(1, 0, 3, 2), box(1, 0, 2, 5), box(1, 4, 6, 5)],
+                       x0=[0.5, 1.0, 0, 0], xf=[5.5, 4.5, 0, 0], T=12, dt=0.4, u_max=20.0,
+                       v_max=10.0)
+    g3 = M.MapGeometry.of(tri)
+    r3 = g3.routes(tri.x0, tri.xf, 3)
+    assert r3 and all(r[0] == 0 and r[-1] == 3 for r, _ in r3)
+
+
 def test_nearest_and_merge():
     """nearest: distinct assignments of the nearest training queries, nearest first; merge:
     library and beam alternate (library first), repeats once, the longer kind fills up."""
@@ -606,18 +643,22 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
         plan = pol.plan(q, 0.1, refine=False)
         st = plan.stats
         assert st["candidates_library"] >= 1 and st["candidates_beam"] >= 1, st
-        assert st["candidates_library"] + st["candidates_beam"] == st["candidates"]
+        assert st["candidates_routes"] >= 1
+        assert (st["candidates_library"] + st["candidates_beam"] + st["candidates_routes"]
+                == st["candidates"])
         assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
         assert plan.objective <= lab.objective * (1 + 1e-6)
-        assert st["source"] in ("library", "beam", "slack", "moves") and not st["beam_skipped"]
+        assert st["source"] in ("library", "beam", "routes", "slack", "moves")
+        assert not st["beam_skipped"]
     monkeypatch.setattr(MP, "candidates", lambda b, k, K: np.zeros((0, K), int))
     for q in [lab.query for lab in labels[:3]] + M.sample_queries(pol.problem, 3, seed=21):
         plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.1, certify=False,
                             refine=False)
         st = plan.stats
-        assert st["candidates_beam"] == 0 and st["candidates_library"] == st["candidates"] > 0
+        assert st["candidates_beam"] == 0
+        assert st["candidates_library"] + st["candidates_routes"] == st["candidates"] > 0
         if plan.status == "feasible":
-            assert st["source"] in ("library", "slack", "moves")
+            assert st["source"] in ("library", "routes", "slack", "moves")
             assert jaxlns.check_plan(q, plan).valid
         else:
             assert plan.x is None
@@ -647,7 +688,8 @@ def _no_beam(*a, **kw):
 
 def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch):
     """A limit that admits the smallest batch but not the beam search before it (measured
-    times) skips the beam: the answer comes from the library, in one call of 8, checked."""
+    times) skips the beam: the answer comes from the library (or the query's own routes
+    ahead of it), in one call of 8, checked."""
     pol = policy
     lab = trained[0][0]
     calls = _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.5)
@@ -655,7 +697,8 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
     plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
     st = plan.stats
     assert st["beam_skipped"] and st["candidates_beam"] == 0 and calls[0] == 8, (st, calls)
-    assert plan.status == "feasible" and st["source"] in ("library", "slack", "moves")
+    assert plan.status == "feasible"
+    assert st["source"] in ("library", "routes", "slack", "moves")
     assert jaxlns.check_plan(lab.query, plan).valid
     assert plan.objective <= lab.objective * (1 + 1e-6)  # its own label is the nearest
     # with time for the beam as well, it runs (and the library is merged with it)
@@ -678,6 +721,7 @@ def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monk
     calls = _timed(pol, monkeypatch, {8: 0.002, 64: 0.02}, finish=0.001, host=0.001,
                    host_library=0.001, beam=0.04)
     monkeypatch.setattr(pol, "propose", _no_beam)
+    monkeypatch.setattr(pol, "routes", _no_routes)
     monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
     plan = pol.plan(q, 0.05, refine=False)
     assert plan.stats["beam_skipped"] and plan.stats["batch"] == 64 and calls[0] == 64
@@ -688,11 +732,13 @@ def test_the_beam_is_skipped_where_it_costs_batch_the_library_fills(policy, monk
 
 
 def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
-    """Every library strategy infeasible: the answer is a plan from the beam (checked) or
-    no_solution; with the beam skipped, no_solution."""
+    """Every library strategy infeasible and no route of the query's own: the answer is a plan
+    from the beam (checked) or no_solution; with the beam skipped, no_solution; with the
+    query's own shortest routes, a checked plan from them."""
     pol = policy
     q = M.query(pol.problem, [0.5, 0.5, 0, 0], [2.5, 2.5, 0, 0])
     monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
+    monkeypatch.setattr(pol, "routes", _no_routes)
     assert len(pol.nearest(q, 8)) == 6  # the jump both ways, each single box once
     plan = pol.plan(q, 0.1, refine=False)
     assert plan.stats["candidates_library"] >= 1
@@ -705,6 +751,14 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     monkeypatch.setitem(pol.seconds, "beam", 0.5)
     plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
     assert plan.stats["beam_skipped"] and plan.status == "no_solution" and plan.x is None
+    monkeypatch.undo()
+    monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
+    monkeypatch.setitem(pol.seconds, "beam", 0.5)
+    plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
+    assert plan.stats["candidates_routes"] >= 1 and plan.status == "feasible"
+    assert plan.stats["source"] in ("routes", "slack", "moves")
+    assert jaxlns.check_plan(q, plan).valid
 
 
 def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
@@ -729,6 +783,7 @@ def test_no_valid_library_strategy_calls_the_beam_after(policy, monkeypatch):
         return real_propose(*a, **kw)
 
     monkeypatch.setattr(pol, "propose", propose)
+    monkeypatch.setattr(pol, "routes", _no_routes)
     monkeypatch.setattr(pol, "library", Library(f, np.array(rows, np.int16)))
     plan = pol.plan(q, 1.0, refine=False)
     st = plan.stats
@@ -818,8 +873,9 @@ def test_a_policy_not_compiled_answers_from_its_library_without_the_beam(trained
 
 def test_a_fresh_policy_answers_short_limits_while_it_compiles(trained):
     """A freshly loaded policy compiles its fast path in the background from its first query;
-    meanwhile a 50 ms query is answered from the library by Clarabel (a checked plan no worse
-    than the training label it retimes), and once compiled by the fast path's batched call."""
+    meanwhile a 50 ms query is answered from the query's own shortest routes and the library
+    by Clarabel (a checked plan no worse than the training label it retimes), and once
+    compiled by the fast path's batched call."""
     from jaxlns.rl.map_checkpoint import load_map_checkpoint
 
     labels, _, ckpt = trained
@@ -830,7 +886,8 @@ def test_a_fresh_policy_answers_short_limits_while_it_compiles(trained):
         if pol.compiled:
             break
         assert plan.status == "feasible", plan.stats
-        assert plan.stats["evaluator"] == "clarabel" and plan.stats["source"] == "library"
+        assert plan.stats["evaluator"] == "clarabel"
+        assert plan.stats["source"] in ("library", "routes")
         assert "compiling in the background" in plan.stats["reason"]
         assert jaxlns.check_plan(lab.query, plan).valid
         assert plan.objective <= lab.objective * (1 + 1e-6)

@@ -31,6 +31,7 @@ from jaxlns.graph import region_geometry, region_graph, sample_points, union_box
 from jaxlns.infeasibility import infeasibility_proof
 from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
 from jaxlns.qp.compiled import wait_compiled
+from jaxlns.route import cut_loops
 
 #: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
 QUERY_FIELDS = ("x0", "xf")
@@ -239,6 +240,68 @@ class MapGeometry:
         """(N,) bool: the regions holding the position ``p`` (within INSIDE_TOL)."""
         v = np.einsum("nmd,d->nm", self.facets_A, np.asarray(p, float)) - self.facets_b
         return np.all(v <= INSIDE_TOL, axis=1)
+
+    def routes(self, x0, xf, k: int) -> list[tuple[list[int], np.ndarray]]:
+        """Up to ``k`` region routes of the query ``x0 -> xf`` by length on the line graph
+        (``link_dist``, precomputed for the map): ``[(route, points)]``, ``points`` the
+        polyline ``x0``, the overlap point of each switch, ``xf`` ((len(route) + 1, d)). The
+        shortest first, then the shortest through each other first link out of the start's
+        regions (one link per route's first switch), each followed link by link to the goal
+        along the exact distances that remain; a start region that holds the goal gives the
+        one-region route first. Empty when no route joins them."""
+        d = self.d
+        p0, pf = np.asarray(x0, float)[:d], np.asarray(xf, float)[:d]
+        start, goal = self.inside(p0), self.inside(pf)
+        out: list[tuple[list[int], np.ndarray]] = []
+        both = np.flatnonzero(start & goal)
+        if len(both):
+            out.append(([int(both[0])], np.stack([p0, pf])))
+        if not self.links or k <= len(out):
+            return out[:k]
+        la = np.array([a for a, _ in self.links])
+        lb = np.array([b for _, b in self.links])
+        pts = self.points[la, lb]  # (E, d)
+        end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)
+        rest = np.minimum(np.min(self.link_dist + end[None, :], axis=1), end)
+        first = np.where(start[la], np.linalg.norm(pts - p0, axis=1), np.inf) + rest
+        succ = self._successors()
+        for e in np.argsort(first, kind="stable")[: k - len(out)]:
+            if not np.isfinite(first[e]):
+                break
+            route, chain, seen = [int(la[e]), int(lb[e])], [pts[e]], {int(e)}
+            while end[e] > rest[e] * (1 + 1e-12) + 1e-12:
+                nxt, w = succ[e]
+                # each link once, and among the links on a shortest way the one with the
+                # least left to go: overlaps that share one point join at zero length, and
+                # ties among them must not go round in a circle
+                cost = np.where([j in seen for j in nxt], np.inf, w + rest[nxt])
+                if not len(nxt) or not np.isfinite(cost.min()):
+                    break
+                tie = cost <= cost.min() * (1 + 1e-12) + 1e-12
+                e = int(nxt[np.argmin(np.where(tie, rest[nxt], np.inf))])
+                seen.add(e)
+                route.append(int(lb[e]))
+                chain.append(pts[e])
+            route, chain = cut_loops(route, chain)
+            if not goal[route[-1]] or len(route) > self.K:
+                continue
+            out.append((route, np.vstack([p0, *chain, pf])))
+        return out
+
+    def _successors(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """For each link ``(a, b)``: the links ``(b, c)``, ``c != a``, and their lengths."""
+        cached = self.__dict__.get("_succ")
+        if cached is None:
+            index = {e: i for i, e in enumerate(self.links)}
+            cached = []
+            for a, b in self.links:
+                nxt = [index[(b, int(c))] for c in np.flatnonzero(self.adj[b]) if c != a]
+                nxt_a = np.array(nxt, int)
+                w = np.array([np.linalg.norm(self.points[a, b] - self.points[self.links[j]])
+                              for j in nxt]) if nxt else np.zeros(0)
+                cached.append((nxt_a, w))
+            object.__setattr__(self, "_succ", cached)
+        return cached
 
     def features(self, x0, xf) -> QueryFeatures:
         """The query's features (see :class:`QueryFeatures`)."""

@@ -5,7 +5,8 @@ over the route MDP's factored actions (:func:`jaxlns.rl.beam.beam`: the likelies
 each step, each region's likeliest switch time and its two runners-up), then around each route
 small moves of its switch times (the runners-up, ±1, ±2, ...; the cost is flat wherever the
 trajectory crosses the overlap of two regions, so a switch time near the label's is often
-exact); beside them the **strategy library**'s candidates
+exact); ahead of them the query's own shortest region routes by length, timed along their
+polylines (:meth:`MapPolicy.routes`), and beside them the **strategy library**'s candidates
 (:class:`jaxlns.rl.strategies.Library`: the whole assignments of the training queries nearest
 to the query by start/goal distance, each label also reversed in time (``both_ways``), their
 switch times moved to the query by ``retime_rows``), the two kinds interleaved (``merge``),
@@ -50,6 +51,7 @@ from jaxlns.assignment import (
     to_regions,
 )
 from jaxlns.bound import plan_bound
+from jaxlns.graph import path_to_assignment
 from jaxlns.lns.batched import solve as batched_lns
 from jaxlns.lns.incumbent import Clock
 from jaxlns.options import SolveRequest
@@ -63,6 +65,7 @@ from jaxlns.rl.networks import Norm
 from jaxlns.rl.strategies import (
     BEAM,
     LIBRARY,
+    ROUTES,
     ROW_HASH,
     SOURCES,
     Library,
@@ -70,11 +73,13 @@ from jaxlns.rl.strategies import (
     first_of_each,
     merge,
     nearest,
+    put_first,
     region_paths,
     switch_moves,
     switch_table,
 )
 from jaxlns.rl.train import PolicyError
+from jaxlns.route import PROFILES, switch_times
 
 #: beam width of the route search
 WIDTH = 6
@@ -173,6 +178,32 @@ class MapPolicy:
         return nearest(self._search, self._lib_hash, problem.x0, problem.xf, k, d,
                        self._switches, ends)
 
+    def routes(self, problem: Problem, n: int) -> np.ndarray:
+        """The query's own ``n`` shortest region routes by length (:meth:`MapGeometry.routes`,
+        on the map's precomputed line-graph distances), each with the switch times of both
+        speed profiles along its polyline (:func:`jaxlns.route.switch_times`): ``(m, K)``
+        assignments, m <= 2n. What a strategy library far from the query lacks: a route of
+        its own (batched-lns's global stage starts from the same)."""
+        rows = []
+        for route, pts in self.geo.routes(problem.x0, problem.xf, n):
+            for prof in PROFILES:
+                sw = switch_times(problem, route, pts, prof)
+                rows.append(path_to_assignment(problem, route, sw))
+        return first_of_each(np.array(rows)) if rows else np.zeros((0, self.rcfg.K), int)
+
+    def first_candidates(self, problem: Problem, k: int, b: Beam | None):
+        """The first call's candidates, at most ``k``: the query's shortest routes
+        (:meth:`routes`, one per 16 of the batch, at least one), then the library's
+        (:meth:`nearest`) and the beam's (``b``, when it ran) interleaved (:func:`merge`).
+        ``(candidates (m, K), source (m,))``."""
+        lib_c = self.nearest(problem, k)
+        beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
+            np.zeros((0, self.rcfg.K), int)
+        cands, src = merge(lib_c, beam_c, k)
+        if not len(cands):
+            cands = np.zeros((0, self.rcfg.K), int)
+        return put_first(self.routes(problem, max(1, k // 16)), cands, src, k)
+
     # -- set-up ------------------------------------------------------------------------------
     @property
     def solver(self) -> MapSolver:
@@ -256,16 +287,15 @@ class MapPolicy:
         q = self.problem
         times, host, host_lib = [], [], []
         k = self.solver.ladder[0]  # the batch of the shortest limits, where the time counts
-        none = np.zeros((0, self.rcfg.K), int)
         for _ in range(4):
             t = time.perf_counter()
             b = self.propose(q)
             times.append(time.perf_counter() - t)
             t = time.perf_counter()
-            merge(self.nearest(q, k), candidates(b, k, self.rcfg.K), k)
+            self.first_candidates(q, k, b)
             host.append(time.perf_counter() - t)
             t = time.perf_counter()
-            merge(self.nearest(q, k), none, k)
+            self.first_candidates(q, k, None)
             host_lib.append(time.perf_counter() - t)
         self.seconds["beam"] = float(np.median(times[1:]))
         self.seconds["host"] = max(HOST_S, 1.25 * float(np.median(host[1:])))
@@ -345,13 +375,11 @@ class MapPolicy:
                 return self._refine(problem, clock, None, b, np.zeros((0, self.rcfg.K), int),
                                     stats, seed, progress, lns_options)
             return Plan.empty("policy", "no_solution", stats=stats)
-        lib_c = self.nearest(problem, k)
-        beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
-            np.zeros((0, self.rcfg.K), int)
-        cands, src = merge(lib_c, beam_c, k)
+        cands, src = self.first_candidates(problem, k, b)
         stats.update(batch=k, candidates=len(cands),
                      candidates_library=int(np.sum(src == LIBRARY)),
                      candidates_beam=int(np.sum(src == BEAM)),
+                     candidates_routes=int(np.sum(src == ROUTES)),
                      routes=0 if b is None else int(np.sum(np.isfinite(b.score))))
         if not len(cands):
             return Plan.empty("policy", "no_solution", stats=dict(stats, reason="no route"))
@@ -434,9 +462,13 @@ class MapPolicy:
         from jaxlns.qp.reference import solve_fixed  # cvxpy
 
         finish = self.seconds["finish"]
-        cands = self.nearest(problem, COLD_CANDIDATES) if self.library.n else []
+        lib = self.nearest(problem, COLD_CANDIDATES) if self.library.n else \
+            np.zeros((0, self.rcfg.K), int)
+        cands, _ = put_first(self.routes(problem, 1), lib, np.full(len(lib), LIBRARY),
+                             COLD_CANDIDATES + 2)
         best, tried = None, 0
-        for a in cands:
+        n_routes = len(cands) - len(lib)
+        for i, a in enumerate(cands):
             est = self.seconds.get("clarabel", CLARABEL_S)
             if tried and clock.left() < est + finish:
                 break
@@ -447,17 +479,18 @@ class MapPolicy:
                 0.7 * self.seconds["clarabel"] + 0.3 * took
             tried += 1
             if r.status == "optimal" and (best is None or r.objective < best[0]):
-                best = (float(r.objective), np.asarray(a).copy(), r.x, r.u)
+                best = (float(r.objective), np.asarray(a).copy(), r.x, r.u,
+                        "routes" if i < n_routes else "library")
         stats.update(evaluator="clarabel", candidates=tried,
                      candidates_library=tried, history=[] if best is None
                      else [(clock.elapsed(), best[0])])
         if best is None:
-            why = "the strategy library is empty" if not self.library.n else \
-                "none of the library's nearest strategies was feasible in time"
+            why = "none of the query's shortest routes was feasible" if not self.library.n \
+                else "none of the library's nearest strategies was feasible in time"
             return Plan.empty("policy", "no_solution",
                               stats=dict(stats, reason=f"{stats['reason']}; {why}"))
-        obj, a, x, u = best
-        return Plan.found("policy", obj, a, x, u, stats=dict(stats, source="library"))
+        obj, a, x, u, source = best
+        return Plan.found("policy", obj, a, x, u, stats=dict(stats, source=source))
 
     def _solve(self, problem: Problem, cands: np.ndarray, k: int) -> Proposal | None:
         """The best valid candidate of one batched call; None when none passed the batched

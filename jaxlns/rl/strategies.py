@@ -15,11 +15,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from jaxlns.route import cut_loops
+
 #: most strategies a checkpoint's library holds (the first labels, in training order)
 LIBRARY_MAX = 8192
-#: the candidates' sources in ``plan.stats["source"]``
-LIBRARY, BEAM = 0, 1
-SOURCES = ("library", "beam")
+#: the candidates' sources in ``plan.stats["source"]``: the library, the beam, the query's own
+#: shortest routes by length
+LIBRARY, BEAM, ROUTES = 0, 1, 2
+SOURCES = ("library", "beam", "routes")
 
 
 @functools.lru_cache(maxsize=64)
@@ -284,18 +287,6 @@ def _joins(paths: RegionPaths, route: np.ndarray, n: np.ndarray, p, ends: np.nda
     return ends[e], i, np.isfinite(flat[np.arange(m), k])
 
 
-def _cut_loops(route: list[int], pts: list) -> tuple[list[int], list]:
-    """A region visited twice keeps its first visit and goes on from its last (with the switch
-    points between them dropped)."""
-    i = 0
-    while i < len(route):
-        last = len(route) - 1 - route[::-1].index(route[i])
-        if last > i:
-            route, pts = route[:i] + route[last:], pts[:i] + pts[last:]
-        i += 1
-    return route, pts
-
-
 def graft_table(tab: Switches, rows: np.ndarray, x0, xf, K: int, start: np.ndarray,
                 goal: np.ndarray, paths: RegionPaths) -> tuple[Switches, np.ndarray]:
     """Strategies ``rows`` of ``tab`` whose route does not begin in a region of ``start`` (N,
@@ -333,7 +324,7 @@ def graft_table(tab: Switches, rows: np.ndarray, x0, xf, K: int, start: np.ndarr
             reg = head[:-1] + rt[i0:j0] + tail
             sw = ([paths.points[u, v] for u, v in zip(head[:-1], head[1:])] + pts[i0:j0]
                   + [paths.points[u, v] for u, v in zip(tail[:-1], tail[1:])])
-            reg, sw = _cut_loops(reg, sw)
+            reg, sw = cut_loops(reg, sw)
             if len(reg) > K:
                 continue
             out.append((reg, sw, r))
@@ -394,6 +385,23 @@ def nearest(lib: Library, hashes: np.ndarray, x0, xf, k: int, d: int,
     if not grafted[0]:
         out = np.insert(out, 1, lib.assignment[rows[0]], axis=0)
     return first_of_each(out)[:k]
+
+
+def put_first(rows: np.ndarray, cands: np.ndarray, src: np.ndarray, k: int,
+              source: int = ROUTES) -> tuple[np.ndarray, np.ndarray]:
+    """``rows`` (m, K) ahead of the candidates ``cands`` and their sources ``src`` (as
+    :func:`merge` gives them), each assignment once, at most ``k``: ``(candidates, source)``,
+    ``rows`` counted as ``source``."""
+    rows = np.asarray(rows, int).reshape(-1, cands.shape[1] if cands.ndim == 2 else
+                                         np.asarray(rows).shape[-1])
+    if not len(rows):
+        return cands[:k], src[:k]
+    allc = np.concatenate([rows, cands]) if len(cands) else rows
+    alls = np.r_[np.full(len(rows), source), np.asarray(src, int)].astype(int)
+    h = allc.astype(np.int64) @ ROW_HASH[: allc.shape[1]]
+    _, first = np.unique(h, return_index=True)
+    keep = np.sort(first)[:k]
+    return allc[keep], alls[keep]
 
 
 def merge(lib: np.ndarray, beam: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
