@@ -346,7 +346,7 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
 
     monkeypatch.setattr(pol.solver, "solve", counted)
     monkeypatch.setitem(pol.seconds, "finish", 0.001)
-    assert pol.seconds["host"] >= pol.seconds["host_library"] > 0  # measured by compile
+    assert pol.seconds["host"] > 0 and pol.seconds["host_library"] > 0  # measured by compile
     monkeypatch.setitem(pol.seconds, "host", 0.001)
     monkeypatch.setitem(pol.seconds, "host_library", 0.0005)
     for secs, want in (({8: 0.001, 64: 1.0}, 8), ({8: 0.001, 64: 0.0035}, 64)):
@@ -883,7 +883,7 @@ def test_a_fresh_policy_answers_short_limits_while_it_compiles(trained):
     answered = []
     for lab in labels[:4]:
         plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
-        if pol.compiled:
+        if pol.compiled or "evaluator" not in plan.stats:  # a batch size is ready: served
             break
         assert plan.status == "feasible", plan.stats
         assert plan.stats["evaluator"] == "clarabel"

@@ -264,7 +264,7 @@ class MapGeometry:
         end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)
         rest = np.minimum(np.min(self.link_dist + end[None, :], axis=1), end)
         first = np.where(start[la], np.linalg.norm(pts - p0, axis=1), np.inf) + rest
-        succ = self._successors()
+        succ = self.successors()
         for e in np.argsort(first, kind="stable")[: k - len(out)]:
             if not np.isfinite(first[e]):
                 break
@@ -288,8 +288,9 @@ class MapGeometry:
             out.append((route, np.vstack([p0, *chain, pf])))
         return out
 
-    def _successors(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """For each link ``(a, b)``: the links ``(b, c)``, ``c != a``, and their lengths."""
+    def successors(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """For each link ``(a, b)``: the links ``(b, c)``, ``c != a``, and their lengths
+        (built on the first call, kept)."""
         cached = self.__dict__.get("_succ")
         if cached is None:
             index = {e: i for i, e in enumerate(self.links)}

@@ -136,6 +136,7 @@ class MapPolicy:
                                                   source=source)
         self.geo = MapGeometry.of(self.problem)
         self._paths = region_paths(self.geo.adj, self.geo.centres, self.geo.points)
+        self.geo.successors()  # what a query's routes follow, built before the first query
         self._solver: MapSolver | None = None
         self.rcfg = route_mdp.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]),
                                           d=self.geo.d)
@@ -287,7 +288,7 @@ class MapPolicy:
         q = self.problem
         times, host, host_lib = [], [], []
         k = self.solver.ladder[0]  # the batch of the shortest limits, where the time counts
-        for _ in range(4):
+        for _ in range(8):  # the medians of the last 7: a thread's pause is not the measure
             t = time.perf_counter()
             b = self.propose(q)
             times.append(time.perf_counter() - t)
@@ -454,21 +455,20 @@ class MapPolicy:
         return self._clarabel_plan(problem, clock, stats)
 
     def _clarabel_plan(self, problem: Problem, clock, stats: dict) -> Plan:
-        """While the fast path compiles: the library's nearest strategies (retimed to the
-        query), nearest first, solved by Clarabel one at a time while another solve fits the
-        time left (a running estimate per policy; the first is always tried); the best
-        optimal one. ``no_solution`` when none is feasible in time (or the library is
-        empty)."""
+        """While the fast path compiles: the query's shortest route (:meth:`routes`, both
+        timings) and then the library's nearest strategies (retimed to the query), nearest
+        first, solved by Clarabel one at a time while another solve fits the time left (a
+        running estimate per policy; the first is always tried); the best optimal one.
+        ``no_solution`` when none is feasible in time."""
         from jaxlns.qp.reference import solve_fixed  # cvxpy
 
         finish = self.seconds["finish"]
         lib = self.nearest(problem, COLD_CANDIDATES) if self.library.n else \
             np.zeros((0, self.rcfg.K), int)
-        cands, _ = put_first(self.routes(problem, 1), lib, np.full(len(lib), LIBRARY),
-                             COLD_CANDIDATES + 2)
+        cands, srcs = put_first(self.routes(problem, 1), lib, np.full(len(lib), LIBRARY),
+                                COLD_CANDIDATES + 2)
         best, tried = None, 0
-        n_routes = len(cands) - len(lib)
-        for i, a in enumerate(cands):
+        for a, src in zip(cands, srcs):
             est = self.seconds.get("clarabel", CLARABEL_S)
             if tried and clock.left() < est + finish:
                 break
@@ -480,10 +480,11 @@ class MapPolicy:
             tried += 1
             if r.status == "optimal" and (best is None or r.objective < best[0]):
                 best = (float(r.objective), np.asarray(a).copy(), r.x, r.u,
-                        "routes" if i < n_routes else "library")
+                        SOURCES[int(src)])
         stats.update(evaluator="clarabel", candidates=tried,
-                     candidates_library=tried, history=[] if best is None
-                     else [(clock.elapsed(), best[0])])
+                     candidates_library=int(np.sum(srcs[:tried] == LIBRARY)),
+                     candidates_routes=int(np.sum(srcs[:tried] == ROUTES)),
+                     history=[] if best is None else [(clock.elapsed(), best[0])])
         if best is None:
             why = "none of the query's shortest routes was feasible" if not self.library.n \
                 else "none of the library's nearest strategies was feasible in time"
