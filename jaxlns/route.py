@@ -103,15 +103,7 @@ def _route_of(L: LineGraph, nodes: list[int]) -> list[int]:
     """The region route of a start→goal node path of the line graph, loops cut out (a region
     entered twice keeps its first visit and continues from its last)."""
     route = [int(L.via[a, b]) - 1 for a, b in zip(nodes[:-1], nodes[1:])]
-    out: list[int] = []
-    for r in route:
-        if out and out[-1] == r:
-            continue
-        if r in out:
-            del out[out.index(r) + 1:]
-            continue
-        out.append(r)
-    return out
+    return cut_loops(route, [None] * max(len(route) - 1, 0))[0]
 
 
 def _path(pred: np.ndarray, start: int, goal: int) -> list[int] | None:

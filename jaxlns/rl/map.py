@@ -258,11 +258,8 @@ class MapGeometry:
             out.append(([int(both[0])], np.stack([p0, pf])))
         if not self.links or k <= len(out):
             return out[:k]
-        la = np.array([a for a, _ in self.links])
-        lb = np.array([b for _, b in self.links])
-        pts = self.points[la, lb]  # (E, d)
-        end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)
-        rest = np.minimum(np.min(self.link_dist + end[None, :], axis=1), end)
+        la, lb, pts = self.link_arrays()
+        end, rest = self.left_to_goal(pf, goal)
         first = np.where(start[la], np.linalg.norm(pts - p0, axis=1), np.inf) + rest
         succ = self.successors()
         for e in np.argsort(first, kind="stable")[: k - len(out)]:
@@ -287,6 +284,25 @@ class MapGeometry:
                 continue
             out.append((route, np.vstack([p0, *chain, pf])))
         return out
+
+    def link_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The links as arrays (built on the first call, kept): ``(a (E,), b (E,), points (E,
+        d))``, each link ``(a, b)`` and its overlap point."""
+        cached = self.__dict__.get("_link_arrays")
+        if cached is None:
+            la = np.array([a for a, _ in self.links], int)
+            lb = np.array([b for _, b in self.links], int)
+            cached = (la, lb, self.points[la, lb])
+            object.__setattr__(self, "_link_arrays", cached)
+        return cached
+
+    def left_to_goal(self, pf, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For each link: ``(end (E,), rest (E,))``, the straight length from its point to the
+        goal position ``pf`` where its region ``b`` holds the goal (``goal`` (N,) bool; inf
+        elsewhere), and the shortest length left to the goal along the line graph."""
+        _, lb, pts = self.link_arrays()
+        end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)  # stop in b
+        return end, np.minimum(np.min(self.link_dist + end[None, :], axis=1), end)
 
     def successors(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """For each link ``(a, b)``: the links ``(b, c)``, ``c != a``, and their lengths
@@ -313,12 +329,8 @@ class MapGeometry:
         hop = self.hops[:, gi].min(axis=1) if len(gi) else np.full(self.n, FAR)
         rest = np.full((self.n, self.n), np.inf)
         if self.links:
-            la = np.array([a for a, _ in self.links])
-            lb = np.array([b for _, b in self.links])
-            pts = self.points[la, lb]  # (E, d)
-            end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)  # stop in b
-            total = np.min(self.link_dist + end[None, :], axis=1)
-            rest[la, lb] = np.minimum(total, end)
+            la, lb, _ = self.link_arrays()
+            rest[la, lb] = self.left_to_goal(pf, goal)[1]
         first = np.linalg.norm(self.points - p0, axis=2)
         to_goal = np.linalg.norm(self.centres - pf, axis=1) / self.scale
         from_start = np.linalg.norm(self.centres - p0, axis=1) / self.scale

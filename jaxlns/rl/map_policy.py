@@ -201,8 +201,6 @@ class MapPolicy:
         beam_c = candidates(b, k, self.rcfg.K) if b is not None else \
             np.zeros((0, self.rcfg.K), int)
         cands, src = merge(lib_c, beam_c, k)
-        if not len(cands):
-            cands = np.zeros((0, self.rcfg.K), int)
         return put_first(self.routes(problem, max(1, k // 16)), cands, src, k)
 
     # -- set-up ------------------------------------------------------------------------------

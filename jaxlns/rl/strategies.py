@@ -76,14 +76,20 @@ def switch_moves(sw: np.ndarray, alt: np.ndarray, K: int) -> np.ndarray:
 ROW_HASH = np.random.default_rng(0).integers(1, 2**62, size=4096)
 
 
-def first_of_each(rows: np.ndarray) -> np.ndarray:
-    """``rows`` (M, n) int without repeats, first occurrences in order (rows told apart by a
-    random 64-bit projection: np.unique's row comparison took 0.2 ms a call)."""
+def first_index(rows: np.ndarray) -> np.ndarray:
+    """The indices of the first occurrence of each distinct row of ``rows`` (M, n) int, in
+    order (rows told apart by a random 64-bit projection: np.unique's row comparison took
+    0.2 ms a call)."""
     if len(rows) < 2:
-        return rows
+        return np.arange(len(rows))
     h = rows.astype(np.int64) @ ROW_HASH[: rows.shape[1]]
     _, first = np.unique(h, return_index=True)
-    return rows[np.sort(first)]
+    return np.sort(first)
+
+
+def first_of_each(rows: np.ndarray) -> np.ndarray:
+    """``rows`` (M, n) int without repeats, first occurrences in order (:func:`first_index`)."""
+    return rows[first_index(rows)] if len(rows) >= 2 else rows
 
 
 class Library(NamedTuple):
@@ -392,15 +398,11 @@ def put_first(rows: np.ndarray, cands: np.ndarray, src: np.ndarray, k: int,
     """``rows`` (m, K) ahead of the candidates ``cands`` and their sources ``src`` (as
     :func:`merge` gives them), each assignment once, at most ``k``: ``(candidates, source)``,
     ``rows`` counted as ``source``."""
-    rows = np.asarray(rows, int).reshape(-1, cands.shape[1] if cands.ndim == 2 else
-                                         np.asarray(rows).shape[-1])
     if not len(rows):
         return cands[:k], src[:k]
-    allc = np.concatenate([rows, cands]) if len(cands) else rows
+    allc = np.concatenate([np.asarray(rows, int), cands])
     alls = np.r_[np.full(len(rows), source), np.asarray(src, int)].astype(int)
-    h = allc.astype(np.int64) @ ROW_HASH[: allc.shape[1]]
-    _, first = np.unique(h, return_index=True)
-    keep = np.sort(first)[:k]
+    keep = first_index(allc)[:k]
     return allc[keep], alls[keep]
 
 
