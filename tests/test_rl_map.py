@@ -15,6 +15,7 @@ import itertools
 import json
 import subprocess
 import sys
+import time
 
 import jax
 import networkx as nx
@@ -372,9 +373,28 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
     monkeypatch.setattr(pol.solver, "measured", {8: 0.001})
     monkeypatch.setitem(pol.seconds, "host", 0.001)
     monkeypatch.setitem(pol.seconds, "host_library", 0.0005)
+    # (the beam left out: its own time is the next part's)
+    monkeypatch.setitem(pol.seconds, "beam", None)
     got = [pol.plan(q, 0.03, refine=False).status for _ in range(12)]
     assert got[0] == "no_solution" and got[-1] == "feasible", got
     assert pol.solver.seconds[8] < 0.03
+    # a beam search slower than its estimate (a loaded machine) leaves no batch time at
+    # first; its running estimate rises until the beam is skipped and the library answers
+    monkeypatch.setitem(pol.seconds, "beam", 0.001)
+    monkeypatch.setattr(pol, "_beam_measured", 0.001)
+    monkeypatch.setattr(pol.solver, "seconds", {8: 0.001})
+    slow = pol.propose
+
+    def slow_beam(problem, width):
+        time.sleep(0.035)
+        return slow(problem, width)
+
+    monkeypatch.setattr(pol, "propose", slow_beam)
+    plans = [pol.plan(q, 0.03, refine=False) for _ in range(10)]
+    got = [p.status for p in plans]
+    assert got[0] == "no_solution" and "feasible" in got, got
+    first = got.index("feasible")
+    assert plans[first].stats["beam_skipped"] and pol.seconds["beam"] > 0.02
 
 
 def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
@@ -692,7 +712,9 @@ def test_too_short_for_the_beam_the_library_answers(policy, trained, monkeypatch
     ahead of it), in one call of 8, checked."""
     pol = policy
     lab = trained[0][0]
-    calls = _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.5)
+    # (the host's estimates fixed too: measured on a loaded machine they can exceed the limit)
+    calls = _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.5, host=0.001,
+                   host_library=0.001)
     monkeypatch.setattr(pol, "propose", _no_beam)
     plan = jaxlns.solve(lab.query, "policy", policy=pol, time_limit=0.05, certify=False)
     st = plan.stats
@@ -753,8 +775,8 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     assert plan.stats["beam_skipped"] and plan.status == "no_solution" and plan.x is None
     monkeypatch.undo()
     monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
-    monkeypatch.setattr(pol.solver, "seconds", {8: 0.002, 64: 1.0})
-    monkeypatch.setitem(pol.seconds, "beam", 0.5)
+    _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.5, host=0.001,
+           host_library=0.001)
     plan = jaxlns.solve(q, "policy", policy=pol, time_limit=0.05, certify=False)
     assert plan.stats["candidates_routes"] >= 1 and plan.status == "feasible"
     assert plan.stats["source"] in ("routes", "slack", "moves")

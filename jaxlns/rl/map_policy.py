@@ -15,7 +15,9 @@ allows (the batch size fitted to it, :meth:`jaxlns.rl.map.MapSolver.fit`), all s
 batched QP call. When the time limit admits the smallest batch but not the beam search before
 it, or a larger batch without the beam than with it that the library's strategies fill, the
 beam is skipped and the library alone answers (and when none of its strategies is valid, the
-beam's candidates follow in a second call, if one fits after the beam search); then, while a
+beam's candidates follow in a second call, if one fits after the beam search). The beam's time,
+like each batch size's, is a running estimate that follows the machine's load, moved back
+toward its compile-time measure while it is skipped. Then, while a
 call fits, calls around the best so far: the switch times its trajectory already allows
 (batched-lns's never-uphill slack moves) and its switches moved by ±1, ±2, ...
 (:meth:`MapPolicy._moves`); with more time still, batched-lns continues from the best proposals
@@ -143,6 +145,7 @@ class MapPolicy:
         self.shared = route_mdp.shared_of(self.geo, None)
         self.seconds = {"beam": None, "finish": FINISH_S, "host": HOST_S,
                         "host_library": HOST_S, "moves": MOVES_S}
+        self._beam_measured: float | None = None  # the beam's seconds as compile measured
         self.library = library if library is not None else Library.empty(self.geo.d,
                                                                           self.geo.K)
         self._state_lock = threading.Lock()  # guards _compiling (held for microseconds)
@@ -296,7 +299,7 @@ class MapPolicy:
             t = time.perf_counter()
             self.first_candidates(q, k, None)
             host_lib.append(time.perf_counter() - t)
-        self.seconds["beam"] = float(np.median(times[1:]))
+        self.seconds["beam"] = self._beam_measured = float(np.median(times[1:]))
         self.seconds["host"] = max(HOST_S, 1.25 * float(np.median(host[1:])))
         self.seconds["host_library"] = max(HOST_S, 1.25 * float(np.median(host_lib[1:])))
         a = default_assignment(q)
@@ -319,6 +322,24 @@ class MapPolicy:
         # eager device_put per leaf (1.2 ms of 2.8 on 2 CPU cores)
         out = beam(self.cfg, self.rcfg, self.params, self.norm, self.shared, p, int(width))
         return Beam(*(np.asarray(v) for v in out))
+
+    def _timed_propose(self, problem: Problem, width: int) -> Beam:
+        """:meth:`propose`, its time folded into the beam's estimate (one that follows the
+        machine's load, as the solver's batch estimates do)."""
+        t = time.perf_counter()
+        b = self.propose(problem, width)
+        if self.seconds["beam"] is not None:
+            self.seconds["beam"] = 0.7 * self.seconds["beam"] + 0.3 * (time.perf_counter() - t)
+        return b
+
+    def _relax_beam(self) -> None:
+        """The beam's estimate an eighth of the way back to the time compile measured, on
+        every call that skipped it: a search slowed by a load spike does not keep the beam
+        out of every later budget, and under lasting load the library answers most calls
+        (a skipped beam costs little; one that overruns costs the call)."""
+        ref, now = self._beam_measured, self.seconds["beam"]
+        if ref is not None and now is not None:
+            self.seconds["beam"] = max(ref, now - 0.125 * (now - ref))
 
     def plan(self, problem: Problem, time_limit: float, *, clock=None, refine: bool = True,
              seed: int = 0, progress: bool = False, lns_options: dict | None = None,
@@ -362,8 +383,10 @@ class MapPolicy:
         # not compiled (a fresh process): its first call compiles for seconds (in the
         # background, :meth:`compile_in_background`); the library answers without it
         cold = beam_s is None
-        b = None if skip or idle or cold else self.propose(problem, width)
+        b = None if skip or idle or cold else self._timed_propose(problem, width)
         stats["beam_skipped"] = skip
+        if skip:
+            self._relax_beam()
         stats["beam_s"] = clock.elapsed()
         k = solver.fit(clock.left() - finish - (host_lib if skip else host))
         if k is None:  # nothing compiled (or too little time): batched-lns, if it has time
@@ -390,7 +413,7 @@ class MapPolicy:
         k3 = None if best is not None or b is not None or beam_s is None else \
             solver.fit(clock.left() - beam_s - finish - host)
         if k3 is not None:
-            b = self.propose(problem, width)
+            b = self._timed_propose(problem, width)
             # the first call's candidates are distinct: what follows them is new
             more = first_of_each(np.concatenate(
                 [cands, candidates(b, k3 + len(cands), self.rcfg.K)]))[len(cands):][:k3]
