@@ -205,15 +205,64 @@ def geometry(m, points, eroded, octile) -> dict:
             "outside_share": c.share, "clear": c.clear}
 
 
+def jaxlns_row(row: dict, m, p, octile, eroded, args):
+    """jaxlns's plan of ``p`` (warm: the batched solver's shape compiled first, its time in
+    ``row["compile_s"]``) into ``row["jaxlns"]``; the plan."""
+    import jaxlns
+    from jaxlns.lns.candidates import CandidateSearch
+    from jaxlns.plan import check_plan
+    from jaxlns.qp.compiled import wait_compiled
+
+    sparse = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
+    if not sparse:
+        t = time.perf_counter()
+        wait_compiled(p, 64, timeout=900)
+        row["compile_s"] = time.perf_counter() - t
+    plan = jaxlns.solve(p, time_limit=args.time_limit)
+    h = plan.stats.get("history") or []
+    row["jaxlns"] = {"status": plan.status, "objective": plan.objective,
+                     "valid": plan.status in ("optimal", "feasible")
+                     and check_plan(p, plan).valid,
+                     "first_s": h[0][0] if h else None,
+                     "to_1pct_s": mapbench._first_within(h, 1.01 * plan.objective)
+                     if plan.objective else None,
+                     "evaluator": plan.stats.get("evaluator")}
+    if plan.x is not None:
+        row["jaxlns"].update(geometry(m, plan.x[:, :2], eroded, octile))
+    return plan
+
+
+def jaxlns_again(stored: dict, args) -> dict:
+    """``stored`` (a map's entry of the results file) with jaxlns's plans measured again on
+    the same queries (``--jaxlns-only``): the peers' measurements, and the cold runs, are
+    kept as they were, and ``jaxlns_rerun`` says when and at which commit jaxlns ran."""
+    from jaxlns.maps import import_map
+
+    name = stored["map"]
+    file, radius = mapbench.MAPS[name]
+    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
+    qs = mapbench._queries(m, name, len(stored["queries"]), Path(args.maps_dir))
+    eroded = m.eroded()
+    out = dict(stored, queries=[], jaxlns_rerun={"commit": mapbench._commit(),
+                                                 "date": time.strftime("%Y-%m-%d"),
+                                                 "time_limit": args.time_limit})
+    for row, (p, octile) in zip(stored["queries"], qs, strict=True):
+        if row["query"] != p.name:
+            raise SystemExit(f"{name}: stored query {row['query']} is not {p.name}")
+        row = dict(row)
+        before = row["jaxlns"]["objective"]
+        plan = jaxlns_row(row, m, p, octile, eroded, args)
+        print(f"{name} {p.name}: jaxlns {plan.objective} (was {before}); fpp route -> "
+              f"{row['fpp'].get('judged', {}).get('objective')}", flush=True)
+        out["queries"].append(row)
+    return out
+
+
 def one_map(name: str, args) -> dict:
     from fastpathplanning import SafeSet
 
-    import jaxlns
     from jaxlns.graph import box_frame, overlap_matrix
-    from jaxlns.lns.candidates import CandidateSearch
     from jaxlns.maps import import_map
-    from jaxlns.plan import check_plan
-    from jaxlns.qp.compiled import wait_compiled
 
     file, radius = mapbench.MAPS[name]
     m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
@@ -231,22 +280,7 @@ def one_map(name: str, args) -> dict:
     rows = []
     for k, (p, octile) in enumerate(qs):
         row = {"query": p.name, "T": p.T, "octile": octile}
-        sparse = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
-        if not sparse:
-            t = time.perf_counter()
-            wait_compiled(p, 64, timeout=900)
-            row["compile_s"] = time.perf_counter() - t
-        plan = jaxlns.solve(p, time_limit=args.time_limit)
-        h = plan.stats.get("history") or []
-        row["jaxlns"] = {"status": plan.status, "objective": plan.objective,
-                         "valid": plan.status in ("optimal", "feasible")
-                         and check_plan(p, plan).valid,
-                         "first_s": h[0][0] if h else None,
-                         "to_1pct_s": mapbench._first_within(h, 1.01 * plan.objective)
-                         if plan.objective else None,
-                         "evaluator": plan.stats.get("evaluator")}
-        if plan.x is not None:
-            row["jaxlns"].update(geometry(m, plan.x[:, :2], eroded, octile))
+        plan = jaxlns_row(row, m, p, octile, eroded, args)
         f = run_fpp(S, p, lo, hi)
         row["fpp"] = {k2: v for k2, v in f.items() if k2 != "points"}
         row["fpp"]["judged"] = {}
@@ -355,6 +389,9 @@ def main() -> None:
                     "results file and run the others")
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the "
                     "results file")
+    ap.add_argument("--jaxlns-only", action="store_true", help="measure jaxlns's plans "
+                    "again on the results file's queries of --maps, keeping the peers' "
+                    "measurements")
     args = ap.parse_args()
     if args.table_only:
         tag = f"_{args.tag}" if args.tag else ""
@@ -363,6 +400,20 @@ def main() -> None:
         print(table(doc["maps"]))
         return
     OUT.mkdir(exist_ok=True)
+    if args.jaxlns_only:
+        tag = f"_{args.tag}" if args.tag else ""
+        doc = json.loads((OUT / f"peers{tag}.json").read_text())
+        t0 = time.time()
+        doc["maps"] = [jaxlns_again(r, args) if r["map"] in args.maps else r
+                       for r in doc["maps"]]
+        doc["jaxlns_rerun"] = {"command": "python bench/peers.py " + " ".join(sys.argv[1:]),
+                               "machine": mapbench.machine(),
+                               "date": time.strftime("%Y-%m-%d"),
+                               "seconds": time.time() - t0}
+        (OUT / f"peers{tag}.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
+        (OUT / f"peers{tag}.md").write_text(_markdown(doc))
+        print(table(doc["maps"]))
+        return
     t0 = time.time()
     results = []
     tag = f"_{args.tag}" if args.tag else ""

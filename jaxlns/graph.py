@@ -175,7 +175,7 @@ class RegionGeometry:
 _cache: dict[str, RegionGeometry] = {}
 
 
-def _regions_key(problem: Problem) -> str:
+def regions_key(problem: Problem) -> str:
     """What the geometry depends on: the regions alone (queries of one map, new x0/xf each,
     share it)."""
     h = hashlib.sha256()
@@ -286,7 +286,7 @@ def region_geometry(problem: Problem) -> RegionGeometry:
     """The geometry of ``problem``'s regions (overlaps, centres, radii, areas, vertices, the
     centres of the overlaps), computed once per list of regions: every query of one map
     shares it."""
-    key = _regions_key(problem)
+    key = regions_key(problem)
     g = _cache.get(key)
     if g is not None:
         return g

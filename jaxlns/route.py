@@ -1,12 +1,16 @@
 """Routes by geometry (host side): the shortest region routes by length, the shortest polyline
 through a route's regions, and switch times from that polyline.
 
-- :func:`line_graph`: a node per overlap of two regions (at the overlap's centre) plus the
-  start and the goal; two overlaps sharing a region are joined by an edge as long as the
-  straight line between their points (``via``: that region). A path of this graph from start
-  to goal is a region route with a polyline through it, so its shortest paths are the region
-  routes of least length: on a map of hundreds of regions, what a route search starts from
-  (Fast Path Planning's line graph, Marcucci et al. 2024).
+- :func:`line_graph`: a node per overlap of two regions (at the overlap's centre, or at
+  :func:`representative_points`) plus the start and the goal; two overlaps sharing a region
+  are joined by an edge as long as the straight line between their points (``via``: that
+  region). A path of this graph from start to goal is a region route with a polyline through
+  it, so its shortest paths are the region routes of least length: on a map of hundreds of
+  regions, what a route search starts from (Fast Path Planning's line graph, Marcucci et al.
+  2024).
+- :func:`refine`: Fast Path Planning's polygonal phase: a route's shortest polyline, the
+  regions it crosses in no length dropped and those that cut its bends inserted, until it is
+  no shorter.
 - :func:`polyline`: the shortest path from ``x0`` to ``xf`` through a route's regions in turn,
   one point in each consecutive overlap (a small SOCP solved by Clarabel): the route's length.
 - :func:`switch_times`: an assignment's switch times from that polyline: each switch where a
@@ -51,29 +55,25 @@ class LineGraph:
 ZERO = 1e-12
 
 
-def line_graph(problem: Problem) -> LineGraph:
-    """The overlap graph of the module's docstring (:class:`LineGraph`): two overlaps are
-    joined when they share a region (every pair of overlaps of one region: a clique), the
-    start to the overlaps of each region holding it, the goal likewise, and the start to the
-    goal when one region holds both."""
+#: the points :func:`line_graph` places its overlap nodes at
+POINTS = ("centres", "representative")
 
+
+def _overlap_nodes(problem: Problem) -> tuple[list, np.ndarray, dict[int, list[int]]]:
+    """The overlaps as nodes: their keys ``(i, j)`` in order, the overlaps' centres (n, d)
+    and each region's nodes."""
     centres = _graph.overlap_points(problem)
-    d = problem.dim
     keys = sorted(centres)
-    pairs = np.array(keys, int).reshape(-1, 2)
-    n_ov = len(keys)
-    p0 = np.asarray(problem.x0[:d], float)
-    pf = np.asarray(problem.xf[:d], float)
-    points = np.vstack([np.array([centres[k] for k in keys]).reshape(n_ov, d), p0, pf])
-    start, goal = n_ov, n_ov + 1
+    pts = np.array([centres[k] for k in keys]).reshape(len(keys), problem.dim)
     members: dict[int, list[int]] = {}
     for n, (i, j) in enumerate(keys):
         members.setdefault(i, []).append(n)
         members.setdefault(j, []).append(n)
-    for r in _graph.start_regions(problem):
-        members.setdefault(r, []).append(start)
-    for r in _graph.goal_regions(problem):
-        members.setdefault(r, []).append(goal)
+    return keys, pts, members
+
+
+def _cliques(members: dict[int, list[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rows, cols, vias)``: every pair of nodes of one region, and that region."""
     rows, cols, vias = [], [], []
     for r, nodes in members.items():
         nodes = np.array(nodes, int)
@@ -81,9 +81,89 @@ def line_graph(problem: Problem) -> LineGraph:
         rows.append(nodes[a])
         cols.append(nodes[b])
         vias.append(np.full(len(a), r))
-    rows = np.concatenate(rows) if rows else np.zeros(0, int)
-    cols = np.concatenate(cols) if cols else np.zeros(0, int)
-    vias = np.concatenate(vias) if vias else np.zeros(0, int)
+    if not rows:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vias)
+
+
+#: :func:`representative_points`: the most L-BFGS-B iterations, and the smoothing of each
+#: distance (a share of the boxes' median side)
+POINT_ITERATIONS = 100
+POINT_SMOOTHING = 1e-3
+_points_cache: dict[str, np.ndarray] = {}
+
+
+def representative_points(problem: Problem) -> np.ndarray:
+    """Fast Path Planning's representative points (Marcucci et al. 2024, section IV): one point
+    in each overlap, in the order of :func:`line_graph`'s nodes, placed together to make the
+    summed length of the line graph's edges between overlaps least, so that a path of the
+    graph measures a route about as its shortest polyline would (the overlaps' centres
+    zig-zag where overlaps are wide). For boxes of one frame: each distance smoothed by
+    :data:`POINT_SMOOTHING` of the boxes' median side, minimised by L-BFGS-B within the
+    overlap boxes from their centres, at most :data:`POINT_ITERATIONS` iterations (FPP solves
+    the cone program; on a map whose boxes overlap in cliques of dozens, as turtlebot3's or
+    depot's, that takes seconds to minutes, this a second or so). Other regions: the
+    overlaps' centres. Once per list of regions (every query of a map shares it), (n, d)."""
+    from scipy.optimize import minimize
+
+    key = _graph.regions_key(problem)
+    got = _points_cache.get(key)
+    if got is not None:
+        return got.copy()
+    keys, pts, members = _overlap_nodes(problem)
+    frame = _graph.box_frame(problem.regions)
+    rows, cols, _ = _cliques(members)
+    if frame is not None and len(rows):
+        axes, lo, hi = frame
+        pairs = np.array(keys, int).reshape(-1, 2)
+        lo_ov = np.maximum(lo[pairs[:, 0]], lo[pairs[:, 1]])
+        hi_ov = np.maximum(np.minimum(hi[pairs[:, 0]], hi[pairs[:, 1]]), lo_ov)
+        n, d = pts.shape
+        eps = POINT_SMOOTHING * float(np.median(hi - lo))
+
+        def length(z):
+            y = z.reshape(n, d)
+            diff = y[rows] - y[cols]
+            dist = np.sqrt((diff ** 2).sum(axis=1) + eps ** 2)
+            g = diff / dist[:, None]
+            grad = np.stack([np.bincount(rows, g[:, a], n) - np.bincount(cols, g[:, a], n)
+                             for a in range(d)], axis=1)
+            return float(dist.sum()), grad.ravel()
+
+        y0 = np.clip(pts @ axes.T, lo_ov, hi_ov)  # the frame's coordinates
+        res = minimize(length, y0.ravel(), jac=True, method="L-BFGS-B",
+                       bounds=np.c_[lo_ov.ravel(), hi_ov.ravel()],
+                       options={"maxiter": POINT_ITERATIONS})
+        if np.all(np.isfinite(res.x)) and res.fun <= length(y0.ravel())[0]:
+            pts = np.clip(res.x.reshape(n, d), lo_ov, hi_ov) @ axes
+    if len(_points_cache) >= 16:
+        _points_cache.pop(next(iter(_points_cache)))
+    _points_cache[key] = pts
+    return pts.copy()
+
+
+def line_graph(problem: Problem, points: str = "centres") -> LineGraph:
+    """The overlap graph of the module's docstring (:class:`LineGraph`): two overlaps are
+    joined when they share a region (every pair of overlaps of one region: a clique), the
+    start to the overlaps of each region holding it, the goal likewise, and the start to the
+    goal when one region holds both. ``points`` (:data:`POINTS`): the overlaps' centres or
+    their :func:`representative_points`."""
+    if points not in POINTS:
+        raise ValueError(f"points must be one of {POINTS}, got {points!r}")
+    keys, centres, members = _overlap_nodes(problem)
+    d = problem.dim
+    pairs = np.array(keys, int).reshape(-1, 2)
+    n_ov = len(keys)
+    p0 = np.asarray(problem.x0[:d], float)
+    pf = np.asarray(problem.xf[:d], float)
+    at = representative_points(problem) if points == "representative" else centres
+    points = np.vstack([at, p0, pf])
+    start, goal = n_ov, n_ov + 1
+    for r in _graph.start_regions(problem):
+        members.setdefault(r, []).append(start)
+    for r in _graph.goal_regions(problem):
+        members.setdefault(r, []).append(goal)
+    rows, cols, vias = _cliques(members)
     w = np.maximum(np.linalg.norm(points[rows] - points[cols], axis=1), ZERO)
     # one edge per node pair: the shortest (two overlaps share at most one region, but the
     # start and the goal may share several)
@@ -159,25 +239,34 @@ def polyline(problem: Problem, route) -> tuple[np.ndarray, float]:
     ``route[j-1]`` and ``route[j]`` (each straight piece then lies in one region of the
     route): ``(points (k+2, d), length)``. A second-order cone program (Clarabel); the overlap
     centres when it fails."""
-    import clarabel
-
     route = [int(r) for r in route]
     d = problem.dim
     p0 = np.asarray(problem.x0[:d], float)
     pf = np.asarray(problem.xf[:d], float)
-    k = len(route) - 1
-    if k == 0:
+    if len(route) == 1:
         pts = np.array([p0, pf])
         return pts, float(np.linalg.norm(pf - p0))
-    fallback = _graph.transition_points(problem, route)
+    regs = problem.regions
+    q = _shortest(p0, pf, [(regs[a], regs[b]) for a, b in zip(route[:-1], route[1:])])
+    pts = _graph.transition_points(problem, route) if q is None else np.vstack([p0, q, pf])
+    return pts, float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def _shortest(p0: np.ndarray, pf: np.ndarray, sets) -> np.ndarray | None:
+    """The points ``q_1 … q_k`` (k, d) of the shortest polyline ``p0 → q_1 → … → q_k → pf``
+    with ``q_j`` in every region of ``sets[j-1]``: a second-order cone program, solved by
+    Clarabel; None when it fails."""
+    import clarabel
+
+    d, k = len(p0), len(sets)
     # variables: q (k, d) flattened, then t (k+1); minimise sum t
     nq, nt = k * d, k + 1
     n = nq + nt
     c = np.r_[np.zeros(nq), np.ones(nt)]
     rows, cols, vals, rhs = [], [], [], []
     r = 0
-    for j in range(k):  # q_j in both regions
-        for reg in (problem.regions[route[j]], problem.regions[route[j + 1]]):
+    for j, regions in enumerate(sets):  # q_j in each region of its set
+        for reg in regions:
             A, b = np.asarray(reg.A, float), np.asarray(reg.b, float)
             for m in range(len(b)):
                 for a in range(d):
@@ -218,15 +307,78 @@ def polyline(problem: Problem, route) -> tuple[np.ndarray, float]:
     try:
         sol = clarabel.DefaultSolver(sp.csc_matrix((n, n)), c, A, np.array(rhs), cones,
                                      s).solve()
-        ok = str(sol.status) in ("Solved", "AlmostSolved")
-    except Exception:  # noqa: BLE001 - a failed solve falls back to the overlap centres
-        ok = False
-    if ok:
-        q = np.asarray(sol.x)[:nq].reshape(k, d)
-        pts = np.vstack([p0, q, pf])
-    else:
-        pts = fallback
-    return pts, float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    except Exception:  # noqa: BLE001 - a failed solve: the caller's fallback
+        return None
+    if str(sol.status) not in ("Solved", "AlmostSolved"):
+        return None
+    return np.asarray(sol.x)[:nq].reshape(k, d)
+
+
+#: :func:`refine`'s tolerance: a point closer than this to the next is the same point, a
+#: bend or a gain smaller than this (map units) is none
+REFINE_TOL = 1e-6
+
+
+def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np.ndarray, float]:
+    """Fast Path Planning's polygonal phase (Marcucci et al. 2024, section V), for any convex
+    regions: from ``route``'s shortest polyline (:func:`polyline`), repeatedly
+
+    - drop a region its polyline crosses in no length (its entry and exit points coincide:
+      that point lies in both neighbours, which then overlap);
+    - at each bend ``q_j`` (between ``route[j-1]`` and ``route[j]``), insert the region that
+      holds ``q_j`` and shortens the most the local path ``q_{j-1} → x_1 → x_2 → q_{j+1}``
+      with ``x_1`` in its overlap with ``route[j-1]`` and ``x_2`` in its overlap with
+      ``route[j]`` (a small cone program per candidate; FPP decides the same by the
+      multiplier of ``x_1 = x_2``, for boxes);
+    - cut the loops (:func:`cut_loops`) and solve the polyline again,
+
+    while the polyline gets shorter. ``(route, points, length)``; the route's regions are
+    joined in turn, the polyline stays in them, and its length is at most ``route``'s. A
+    route through wide overlaps, found on the overlaps' centres, often bends where a
+    neighbouring region would cut the corner: this is what straightens it."""
+    route = [int(r) for r in route]
+    pts, length = polyline(problem, route)
+    regs = problem.regions
+    A_all = [np.asarray(r.A, float) for r in regs]
+    b_all = [np.asarray(r.b, float) for r in regs]
+    tol = REFINE_TOL
+    for _ in range(max_rounds):
+        new = list(route)
+        # regions crossed in no length (not the first or the last)
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        keep = [j for j in range(len(new)) if j in (0, len(new) - 1) or seg[j] > tol]
+        new = [new[j] for j in keep]
+        if new == route:  # nothing dropped: look for regions to insert at the bends
+            inserts = []
+            for j in range(1, len(route)):
+                a, x, b = pts[j - 1], pts[j], pts[j + 1]
+                here = np.linalg.norm(x - a) + np.linalg.norm(b - x)
+                if here - np.linalg.norm(b - a) <= tol:  # no bend
+                    continue
+                r1, r2 = route[j - 1], route[j]
+                best, gain = None, tol
+                for r3 in range(len(regs)):
+                    if r3 in (r1, r2) or np.any(A_all[r3] @ x - b_all[r3] > tol):
+                        continue
+                    q = _shortest(a, b, [(regs[r1], regs[r3]), (regs[r3], regs[r2])])
+                    if q is None:
+                        continue
+                    got = here - float(np.linalg.norm(np.diff(np.vstack([a, q, b]), axis=0),
+                                                      axis=1).sum())
+                    if got > gain:
+                        best, gain = r3, got
+                if best is not None:
+                    inserts.append((j, best))
+            for j, r3 in reversed(inserts):
+                new.insert(j, r3)
+            new = cut_loops(new, [None] * max(len(new) - 1, 0))[0]
+        if new == route:
+            break
+        new_pts, new_len = polyline(problem, new)
+        if new_len > length + tol:  # a failed solve (the centres' fallback): keep the last
+            break
+        route, pts, length = new, new_pts, new_len
+    return route, pts, length
 
 
 def min_energy_time(s: np.ndarray) -> np.ndarray:
@@ -334,6 +486,7 @@ def route_length(problem: Problem) -> tuple[list[int], float] | None:
     return route, polyline(problem, route)[1]
 
 
-__all__ = ["LineGraph", "cut_loops", "line_graph", "min_energy_time", "polyline", "route_length",
-           "shortcut", "shortest_routes", "switch_times", "timed_routes"]
+__all__ = ["POINTS", "LineGraph", "cut_loops", "line_graph", "min_energy_time", "polyline",
+           "refine", "representative_points", "route_length", "shortcut", "shortest_routes",
+           "switch_times", "timed_routes"]
 

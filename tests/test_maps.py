@@ -563,6 +563,109 @@ def test_polyline_is_the_shortest_through_the_overlaps(random_map):
     assert np.allclose(3 * tau ** 2 - 2 * tau ** 3, s)
 
 
+def test_representative_points_against_the_cone_program(random_map):
+    """FPP's representative points (L-BFGS-B on the smoothed lengths) lie in their overlaps
+    and sum the line graph's edges to within 0.5% of the cone program's optimum (cvxpy,
+    Clarabel), shorter than the centres; the line graph at them keeps the centres' edges."""
+    import cvxpy as cp
+    import scipy.sparse as sp
+
+    from jaxlns.graph import box_frame
+    from jaxlns.route import line_graph, representative_points
+
+    p = query(random_map, [11.5, 25.5], [7.5, 13.5])
+    _, lo, hi = box_frame(p.regions)
+    L = line_graph(p)
+    n = len(L.pairs)
+    pts = representative_points(p)
+    i, j = L.pairs[:, 0], L.pairs[:, 1]
+    lo_ov, hi_ov = np.maximum(lo[i], lo[j]), np.minimum(hi[i], hi[j])
+    assert pts.shape == (n, 2) and np.all(pts >= lo_ov - 1e-9) and np.all(pts <= hi_ov + 1e-9)
+    W = sp.triu(L.length.tocoo(), k=1).tocoo()
+    keep = (W.row < n) & (W.col < n)
+    r, c = W.row[keep], W.col[keep]
+    x = cp.Variable((n, 2))
+    ref = cp.Problem(cp.Minimize(cp.sum(cp.norm(x[r] - x[c], 2, axis=1))),
+                     [x >= lo_ov, x <= hi_ov])
+    ref.solve(solver="CLARABEL")
+
+    def total(q):
+        return float(np.linalg.norm(q[r] - q[c], axis=1).sum())
+
+    assert ref.value <= total(pts) <= 1.005 * ref.value
+    assert total(pts) < total(L.points[:n])
+    R = line_graph(p, "representative")
+    assert np.allclose(R.points[:n], pts) and (R.length != 0).nnz == (L.length != 0).nnz
+    with pytest.raises(ValueError, match="points"):
+        line_graph(p, "corners")
+
+
+def _boxes_problem(boxes, x0, xf):
+    from jaxlns.problem import box, make_problem
+
+    return make_problem([box(*lo, *hi) for lo, hi in boxes], np.r_[x0, 0.0, 0.0],
+                        np.r_[xf, 0.0, 0.0], T=12, dt=0.5)
+
+
+def test_refine_inserts_the_region_that_cuts_the_corner_and_drops_a_pass_through():
+    """Fast Path Planning's polygonal phase on an L-shaped corridor (A up, B across) with a box C
+    over the corner: from [A, B], and from [A, D, B] with D a sliver at the corner crossed in
+    no length, it ends at [A, C, B], the shortest of every simple route (each one's shortest
+    polyline, enumerated)."""
+    import networkx as nx
+
+    from jaxlns.graph import overlap_matrix
+    from jaxlns.route import polyline, refine
+
+    A, B, C, D = ([0, 0], [2, 10]), ([0, 8], [10, 10]), ([1.5, 1], [9, 8.5]), \
+        ([1.9, 8], [2, 8.1])
+    p = _boxes_problem([A, B, C, D], [1, 0.5], [9.5, 9])
+    ov = overlap_matrix(p)
+    G = nx.Graph([(a, b) for a in range(4) for b in range(a + 1, 4) if ov[a, b]])
+    best = min((polyline(p, r)[1], r) for r in nx.all_simple_paths(G, 0, 1))
+    assert best[1] == [0, 2, 1]
+    for start in ([0, 1], [0, 3, 1]):
+        route, pts, length = refine(p, start)
+        assert route == [0, 2, 1] and length == pytest.approx(best[0], rel=1e-6)
+        assert length < polyline(p, start)[1] - 0.1
+        assert np.allclose(pts[0], [1, 0.5]) and np.allclose(pts[-1], [9.5, 9])
+    assert refine(p, [0, 2, 1])[0] == [0, 2, 1]  # the shortest stays as it is
+
+
+def test_the_search_tries_the_refined_routes_on_a_large_map(random_map, monkeypatch):
+    """On a map of 100 boxes the routes CandidateSearch.refined gives are routes of the map
+    (consecutive regions overlap, the ends hold the start and the goal), new to the routes
+    by length; with the time for it the search runs that stage and its plan is no worse
+    than any of them at its geometric timing (each solved by Clarabel)."""
+    import jaxlns
+    from jaxlns.graph import overlap_matrix
+    from jaxlns.lns.candidates import CandidateSearch
+    from jaxlns.qp.reference import solve_fixed
+
+    p = query(random_map, [25.5, 5.5], [20.5, 15.5])
+    f = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None)
+    assert f.large
+    cands = f.refined(4)
+    known = {c.path for c in f.geometric(4)}
+    ov = overlap_matrix(p)
+    assert cands and not known & {c.path for c in cands}
+    for c in cands:
+        r = c.path
+        assert all(ov[a, b] for a, b in zip(r[:-1], r[1:])) and len(r) <= f.K
+        assert p.regions[r[0]].contains(p.x0[:2]) and p.regions[r[-1]].contains(p.xf[:2])
+    # Clarabel evaluates (no compilation); one route searched at a time: the stages end in
+    # seconds, the limit only bounds a loaded machine
+    monkeypatch.setenv("JAXLNS_COMPILE", "never")
+    plan = jaxlns.solve(p, time_limit=40, certify=False, pool=1)
+    assert "refined" in [s["stage"] for s in plan.stats["stages"]]
+    assert jaxlns.check_plan(p, plan).valid
+    from jaxlns.assignment import to_regions
+
+    objs = [solve_fixed(p, to_regions(p, c)) for c in cands]
+    best = min(o.objective for o in objs if o.status == "optimal")
+    assert plan.objective <= best * (1 + 1e-6)
+
+
 def test_the_speed_bound_keeps_every_plans_assignment(random_map, monkeypatch):
     """The relaxation's mask drops (entry, region) pairs the speed bound cannot reach; every
     entry of every valid plan, on a map and on generated problems, is kept."""

@@ -246,6 +246,19 @@ class SearchState:
     def evaluate(self, cands: list[Candidate], stop=None) -> None:
         self.finder.evaluate(cands, stop or self.out_of_time, self.take)
 
+    def search_apart(self, cands: list[Candidate], stop) -> None:
+        """Evaluate ``cands`` and run :func:`local_search` from them alone, then rank them
+        with the rest: routes whose geometric timing is worse than the best few of the
+        search so far would never enter its pool, however good they become once timed."""
+        kept, kept_traj = self.best, self.traj
+        self.best, self.traj = [], {}
+        try:
+            self.evaluate(cands, stop)
+            local_search(self)
+        finally:  # rank the union (take keeps the best few and their trajectories)
+            self.best, self.traj = kept + self.best, {**kept_traj, **self.traj}
+            self.take([])
+
     def pool(self) -> list[tuple[float, Candidate]]:
         """The best candidate of each of the best few routes: the pool stays diverse. Routes
         whose best costs the same (to 1e-7) are one trajectory under other names (a region
@@ -266,7 +279,9 @@ def stages(state: SearchState, opts: BatchedLNSOptions, warm: list[Candidate]):
     """The candidate sets evaluated in turn, each followed by local search: the warm starts
     with every path's default switch times, then random switch-time jitters of every path (to
     diversify); with ``warm_first``, the warm starts alone come first and the global sample
-    is drawn only after their local search. Yields ``(name, candidates)``."""
+    is drawn only after their local search. On a large map the routes by length come first,
+    then Fast Path Planning's refined routes (:meth:`CandidateSearch.refined`). Yields
+    ``(name, candidates)``."""
     finder = state.finder
     first = bool(warm) and opts.warm_first
     if first:
@@ -275,6 +290,9 @@ def stages(state: SearchState, opts: BatchedLNSOptions, warm: list[Candidate]):
     # the routes by length first: on a map, the plan of the first second
     if finder.large or finder.route is not None:
         yield "routes", ([] if first else warm) + geometric
+    if finder.large and finder.route is None and opts.geometric:
+        # Fast Path Planning's routes (CandidateSearch.refined), once those converged
+        yield "refined", finder.refined(opts.geometric)
     defaults, jitters = finder.initial(opts.paths, opts.per_path)
     if finder.large or finder.route is not None:
         yield "global", defaults
@@ -304,7 +322,10 @@ def global_search(state: SearchState, stage_sets, certify_: bool) -> dict:
                 end = min(state.budget, clock.elapsed() + 0.5 * clock.left()) \
                     if certify_ else state.budget
                 stop = lambda end=end: inc.found or clock.elapsed() >= end  # noqa: E731
-            state.evaluate(cands, stop)
+            if name == "refined":  # new routes timed by geometry alone: searched apart
+                state.search_apart(cands, stop)
+            else:
+                state.evaluate(cands, stop)
             # the incumbent once the stage's candidates are evaluated, before its search
             stage_log[-1]["incumbent"] = inc.objective if inc.found else None
             converged = local_search(state)

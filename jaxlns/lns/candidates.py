@@ -34,7 +34,7 @@ from jaxlns.graph import (
 )
 from jaxlns.problem import Problem
 from jaxlns.qp import compiled
-from jaxlns.route import line_graph, shortcut, shortest_routes, timed_routes
+from jaxlns.route import line_graph, refine, shortcut, shortest_routes, timed_routes
 
 #: from this many regions on, a map is searched by routes of least length (the line graph of
 #: jaxlns.route), which come first, before the global sample, as their own stage
@@ -230,6 +230,29 @@ class CandidateSearch:
                                         max_regions=self.K):
                 short = shortcut(r, ov)
                 routes += [r] + ([short] if short != r else [])
+        return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
+
+    def refined(self, n_routes: int) -> list[Candidate]:
+        """Routes as Fast Path Planning finds them: the shortest routes by length on the line
+        graph at its representative points (:func:`jaxlns.route.representative_points`) and
+        on the overlaps' centres, each refined by its polygonal phase
+        (:func:`jaxlns.route.refine`), with its shortcut, timed by its geometry; only routes
+        :meth:`geometric` does not give. Where overlaps are wide, the centres' line graph
+        misjudges routes: these are the shortest polylines' routes."""
+        if self.route is not None:
+            return []
+        ov = overlap_matrix(self.p)
+        known = set()
+        for r, _ in shortest_routes(self.p, n_routes, self.line_graph(), max_regions=self.K):
+            known |= {tuple(r), tuple(shortcut(r, ov))}
+        routes: list = []
+        for L in (line_graph(self.p, "representative"), self.line_graph()):
+            for r, _ in shortest_routes(self.p, n_routes, L, max_regions=self.K):
+                better = refine(self.p, r)[0]
+                for v in (better, shortcut(better, ov)):
+                    if tuple(v) not in known and len(v) <= self.K:
+                        known.add(tuple(v))
+                        routes.append(v)
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
     def initial(self, n_paths: int, per_path: int):
