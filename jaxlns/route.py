@@ -339,8 +339,11 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
     route = [int(r) for r in route]
     pts, length = polyline(problem, route)
     regs = problem.regions
-    A_all = [np.asarray(r.A, float) for r in regs]
-    b_all = [np.asarray(r.b, float) for r in regs]
+    m = max(len(r.b) for r in regs)
+    A_all = np.zeros((len(regs), m, problem.dim))  # padded rows: 0 <= inf
+    b_all = np.full((len(regs), m), np.inf)
+    for i, r in enumerate(regs):
+        A_all[i, : len(r.b)], b_all[i, : len(r.b)] = r.A, r.b
     tol = REFINE_TOL
     for _ in range(max_rounds):
         new = list(route)
@@ -357,8 +360,10 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
                     continue
                 r1, r2 = route[j - 1], route[j]
                 best, gain = None, tol
-                for r3 in range(len(regs)):
-                    if r3 in (r1, r2) or np.any(A_all[r3] @ x - b_all[r3] > tol):
+                holding = np.flatnonzero(np.all(A_all @ x - b_all <= tol, axis=1))
+                for r3 in holding:
+                    r3 = int(r3)
+                    if r3 in (r1, r2):
                         continue
                     q = _shortest(a, b, [(regs[r1], regs[r3]), (regs[r3], regs[r2])])
                     if q is None:
