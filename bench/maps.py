@@ -103,6 +103,10 @@ def _at(history, t: float) -> float:
     return v
 
 
+def _plus(a: float, b: float | None) -> float | None:
+    return None if b is None else a + b
+
+
 def _first_within(history, target: float) -> float | None:
     for s, o in sorted(history):
         if o <= target:
@@ -200,7 +204,8 @@ def _commit() -> str | None:
 
 def _cold(qs, args) -> list[dict]:
     """Each problem solved by a fresh process (the CLI's own cache of compiled shapes left as
-    it is): the first plan's time from the launch."""
+    it is): the first plan's time from the launch, and the time to within 1% of the run's own
+    final objective."""
     out = []
     with tempfile.TemporaryDirectory() as d:
         for p, _ in qs:
@@ -224,6 +229,8 @@ def _cold(qs, args) -> list[dict]:
             startup = (tt["t_end"] - launch) - plan["runtime_s"]
             out.append({"query": p.name, "status": plan["status"],
                         "first_s": startup + h[0][0] if h else None,
+                        "to_1pct_s": _plus(startup, _first_within(h, 1.01 * plan["objective"])
+                                           if h and plan["objective"] else None),
                         "startup_s": startup, "objective": plan["objective"]})
     return out
 

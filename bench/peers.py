@@ -233,9 +233,9 @@ def jaxlns_row(row: dict, m, p, octile, eroded, args):
 
 
 def jaxlns_again(stored: dict, args) -> dict:
-    """``stored`` (a map's entry of the results file) with jaxlns's plans measured again on
-    the same queries (``--jaxlns-only``): the peers' measurements, and the cold runs, are
-    kept as they were, and ``jaxlns_rerun`` says when and at which commit jaxlns ran."""
+    """``stored`` (a map's entry of the results file) with jaxlns's plans, warm and cold,
+    measured again on the same queries (``--jaxlns-only``): the peers' measurements are kept
+    as they were, and ``jaxlns_rerun`` says when and at which commit jaxlns ran."""
     from jaxlns.maps import import_map
 
     name = stored["map"]
@@ -255,7 +255,20 @@ def jaxlns_again(stored: dict, args) -> dict:
         print(f"{name} {p.name}: jaxlns {plan.objective} (was {before}); fpp route -> "
               f"{row['fpp'].get('judged', {}).get('objective')}", flush=True)
         out["queries"].append(row)
+    out["cold"] = cold_again(stored, args, qs)["cold"]
     return out
+
+
+def cold_again(stored: dict, args, qs=None) -> dict:
+    """``stored`` with its cold runs (fresh ``jaxlns solve`` processes) measured again."""
+    if qs is None:
+        from jaxlns.maps import import_map
+
+        file, radius = mapbench.MAPS[stored["map"]]
+        m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
+        qs = mapbench._queries(m, stored["map"], len(stored["cold"]), Path(args.maps_dir))
+    return dict(stored, cold=mapbench._cold(qs[: len(stored["cold"])], args),
+                cold_rerun={"commit": mapbench._commit(), "date": time.strftime("%Y-%m-%d")})
 
 
 def one_map(name: str, args) -> dict:
@@ -333,9 +346,9 @@ def _ratio(a, b):
 
 def table(results: list[dict]) -> str:
     lines = ["| map | boxes | FPP pre | FPP query (median / max) | GCS query (median) | jaxlns "
-             "first plan, warm (median / max) | jaxlns cold first (max) | FPP route / jaxlns "
-             "| GCS route / jaxlns | jaxlns no worse (FPP, GCS) | path / octile (jaxlns, FPP, "
-             "GCS) | outside free space (FPP, GCS) |",
+             "first plan, warm (median / max) | jaxlns cold: first / within 1% (max) | "
+             "FPP route / jaxlns | GCS route / jaxlns | jaxlns no worse (FPP, GCS) | "
+             "path / octile (jaxlns, FPP, GCS) | outside free space (FPP, GCS) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     med = mapbench._median
     mx = mapbench._max
@@ -358,7 +371,8 @@ def table(results: list[dict]) -> str:
         lines.append(
             f"| {r['map']} | {r['regions']} | {f(r['fpp_preprocess_s'])} s | {f(med(fq))} / "
             f"{f(mx(fq))} s | {f(med(gq))} s | {f(med(jf))} / {f(mx(jf))} s | "
-            f"{f(mx([c['first_s'] for c in r['cold']]), 1)} s | {f(med(fr), 3)} | "
+            f"{f(mx([c['first_s'] for c in r['cold']]), 1)} / "
+            f"{f(mx([c.get('to_1pct_s') for c in r['cold']]), 1)} s | {f(med(fr), 3)} | "
             f"{f(med(gr), 3)} | {no_worse_f}/{n_f}, {no_worse_g}/{n_g} | "
             f"{f(med([x['jaxlns'].get('length_over_octile') for x in q]), 3)}, "
             f"{f(med([x['fpp'].get('length_over_octile') for x in q]), 3)}, "
@@ -390,8 +404,10 @@ def main() -> None:
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the "
                     "results file")
     ap.add_argument("--jaxlns-only", action="store_true", help="measure jaxlns's plans "
-                    "again on the results file's queries of --maps, keeping the peers' "
-                    "measurements")
+                    "(warm and cold) again on the results file's queries of --maps, keeping "
+                    "the peers' measurements")
+    ap.add_argument("--cold-only", action="store_true", help="measure jaxlns's cold runs "
+                    "again on the results file's queries of --maps")
     args = ap.parse_args()
     if args.table_only:
         tag = f"_{args.tag}" if args.tag else ""
@@ -400,16 +416,16 @@ def main() -> None:
         print(table(doc["maps"]))
         return
     OUT.mkdir(exist_ok=True)
-    if args.jaxlns_only:
+    if args.jaxlns_only or args.cold_only:
         tag = f"_{args.tag}" if args.tag else ""
         doc = json.loads((OUT / f"peers{tag}.json").read_text())
         t0 = time.time()
-        doc["maps"] = [jaxlns_again(r, args) if r["map"] in args.maps else r
-                       for r in doc["maps"]]
-        doc["jaxlns_rerun"] = {"command": "python bench/peers.py " + " ".join(sys.argv[1:]),
-                               "machine": mapbench.machine(),
-                               "date": time.strftime("%Y-%m-%d"),
-                               "seconds": time.time() - t0}
+        again = cold_again if args.cold_only else jaxlns_again
+        doc["maps"] = [again(r, args) if r["map"] in args.maps else r for r in doc["maps"]]
+        doc["cold_rerun" if args.cold_only else "jaxlns_rerun"] = {
+            "command": "python bench/peers.py " + " ".join(sys.argv[1:]),
+            "machine": mapbench.machine(), "date": time.strftime("%Y-%m-%d"),
+            "seconds": time.time() - t0}
         (OUT / f"peers{tag}.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
         (OUT / f"peers{tag}.md").write_text(_markdown(doc))
         print(table(doc["maps"]))
