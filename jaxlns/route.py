@@ -119,7 +119,7 @@ def representative_points(problem: Problem) -> np.ndarray:
         lo_ov = np.maximum(lo[pairs[:, 0]], lo[pairs[:, 1]])
         hi_ov = np.maximum(np.minimum(hi[pairs[:, 0]], hi[pairs[:, 1]]), lo_ov)
         n, d = pts.shape
-        eps = POINT_SMOOTHING * float(np.median(hi - lo))
+        eps = max(POINT_SMOOTHING * float(np.median(hi - lo)), 1e-12)
 
         def length(z):
             y = z.reshape(n, d)
@@ -339,6 +339,7 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
     route = [int(r) for r in route]
     pts, length = polyline(problem, route)
     regs = problem.regions
+    ov = _graph.overlap_matrix(problem)
     m = max(len(r.b) for r in regs)
     A_all = np.zeros((len(regs), m, problem.dim))  # padded rows: 0 <= inf
     b_all = np.full((len(regs), m), np.inf)
@@ -347,10 +348,16 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
     tol = REFINE_TOL
     for _ in range(max_rounds):
         new = list(route)
-        # regions crossed in no length (not the first or the last)
+        # regions crossed in no length (not the first or the last), where their neighbours
+        # overlap (a gap within the tolerance is no overlap)
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        keep = [j for j in range(len(new)) if j in (0, len(new) - 1) or seg[j] > tol]
-        new = [new[j] for j in keep]
+        j = 1
+        while j < len(new) - 1:
+            if seg[j] <= tol and ov[new[j - 1], new[j + 1]]:
+                del new[j]
+                seg = np.delete(seg, j)
+            else:
+                j += 1
         if new == route:  # nothing dropped: look for regions to insert at the bends
             inserts = []
             for j in range(1, len(route)):

@@ -574,13 +574,14 @@ def test_representative_points_against_the_cone_program(random_map):
     from jaxlns.route import line_graph, representative_points
 
     p = query(random_map, [11.5, 25.5], [7.5, 13.5])
-    _, lo, hi = box_frame(p.regions)
+    axes, lo, hi = box_frame(p.regions)
     L = line_graph(p)
     n = len(L.pairs)
     pts = representative_points(p)
     i, j = L.pairs[:, 0], L.pairs[:, 1]
     lo_ov, hi_ov = np.maximum(lo[i], lo[j]), np.minimum(hi[i], hi[j])
-    assert pts.shape == (n, 2) and np.all(pts >= lo_ov - 1e-9) and np.all(pts <= hi_ov + 1e-9)
+    y = pts @ axes.T  # the frame's coordinates, where the overlaps are boxes
+    assert pts.shape == (n, 2) and np.all(y >= lo_ov - 1e-9) and np.all(y <= hi_ov + 1e-9)
     W = sp.triu(L.length.tocoo(), k=1).tocoo()
     keep = (W.row < n) & (W.col < n)
     r, c = W.row[keep], W.col[keep]
@@ -592,7 +593,7 @@ def test_representative_points_against_the_cone_program(random_map):
     def total(q):
         return float(np.linalg.norm(q[r] - q[c], axis=1).sum())
 
-    assert ref.value <= total(pts) <= 1.005 * ref.value
+    assert ref.value * (1 - 1e-6) <= total(y) <= 1.005 * ref.value
     assert total(pts) < total(L.points[:n])
     R = line_graph(p, "representative")
     assert np.allclose(R.points[:n], pts) and (R.length != 0).nnz == (L.length != 0).nnz

@@ -80,6 +80,16 @@ def policy(trained):
     return pol
 
 
+@pytest.fixture(autouse=True)
+def _beam_estimate_as_measured(request):
+    """The beam's running estimate back at its compile-time measure after each test that used
+    the shared policy: a slow beam in one test does not decide another's schedule."""
+    yield
+    if "policy" in request.fixturenames:
+        pol = request.getfixturevalue("policy")
+        pol.seconds["beam"] = pol._beam_measured
+
+
 # -- the map and its queries ------------------------------------------------------------------
 def test_fingerprint_is_the_map_without_the_query(world):
     p, _ = world
@@ -383,18 +393,20 @@ def test_fast_path_fits_its_batch_to_the_time_left_in_one_call(policy, monkeypat
     monkeypatch.setitem(pol.seconds, "beam", 0.001)
     monkeypatch.setattr(pol, "_beam_measured", 0.001)
     monkeypatch.setattr(pol.solver, "seconds", {8: 0.001})
-    slow = pol.propose
+    slow, ran = pol.propose, []
 
     def slow_beam(problem, width):
+        ran.append(1)
         time.sleep(0.035)
         return slow(problem, width)
 
     monkeypatch.setattr(pol, "propose", slow_beam)
-    plans = [pol.plan(q, 0.03, refine=False) for _ in range(10)]
+    plans = [pol.plan(q, 0.03, refine=False) for _ in range(12)]
     got = [p.status for p in plans]
     assert got[0] == "no_solution" and "feasible" in got, got
     first = got.index("feasible")
-    assert plans[first].stats["beam_skipped"] and pol.seconds["beam"] > 0.02
+    assert plans[first].stats["beam_skipped"] and pol.seconds["beam"] > 0.01
+    assert len(ran) >= 2  # refused while the estimate rose, then skipped
 
 
 def test_fast_path_never_returns_an_invalid_plan(policy, monkeypatch):
@@ -660,6 +672,8 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
     labels = trained[0]
     for lab in labels[:3]:
         q = lab.query
+        # the beam's running estimate at its measure (a slow search under load raises it)
+        monkeypatch.setitem(pol.seconds, "beam", pol._beam_measured)
         plan = pol.plan(q, 0.1, refine=False)
         st = plan.stats
         assert st["candidates_library"] >= 1 and st["candidates_beam"] >= 1, st
@@ -762,6 +776,9 @@ def test_an_infeasible_library_never_gives_an_invalid_plan(policy, monkeypatch):
     monkeypatch.setattr(pol, "library", _infeasible_library(pol, q))
     monkeypatch.setattr(pol, "routes", _no_routes)
     assert len(pol.nearest(q, 8)) == 6  # the jump both ways, each single box once
+    # (the estimates fixed: measured on a loaded machine no batch might fit 0.1 s)
+    _timed(pol, monkeypatch, {8: 0.002, 64: 1.0}, finish=0.001, beam=0.001, host=0.001,
+           host_library=0.001)
     plan = pol.plan(q, 0.1, refine=False)
     assert plan.stats["candidates_library"] >= 1
     if plan.status == "feasible":

@@ -290,9 +290,12 @@ def stages(state: SearchState, opts: BatchedLNSOptions, warm: list[Candidate]):
     # the routes by length first: on a map, the plan of the first second
     if finder.large or finder.route is not None:
         yield "routes", ([] if first else warm) + geometric
-    if finder.large and finder.route is None and opts.geometric:
-        # Fast Path Planning's routes (CandidateSearch.refined), once those converged
-        yield "refined", finder.refined(opts.geometric)
+    if finder.large and finder.route is None and opts.geometric and not state.out_of_time():
+        # Fast Path Planning's routes (CandidateSearch.refined), once those converged (a
+        # search out of time stops at the next stage: their geometry is not computed)
+        refined = finder.refined(opts.geometric, stop=state.out_of_time)
+        if refined:
+            yield "refined", refined
     defaults, jitters = finder.initial(opts.paths, opts.per_path)
     if finder.large or finder.route is not None:
         yield "global", defaults

@@ -232,27 +232,32 @@ class CandidateSearch:
                 routes += [r] + ([short] if short != r else [])
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
-    def refined(self, n_routes: int) -> list[Candidate]:
+    def refined(self, n_routes: int, stop=lambda: False) -> list[Candidate]:
         """Routes as Fast Path Planning finds them: the shortest routes by length on the line
         graph at its representative points (:func:`jaxlns.route.representative_points`) and
         on the overlaps' centres, each refined by its polygonal phase
         (:func:`jaxlns.route.refine`), with its shortcut, timed by its geometry; only routes
         :meth:`geometric` does not give. Where overlaps are wide, the centres' line graph
-        misjudges routes: these are the shortest polylines' routes."""
+        misjudges routes: these are the shortest polylines' routes. ``stop()``, asked
+        between routes, ends the refinement early (the routes refined so far)."""
         if self.route is not None:
             return []
         ov = overlap_matrix(self.p)
-        known = set()
-        for r, _ in shortest_routes(self.p, n_routes, self.line_graph(), max_regions=self.K):
-            known |= {tuple(r), tuple(shortcut(r, ov))}
+        centres = [tuple(r) for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
+                                                        max_regions=self.K)]
+        known = set(centres) | {tuple(shortcut(r, ov)) for r in centres}
+        starts = [tuple(r) for r, _ in shortest_routes(
+            self.p, n_routes, line_graph(self.p, "representative"), max_regions=self.K)]
+        starts += [r for r in centres if r not in starts]
         routes: list = []
-        for L in (line_graph(self.p, "representative"), self.line_graph()):
-            for r, _ in shortest_routes(self.p, n_routes, L, max_regions=self.K):
-                better = refine(self.p, r)[0]
-                for v in (better, shortcut(better, ov)):
-                    if tuple(v) not in known and len(v) <= self.K:
-                        known.add(tuple(v))
-                        routes.append(v)
+        for r in starts:
+            if stop():
+                break
+            better = refine(self.p, r)[0]
+            for v in (better, shortcut(better, ov)):
+                if tuple(v) not in known and len(v) <= self.K:
+                    known.add(tuple(v))
+                    routes.append(v)
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
 
     def initial(self, n_paths: int, per_path: int):

@@ -328,8 +328,11 @@ class MapPolicy:
         machine's load, as the solver's batch estimates do)."""
         t = time.perf_counter()
         b = self.propose(problem, width)
-        if self.seconds["beam"] is not None:
-            self.seconds["beam"] = 0.7 * self.seconds["beam"] + 0.3 * (time.perf_counter() - t)
+        now, ref = self.seconds["beam"], self._beam_measured
+        if now is not None:  # one sample counts at most 4x the estimate (a width compiled
+            # for the first time takes seconds: that is not the machine's load)
+            took = min(time.perf_counter() - t, 4.0 * max(now, ref or now))
+            self.seconds["beam"] = 0.7 * now + 0.3 * took
         return b
 
     def _relax_beam(self) -> None:
