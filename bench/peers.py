@@ -232,16 +232,21 @@ def jaxlns_row(row: dict, m, p, octile, eroded, args):
     return plan
 
 
+def _map_and_queries(name: str, n: int, args):
+    """The map ``name`` as imported for the benchmark and its first ``n`` queries."""
+    from jaxlns.maps import import_map
+
+    file, radius = mapbench.MAPS[name]
+    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
+    return m, mapbench._queries(m, name, n, Path(args.maps_dir))
+
+
 def jaxlns_again(stored: dict, args) -> dict:
     """``stored`` (a map's entry of the results file) with jaxlns's plans, warm and cold,
     measured again on the same queries (``--jaxlns-only``): the peers' measurements are kept
     as they were, and ``jaxlns_rerun`` says when and at which commit jaxlns ran."""
-    from jaxlns.maps import import_map
-
     name = stored["map"]
-    file, radius = mapbench.MAPS[name]
-    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
-    qs = mapbench._queries(m, name, len(stored["queries"]), Path(args.maps_dir))
+    m, qs = _map_and_queries(name, len(stored["queries"]), args)
     eroded = m.eroded()
     out = dict(stored, queries=[], jaxlns_rerun={"commit": mapbench._commit(),
                                                  "date": time.strftime("%Y-%m-%d"),
@@ -262,11 +267,7 @@ def jaxlns_again(stored: dict, args) -> dict:
 def cold_again(stored: dict, args, qs=None) -> dict:
     """``stored`` with its cold runs (fresh ``jaxlns solve`` processes) measured again."""
     if qs is None:
-        from jaxlns.maps import import_map
-
-        file, radius = mapbench.MAPS[stored["map"]]
-        m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
-        qs = mapbench._queries(m, stored["map"], len(stored["cold"]), Path(args.maps_dir))
+        qs = _map_and_queries(stored["map"], len(stored["cold"]), args)[1]
     return dict(stored, cold=mapbench._cold(qs[: len(stored["cold"])], args),
                 cold_rerun={"commit": mapbench._commit(), "date": time.strftime("%Y-%m-%d")})
 
