@@ -670,10 +670,13 @@ def test_fast_path_merges_library_and_beam_and_its_plans_pass_the_check(policy, 
 
     pol = policy
     labels = trained[0]
+    # the estimates fixed where both the beam and the largest batch fit the limit: measured on
+    # a loaded machine they would (rightly) skip the beam or shrink the batch
+    fixed = dict(finish=0.001, host=0.001, host_library=0.001, moves=0.001)
+    _timed(pol, monkeypatch, {8: 0.002, 64: 0.02}, **fixed)
     for lab in labels[:3]:
         q = lab.query
-        # the beam's running estimate at its measure (a slow search under load raises it)
-        monkeypatch.setitem(pol.seconds, "beam", pol._beam_measured)
+        monkeypatch.setitem(pol.seconds, "beam", 0.001)  # a call's search moves its estimate
         plan = pol.plan(q, 0.1, refine=False)
         st = plan.stats
         assert st["candidates_library"] >= 1 and st["candidates_beam"] >= 1, st
