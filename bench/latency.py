@@ -19,7 +19,7 @@ import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
-from jaxlns.qp.compiled import wait_compiled
+from jaxlns.lns.batched import warm_up
 
 OUT = Path(__file__).parent / "results"
 
@@ -40,7 +40,7 @@ def main():
             ref = jaxlns.solve(p, "batched-lns", time_limit=20, certify=False)  # compiles
             cold = time.perf_counter() - t0
             # a small problem can converge (by Clarabel) before its compilation is done
-            wait_compiled(p)
+            warm_up(p)
             lat, total = [], []
             for _ in range(args.repeats):
                 t0 = time.perf_counter()

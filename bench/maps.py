@@ -116,10 +116,10 @@ def _first_within(history, target: float) -> float | None:
 
 def one_map(name: str, args) -> dict:
     import jaxlns
+    from jaxlns.lns.batched import warm_up
     from jaxlns.maps import import_map
     from jaxlns.maps.check import grid_clearance, path_length
     from jaxlns.plan import check_plan
-    from jaxlns.qp.compiled import wait_compiled
 
     maps_dir = Path(args.maps_dir)
     file, radius = MAPS[name]
@@ -141,7 +141,7 @@ def one_map(name: str, args) -> dict:
         compile_s = None
         if not sparse:
             t = time.perf_counter()
-            wait_compiled(p, 64, timeout=900)
+            warm_up(p, timeout=900)
             compile_s = time.perf_counter() - t
         runs = {}
         for tl in (args.time_limit, args.reference):

@@ -209,14 +209,14 @@ def jaxlns_row(row: dict, m, p, octile, eroded, args):
     """jaxlns's plan of ``p`` (warm: the batched solver's shape compiled first, its time in
     ``row["compile_s"]``) into ``row["jaxlns"]``; the plan."""
     import jaxlns
+    from jaxlns.lns.batched import warm_up
     from jaxlns.lns.candidates import CandidateSearch
     from jaxlns.plan import check_plan
-    from jaxlns.qp.compiled import wait_compiled
 
     sparse = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None).sparse
     if not sparse:
         t = time.perf_counter()
-        wait_compiled(p, 64, timeout=900)
+        warm_up(p, timeout=900)
         row["compile_s"] = time.perf_counter() - t
     plan = jaxlns.solve(p, time_limit=args.time_limit)
     h = plan.stats.get("history") or []

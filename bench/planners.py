@@ -39,8 +39,8 @@ import numpy as np
 import jaxlns
 from jaxlns.batch import Task, compilation_cache_env, run_tasks
 from jaxlns.envs import generate
+from jaxlns.lns.batched import warm_up
 from jaxlns.plot import plot_problem, save_figure
-from jaxlns.qp.compiled import wait_compiled
 
 HERE = Path(__file__).parent
 OUT = HERE / "results"
@@ -105,7 +105,7 @@ def warm_latency(p, limit=30.0):
     """A further solve of the same problem (its shape compiled), for at most ``limit`` s: its
     history, scored against the best known once the cell is complete (the time to a plan
     within 5% of it)."""
-    wait_compiled(p)  # here already, unless the first solve ran in a worker process
+    warm_up(p)  # here already, unless the first solve ran in a worker process
     t0 = time.perf_counter()
     pl = jaxlns.solve(p, method="batched-lns", time_limit=limit, certify=False)
     return dict(total_s=time.perf_counter() - t0, objective=pl.objective,

@@ -40,8 +40,8 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
+from jaxlns.lns.batched import warm_up
 from jaxlns.plot import plot_learning_curves, save_figure
-from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.learning import TrainConfig
 from jaxlns.rl.policy import TEMPERATURES, sample_plans
 from jaxlns.rl.train import load_checkpoint, train
@@ -118,7 +118,7 @@ def main():
             jaxlns.solve(p, "batched-lns", time_limit=3, certify=False)  # compile this shape
             # the compilation runs on in the background (Clarabel stands in meanwhile): wait
             # for it, or the "warm" baseline below is partly cold (10 s on hard T=50)
-            wait_compiled(p)
+            warm_up(p)
             lns = jaxlns.solve(p, "batched-lns", time_limit=args.time_limit, certify=False)
             row = dict(problem=p.name, T=T, lns_objective=lns.objective,
                        lns_time_to_final=first_time_below(lns.stats["history"],

@@ -37,7 +37,7 @@ import numpy as np
 from policy_map import map_of, record  # bench/ is on sys.path when run as a script
 
 import jaxlns
-from jaxlns.qp.compiled import wait_compiled
+from jaxlns.lns.batched import warm_up
 from jaxlns.rl.map import MapSolver, dim, sample_queries
 from jaxlns.rl.map_train import label_map
 from jaxlns.rl.strategies import (
@@ -116,7 +116,7 @@ def run_map(spec: str, args) -> dict:
     p = map_of(spec)
     d = dim(p)
     print(f"== {spec}: {p.n_regions} regions, T={p.T}", flush=True)
-    wait_compiled(p, 64)
+    warm_up(p)
     jaxlns.solve(p, "batched-lns", time_limit=2, certify=False)
     labels, label_s = label_map(p, args.label_s, label_time=args.label_time)
     print(f"  {len(labels)} labels in {label_s:.0f} s", flush=True)

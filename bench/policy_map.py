@@ -45,8 +45,8 @@ import numpy as np
 from planners import first_time_below  # bench/ is on sys.path when run as a script
 
 import jaxlns
+from jaxlns.lns.batched import warm_up
 from jaxlns.problem import box, make_problem
-from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl.learning import TrainConfig
 from jaxlns.rl.map import dim, sample_queries
 from jaxlns.rl.map_train import label_map, train_map
@@ -150,7 +150,7 @@ def run_map(spec: str, args, ckdir: Path) -> dict:
     p = map_of(spec)
     t_map = time.perf_counter()
     print(f"== {spec}: {p.n_regions} regions, T={p.T}", flush=True)
-    wait_compiled(p, 64)
+    warm_up(p)
     jaxlns.solve(p, "batched-lns", time_limit=2, certify=False)
     labels, label_s = label_map(p, args.label_s, label_time=args.label_time)
     print(f"  {len(labels)} labels in {label_s:.0f} s", flush=True)

@@ -39,7 +39,7 @@ from planners import first_time_below  # bench/ is on sys.path when run as a scr
 
 import jaxlns
 from jaxlns.envs import generate
-from jaxlns.qp.compiled import wait_compiled
+from jaxlns.lns.batched import warm_up
 from jaxlns.rl import family_mdp
 from jaxlns.rl.imitation import expert_windows
 from jaxlns.rl.policy import load_policy, sample_sequences
@@ -60,7 +60,7 @@ def _best_time(f, repeat=5):
 def _row(p, args) -> dict:
     """One test problem's times and bounds (see the module's docstring)."""
     jaxlns.solve(p, "batched-lns", time_limit=3, certify=False)
-    wait_compiled(p)
+    warm_up(p)
     lns = jaxlns.solve(p, "batched-lns", time_limit=args.time_limit, certify=False)
     target = lns.objective * (1 + 1e-6)
     t_lns = first_time_below(lns.stats["history"], target)

@@ -266,6 +266,86 @@ def test_for_query_matches_a_fresh_problem(instance):
     assert checked >= 2
 
 
+# -- horizon buckets (BatchOptions.buckets) ---------------------------------------------------
+def test_padded_horizon_ladder():
+    """Every T pads to a bucket of at most a quarter more steps (at least MIN_BUCKET), a
+    bucket is its own bucket, and few buckets cover a wide range of T."""
+    from jaxlns.qp.arrays import MIN_BUCKET, padded_horizon
+
+    buckets = set()
+    for T in range(2, 1025):
+        Tp = padded_horizon(T)
+        assert Tp >= max(T, MIN_BUCKET) and padded_horizon(Tp) == Tp
+        assert T <= MIN_BUCKET or Tp < 1.25 * T or Tp == T
+        assert padded_horizon(T, False) == T
+        buckets.add(Tp)
+    assert len(buckets) == 1 + 4 * 6  # 16, then four per octave up to 1024
+
+
+def _moving_goal(p, T):
+    """``p`` with ``T`` steps, a goal reached at speed and a control bound."""
+    xf = p.xf.copy()
+    xf[p.dim:] = 0.3
+    return dataclasses.replace(p, T=T, xf=xf, u_max=4.0)
+
+
+@pytest.mark.parametrize("case", ["segment", "waypoint", "moving_goal"])
+def test_buckets_solve_the_problems_own_qps(instance, case):
+    """Padded to its bucket (the steps past T held at xf, no constraint on them), a problem's
+    QPs are its own: Clarabel's optima on the problem of T steps (and its infeasible ones
+    infeasible), trajectories of T steps that pass the plan check. Another T of the same
+    bucket reuses the compilation; the solver of another query of the map (for_query) solves
+    that query's QPs."""
+    from jaxlns.qp.batched import BatchSolver
+    from jaxlns.qp.batched.solver import solve_jit
+
+    p = instance("cross6-T30-waypoint" if case == "waypoint" else "cross6-T30")
+    if case == "moving_goal":
+        p = _moving_goal(p, 27)  # bucket 28
+    S = _random_assignments(p, np.random.default_rng(3), 12)
+    n_opt, n_inf = _compare(p, S, buckets=True)
+    assert n_opt >= 3
+    n = solve_jit._cache_size()
+    q = dataclasses.replace(p, T=p.T - 1)  # the same bucket
+    S = _random_assignments(q, np.random.default_rng(4), 12)
+    n_opt, _ = _compare(q, S, buckets=True)
+    assert solve_jit._cache_size() == n and n_opt >= 3
+    if case == "moving_goal":
+        x0 = q.x0.copy()
+        x0[: q.dim] += 0.05
+        res = BatchSolver(q, 12, buckets=True).for_query(x0, q.xf).solve(S)
+        checked = 0
+        for i, s in enumerate(S):
+            ref = solve_fixed(dataclasses.replace(q, x0=x0), s)
+            if ref.status == "optimal":
+                assert res.feasible[i] and res.converged[i]
+                assert abs(res.objective[i] - ref.objective) <= REL * ref.objective
+                checked += 1
+        assert checked >= 3 and res.x.shape == (12, q.T, q.nx)
+
+
+def test_padded_base_pass_is_the_problems_own():
+    """The pass of gains padded past T, with the problem's T traced, equals the T-step pass
+    on the first T steps and holds (xf, 0) after them."""
+    import jax.numpy as jnp
+
+    from jaxlns.qp.batched import BatchOptions, base_pass, prepare
+
+    p = _moving_goal(_rotated_corridor(T=23), 23)
+    data, st = prepare(p)
+    dp, sp = prepare(p, BatchOptions(buckets=True))
+    assert (st.T, sp.T) == (23, 24) and int(dp.n_steps) == 23
+    f = np.random.default_rng(0).standard_normal((23, st.nx + st.nu, 5))
+    fp = np.concatenate([f, np.zeros((1,) + f.shape[1:])])
+    x, u = base_pass(data.base, jnp.asarray(f))
+    xp, up = base_pass(dp.base, jnp.asarray(fp), dp.n_steps)
+    scale = 1 + np.abs(np.asarray(x)).max()
+    assert np.abs(np.asarray(xp)[:23] - x).max() <= 1e-10 * scale
+    assert np.abs(np.asarray(up)[:23] - u).max() <= 1e-10 * scale
+    assert np.all(np.asarray(xp)[23:] == p.xf[None, :, None]) and not np.any(np.asarray(up)[23:])
+    assert np.allclose(np.asarray(dp.vstar)[: 23 * (st.nx + st.nu)], np.asarray(data.vstar))
+
+
 @pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
 def test_compaction_stages(instance):
     """B=64 runs the dual iterations in stages of 64 and 16 live sequences: the results

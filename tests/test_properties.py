@@ -348,9 +348,10 @@ def test_plan_files_round_trip():
 def test_same_seed_same_plan(method, kw, simple4):
     p = simple4
     if method == "batched-lns":  # compiled first: a cold run starts with Clarabel
+        from jaxlns.lns.batched import BatchedLNSOptions
         from jaxlns.qp.compiled import wait_compiled
 
-        assert wait_compiled(p, B, timeout=300)
+        assert wait_compiled(p, B, timeout=300, **BatchedLNSOptions().solver_options())
     runs = [jaxlns.solve(p, method=method, seed=7, **kw) for _ in range(2)]
     for r in runs:
         _keep(p, r)

@@ -94,6 +94,9 @@ class BatchedLNSOptions(MethodOptions):
                plan's bound is the relaxation's of the whole problem
     k_active, rounds, shard: options of the batched solver
                (:class:`jaxlns.qp.batched.BatchOptions`); None leaves its default
+    buckets:   the batched solver pads T to its bucket (``BatchOptions.buckets``: the same QPs;
+               one compilation, in this process and in the persistent cache, serves every T
+               of a bucket); False: the problem's own T, compiled for it alone
     """
 
     METHOD: ClassVar[str] = "batched-lns"
@@ -111,6 +114,7 @@ class BatchedLNSOptions(MethodOptions):
     k_active: int | None = option(None, check=integer(1, none=True), solver=True)
     rounds: int | None = option(None, check=integer(1, none=True), solver=True)
     shard: bool | None = option(None, check=boolean(none=True), solver=True)
+    buckets: bool = option(compiled.SEARCH_OPTIONS["buckets"], check=boolean(), solver=True)
 
     def solver_options(self) -> dict:
         """The batched solver's options that are set (keyword arguments of
@@ -150,8 +154,10 @@ def check_route(problem: Problem, route) -> tuple[int, ...]:
 
 def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
     """Compile what batched-lns runs on ``problem``'s shape (its batched solver at
-    :data:`BATCH`); the batches compiled. RuntimeError if that takes over ``timeout`` s."""
-    if not compiled.wait_compiled(problem, BATCH, timeout=timeout):
+    :data:`BATCH`, with its default solver options: T in its bucket); the batches compiled.
+    RuntimeError if that takes over ``timeout`` s."""
+    if not compiled.wait_compiled(problem, BATCH, timeout=timeout,
+                                  **BatchedLNSOptions().solver_options()):
         raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
     return [BATCH]
 

@@ -47,6 +47,23 @@ class ProblemArrays(NamedTuple):
     dt: np.ndarray
 
 
+#: the smallest padded horizon: shorter problems share one bucket
+MIN_BUCKET = 16
+
+
+def padded_horizon(T: int, buckets: bool = True) -> int:
+    """The horizon the batched solver runs ``T`` waypoints at: with ``buckets`` the smallest
+    of ``2^k · {1, 5/4, 3/2, 7/4}`` at least ``T`` (and at least :data:`MIN_BUCKET`), so the
+    ladder 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, … pads by at most a quarter; else ``T``."""
+    T = int(T)
+    if not buckets:
+        return T
+    if T <= MIN_BUCKET:
+        return MIN_BUCKET
+    k = (T - 1).bit_length() - 1  # 2^k < T <= 2^(k+1)
+    return next(m * (1 << k) // 4 for m in (5, 6, 7, 8) if m * (1 << k) // 4 >= T)
+
+
 def vertex_rows(m_max: int, d: int) -> int:
     """Rows of :attr:`ProblemArrays.verts` for regions of at most ``m_max`` facets in R^d: a
     polygon has at most ``m`` vertices, a 3-polytope at most ``2m - 4`` (Euler: ``V - E + F =

@@ -25,6 +25,7 @@ import numpy as np
 from jaxlns.assignment import default_assignment
 from jaxlns.problem import Problem, load_problem
 from jaxlns.qp import compile_cache
+from jaxlns.qp.arrays import padded_horizon
 
 #: shapes the batched solver has been compiled for in this process (see shape_key), and
 #: those being compiled now (shape -> the event set when done): one compilation per shape
@@ -32,6 +33,9 @@ _COMPILED: set = set()
 _COMPILING: dict = {}
 _FAILED: dict = {}  # shape key -> the error of its last compilation
 _LOCK = threading.Lock()
+#: the batched solver's options in jaxlns's own searches (batched-lns, a map policy's fast
+#: path): T padded to its bucket, so one compilation serves every T of the bucket
+SEARCH_OPTIONS = {"buckets": True}
 
 
 def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
@@ -39,7 +43,8 @@ def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
     among them), safety mode, which bounds exist, the batch and the solver options ``opts``
     (fields of ``BatchOptions``)."""
     m_max = max(len(r.b) for r in problem.regions)
-    return (problem.T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
+    T = padded_horizon(problem.T, bool(opts.get("buckets", False)))
+    return (T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
             problem.dim, problem.u_max is None, problem.v_max is None, batch,
             tuple(sorted(opts.items())))
 

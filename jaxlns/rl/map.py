@@ -30,7 +30,7 @@ from jaxlns.assignment import default_assignment
 from jaxlns.graph import region_geometry, region_graph, sample_points, union_box
 from jaxlns.infeasibility import infeasibility_proof
 from jaxlns.problem import INSIDE_TOL, Problem, ProblemError
-from jaxlns.qp.compiled import wait_compiled
+from jaxlns.qp.compiled import SEARCH_OPTIONS, wait_compiled
 from jaxlns.route import cut_loops
 
 #: the fields of a problem that are not part of its map (SPEC §4.1: x0/xf are the query)
@@ -359,7 +359,8 @@ class MapSolver:
 
         self.problem = problem
         self.ladder = tuple(sorted(LADDER if ladder is None else ladder))
-        self.data, self.st = prepare(problem, BatchOptions())
+        # batched-lns's options (T in its bucket): its refinement shares the compilation
+        self.data, self.st = prepare(problem, BatchOptions(**SEARCH_OPTIONS))
         self.basis = boundary_basis(self.data)
         self.seconds: dict[int, float] = {}  # batch size -> recent warm time of one call
         self.measured: dict[int, float] = {}  # batch size -> its time measured by compile
@@ -370,7 +371,7 @@ class MapSolver:
 
         a = default_assignment(self.problem)
         for k in self.ladder:
-            wait_compiled(self.problem, k, timeout=timeout)
+            wait_compiled(self.problem, k, timeout=timeout, **SEARCH_OPTIONS)
             regions = np.repeat(a[None], k, axis=0)
             times = []
             for _ in range(3):
@@ -399,15 +400,18 @@ class MapSolver:
         numpy arrays. ``record`` folds the call's time into the batch's estimate."""
         import jax.numpy as jnp
 
+        from jaxlns.qp.batched.api import pad_entries
         from jaxlns.qp.batched.prepare import with_boundary
         from jaxlns.qp.batched.solver import solve_jit
 
         t = time.perf_counter()
         k = len(regions)
         data = with_boundary(self.data, self.basis, x0, xf)
-        best = solve_jit(data, self.st, jnp.asarray(np.asarray(regions, np.int32).T))
+        r = pad_entries(self.st, np.asarray(regions, np.int32))
+        best = solve_jit(data, self.st, jnp.asarray(r.T))
         obj = np.where(np.asarray(best.valid), np.asarray(best.objective), np.inf)
-        x, u = np.asarray(best.x), np.asarray(best.u)
+        T = self.problem.T  # the solver's horizon may be padded past it
+        x, u = np.asarray(best.x)[:T], np.asarray(best.u)[:T]
         if record and k in self.seconds:  # an estimate that follows the machine's load
             self.seconds[k] = 0.7 * self.seconds[k] + 0.3 * (time.perf_counter() - t)
         return obj, x, u

@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.batch import run_many
+from jaxlns.lns.batched import warm_up
 from jaxlns.problem import Problem
-from jaxlns.qp.compiled import wait_compiled
 from jaxlns.rl import imitation, learning, ppo, reinforce, route_mdp, trpo
 from jaxlns.rl.map import MapGeometry, MapSolver, map_dict, map_fingerprint, sample_queries
 from jaxlns.rl.map_checkpoint import save_map_checkpoint
@@ -113,7 +113,7 @@ def label_map(problem: Problem, seconds: float, *, queries: int = 4000,
     t0 = time.perf_counter()
     say = say or (lambda s: None)
     if workers <= 1 and not ray:  # labels here: warm, the search's shape compiled first
-        wait_compiled(problem, 64)
+        warm_up(problem)
     pool = sample_queries(problem, queries, seed=QUERY_SEED0 + seed)
     labels: list[Label] = []
     i, step = 0, max(8, 4 * workers)

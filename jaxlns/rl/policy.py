@@ -27,7 +27,7 @@ from jaxlns.options import BadValue, MethodOptions, SolveRequest, boolean, integ
 from jaxlns.plan import Plan
 from jaxlns.problem import Problem
 from jaxlns.qp.batched import solve_fixed_batch
-from jaxlns.qp.compiled import wait_compiled
+from jaxlns.qp.compiled import SEARCH_OPTIONS, wait_compiled
 from jaxlns.rl import family_mdp, learning
 from jaxlns.rl.map import LADDER
 from jaxlns.rl.map_checkpoint import is_map_checkpoint, load_map_checkpoint
@@ -241,7 +241,7 @@ def warm_up(problem: Problem, policy=None, timeout: float = 1800.0) -> list[int]
     sampling rollout. The batches compiled; RuntimeError if one takes over ``timeout`` s."""
 
     for b in LADDER:
-        if not wait_compiled(problem, b, timeout=timeout):
+        if not wait_compiled(problem, b, timeout=timeout, **SEARCH_OPTIONS):
             raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
     if policy is not None:
         pol = load_policy(policy)

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.assignment import Candidate, switch_windows
+from jaxlns.qp.batched.api import pad_entries
 from jaxlns.qp.batched.solver import solve_jit
 from jaxlns.rl.family_mdp import reward
 from jaxlns.rl.map import FAR, N_STATIC, MapGeometry, QueryFeatures
@@ -305,6 +306,7 @@ def query_data(sh: RouteShared, p: RouteParams):
 def evaluate(cfg: RouteConfig, sh: RouteShared, p: RouteParams, assignments) -> Outcome:
     """Solve the QPs of ``assignments`` (E, K) for one query and score them (the window
     MDP's reward: ``clip((C* - Ĉ)/C*, -1000, 0)``, -1000 when infeasible)."""
-    best = solve_jit(query_data(sh, p), cfg.solver, jnp.asarray(assignments, jnp.int32).T)
+    a = pad_entries(cfg.solver, jnp.asarray(assignments, jnp.int32))  # to a padded horizon
+    best = solve_jit(query_data(sh, p), cfg.solver, a.T)
     return Outcome(objective=best.objective, feasible=best.valid,
                    reward=reward(p.c_star, best.objective, best.valid))

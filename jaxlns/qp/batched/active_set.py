@@ -75,7 +75,13 @@ def dual_trajectory(data: SolverData, st: SolverStatic, s: DualState | FinalStat
     f = jnp.zeros((T * ny, nb), s.lam.dtype)
     for i, c in zip(s.idx, s.coef):
         f = f.at[i, cols].add(c * s.lam)
-    return base_pass(data.base, f.reshape(T, ny, nb))
+    return base_pass(data.base, f.reshape(T, ny, nb), horizon(data, st))
+
+
+def horizon(data: SolverData, st: SolverStatic):
+    """The problem's own horizon where the solver runs padded steps past it
+    (``opts.buckets``, a traced int), else None (static: ``st.T``)."""
+    return data.n_steps if st.opts.buckets else None
 
 
 def _values(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState, x, y):
@@ -87,12 +93,17 @@ def _values(data: SolverData, st: SolverStatic, reg: RegionFacets, s: DualState,
     vf = facet_values(st, reg, x)  # (n, P, m, B)
     n, P = vf.shape[:2]
     t_pt = np.arange(n)[:, None] + (np.arange(P)[None, :] if P == 2 else 0)
-    free = (t_pt > 0) & (t_pt < T - 1)
+    h = horizon(data, st)
+    last = T - 1 if h is None else h - 1  # the fixed end point (padded steps: none free)
+    free = (t_pt > 0) & (t_pt < last)
     vf = jnp.where(free[:, :, None, None], vf, -jnp.inf).reshape(-1, nb)
     bc = np.array(st.box, int)  # bounded components (static)
     if st.box:
         lim = jnp.stack([data.hi[bc], -data.lo[bc]])  # (2, nbc)
-        fixed = ((np.arange(T) == 0) | (np.arange(T) == T - 1))[:, None] & (bc < nx)[None]
+        ts = np.arange(T)[:, None]
+        fixed = ((ts == 0) | (ts == last)) & (bc < nx)[None]
+        if h is not None:  # the padded steps: held at (xf, 0), no constraint
+            fixed = fixed | (ts > last)
         yb = y[:, bc]  # (T, nbc, B)
         vb = jnp.stack([yb, -yb], axis=1) - lim[None, :, :, None]  # (T, 2, nbc, B)
         vb = jnp.where(fixed[:, None, :, None], -jnp.inf, vb).reshape(-1, nb)

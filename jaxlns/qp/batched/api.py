@@ -6,7 +6,9 @@ and :func:`make_batch_evaluator` (a jitted device-side evaluator for inner loops
 Code that runs under ``jax.jit`` calls the device function itself:
 ``jaxlns.qp.batched.solver.solve_device(data, static, regions)``, with ``data`` and ``static``
 those of a :class:`BatchSolver` (or :func:`prepared`) and ``regions`` an int32 device array
-(n_assign, B), batch last; it returns the solver's result with every field batch last."""
+(n_assign, B), batch last; it returns the solver's result with every field batch last. With
+``BatchOptions.buckets`` the static's ``T`` is the padded horizon: pad ``regions`` to its
+entries with :func:`pad_entries` and read the first ``problem.T`` steps of ``x`` and ``u``."""
 
 from __future__ import annotations
 
@@ -68,9 +70,23 @@ def solve_fixed_batch(problem: Problem, regions, **options) -> BatchResult:
     return _solve_chunks(data, st, r, chunk, _batch_sharding(chunk, opts.shard))
 
 
+def pad_entries(st, r):
+    """Assignments ``r`` (B, n_assign) of a problem of fewer steps than ``st.T`` (padded
+    horizon, ``BatchOptions.buckets``) with their last entry repeated to the solver's entries
+    (numpy or a JAX array; unchanged when there is nothing to pad)."""
+    n = st.T - 1 if st.n_pts == 2 else st.T
+    if r.shape[1] == n:
+        return r
+    xp = np if isinstance(r, np.ndarray) else jnp
+    return xp.concatenate([r, xp.repeat(r[:, -1:], n - r.shape[1], axis=1)], axis=1)
+
+
 def _solve_chunks(data, st, r: np.ndarray, chunk: int, sharding=None) -> BatchResult:
     """The rows ``r`` (B, n_assign) in calls of ``chunk`` rows (the last padded): one
-    compiled shape; numpy results, batch first."""
+    compiled shape; numpy results, batch first (the problem's own steps only where the
+    solver's horizon is padded)."""
+    T = r.shape[1] + 1 if st.n_pts == 2 else r.shape[1]
+    r = pad_entries(st, r)
     outs = []
     for i in range(0, len(r), chunk):
         part = r[i : i + chunk]
@@ -83,7 +99,7 @@ def _solve_chunks(data, st, r: np.ndarray, chunk: int, sharding=None) -> BatchRe
     best = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=-1), *outs)
     return BatchResult(
         objective=best.objective, feasible=best.valid, violation=best.violation,
-        x=np.transpose(best.x, (2, 0, 1)), u=np.transpose(best.u, (2, 0, 1)),
+        x=np.transpose(best.x[:T], (2, 0, 1)), u=np.transpose(best.u[:T], (2, 0, 1)),
         converged=best.converged, iterations=best.rounds, gap=best.gap,
         lower_bound=best.lower_bound,
     )
@@ -147,7 +163,7 @@ def make_batch_evaluator(problem: Problem, **options):
 
     @jax.jit
     def evaluate(regions: jnp.ndarray):
-        best = solve_device(data, st, jnp.asarray(regions).T)
+        best = solve_device(data, st, pad_entries(st, jnp.asarray(regions)).T)
         return best.objective, best.valid
 
     return evaluate

@@ -27,11 +27,13 @@ class SolverData(NamedTuple):
     box_hi: jnp.ndarray
     step: jnp.ndarray  # (d,) bound on |p_{t+1} - p_t| per axis (0 where no reach screen)
     reach_tol: jnp.ndarray  # () slack of the reach test's L_t <= H_t (rounding in t * step)
+    n_steps: jnp.ndarray  # () int: the problem's own T; the steps past it (static.T, padded
+    # with ``opts.buckets``) are held at xf with no control and carry no constraint
 
 
 @dataclasses.dataclass(frozen=True)
 class SolverStatic:
-    T: int
+    T: int  # the steps the solver runs: the problem's T, or its bucket (``opts.buckets``)
     nx: int
     nu: int
     n_pts: int  # points per assignment entry: 2 (segment) or 1 (waypoint)

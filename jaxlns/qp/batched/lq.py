@@ -180,10 +180,15 @@ def _filter(A: jnp.ndarray, a: jnp.ndarray, reverse: bool) -> jnp.ndarray:
 
 # batch last, not jax.vmap of a one-problem pass (STYLE's qpax habit): 0.68 against 1.57 ms at
 # B = 256, T = 50 (bench/qp_layout.py, 2 CPU cores); every array of the solver follows it
-def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+def base_pass(g: Gains, f: jnp.ndarray, n=None) -> tuple[jnp.ndarray, jnp.ndarray]:
     """:func:`lq_pass` for the base gains of :func:`prepare` (weights 0, so ``K = 0``,
     ``Qi = G0 = (2R)^-1``, ``c0 = 0``): ``f`` (T, ny, B) -> x (T, nx, B), u (T, nu, B).
-    The costate and the state are LTI recursions, each one blocked :func:`_filter`."""
+    The costate and the state are LTI recursions, each one blocked :func:`_filter`.
+
+    ``n`` (a traced int, ``<= T``): the problem's own horizon, its gains padded to ``T``
+    (``BatchOptions.buckets``) and no force on the steps past it. Then the costate vanishes
+    from step ``n - 1`` on, so steps ``< n`` are exactly the ``n``-step pass with the
+    terminal state at step ``n - 1``; the steps past it are returned as ``(xf, 0)``."""
     nx = g.M.shape[0]
     T, _, B = f.shape
     Q = g.Qi[-1]
@@ -197,7 +202,12 @@ def base_pass(g: Gains, f: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     z0 = g.x0[:, None] - mat_vec(g.N, u[0])
     z = _filter(g.M, jnp.concatenate([z0[None], mat_vec(g.Bd, u[:-1])]), False)
     x = z + mat_vec(g.N, u)
-    nu_ = mat_vec(g.XVinv, g.xf[:, None] - x[-1])
+    last = x[-1] if n is None else lax.dynamic_index_in_dim(x, n - 1, 0, keepdims=False)
+    nu_ = mat_vec(g.XVinv, g.xf[:, None] - last)
     x = x + sum(g.Vx[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
     u = u + sum(g.Vu[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
+    if n is not None:
+        live = (jnp.arange(T) < n)[:, None, None]
+        x = jnp.where(live, x, g.xf[:, None].astype(x.dtype))
+        u = jnp.where(live, u, 0.0)
     return x, u

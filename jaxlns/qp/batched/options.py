@@ -29,6 +29,11 @@ class BatchOptions:
              that have taken REFACTOR_STEPS steps (0, the default: never; 4 settles the rare
              nearly dependent active sets of the hard family, at +35-65% time on its
              batches of 128)
+    buckets: pad the horizon ``T`` up to :func:`jaxlns.qp.arrays.padded_horizon` (the
+             smallest of 2^k·{1, 5/4, 3/2, 7/4} at least ``T``, at least 16), its padded
+             steps masked (held at ``xf`` with no control, no constraint on them): the same
+             QP, so one compilation serves every ``T`` of a bucket, at the padded steps'
+             cost in each call (at most a quarter more steps)
     """
 
     k_active: int = 48
@@ -40,6 +45,7 @@ class BatchOptions:
     block: int = 256
     shrink: int = 0
     refactor: int = 0
+    buckets: bool = False
 
 
 class BatchResult(NamedTuple):

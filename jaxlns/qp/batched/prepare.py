@@ -13,9 +13,9 @@ import numpy as np
 
 from jaxlns.graph import overlap_matrix
 from jaxlns.problem import Problem
-from jaxlns.qp.arrays import ProblemArrays, to_arrays
+from jaxlns.qp.arrays import ProblemArrays, padded_horizon, to_arrays
 from jaxlns.qp.batched.data import SolverData, SolverStatic
-from jaxlns.qp.batched.lq import np_lq_pass, riccati
+from jaxlns.qp.batched.lq import Gains, np_lq_pass, riccati
 from jaxlns.qp.batched.options import BatchOptions
 from jaxlns.qp.batched.screen import reach_bounds
 
@@ -38,6 +38,9 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     Gpos = 0.5 * (Gpos + Gpos.T)
     vx, vu = np_lq_pass(base, np.zeros((T, ny, 1)))
     vstar = np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1)
+    Tp = padded_horizon(T, opts.buckets)
+    if Tp > T:  # the padded steps: held at xf (vstar), no response to any force (Gpos)
+        base, Gpos, vstar = _padded(base, Gpos, vstar, pa.xf, ny, Tp)
     lo = np.full(ny, -np.inf)
     hi = np.full(ny, np.inf)
     d = problem.dim
@@ -48,15 +51,41 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     step, box_lo, box_hi, reach_tol = reach_bounds(pa, T)
     data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
-                      step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol)
+                      step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol,
+                      n_steps=np.array(T, np.int32))
     data = jax.tree_util.tree_map(jnp.asarray, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     # the device code never reads ``chunk`` (the host splits batches): one compilation per
     # batch shape whatever chunk a caller passes (batched-lns passes its batch, a map
     # policy's solver the default)
     opts = dataclasses.replace(opts, chunk=BatchOptions.chunk)
-    return data, SolverStatic(T=T, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
-                         reach=bool(np.all(np.isfinite(step))))
+    return data, SolverStatic(T=Tp, nx=nx, nu=nu, n_pts=n_pts, box=box, opts=opts,
+                              reach=bool(np.all(np.isfinite(step))))
+
+
+def _padded(base: Gains, Gpos: np.ndarray, vstar: np.ndarray, xf: np.ndarray, ny: int,
+            Tp: int):
+    """The base gains, Green's function and unconstrained optimum of ``T`` steps padded to
+    ``Tp``: no gain and no terminal response past ``T`` (the device pass masks those steps,
+    :func:`~jaxlns.qp.batched.lq.base_pass`), zero rows and columns of ``Gpos``, and
+    ``y_t = (xf, 0)`` in ``vstar``."""
+    T = base.K.shape[0]
+    n = Tp - T
+
+    def pad(a):
+        return np.concatenate([a, np.zeros((n,) + a.shape[1:])])
+
+    base = base._replace(K=pad(base.K), Qi=np.concatenate([base.Qi, np.repeat(base.Qi[-1:], n, 0)]),
+                         Vx=pad(base.Vx), Vu=pad(base.Vu))
+    G = np.zeros((Tp * ny, Tp * ny))
+    G[: T * ny, : T * ny] = Gpos
+    rest = np.tile(np.concatenate([xf, np.zeros(ny - len(xf))]), n)
+    return base, G, np.concatenate([vstar, rest])
+
+
+def _real(g: Gains, n: int) -> Gains:
+    """The gains of the problem's own ``n`` steps (those of :func:`prepare` before padding)."""
+    return g._replace(K=g.K[:n], Qi=g.Qi[:n], Vx=g.Vx[:n], Vu=g.Vu[:n])
 
 
 def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
@@ -69,7 +98,7 @@ def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
     pa = data.pa._replace(facets_A=np.asarray(facets_A, float),
                           facets_b=np.asarray(facets_b, float), verts=np.asarray(verts, float))
     pa_np = jax.tree_util.tree_map(np.asarray, pa)
-    step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, st.T)
+    step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, int(data.n_steps))
     return data._replace(
         pa=jax.tree_util.tree_map(jnp.asarray, pa),
         overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
@@ -92,9 +121,10 @@ def boundary_basis(data: SolverData) -> BoundaryBasis:
     linear term: ``c0 = 0``): its basis, one numpy pass per boundary entry. With
     :func:`with_boundary`, the queries of one map (same regions, dynamics and horizon, new
     ``x0``/``xf``) reuse one :func:`prepare`."""
-    g = jax.tree_util.tree_map(np.asarray, data.base)
+    T = int(data.n_steps)
+    g = _real(jax.tree_util.tree_map(np.asarray, data.base), T)
     nx = g.M.shape[0]
-    T = g.K.shape[0]
+    Tp = data.base.K.shape[0]
     ny = nx + g.N.shape[1]
     cols = []
     for side in ("x0", "xf"):
@@ -106,6 +136,10 @@ def boundary_basis(data: SolverData) -> BoundaryBasis:
             vx, vu = np_lq_pass(gi, np.zeros((T, ny, 1)))
             cols.append(np.concatenate([vx, vu], axis=1)[:, :, 0].reshape(-1))
     V = np.stack(cols, axis=1)
+    if Tp > T:  # the padded steps: y_t = (xf, 0)
+        rest = np.zeros(((Tp - T) * ny, 2 * nx))
+        rest[:, nx:] = np.tile(np.eye(ny, nx), (Tp - T, 1))
+        V = np.concatenate([V, rest])
     return BoundaryBasis(V[:, :nx], V[:, nx:], jax.tree_util.tree_map(np.asarray, data.pa), T)
 
 

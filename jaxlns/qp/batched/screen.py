@@ -76,6 +76,11 @@ def reach_screen(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> jnp.ndar
         a, b = lo, hi
     a = a.at[0].set(jnp.maximum(a[0], pa.x0[:d])).at[-1].set(jnp.maximum(a[-1], pa.xf[:d]))
     b = b.at[0].set(jnp.minimum(b[0], pa.x0[:d])).at[-1].set(jnp.minimum(b[-1], pa.xf[:d]))
+    if st.opts.buckets:  # padded steps (entries copied from the last): every point from the
+        # problem's last on is xf
+        end = (jnp.arange(T) >= data.n_steps - 1)[:, None, None]
+        a = jnp.where(end, jnp.maximum(a, pa.xf[:d]), a)
+        b = jnp.where(end, jnp.minimum(b, pa.xf[:d]), b)
     ts = (jnp.arange(T, dtype=a.dtype)[:, None, None] * data.step)  # (T, 1, d)
     L = lax.cummax(a + ts, axis=0) - ts
     H = lax.cummin(b - ts, axis=0) + ts

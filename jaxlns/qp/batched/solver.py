@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxlns.qp.batched.active_set import DualState, FinalState, dual_trajectory
+from jaxlns.qp.batched.active_set import DualState, FinalState, dual_trajectory, horizon
 from jaxlns.qp.batched.check import check_batch, equality_errors
 from jaxlns.qp.batched.data import SolverData, SolverStatic, n_y
 from jaxlns.qp.batched.ops import lincomb
@@ -78,7 +78,7 @@ def _dual_bound(data: SolverData, st: SolverStatic, x, u, objective, lagr, lagr_
     the value grew past every feasible objective is still a bound). Kept only where the
     trajectory does satisfy the dynamics and boundary states (else -inf: nothing is claimed),
     less ``DUAL_MARGIN`` of the terms' magnitude for rounding."""
-    dyn, bnd, scale = equality_errors(data, x, u)
+    dyn, bnd, scale = equality_errors(data, x, u, horizon(data, st))
     bnd = bnd / scale
     value = objective + lagr
     ok = jnp.isfinite(value) & (dyn <= DUAL_EQ_TOL) & (bnd <= DUAL_EQ_TOL)
