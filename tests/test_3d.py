@@ -401,7 +401,9 @@ def test_2d_results_unchanged():
 @pytest.fixture(scope="module")
 def families():
     """Each 3-D family at seed 0, T = 20 (tests/test_envs.py's copy), with a batched-lns plan
-    (on Clarabel: the search does not wait for a compilation of these shapes)."""
+    (on Clarabel: the search does not wait for a compilation of these shapes; without
+    certification it ends when it has converged, in seconds: the limit bounds a loaded
+    machine's run)."""
     from jaxlns.envs3d import FAMILIES
     from tests.test_envs import gen
 
@@ -411,7 +413,7 @@ def families():
     try:
         for fam in FAMILIES:
             p = gen(fam, 0)
-            out[fam] = (p, jaxlns.solve(p, method="batched-lns", time_limit=3, seed=0,
+            out[fam] = (p, jaxlns.solve(p, method="batched-lns", time_limit=20, seed=0,
                                         certify=False))
     finally:
         mp.undo()

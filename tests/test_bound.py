@@ -117,7 +117,8 @@ def test_dual_bound_of_the_batched_qp(instance):
                                   pytest.param("tiny-segment-free", marks=pytest.mark.slow)])
 def test_bnb_proves_the_brute_force_optimum(tiny_cases, name):
     p, best = tiny_cases[name]
-    plan = jaxlns.solve(p, "bnb", time_limit=120, incumbent=False)
+    # (bnb ends at its proof: the limit only has to outlast a loaded machine)
+    plan = jaxlns.solve(p, "bnb", time_limit=600, incumbent=False)
     assert plan.status == "optimal", plan.stats
     assert plan.objective == pytest.approx(best, rel=1e-4)
     assert plan.lower_bound <= best * (1 + 1e-9)
@@ -127,7 +128,7 @@ def test_bnb_proves_the_brute_force_optimum(tiny_cases, name):
 @pytest.mark.slow
 def test_bnb_on_a_public_instance(instance):
     p = instance("simple4-T30")
-    plan = jaxlns.solve(p, "bnb", time_limit=120)
+    plan = jaxlns.solve(p, "bnb", time_limit=600)  # (it ends at its proof)
     assert plan.status == "optimal", plan.stats
     assert plan.objective == pytest.approx(KNOWN_OPTIMA["simple4-T30"], rel=2e-4)
     assert plan.lower_bound <= KNOWN_OPTIMA["simple4-T30"] * (1 + 1e-6)

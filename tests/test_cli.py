@@ -26,11 +26,19 @@ def test_generate_solve_check_plot(tmp_path, capsys):
     code, out, _ = run(capsys, "generate", "--family", "average", "--seed", "0", "--T", "40",
                        "--out", str(p))
     assert code == 0 and p.exists()
-    code, out, _ = run(capsys, "solve", str(p), "--method", "miqp", "--time-limit", "20",
-                       "--quiet", "--out", str(r))
+    # the MIQP warm-started (--regions) from the QP of the shortest graph path: a plan from
+    # its first incumbent on, however long SCIP would take to find one alone on a loaded
+    # machine (its model's build counts against the limit)
+    q = tmp_path / "Q.json"
+    code, out, _ = run(capsys, "solve", str(p), "--method", "qp", "--quiet", "--out", str(q))
+    assert code == 0, out
+    warm = ",".join(map(str, json.loads(q.read_text())["regions"]))
+    code, out, _ = run(capsys, "solve", str(p), "--method", "miqp", "--regions", warm,
+                       "--time-limit", "20", "--quiet", "--out", str(r))
     assert code == 0, out
     plan = json.loads(r.read_text())
     assert plan["status"] in ("optimal", "feasible")
+    assert plan["objective"] <= json.loads(q.read_text())["objective"] * (1 + 1e-6)  # kept
     assert plan["lower_bound"] is not None and plan["lower_bound"] <= plan["objective"]
     assert plan["problem"] == "average-s0" and plan["method"] == "miqp"
     assert plan["runtime_s"] <= 20 * 1.1 + 5

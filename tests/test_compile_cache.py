@@ -39,16 +39,20 @@ def test_worth_compiling_rules(monkeypatch, tmp_path):
 
 
 def test_a_short_cli_run_leaves_the_compilation_to_a_child(tmp_path):
-    """A 3 s ``jaxlns solve`` on a shape never compiled evaluates everything with Clarabel
-    (no compilation competing with it), and a detached child then compiles the shape into the
-    persistent cache and marks it, so the next run knows it is cached."""
+    """A short ``jaxlns solve`` (half of MIN_LIMIT_S: 10 s) on a shape never compiled
+    evaluates everything with Clarabel (no compilation competing with it), and a detached
+    child then compiles the shape into the persistent cache and marks it, so the next run
+    knows it is cached."""
     cache = tmp_path / "jax"
     # (an in-process CLI test may have set JAX_COMPILATION_CACHE_DIR, which would win)
     env = {"JAXLNS_CACHE_DIR": str(cache), "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAXLNS_PRECOMPILE": "1"}
     prob, out = tmp_path / "p.json", tmp_path / "r.json"
     jaxlns.save_problem(jaxlns.generate("simple", seed=3, T=23), prob)
-    r = cli_subprocess("solve", prob, "--method", "batched-lns", "--time-limit", "3",
+    # short by the CLI's rule (below MIN_LIMIT_S, and the shape is not cached), yet long
+    # enough for Clarabel to evaluate candidates on a loaded machine
+    limit = CC.MIN_LIMIT_S / 2
+    r = cli_subprocess("solve", prob, "--method", "batched-lns", "--time-limit", str(limit),
                        "--quiet", "--out", out, env=env)
     assert r.returncode == 0, r.stderr
     st = json.loads(out.read_text())["stats"]

@@ -176,10 +176,35 @@ def test_solver_crash_is_status_error(tmp_path, monkeypatch):
 
 
 # -- SIGINT / SIGTERM mid-run ---------------------------------------------------------------------
+def _handlers_installed(proc, timeout: float = 600.0) -> bool:
+    """Wait until the child's ``main()`` has installed its SIGTERM handler (the bit of
+    SIGTERM in ``/proc/PID/status``'s SigCgt mask; the interpreter catches SIGINT from its
+    start, so that bit says nothing, and main installs both together): a signal before it
+    lands in the imports (a traceback, or death by SIGTERM) on a loaded machine. False when
+    the child exited first or never got there."""
+    bit = 1 << (signal.SIGTERM - 1)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            with open(f"/proc/{proc.pid}/status") as f:
+                cgt = next((int(line.split()[1], 16) for line in f
+                            if line.startswith("SigCgt:")), 0)
+        except OSError:  # exited between poll() and open()
+            return False
+        if cgt & bit:
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def _interrupt(method: str, sig: int, delay: float, out, results: dict, problem=SIMPLE4):
+    """Run ``method`` by the CLI and send ``sig`` ``delay`` seconds after its main() is
+    running (its handlers installed), not after its start: the interpreter's imports take
+    seconds more on a loaded machine."""
     out.write_text(PRIOR)
     proc = popen_cli("solve", problem, "--method", method, "--time-limit", "60", "--quiet",
                      "--out", out)
+    ready = _handlers_installed(proc)
     time.sleep(delay)
     sent = time.monotonic()
     proc.send_signal(sig)
@@ -190,12 +215,13 @@ def _interrupt(method: str, sig: int, delay: float, out, results: dict, problem=
         proc.kill()
         so, se = proc.communicate()
         hung = True
-    results[(method, sig)] = (proc.returncode, time.monotonic() - sent, so, se, hung)
+    results[(method, sig)] = (proc.returncode, time.monotonic() - sent, so, se, hung, ready)
 
 
 def test_sigint_sigterm_mid_solve(tmp_path):
     """Four solves in parallel, each interrupted; exit 130 and the output is the complete
     earlier file or a complete plan that `jaxlns check` accepts when it says feasible."""
+    # (the delays count from the moment each child's main() installed its handlers)
     runs = [("gar-lns", signal.SIGINT, 6.0), ("gar-lns", signal.SIGTERM, 6.5),
             ("batched-lns", signal.SIGINT, 13.0), ("batched-lns", signal.SIGTERM, 14.0)]
     results: dict = {}
@@ -214,8 +240,9 @@ def test_sigint_sigterm_mid_solve(tmp_path):
     for t in threads:
         t.join()
     seen = []
-    for (method, sig), (code, after, _so, se, hung) in sorted(results.items()):
+    for (method, sig), (code, after, _so, se, hung, ready) in sorted(results.items()):
         name = f"{method} {signal.Signals(sig).name}"
+        assert ready, (name, "main() never installed its handlers", se[-500:])
         assert not hung, name
         assert "Traceback" not in se, (name, se)
         assert code == 130, (name, code, se[-500:])

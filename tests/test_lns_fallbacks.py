@@ -17,6 +17,12 @@ from jaxlns.problem import box, make_problem, save_problem
 METHODS = ["qp", "random-lns", "gar-lns", "batched-lns", "miqp"]
 
 
+#: batched-lns's limit where it runs without certification: its search ends when it has
+#: converged (the rescue stage once a plan is found), in seconds; the limit only has to outlast
+#: a loaded machine
+SEARCH_LIMIT = 30.0
+
+
 @pytest.fixture(autouse=True)
 def _clarabel_only(monkeypatch):
     # no JAX compilation in these short runs: batched-lns evaluates with Clarabel
@@ -53,7 +59,7 @@ def test_bigfirst_default_switch_times_infeasible_but_batched_lns_finds_a_plan()
     timed = [jaxlns.solve(p, "qp", regions=path_to_assignment(p, list(r), np.array(sw)))
              for r, sw in timed_routes(p, [[0, 1]])]
     assert any(t.status == "feasible" for t in timed)  # the geometry times it
-    plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False)
+    plan = jaxlns.solve(p, "batched-lns", time_limit=SEARCH_LIMIT, certify=False)
     assert plan.status == "feasible", plan.stats
     assert jaxlns.check_plan(p, plan).valid
     assert plan.objective >= 35.3916 * (1 - 1e-5)
@@ -62,7 +68,7 @@ def test_bigfirst_default_switch_times_infeasible_but_batched_lns_finds_a_plan()
 def test_batched_lns_rescue_stage_tries_far_switch_times():
     p = bigfirst()
     # geometric=0: without the routes timed by their geometry, which time this one feasibly
-    plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False, per_path=1,
+    plan = jaxlns.solve(p, "batched-lns", time_limit=SEARCH_LIMIT, certify=False, per_path=1,
                         geometric=0)
     assert plan.status == "feasible", plan.stats
     assert [s["stage"] for s in plan.stats["stages"]][-1] == "rescue"
@@ -86,7 +92,7 @@ def test_batched_lns_warm_first_goes_on_after_infeasible_warm_starts():
     p = make_problem([box(0, 0, 10, 10), box(8, 8, 20, 10)], [1, 1, 0, 0], [19, 9, 0, 0],
                      20, 0.5, v_max=10.0)
     bad = np.array([1] * p.n_assign)  # x0 is not in region 1
-    plan = jaxlns.solve(p, "batched-lns", time_limit=5.0, certify=False, warm=[bad],
+    plan = jaxlns.solve(p, "batched-lns", time_limit=SEARCH_LIMIT, certify=False, warm=[bad],
                         warm_first=True)
     assert plan.status == "feasible", plan.stats
     assert [s["stage"] for s in plan.stats["stages"]][:2] == ["warm", "global"]
@@ -119,7 +125,7 @@ def test_proven_infeasible_without_solver(make, method):
 def test_waypoint_disconnected_graph_is_not_a_proof(method):
     p = disconnected("waypoint")  # a jump between the two regions is allowed
     opts = {"certify": False} if method == "batched-lns" else {}  # qp has no certification
-    plan = jaxlns.solve(p, method, time_limit=3.0, **opts)
+    plan = jaxlns.solve(p, method, time_limit=SEARCH_LIMIT, **opts)  # (qp: one QP)
     assert plan.status == "feasible", plan.stats
     assert jaxlns.check_plan(p, plan).valid
 

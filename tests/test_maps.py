@@ -406,7 +406,9 @@ def test_scenario_plans_are_clear_on_the_grid_and_a_broken_plan_is_not(random_ma
     scen = read_scen(MAPS / "random-32-32-10-random-1.scen")
     free = random_map.eroded()
     for _, p in scen_problems(random_map, scen[:40:13]):
-        plan = jaxlns.solve(p, time_limit=3, certify=False)
+        # (batched-lns on Clarabel finds its first plan in a fraction of a second; the limit,
+        # which a loaded machine's search reaches before it converges, bounds the run time)
+        plan = jaxlns.solve(p, time_limit=8, certify=False)
         assert plan.status == "feasible"
         assert check_plan(p, plan).valid
         assert grid_clearance(random_map, plan.x, eroded=free).clear
@@ -677,7 +679,9 @@ def test_the_speed_bound_keeps_every_plans_assignment(random_map, monkeypatch):
     cases = [query(random_map, [11.5, 25.5], [7.5, 13.5], horizon=20.0),
              jaxlns.generate("hard", seed=2, T=30)]
     for p in cases:
-        plan = jaxlns.solve(p, time_limit=3, certify=False)
+        # (the search ends when it has converged, in seconds; the limit bounds a loaded
+        # machine's run)
+        plan = jaxlns.solve(p, time_limit=10, certify=False)
         assert plan.status == "feasible"
         mask = allowed_mask(p)
         assert mask[np.arange(p.n_assign), plan.regions].all()
@@ -694,7 +698,9 @@ def test_long_routes_are_planned_with_clarabel_and_bnb_keeps_its_limit(monkeypat
     m = import_map(MAPS / "maze-32-32-2.map")
     p = query(m, [28.5, 8.5], [4.5, 24.5])  # cells (28, 8) and (4, 24): 25 regions apart
     assert p.extra["route"]["regions"] > 20
-    plan = jaxlns.solve(p, time_limit=4, certify=False)
+    # (the search ends when it has converged, in seconds; the limit bounds a loaded
+    # machine's run)
+    plan = jaxlns.solve(p, time_limit=10, certify=False)
     assert plan.status == "feasible" and plan.stats["evaluator"] == "clarabel"
     assert grid_clearance(m, plan.x).clear
     monkeypatch.setattr(bnb, "MAX_ENTRIES", 100)

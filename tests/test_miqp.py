@@ -92,15 +92,19 @@ def test_infeasible_miqp_proven():
 
 
 def test_warm_start_gives_incumbent_at_once(instance):
-    """With a short limit SCIP rarely finds a plan on its own; a warm start is kept."""
+    """With a short limit SCIP rarely finds a plan on its own; a warm start is kept, as its
+    first incumbent (on its own SCIP's first is thousands of times worse)."""
     p = instance("cross6-T30")
     w = np.array([0] * 14 + [1] * 15)
     q = solve_fixed(p, w)
     assert q.status == "optimal"
-    r = solve_miqp(p, time_limit=2, warm_start=w, isolate=False)
+    # 10 s: the model's build (cvxpy) counts against the limit, seconds on a loaded machine
+    r = solve_miqp(p, time_limit=10, warm_start=w, isolate=False)
     assert r.status in ("feasible", "optimal")
     assert r.objective <= q.objective * (1 + 1e-6)
     assert r.lower_bound is not None and r.lower_bound <= r.objective
+    if "incumbents" in r.stats:  # (kept by SCIP builds that record them)
+        assert r.stats["incumbents"][0][1] <= q.objective * (1 + 1e-6), r.stats["incumbents"]
 
 
 @pytest.mark.parametrize("name", ["simple4-T30", "cross6-T30-waypoint"])
