@@ -6,16 +6,17 @@ and the buckets in the same run:
 
 - **throughput**: warm QP/s of one batch (B = ``--B``, default 1024; random region paths of
   the ``average`` family, seed 0, default and random switch times) at T in ``--T``, exact
-  against padded, the fastest of ``--reps``; and whether the two agree (objectives of the
-  rows both converged within their duality gaps);
+  against padded, the fastest of ``--reps`` alternated runs (default 5); and whether the
+  two agree (objectives of the rows both converged within their duality gaps);
 - **stream**: ``--queries`` queries (default 100) on the world of ``average`` seed 0, T drawn
   uniformly from ``--T-range`` (default 40..120), each solved once as a batch of 64
-  assignments by ``BatchSolver``: the stream's wall time, the compilations (jit cache entries)
-  and the time of the calls that compiled;
+  assignments by ``BatchSolver``: the stream's wall time, the calls that compiled (a new jit
+  entry taking over 1 s) and their time;
 - **search**: ``--searches`` queries (default 20) of the same kind, each planned by
   batched-lns with ``--search-limit`` s (default 2; certification off), one after another in
   one process: how many of its candidates the batched solver evaluated (the rest Clarabel's,
-  while a shape compiled), the objectives, the compilations started.
+  while a shape compiled), the objectives, the distinct shapes (each compiled in the
+  background).
 
 Writes bench/results/buckets.json.
 """
@@ -61,18 +62,20 @@ def throughput(Ts, B, reps):
         p = envs.generate("average", 0, T=T)
         S = _assignments(p, B, np.random.default_rng(T))
         row = {"T": T, "bucket": padded_horizon(T), "B": B}
-        res = {}
+        res, solvers, best = {}, {}, {}
         for name, opts in (("exact", {}), ("buckets", {"buckets": True})):
-            s = BatchSolver(p, B, **opts)
+            solvers[name] = BatchSolver(p, B, **opts)
             t = time.perf_counter()
-            s.solve(S)
+            solvers[name].solve(S)
             row[f"{name}_first_s"] = time.perf_counter() - t
-            best = np.inf
-            for _ in range(reps):
+            best[name] = np.inf
+        for _ in range(reps):  # alternated: a load spike hits both alike
+            for name, s in solvers.items():
                 t = time.perf_counter()
                 res[name] = s.solve(S)
-                best = min(best, time.perf_counter() - t)
-            row[f"{name}_qps"] = B / best
+                best[name] = min(best[name], time.perf_counter() - t)
+        for name in solvers:
+            row[f"{name}_qps"] = B / best[name]
         a, b = res["exact"], res["buckets"]
         both = a.converged & b.converged
         allowed = a.gap[both] + b.gap[both] + 1e-9 * (1 + np.abs(a.objective[both]))
@@ -95,7 +98,7 @@ def stream(mode, queries, lo, hi):
     Ts = [int(t) for t in rng.integers(lo, hi + 1, queries)]
     opts = {"buckets": True} if mode == "buckets" else {}
     t0 = time.perf_counter()
-    compile_s, times, shapes = 0.0, [], set()
+    compile_s, times, shapes, compiling = 0.0, [], set(), 0
     for i, T in enumerate(Ts):
         p = envs.generate("average", 0, T=T)
         S = _assignments(p, 64, np.random.default_rng(i))
@@ -104,11 +107,15 @@ def stream(mode, queries, lo, hi):
         BatchSolver(p, 64, **opts).solve(S)
         dt = time.perf_counter() - t
         times.append(dt)
-        if solve_jit._cache_size() > n:
+        if solve_jit._cache_size() > n:  # a new dispatch entry: a compilation when it took
+            # seconds (a new shape), not when it only traced onto a compiled one (numpy leaves
+            # where jax arrays were before: a query of a T seen before)
+            compiling += dt > 1.0
             compile_s += dt
         shapes.add(padded_horizon(T, mode == "buckets"))
     return {"mode": mode, "queries": queries, "T_range": [lo, hi], "distinct_T": len(set(Ts)),
-            "shapes": len(shapes), "compilations": int(solve_jit._cache_size()),
+            "shapes": len(shapes), "jit_entries": int(solve_jit._cache_size()),
+            "compiling_calls": int(compiling),
             "wall_s": time.perf_counter() - t0, "compiling_calls_s": compile_s,
             "warm_call_median_s": float(np.median([t for t in times if t < 0.5 * max(times)]
                                                   or times))}
@@ -147,7 +154,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--T", type=int, nargs="+", default=[33, 50, 100, 129, 200])
     ap.add_argument("--B", type=int, default=1024)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--queries", type=int, default=100)
     ap.add_argument("--T-range", type=int, nargs=2, default=[40, 120])
     ap.add_argument("--searches", type=int, default=20)

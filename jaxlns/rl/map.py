@@ -342,26 +342,25 @@ class MapGeometry:
 # the map's batched QP solver
 # ---------------------------------------------------------------------------------------------
 class MapSolver:
-    """The batched QP solver for every query of one map: :func:`jaxlns.qp.batched.prepare`
-    once, each query's boundary states swapped in
-    (:func:`~jaxlns.qp.batched.prepare.with_boundary`),
-    and the jitted batch of :func:`jaxlns.solve_fixed_batch` at the batch sizes ``ladder``
-    (shared with it: batched-lns's batch of 64 is the same compilation).
+    """The batched QP solver for every query of one map: a
+    :class:`jaxlns.qp.batched.BatchSolver` at each batch size of ``ladder`` (one prepared
+    data, with batched-lns's options: its batch of 64 is the same compilation), each query's
+    boundary states swapped in (:meth:`~jaxlns.qp.batched.BatchSolver.for_query`).
 
     :meth:`compile` compiles every batch size (once per shape and process, through
     :mod:`jaxlns.qp.compiled`) and times each warm; :meth:`fit` picks the largest batch
     whose time fits a budget; :meth:`solve` runs one batch and keeps the time it took."""
 
     def __init__(self, problem: Problem, ladder: tuple[int, ...] | None = None):
-        from jaxlns.qp.batched import prepare
-        from jaxlns.qp.batched.options import BatchOptions
-        from jaxlns.qp.batched.prepare import boundary_basis
+        from jaxlns.qp.batched import BatchSolver
 
         self.problem = problem
         self.ladder = tuple(sorted(LADDER if ladder is None else ladder))
         # batched-lns's options (T in its bucket): its refinement shares the compilation
-        self.data, self.st = prepare(problem, BatchOptions(**SEARCH_OPTIONS))
-        self.basis = boundary_basis(self.data)
+        first = BatchSolver(problem, self.ladder[0], **SEARCH_OPTIONS)
+        self.solvers = {k: first.with_batch(k) for k in self.ladder}
+        #: the device function's arguments (the route MDP's evaluation runs it under jit)
+        self.data, self.st, self.basis = first.data, first.static, first.basis
         self.seconds: dict[int, float] = {}  # batch size -> recent warm time of one call
         self.measured: dict[int, float] = {}  # batch size -> its time measured by compile
 
@@ -398,20 +397,14 @@ class MapSolver:
         """Solve the QPs of ``regions`` (k, n_assign), k a ladder size, for the query
         ``x0 → xf``: ``(objective (k,) inf where infeasible, x (T, nx, k), u (T, nu, k))`` as
         numpy arrays. ``record`` folds the call's time into the batch's estimate."""
-        import jax.numpy as jnp
-
-        from jaxlns.qp.batched.api import pad_entries
-        from jaxlns.qp.batched.prepare import with_boundary
-        from jaxlns.qp.batched.solver import solve_jit
-
         t = time.perf_counter()
         k = len(regions)
-        data = with_boundary(self.data, self.basis, x0, xf)
-        r = pad_entries(self.st, np.asarray(regions, np.int32))
-        best = solve_jit(data, self.st, jnp.asarray(r.T))
-        obj = np.where(np.asarray(best.valid), np.asarray(best.objective), np.inf)
-        T = self.problem.T  # the solver's horizon may be padded past it
-        x, u = np.asarray(best.x)[:T], np.asarray(best.u)[:T]
+        s = self.solvers.get(k)
+        if s is None:  # not a ladder size: its own compiled shape
+            s = self.solvers[k] = self.solvers[self.ladder[0]].with_batch(k)
+        res = s.for_query(x0, xf).solve(regions)
+        obj = res.objective  # inf where not feasible
+        x, u = np.moveaxis(res.x, 0, -1), np.moveaxis(res.u, 0, -1)
         if record and k in self.seconds:  # an estimate that follows the machine's load
             self.seconds[k] = 0.7 * self.seconds[k] + 0.3 * (time.perf_counter() - t)
         return obj, x, u

@@ -139,19 +139,38 @@ class BatchSolver:
         return _solve_chunks(self.data if data is None else data, self.static, r, self.batch,
                              self._sharding)
 
-    def for_query(self, x0, xf) -> BatchSolver:
-        """The solver of the same map (regions, dynamics, horizon) from ``x0`` to ``xf``."""
-
+    @property
+    def basis(self):
+        """The unconstrained optimum's basis in the boundary states
+        (:func:`~jaxlns.qp.batched.prepare.boundary_basis`, computed once, shared by
+        :meth:`for_query` and :meth:`with_batch`)."""
         if self._basis is None:
             self._basis = boundary_basis(self.data)
+        return self._basis
+
+    def _copy(self, batch: int) -> BatchSolver:
         other = object.__new__(BatchSolver)
         other.problem = self.problem  # the map's: shapes and compilation do not see x0, xf
-        other.batch, other.options, other.static = self.batch, self.options, self.static
-        other._sharding = self._sharding
-        other.data = with_boundary(self.data, self._basis, np.asarray(x0, float),
-                                   np.asarray(xf, float))
-        other._basis = self._basis
+        other.batch, other.options, other.static = int(batch), self.options, self.static
+        other._sharding = self._sharding if batch == self.batch else \
+            _batch_sharding(int(batch), BatchOptions(**self.options).shard)
+        other.data, other._basis = self.data, self._basis
         return other
+
+    def for_query(self, x0, xf) -> BatchSolver:
+        """The solver of the same map (regions, dynamics, horizon) from ``x0`` to ``xf``."""
+        other = self._copy(self.batch)
+        other.data = with_boundary(self.data, self.basis, np.asarray(x0, float),
+                                   np.asarray(xf, float))
+        return other
+
+    def with_batch(self, batch: int) -> BatchSolver:
+        """The same problem's solver at another batch size (another compiled shape), its
+        prepared data and boundary basis shared."""
+        if batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {batch}")
+        self.basis  # noqa: B018 (computed once, before the copies share it)
+        return self._copy(batch)
 
 
 def make_batch_evaluator(problem: Problem, **options):
