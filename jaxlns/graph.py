@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import itertools
+import weakref
 
 import networkx as nx
 import numpy as np
@@ -367,8 +368,34 @@ def region_graph(problem: Problem) -> nx.Graph:
     return G
 
 
+#: problem -> its regions' facets stacked (facet_stack), once per problem object
+_stacks: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def facet_stack(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """Every region's facets padded to the most facets of a region: ``A`` (N, m, d) with zero
+    rows and ``b`` (N, m) with ``inf`` (``0·p <= inf`` always holds); once per problem."""
+    got = _stacks.get(problem)
+    if got is None:
+        regs = problem.regions
+        m = max(len(r.b) for r in regs)
+        A = np.zeros((len(regs), m, problem.dim))
+        b = np.full((len(regs), m), np.inf)
+        for i, r in enumerate(regs):
+            A[i, : len(r.b)], b[i, : len(r.b)] = r.A, r.b
+        got = _stacks[problem] = (A, b)
+    return got
+
+
+def regions_holding(problem: Problem, p, tol: float = INSIDE_TOL) -> np.ndarray:
+    """Indices of the regions holding the point ``p`` (d,) within ``tol``, ascending (what
+    :meth:`jaxlns.problem.Region.contains` says of each, at once)."""
+    A, b = facet_stack(problem)
+    return np.flatnonzero(np.all(A @ np.asarray(p, float) - b <= tol, axis=1))
+
+
 def _containing(problem: Problem, p: np.ndarray) -> list[int]:
-    return [i for i, r in enumerate(problem.regions) if r.contains(p, INSIDE_TOL)]
+    return [int(i) for i in regions_holding(problem, p)]
 
 
 def start_regions(problem: Problem) -> list[int]:

@@ -340,11 +340,6 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
     pts, length = polyline(problem, route)
     regs = problem.regions
     ov = _graph.overlap_matrix(problem)
-    m = max(len(r.b) for r in regs)
-    A_all = np.zeros((len(regs), m, problem.dim))  # padded rows: 0 <= inf
-    b_all = np.full((len(regs), m), np.inf)
-    for i, r in enumerate(regs):
-        A_all[i, : len(r.b)], b_all[i, : len(r.b)] = r.A, r.b
     tol = REFINE_TOL
     for _ in range(max_rounds):
         new = list(route)
@@ -367,7 +362,7 @@ def refine(problem: Problem, route, max_rounds: int = 50) -> tuple[list[int], np
                     continue
                 r1, r2 = route[j - 1], route[j]
                 best, gain = None, tol
-                holding = np.flatnonzero(np.all(A_all @ x - b_all <= tol, axis=1))
+                holding = _graph.regions_holding(problem, x, tol)
                 for r3 in holding:
                     r3 = int(r3)
                     if r3 in (r1, r2):

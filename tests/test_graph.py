@@ -193,3 +193,22 @@ def test_public_instance_paths(instance):
     paths = graph.simple_paths(p, max_paths=5)
     assert len(paths) == 5 and all(len(q) >= 2 for q in paths)
     assert graph.overlap_matrix(p).sum() == 6 + 2 * 9
+
+
+def test_regions_holding_is_each_regions_contains():
+    """The stacked test of every region at once says what each region's own ``contains``
+    says, on points inside, outside and on facets (within the tolerance), for regions of
+    different facet counts."""
+    from jaxlns.graph import regions_holding
+    from jaxlns.problem import Region, box, make_problem
+
+    tri = Region(np.array([[-1.0, 0], [0, -1], [1, 1]]), np.array([0.0, 0, 3]))
+    p = make_problem([box(0, 0, 2, 2), tri, box(1, 1, 4, 3)], [0.5, 0.5, 0, 0], [3, 2, 0, 0],
+                     T=10, dt=0.1)
+    rng = np.random.default_rng(0)
+    pts = np.vstack([rng.uniform(-1, 5, (300, 2)), [[2, 2], [1.5, 1.5], [2 + 5e-7, 1], [4, 3]]])
+    for q in pts:
+        want = [i for i, r in enumerate(p.regions) if r.contains(q)]
+        assert regions_holding(p, q).tolist() == want, q
+        want = [i for i, r in enumerate(p.regions) if r.contains(q, 0.1)]
+        assert regions_holding(p, q, 0.1).tolist() == want, q
