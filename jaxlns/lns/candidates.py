@@ -86,6 +86,7 @@ class CandidateSearch:
         self.G = region_graph(problem)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
         self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
+        self._by_length: dict = {}  # n_routes -> routes_by_length
         self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)
         # JAX compiles the batched solver for this shape in the background (seconds, once per
@@ -216,6 +217,17 @@ class CandidateSearch:
                 paths.append(tuple(rp))
         return [p for p in paths if len(p) <= self.K]
 
+    def routes_by_length(self, n_routes: int) -> list[list[int]]:
+        """The ``n_routes`` shortest routes on the centres' line graph
+        (:func:`jaxlns.route.shortest_routes`, at most ``K`` regions), once per count: the
+        geometric and the refined stages both start from them."""
+        got = self._by_length.get(n_routes)
+        if got is None:
+            got = self._by_length[n_routes] = [
+                list(r) for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
+                                                    max_regions=self.K)]
+        return got
+
     def geometric(self, n_routes: int) -> list[Candidate]:
         """The shortest routes by length and alternatives to them (:func:`jaxlns.route.
         shortest_routes`), each timed by its geometry (:func:`jaxlns.route.timed_routes`:
@@ -226,8 +238,7 @@ class CandidateSearch:
         else:
             ov = overlap_matrix(self.p)
             routes = []
-            for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
-                                        max_regions=self.K):
+            for r in self.routes_by_length(n_routes):
                 short = shortcut(r, ov)
                 routes += [r] + ([short] if short != r else [])
         return [Candidate(r, sw) for r, sw in timed_routes(self.p, routes)]
@@ -243,8 +254,7 @@ class CandidateSearch:
         if self.route is not None:
             return []
         ov = overlap_matrix(self.p)
-        centres = [tuple(r) for r, _ in shortest_routes(self.p, n_routes, self.line_graph(),
-                                                        max_regions=self.K)]
+        centres = [tuple(r) for r in self.routes_by_length(n_routes)]
         known = set(centres) | {tuple(shortcut(r, ov)) for r in centres}
         starts = [tuple(r) for r, _ in shortest_routes(
             self.p, n_routes, line_graph(self.p, "representative"), max_regions=self.K)]
