@@ -202,7 +202,11 @@ def base_pass(g: Gains, f: jnp.ndarray, n=None) -> tuple[jnp.ndarray, jnp.ndarra
     z0 = g.x0[:, None] - mat_vec(g.N, u[0])
     z = _filter(g.M, jnp.concatenate([z0[None], mat_vec(g.Bd, u[:-1])]), False)
     x = z + mat_vec(g.N, u)
-    last = x[-1] if n is None else lax.dynamic_index_in_dim(x, n - 1, 0, keepdims=False)
+    if n is None:
+        last = x[-1]
+    else:  # row n - 1 as a masked sum (exact: one term): a dynamic slice stops XLA fusing
+        # the pass into its consumers (0.83 against 0.90 of the unmasked rate at T = 224)
+        last = jnp.sum(jnp.where((jnp.arange(T) == n - 1)[:, None, None], x, 0.0), axis=0)
     nu_ = mat_vec(g.XVinv, g.xf[:, None] - last)
     x = x + sum(g.Vx[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
     u = u + sum(g.Vu[:, :, j, None] * nu_[None, j, None, :] for j in range(nx))
