@@ -1,7 +1,7 @@
 """Horizon buckets (``BatchOptions.buckets``): what padding T to its bucket costs in QP
 throughput, against what it saves in compilation on a stream of queries with varied T.
 
-Two measurements, each in fresh processes (no persistent compilation cache), the exact horizon
+Three measurements, each in fresh processes (no persistent compilation cache), the exact horizon
 and the buckets in the same run:
 
 - **throughput**: warm QP/s of one batch (B = ``--B``, default 1024; random region paths of
