@@ -23,7 +23,7 @@ BAD = {
     BatchedLNSOptions: {"batch": 0, "paths": 2.5, "per_path": "8", "pool": -1,
                         "rescue_per_path": -1, "warm": [[0.5, 1]], "warm_first": 1,
                         "certify": "yes", "k_active": 0, "rounds": 1.0, "shard": "all",
-                        "route": "0,1", "geometric": -1},
+                        "route": "0,1", "geometric": -1, "buckets": "yes"},
     GarLNSOptions: {"window": 0, "sub_time_limit": 0.0},
     RandomLNSOptions: {"subset_frac": 0.0, "sub_time_limit": float("nan")},
     MIQPOptions: {"solver": "", "formulation": "hulls", "transitions": "no", "time_limit": -1,
@@ -63,10 +63,10 @@ def test_defaults_are_the_methods_documented_ones():
         "batch": 64, "paths": 32, "per_path": 8, "pool": 4, "rescue_per_path": 256,
         "warm": (), "warm_first": False, "certify": True,
         "k_active": None, "rounds": None, "shard": None,  # None: BatchOptions' own default
-        "route": None, "geometric": 4}
-    assert BatchedLNSOptions().solver_options() == {}
-    assert BatchedLNSOptions(k_active=96, shard=False).solver_options() == {
-        "k_active": 96, "shard": False}
+        "route": None, "geometric": 4, "buckets": True}
+    assert BatchedLNSOptions().solver_options() == {"buckets": True}
+    assert BatchedLNSOptions(k_active=96, shard=False, buckets=False).solver_options() == {
+        "k_active": 96, "shard": False, "buckets": False}
     assert dataclasses.asdict(GarLNSOptions()) == {"window": None, "sub_time_limit": 10.0}
     assert GarLNSOptions().window_for(23) == 5 and GarLNSOptions().window_for(4) == 2
     assert GarLNSOptions(window=3).window_for(23) == 3
