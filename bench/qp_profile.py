@@ -198,12 +198,11 @@ def main() -> None:
     hist, edges = np.histogram(steps, bins=[0, 1, 5, 10, 20, 30, 40, 60, 80, 120, 1000])
 
     # FLOPs and bytes, counted from the algorithm
-    K = data.term_coef.shape[-1]  # terms of a constraint (1 on boxes)
-    d = data.pa.facets_A.shape[-1]  # a search's facet values read every position axis
+    K = data.pa.facets_A.shape[-1]
     m = data.pa.facets_b.shape[1]
     n_facet_rows = (st.T - 1 if st.n_pts == 2 else st.T) * st.n_pts * m
     n_box_rows = st.T * 2 * len(st.box)
-    f_search = search_flops(st, m, d, n_facet_rows, n_box_rows)
+    f_search = search_flops(st, m, K, n_facet_rows, n_box_rows)
     tiers = slot_tiers(o.k_active)
     f_step = {t: step_flops(t, K) for t in tiers}
     total_searches = int(searches.sum())
@@ -213,7 +212,7 @@ def main() -> None:
     flops = width_searches * (f_search + o.inner * f_step[tiers[0]])
     flops_hi = width_searches * (f_search + o.inner * f_step[tiers[-1]])
     ny = n_y(st)
-    bytes_search = 8 * (st.T * ny * 4 + n_facet_rows * (2 * d + 1) + n_box_rows)
+    bytes_search = 8 * (st.T * ny * 4 + n_facet_rows * (2 * K + 1) + n_box_rows)
     bytes_step = {t: 8 * (3 * t * t + 8 * t) + 64 * (t * K * K + K * K) for t in tiers}
     peak = dgemm_rate()
 

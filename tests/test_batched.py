@@ -20,7 +20,6 @@ from jaxlns.plan import Plan, check_plan
 from jaxlns.problem import Region, box, make_problem
 from jaxlns.qp.arrays import to_arrays
 from jaxlns.qp.batched import solve_fixed_batch
-from jaxlns.qp.batched.options import BatchOptions
 from jaxlns.qp.reference import solve_fixed
 
 REL = 1e-4
@@ -323,31 +322,6 @@ def test_buckets_solve_the_problems_own_qps(instance, case):
                 assert abs(res.objective[i] - ref.objective) <= REL * ref.objective
                 checked += 1
         assert checked >= 3 and res.x.shape == (12, q.T, q.nx)
-
-
-def test_box_terms_match_the_general_terms(instance):
-    """Boxes (every facet on one axis) run with one term per constraint; the general layout
-    (d terms) on the same QPs agrees within the certified gaps, and Clarabel agrees with the
-    box layout. One region that is not a box puts the whole problem on the general layout."""
-    from jaxlns.qp.batched.prepare import prepare
-
-    p = instance("cross6-T30")
-    assert prepare(p)[0].term_coef.shape[-1] == 1
-    assert prepare(p, BatchOptions(box_terms=False))[0].term_coef.shape[-1] == p.dim
-    S = _random_assignments(p, np.random.default_rng(5), 24)
-    n_opt, n_inf = _compare(p, S)
-    assert n_opt >= 5
-    a = solve_fixed_batch(p, S)
-    b = solve_fixed_batch(p, S, box_terms=False)
-    assert _agree(a, b) >= n_opt - 1
-    assert np.array_equal(a.feasible, b.feasible)
-    r0 = p.regions[0]
-    c, s_ = np.cos(0.05), np.sin(0.05)  # region 0 turned slightly about its centre
-    centre = region_vertices(r0).mean(axis=0)
-    A = r0.A @ np.array([[c, -s_], [s_, c]])
-    q = dataclasses.replace(p, regions=[Region(A, r0.b - r0.A @ centre + A @ centre),
-                                        *p.regions[1:]])
-    assert prepare(q)[0].term_coef.shape[-1] == p.dim
 
 
 def test_padded_base_pass_is_the_problems_own():

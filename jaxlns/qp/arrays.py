@@ -72,25 +72,6 @@ def vertex_rows(m_max: int, d: int) -> int:
     return m_max if d == 2 else max(m_max, 2 * m_max - 4)
 
 
-def one_axis_facets(facets_A) -> bool:
-    """Whether every facet row of ``facets_A`` (..., d) reads at most one position axis (the
-    facets of axis-aligned boxes, and the padding rows ``0·p <= 1``)."""
-    A = np.asarray(facets_A)
-    return A.shape[-1] > 1 and bool(np.all(np.count_nonzero(A, axis=-1) <= 1))
-
-
-def facet_terms(facets_A, one_axis: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The terms ``sum_k c_k p[a_k]`` of every facet of ``facets_A`` (N, m, d): ``(axes,
-    coefs)``, each (N, m, K). K = 1 where ``one_axis`` and every facet reads one axis
-    (:func:`one_axis_facets`: boxes), so that a constraint of the batched solver reads one
-    component instead of d; else K = d, the axes ``0..d-1`` and the coefficients the facets'."""
-    A = np.asarray(facets_A, float)
-    if one_axis and one_axis_facets(A):
-        ax = np.argmax(np.abs(A), axis=-1)[..., None]
-        return ax.astype(np.int32), np.take_along_axis(A, ax, axis=-1)
-    return np.broadcast_to(np.arange(A.shape[-1], dtype=np.int32), A.shape).copy(), A
-
-
 def to_arrays(problem: Problem) -> ProblemArrays:
     """Pad and stack the problem's regions and dynamics; see :class:`ProblemArrays`."""
     m_max = max(len(r.b) for r in problem.regions)

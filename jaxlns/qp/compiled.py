@@ -25,7 +25,7 @@ import numpy as np
 from jaxlns.assignment import default_assignment
 from jaxlns.problem import Problem, load_problem
 from jaxlns.qp import compile_cache
-from jaxlns.qp.arrays import one_axis_facets, padded_horizon
+from jaxlns.qp.arrays import padded_horizon
 
 #: shapes the batched solver has been compiled for in this process (see shape_key), and
 #: those being compiled now (shape -> the event set when done): one compilation per shape
@@ -40,15 +40,12 @@ SEARCH_OPTIONS = {"buckets": True}
 
 def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
     """What the batched solver's compilation depends on: sizes (the position dimension
-    among them), safety mode, which bounds exist, whether the regions are boxes (one term per
-    constraint, ``BatchOptions.box_terms``), the batch and the solver options ``opts`` (fields
-    of ``BatchOptions``)."""
+    among them), safety mode, which bounds exist, the batch and the solver options ``opts``
+    (fields of ``BatchOptions``)."""
     m_max = max(len(r.b) for r in problem.regions)
     T = padded_horizon(problem.T, bool(opts.get("buckets", False)))
-    boxes = bool(opts.get("box_terms", True)) and all(one_axis_facets(r.A)
-                                                       for r in problem.regions)
     return (T, problem.nx, problem.nu, problem.safety, problem.n_regions, m_max,
-            problem.dim, problem.u_max is None, problem.v_max is None, boxes, batch,
+            problem.dim, problem.u_max is None, problem.v_max is None, batch,
             tuple(sorted(opts.items())))
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from jaxlns.graph import goal_regions, overlap_matrix, region_graph, region_vertices, start_regions
 from jaxlns.problem import Problem
 from jaxlns.qp import batched as qpb
-from jaxlns.qp.arrays import facet_terms, vertex_rows
+from jaxlns.qp.arrays import vertex_rows
 from jaxlns.qp.batched.data import SolverStatic
 from jaxlns.qp.batched.solver import solve_device
 
@@ -173,9 +173,8 @@ def _pad_solver(data: qpb.SolverData, N: int, m: int) -> qpb.SolverData:
                      verts=pad(pa.verts, None, vertex_rows(m, pa.verts.shape[-1]) - v0))
     ov = np.zeros((N, N), bool)
     ov[:n, :n] = np.asarray(data.overlap)
-    axes, coefs = facet_terms(pa.facets_A, one_axis=False)  # one layout across the family
     return jax.tree_util.tree_map(jnp.asarray, data._replace(
-        pa=pa, term_axis=axes, term_coef=coefs, overlap=ov, box_lo=_pad_regions(data.box_lo, N),
+        pa=pa, overlap=ov, box_lo=_pad_regions(data.box_lo, N),
         box_hi=_pad_regions(data.box_hi, N)))
 
 

@@ -22,10 +22,9 @@ from jaxlns.qp.batched.regions import RegionFacets, facet_values
 class DualState(NamedTuple):
     """State of the dual active-set method (Goldfarb-Idnani), k slots per sequence, batch last.
 
-    A constraint is ``sum_j c_j y[i_j] <= d`` on ``y`` (T*ny) flattened t-major, with K terms
-    (``idx``, ``coef``: K arrays each; ``SolverData.term_coef``: K = d, a facet reads the d
-    coordinates of one point, or K = 1 where every facet is axis-aligned, boxes; a bound reads
-    its one component, any other coefficients 0); its index ``sel``
+    A constraint is ``sum_j c_j y[i_j] <= d`` on ``y`` (T*ny) flattened t-major, with one term
+    per position axis (``idx``, ``coef``: d arrays each; a facet reads the d coordinates of
+    one point, a box its one component with the other coefficients 0); its index ``sel``
     numbers the facets first (entry, point, facet), then the boxes (time, upper/lower, bounded
     component). ``cand`` holds the entering candidates of the last search (one per time
     window, most violated first) that the cheap iterations take in turn."""
@@ -130,16 +129,14 @@ def _coefficients(data: SolverData, st: SolverStatic, asg: jnp.ndarray, q: jnp.n
     structure: one flat tuple (its arrays are pinned one by one)."""
     T, ny = st.T, n_y(st)
     m = data.pa.facets_b.shape[1]
-    K = data.term_coef.shape[-1]
-    general = K == data.pa.facets_A.shape[-1]  # the terms read axes 0..d-1 (else a gather)
+    K = data.pa.facets_A.shape[-1]
     P = st.n_pts
     cols = jnp.arange(q.shape[0])
     qf = jnp.clip(q, 0, n_f - 1)
     e, pt, f = qf // (P * m), (qf // m) % P, qf % m
     t = e + pt if P == 2 else e
     r = asg[e, cols]
-    cfs = [data.term_coef[r, f, j] for j in range(K)]
-    axs = [j if general else data.term_axis[r, f, j] for j in range(K)]
+    cfs = [data.pa.facets_A[r, f, j] for j in range(K)]
     df = data.pa.facets_b[r, f]
     bc = np.array(st.box or (0,), int)
     nbc = len(bc)
@@ -148,7 +145,8 @@ def _coefficients(data: SolverData, st: SolverStatic, asg: jnp.ndarray, q: jnp.n
     ib = tb * ny + jnp.asarray(bc)[cb]
     db = jnp.stack([data.hi[bc], -data.lo[bc]])[side, cb]  # (never used without bounds)
     is_f = q < n_f
-    idx = tuple(jnp.where(is_f, t * ny + a, ib).astype(jnp.int32) for a in axs)
+    idx = tuple(jnp.where(is_f, t * ny + j if j else t * ny, ib).astype(jnp.int32)
+                for j in range(K))
     coef = tuple(jnp.where(is_f, cf, 1.0 - 2.0 * side if j == 0 else 0.0)
                  for j, cf in enumerate(cfs))
     d = jnp.where(is_f, df, db)

@@ -17,8 +17,6 @@ class SolverData(NamedTuple):
     """Everything the jitted solver needs about one problem (device arrays)."""
 
     pa: ProblemArrays
-    term_axis: jnp.ndarray  # (N, m, K) int: the position axis of each term of each facet
-    term_coef: jnp.ndarray  # (N, m, K): its coefficient (K = 1 for boxes, else d: facet_terms)
     base: Gains  # Riccati of the unconstrained equality QP (weights 0)
     Gpos: jnp.ndarray  # (T*ny, T*ny) response of y to a unit force on y (PSD)
     vstar: jnp.ndarray  # (T*ny,) unconstrained optimum, y flattened t-major

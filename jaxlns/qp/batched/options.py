@@ -34,10 +34,6 @@ class BatchOptions:
              steps masked (held at ``xf`` with no control, no constraint on them): the same
              QP, so one compilation serves every ``T`` of a bucket, at the padded steps'
              cost in each call (at most a quarter more steps)
-    box_terms: where every region is an axis-aligned box (every facet reads one position
-             axis, as the boxes of ``jaxlns map import``), a constraint is one term instead
-             of d (:func:`jaxlns.qp.arrays.facet_terms`): its Schur columns read one entry of
-             the Green's function per slot instead of d²
     """
 
     k_active: int = 48
@@ -50,7 +46,6 @@ class BatchOptions:
     shrink: int = 0
     refactor: int = 0
     buckets: bool = False
-    box_terms: bool = True
 
 
 class BatchResult(NamedTuple):

@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxlns.graph import overlap_matrix
 from jaxlns.problem import Problem
-from jaxlns.qp.arrays import ProblemArrays, facet_terms, padded_horizon, to_arrays
+from jaxlns.qp.arrays import ProblemArrays, padded_horizon, to_arrays
 from jaxlns.qp.batched.data import SolverData, SolverStatic
 from jaxlns.qp.batched.lq import Gains, np_lq_pass, riccati
 from jaxlns.qp.batched.options import BatchOptions
@@ -49,9 +49,7 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
     if np.isfinite(pa.u_max):
         lo[nx:], hi[nx:] = -pa.u_max, pa.u_max
     step, box_lo, box_hi, reach_tol = reach_bounds(pa, T)
-    axes, coefs = facet_terms(pa.facets_A, opts.box_terms)
-    data = SolverData(pa=pa, term_axis=axes, term_coef=coefs, base=base, Gpos=Gpos,
-                      vstar=vstar, lo=lo, hi=hi,
+    data = SolverData(pa=pa, base=base, Gpos=Gpos, vstar=vstar, lo=lo, hi=hi,
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
                       step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol,
                       n_steps=np.array(T, np.int32))
@@ -101,12 +99,8 @@ def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
                           facets_b=np.asarray(facets_b, float), verts=np.asarray(verts, float))
     pa_np = jax.tree_util.tree_map(np.asarray, pa)
     step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, int(data.n_steps))
-    # always the general terms (K = d): a vocabulary that grows from boxes to cuts keeps its
-    # shape (and its compilation)
-    axes, coefs = facet_terms(pa_np.facets_A, one_axis=False)
     return data._replace(
-        pa=jax.tree_util.tree_map(jnp.asarray, pa), term_axis=jnp.asarray(axes),
-        term_coef=jnp.asarray(coefs),
+        pa=jax.tree_util.tree_map(jnp.asarray, pa),
         overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
         box_hi=jnp.asarray(box_hi), reach_tol=jnp.asarray(reach_tol))
 

@@ -110,7 +110,7 @@ def initial_state(data: SolverData, st: SolverStatic, s: jnp.ndarray,
     zb = jnp.zeros((nblk, k, b), bool)
     z1 = jnp.zeros((nblk, b), data.vstar.dtype)
     bad = to_blocks(bad, nblk)
-    K = data.term_coef.shape[-1]  # terms per constraint (1 on boxes, else d)
+    K = data.pa.facets_A.shape[-1]  # one term per position axis
     return DualState(asg=to_blocks(s.astype(jnp.int32), nblk), sel=zi, idx=(zi,) * K,
                      coef=(zf,) * K, d=zf, on=zb, pend=zb, lam=zf,
                      H=jnp.zeros((nblk, k, k, b), zf.dtype), Sp=zf, gp=z1, tol=z1,
