@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxlns.graph import region_vertices
+from jaxlns.graph import facet_stack, region_vertices
 from jaxlns.problem import Problem, discrete_step
 
 
@@ -74,15 +74,12 @@ def vertex_rows(m_max: int, d: int) -> int:
 
 def to_arrays(problem: Problem) -> ProblemArrays:
     """Pad and stack the problem's regions and dynamics; see :class:`ProblemArrays`."""
-    m_max = max(len(r.b) for r in problem.regions)
-    n, d = problem.n_regions, problem.dim
-    fa = np.zeros((n, m_max, d))
-    fb = np.ones((n, m_max))
+    A, b = facet_stack(problem)  # padded rows 0·p <= inf there; <= 1 on the device
+    n, m_max, d = A.shape
+    padded = np.arange(m_max)[None, :] >= np.array([len(r.b) for r in problem.regions])[:, None]
+    fa, fb = A.copy(), np.where(padded, 1.0, b)
     verts = np.zeros((n, vertex_rows(m_max, d), d))
     for i, r in enumerate(problem.regions):
-        m = len(r.b)
-        fa[i, :m] = r.A
-        fb[i, :m] = r.b
         v = region_vertices(r)
         verts[i, : len(v)] = v
         verts[i, len(v) :] = v[-1]
