@@ -20,6 +20,7 @@ import numpy as np
 
 from jaxlns.assignment import pad_rows
 from jaxlns.problem import Problem
+from jaxlns.qp.batched import exported
 from jaxlns.qp.batched.options import BatchOptions, BatchResult
 from jaxlns.qp.batched.prepare import boundary_basis, prepare, with_boundary
 from jaxlns.qp.batched.solver import solve_device, solve_jit
@@ -91,10 +92,8 @@ def _solve_chunks(data, st, r: np.ndarray, chunk: int, sharding=None) -> BatchRe
     for i in range(0, len(r), chunk):
         part = r[i : i + chunk]
         n = len(part)
-        s = jnp.asarray(pad_rows(part, chunk).T)
-        if sharding is not None:
-            s = jax.device_put(s, sharding)
-        best = solve_jit(data, st, s)
+        s = jax.device_put(np.ascontiguousarray(pad_rows(part, chunk).T), sharding)
+        best = solve_jit(data, st, s) if sharding is not None else exported.call(data, st, s)
         outs.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[..., :n], best))
     best = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=-1), *outs)
     return BatchResult(

@@ -8,7 +8,6 @@ import dataclasses
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxlns.graph import overlap_matrix
@@ -53,7 +52,9 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
                       step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol,
                       n_steps=np.array(T, np.int32))
-    data = jax.tree_util.tree_map(jnp.asarray, data)
+    # device_put, not jnp.asarray: the same arrays without an eager conversion compiled for
+    # each new shape (0.35 s of a fresh process's first prepare at T = 20)
+    data = jax.tree_util.tree_map(jax.device_put, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     # the device code never reads ``chunk`` (the host splits batches): one compilation per
     # batch shape whatever chunk a caller passes (batched-lns passes its batch, a map
@@ -100,9 +101,9 @@ def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
     pa_np = jax.tree_util.tree_map(np.asarray, pa)
     step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, int(data.n_steps))
     return data._replace(
-        pa=jax.tree_util.tree_map(jnp.asarray, pa),
-        overlap=jnp.asarray(np.asarray(overlap, bool)), box_lo=jnp.asarray(box_lo),
-        box_hi=jnp.asarray(box_hi), reach_tol=jnp.asarray(reach_tol))
+        pa=jax.tree_util.tree_map(jax.device_put, pa),
+        overlap=jax.device_put(np.asarray(overlap, bool)), box_lo=jax.device_put(box_lo),
+        box_hi=jax.device_put(box_hi), reach_tol=jax.device_put(reach_tol))
 
 
 

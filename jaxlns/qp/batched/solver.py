@@ -36,7 +36,10 @@ DUAL_MARGIN = 1e-9
 DUAL_EQ_TOL = 1e-9
 
 
-class _Best(NamedTuple):
+class Solved(NamedTuple):
+    """One batch's answers, every field batch last (see :class:`~jaxlns.qp.batched.options.
+    BatchResult` for what each means)."""
+
     x: jnp.ndarray
     u: jnp.ndarray
     valid: jnp.ndarray
@@ -48,7 +51,7 @@ class _Best(NamedTuple):
     lower_bound: jnp.ndarray
 
 
-def _finish(data: SolverData, st: SolverStatic, fin: FinalState) -> _Best:
+def _finish(data: SolverData, st: SolverStatic, fin: FinalState) -> Solved:
     """The exact trajectory of the final multipliers and the check of SPEC §1."""
     nb = fin.lam.shape[-1]
     T, ny = st.T, n_y(st)
@@ -65,7 +68,7 @@ def _finish(data: SolverData, st: SolverStatic, fin: FinalState) -> _Best:
     tight = gap <= GAP_TOL * (1.0 + jnp.abs(chk.objective))
     conv = fin.done & ~fin.full & chk.valid & tight
     lb = _dual_bound(data, st, x, u, chk.objective, jnp.sum(fin.lam * g, axis=0), gap)
-    return _Best(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
+    return Solved(x=x, u=u, valid=chk.valid, objective=jnp.where(chk.valid, chk.objective, jnp.inf),
                  violation=chk.violation, converged=conv, rounds=fin.steps, gap=gap,
                  lower_bound=lb)
 
@@ -129,7 +132,7 @@ def iterate(data: SolverData, st: SolverStatic, s0: DualState):
     return fin, searches
 
 
-def finish(data: SolverData, st: SolverStatic, fin: FinalState, bad: jnp.ndarray) -> _Best:
+def finish(data: SolverData, st: SolverStatic, fin: FinalState, bad: jnp.ndarray) -> Solved:
     """The check of every sequence's final multipliers (:func:`_finish`, block by block),
     batch last; a screened assignment is infeasible (the screens are sound): no finite
     bound."""
@@ -137,7 +140,7 @@ def finish(data: SolverData, st: SolverStatic, fin: FinalState, bad: jnp.ndarray
     return best._replace(lower_bound=jnp.where(bad, jnp.inf, best.lower_bound))
 
 
-def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
+def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> Solved:
     """Solve the batch ``s``: (n_assign, B) int. Pure; jit with ``st`` static. The phases:
     :func:`screens`, :func:`initial_state`, :func:`iterate`, :func:`finish`."""
     bad = screens(data, st, s)
@@ -146,5 +149,5 @@ def solve_device(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
-def solve_jit(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> _Best:
+def solve_jit(data: SolverData, st: SolverStatic, s: jnp.ndarray) -> Solved:
     return solve_device(data, st, s)
