@@ -37,7 +37,7 @@ def add_parser(sub) -> None:
                        "into the persistent cache, in the foreground. A later `jaxlns solve` "
                        "of that shape (or of any problem with a T of the same bucket, the "
                        "same region count, most facets per region and safety mode) then runs "
-                       "on it from 7 s of time limit up; without this, a solve under 20 s on "
+                       "on it from 3 s of time limit up; without this, a solve under 20 s on "
                        "a new shape evaluates with Clarabel and leaves the compilation to a "
                        "background process. Exit 0 when every shape is compiled, 2 on bad "
                        "input.")

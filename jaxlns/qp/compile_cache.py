@@ -34,10 +34,11 @@ EXITS_AFTER_SOLVE = False
 #: a limit this long leaves a cold compilation (5-10 s alone, over 8 s beside Clarabel on
 #: 2 cores) time to pay off within the run
 MIN_LIMIT_S = 20.0
-#: the same when the persistent cache holds the shape: importing JAX, tracing and loading
-#: take ~3 s beside Clarabel; at 5 s (3.5 s of search) they do not finish, at 7 s the
-#: search ends as well as with Clarabel alone, at 10 s 1 s sooner
-MIN_LIMIT_CACHED_S = 7.0
+#: the same when the persistent cache holds the shape: importing JAX and loading the exported
+#: solver take about 1 s beside Clarabel (bench/short_runs.py --cached, hard T=50, 2-core AMD
+#: EPYC VM): at a 1 s limit they do not finish and Clarabel alone is better on 6 of 6, at 2 s
+#: loading is better on 4 and worse on 1, at 3 s better on 5 and worse on none
+MIN_LIMIT_CACHED_S = 3.0
 
 
 def marker_dir() -> str | None:
