@@ -95,3 +95,12 @@ def test_the_name_changes_with_what_the_module_depends_on(instance):
              exported.file_name(sig(b, 4))}
     assert len(names) == 3
     assert exported.file_name(sig(a, 4)) == exported.file_name(sig(a, 4))
+
+
+def test_an_unwritable_folder_still_solves(solver, tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the folder should be: nothing can be written
+    monkeypatch.setenv("JAXLNS_EXPORT_DIR", str(blocker / "sub"))
+    monkeypatch.setattr(exported, "_FNS", {})
+    got, ref = _answers(solver, ROWS)
+    np.testing.assert_allclose(np.asarray(got.objective), np.asarray(ref.objective), rtol=1e-9)

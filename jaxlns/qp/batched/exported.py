@@ -93,11 +93,14 @@ def load(path: Path, data: SolverData, st: SolverStatic, s):
             return tuple(solve_device(jax.tree_util.tree_unflatten(tdef, leaves), st, s))
 
         exp = export.export(jax.jit(flat))(leaves, s)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(exp.serialize())
-        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                f.write(exp.serialize())
+            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+        except OSError:  # a read-only or full disk: this process still runs the module
+            pass
     return jax.jit(exp.call)
 
 
