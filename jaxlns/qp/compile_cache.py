@@ -2,8 +2,9 @@
 compiles for the next run (host side: files and a child process, no JAX here; the compilation
 itself is :mod:`jaxlns.qp.compiled`).
 
-JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 1.5 s
-when JAX's persistent cache (the CLI keeps one) already holds it. A ``jaxlns solve`` that
+JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 0.5 s
+when JAX's persistent cache (the CLI keeps one) already holds it and its exported module
+(:mod:`jaxlns.qp.batched.exported`) spares the tracing. A ``jaxlns solve`` that
 leaves before its background compilation is done loses that work (the cache is written only
 when the compilation ends), and meanwhile the compilation halves what Clarabel evaluates:
 measured on fresh hard T=50 shapes at ``--time-limit 5``, 80-226 candidates instead of

@@ -51,7 +51,7 @@ def shape_key(problem: Problem, batch: int, opts: dict) -> tuple:
 
 def solve_batch(problem: Problem, regions: np.ndarray, batch: int, **options):
     """The QPs of ``regions`` on :class:`jaxlns.qp.batched.BatchSolver` at ``batch`` (every
-    call padded to that one shape), imported on the first call (importing JAX takes 1.3 s,
+    call padded to that one shape), imported on the first call (importing JAX takes 0.5 s,
     once per process)."""
     from jaxlns.qp.batched import BatchSolver
 
