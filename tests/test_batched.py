@@ -225,7 +225,8 @@ def test_ill_conditioned():
 
 
 @pytest.mark.slow  # once in CI, not in its SSE4.2 rerun (the single solves above are)
-def test_chunking_matches_one_call(instance):
+def test_chunking_matches_one_call(instance, monkeypatch):
+    monkeypatch.setenv("JAXLNS_EXPORT", "0")  # the jitted solver's compilations are counted
     p = instance("cross6-T30")
     S = _random_assignments(p, np.random.default_rng(3), 10)
     a = solve_fixed_batch(p, S)
@@ -290,7 +291,7 @@ def _moving_goal(p, T):
 
 
 @pytest.mark.parametrize("case", ["segment", "waypoint", "moving_goal"])
-def test_buckets_solve_the_problems_own_qps(instance, case):
+def test_buckets_solve_the_problems_own_qps(instance, case, monkeypatch):
     """Padded to its bucket (the steps past T held at xf, no constraint on them), a problem's
     QPs are its own: Clarabel's optima on the problem of T steps (and its infeasible ones
     infeasible), trajectories of T steps that pass the plan check. Another T of the same
@@ -299,6 +300,7 @@ def test_buckets_solve_the_problems_own_qps(instance, case):
     from jaxlns.qp.batched import BatchSolver
     from jaxlns.qp.batched.solver import solve_jit
 
+    monkeypatch.setenv("JAXLNS_EXPORT", "0")  # the jitted solver's compilations are counted
     p = instance("cross6-T30-waypoint" if case == "waypoint" else "cross6-T30")
     if case == "moving_goal":
         p = _moving_goal(p, 27)  # bucket 28

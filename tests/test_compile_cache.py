@@ -81,8 +81,22 @@ def test_the_compile_command_fills_the_cache_ahead(tmp_path):
     assert r.returncode == 0 and "compiled in" in r.stdout, r.stderr
     marks = [p for p in (cache.parent / "jax-shapes").iterdir() if len(p.name) == 40]
     assert len(marks) == 1
+    # the solver's exported module beside the cache (jaxlns.qp.batched.exported)
+    exported = {p.name: p.stat().st_mtime_ns for p in (cache.parent / "jax-exported").iterdir()}
+    assert len(exported) == 1 and all(n.endswith(".jaxexport") for n in exported)
     r = cli_subprocess("compile", prob, env=env)
     assert r.returncode == 0 and "in the cache, loaded" in r.stdout, r.stderr
+    # a later process loads the module (and the executable); it exports nothing again
+    r = cli_subprocess("solve", prob, "--method", "batched-lns", "--time-limit", "6",
+                       "--quiet", "--out", tmp_path / "plan.json",
+                       env=dict(env, JAXLNS_COMPILE="auto"))
+    assert r.returncode == 0, r.stderr
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert plan["status"] in ("feasible", "optimal") and plan["stats"]["evaluator"] == "batched"
+    got = jaxlns.load_plan(tmp_path / "plan.json")
+    assert jaxlns.check_plan(jaxlns.load_problem(prob), got).valid
+    assert {p.name: p.stat().st_mtime_ns
+            for p in (cache.parent / "jax-exported").iterdir()} == exported
     r = cli_subprocess("compile", prob, tmp_path / "missing.json", env=env)
     assert r.returncode == 2 and "missing.json" in r.stderr
 

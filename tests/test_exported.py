@@ -28,6 +28,11 @@ def _answers(solver, rows):
     return exported.call(solver.data, solver.static, s), solve_jit(solver.data, solver.static, s)
 
 
+@pytest.fixture(autouse=True)
+def _export_on(monkeypatch):
+    monkeypatch.setenv("JAXLNS_EXPORT", "1")
+
+
 def test_exported_module_is_written_once_and_loaded_without_tracing(solver, tmp_path,
                                                                    monkeypatch):
     monkeypatch.setenv("JAXLNS_EXPORT_DIR", str(tmp_path))
@@ -104,3 +109,22 @@ def test_an_unwritable_folder_still_solves(solver, tmp_path, monkeypatch):
     monkeypatch.setattr(exported, "_FNS", {})
     got, ref = _answers(solver, ROWS)
     np.testing.assert_allclose(np.asarray(got.objective), np.asarray(ref.objective), rtol=1e-9)
+    assert [f for f in exported._FNS.values() if f is not None]  # the module, kept in memory
+
+
+def test_a_module_that_does_not_run_is_removed_and_the_jitted_solver_answers(
+        solver, tmp_path, monkeypatch):
+    """A file under a signature's name that loads but does not fit it (another batch size's
+    module): the call falls back to the jitted solver, with its answers, and the file goes."""
+    monkeypatch.setenv("JAXLNS_EXPORT_DIR", str(tmp_path))
+    monkeypatch.setattr(exported, "_FNS", {})
+    n = solver.problem.n_assign
+    other = np.zeros((n, 2), np.int32)
+    exported.load(tmp_path / "other.jaxexport", solver.data, solver.static, other)
+    s = np.ascontiguousarray(np.vstack([ROWS, ROWS[:1]]).T)
+    path = tmp_path / exported.file_name(exported.signature(solver.data, solver.static, s))
+    (tmp_path / "other.jaxexport").rename(path)
+    got = exported.call(solver.data, solver.static, s)
+    ref = solve_jit(solver.data, solver.static, s)
+    np.testing.assert_array_equal(np.asarray(got.objective), np.asarray(ref.objective))
+    assert not path.exists() and list(exported._FNS.values()) == [None]

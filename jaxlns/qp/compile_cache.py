@@ -4,17 +4,18 @@ itself is :mod:`jaxlns.qp.compiled`).
 
 JAX compiles the batched solver once per problem shape: 5-10 s on 2 CPU cores, about 0.5 s
 when JAX's persistent cache (the CLI keeps one) already holds it and its exported module
-(:mod:`jaxlns.qp.batched.exported`) spares the tracing. A ``jaxlns solve`` that
-leaves before its background compilation is done loses that work (the cache is written only
-when the compilation ends), and meanwhile the compilation halves what Clarabel evaluates:
-measured on fresh hard T=50 shapes at ``--time-limit 5``, 80-226 candidates instead of
-429-503. So a process that exits after its solve (:data:`EXITS_AFTER_SOLVE`, set by the CLI)
-compiles only when the time limit leaves room for it: :data:`MIN_LIMIT_S`, or
-:data:`MIN_LIMIT_CACHED_S` when the shape is known to be cached (a marker written beside JAX's
-cache after each compilation). Otherwise Clarabel has the CPU, and, for a shape not cached
-yet, a detached child at the lowest priority (``nice 19``, one at a time) compiles it for the
-next run. ``JAXLNS_PRECOMPILE=0`` turns the child off; ``JAXLNS_COMPILE=always`` (every
-search compiles at once) or ``never`` overrides the rule.
+(:mod:`jaxlns.qp.batched.exported`) spares the tracing. A ``jaxlns solve`` that leaves before
+its background compilation is done loses that work (the cache is written only when the
+compilation ends), and meanwhile the compilation halves what Clarabel evaluates: measured on
+fresh hard T=50 shapes at ``--time-limit 5``, 80-226 candidates instead of 429-503. So a
+process that exits after its solve (:data:`EXITS_AFTER_SOLVE`, set by the CLI) compiles only
+when the time limit leaves room for it: :data:`MIN_LIMIT_S`, or :data:`MIN_LIMIT_CACHED_S`
+when the shape is known to be cached (a marker written beside JAX's cache after each
+compilation, named by the shape, the versions of jax and jaxlib and the package's source;
+:data:`MIN_LIMIT_CACHED_NO_EXPORT_S` with ``JAXLNS_EXPORT=0``). Otherwise Clarabel has the
+CPU, and, for a shape not cached yet, a detached child at the lowest priority (``nice 19``,
+one at a time) compiles it for the next run. ``JAXLNS_PRECOMPILE=0`` turns the child off;
+``JAXLNS_COMPILE=always`` (every search compiles at once) or ``never`` overrides the rule.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import sys
 import tempfile
 import time
 from importlib import metadata
+from pathlib import Path
 
 from jaxlns.problem import save_problem
 
@@ -40,6 +42,9 @@ MIN_LIMIT_S = 20.0
 #: EPYC VM): at a 1 s limit they do not finish and Clarabel alone is better on 6 of 6, at 2 s
 #: loading is better on 4 and worse on 1, at 3 s better on 5 and worse on none
 MIN_LIMIT_CACHED_S = 3.0
+#: the same with the exported modules off (``JAXLNS_EXPORT=0``): tracing and lowering the solver
+#: add about 1.5-2 s
+MIN_LIMIT_CACHED_NO_EXPORT_S = 7.0
 
 
 def marker_dir() -> str | None:
@@ -48,12 +53,29 @@ def marker_dir() -> str | None:
     return None if not cache else os.path.normpath(cache) + "-shapes"
 
 
+_SOURCE: list = []  # the package source's digest, computed once
+
+
+def source_digest() -> str:
+    """sha1 of the ``jaxlns`` package's Python source: what a marker and an exported solver
+    module (:mod:`jaxlns.qp.batched.exported`) belong to, so that a changed solver is never
+    taken for a cached one."""
+    if not _SOURCE:
+        h = hashlib.sha1()
+        root = Path(__file__).resolve().parents[1]
+        for f in sorted(root.rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+        _SOURCE.append(h.hexdigest())
+    return _SOURCE[0]
+
+
 def _name(key: tuple) -> str:
     try:
         versions = (metadata.version("jax"), metadata.version("jaxlib"))
     except metadata.PackageNotFoundError:  # pragma: no cover
         versions = ()
-    return hashlib.sha1(repr((key, versions)).encode()).hexdigest()
+    return hashlib.sha1(repr((key, versions, source_digest())).encode()).hexdigest()
 
 
 def is_cached(key: tuple) -> bool:
@@ -82,7 +104,9 @@ def worth_compiling(key: tuple, time_limit: float | None) -> bool:
         return force == "always"
     if not EXITS_AFTER_SOLVE or time_limit is None or time_limit >= MIN_LIMIT_S:
         return True
-    return time_limit >= MIN_LIMIT_CACHED_S and is_cached(key)
+    cached = MIN_LIMIT_CACHED_S if os.environ.get("JAXLNS_EXPORT", "1") != "0" \
+        else MIN_LIMIT_CACHED_NO_EXPORT_S
+    return time_limit >= cached and is_cached(key)
 
 
 def _lock_path(d: str) -> str:

@@ -9,8 +9,9 @@ command sets) it exports the solver of each new signature once with :mod:`jax.ex
 (StableHLO, about 0.1 MB a shape) into ``<cache>-exported/``, and a later process deserializes
 it (milliseconds) and compiles it, a persistent-cache hit. The file's name hashes everything the
 module depends on: the static (sizes and options), the shapes and dtypes of the data, the
-versions of jax and jaxlib, the backend, and the source of the ``jaxlns`` package. Anything
-that fails (no cache, no ``flatbuffers``, a file from elsewhere) falls back to ``solve_jit``.
+versions of jax and jaxlib, the export platform, and the source of the ``jaxlns`` package.
+Anything that fails (no cache, no ``flatbuffers``, a file that does not load or run) falls
+back to ``solve_jit``; a file that does not run is removed.
 ``JAXLNS_EXPORT=0`` turns the files off; ``JAXLNS_EXPORT_DIR`` puts them elsewhere.
 """
 
@@ -28,11 +29,14 @@ import numpy as np
 
 from jaxlns.qp.batched.data import SolverData, SolverStatic
 from jaxlns.qp.batched.solver import Solved, solve_device, solve_jit
+from jaxlns.qp.compile_cache import source_digest
 
 #: signature -> the jitted deserialized solver, or None where this process uses solve_jit
 _FNS: dict = {}
+#: signature -> the lock its first caller holds while loading or exporting it (one shape's
+#: export never holds up another's)
+_LOCKS: dict = {}
 _LOCK = threading.Lock()
-_SOURCE: list = []  # the package source's digest, computed once
 
 
 def export_dir() -> Path | None:
@@ -46,28 +50,18 @@ def export_dir() -> Path | None:
     return Path(os.path.normpath(cache) + "-exported") if cache else None
 
 
-def source_digest() -> str:
-    """sha1 of the ``jaxlns`` package's Python source: a changed solver never loads an old
-    module."""
-    if not _SOURCE:
-        h = hashlib.sha1()
-        root = Path(__file__).resolve().parents[2]
-        for f in sorted(root.rglob("*.py")):
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
-        _SOURCE.append(h.hexdigest())
-    return _SOURCE[0]
-
-
 def _aval(a) -> tuple:
-    return (tuple(np.shape(a)), str(a.dtype), bool(getattr(a, "weak_type", False)))
+    if hasattr(a, "dtype"):
+        return (tuple(np.shape(a)), str(a.dtype), bool(getattr(a, "weak_type", False)))
+    return (tuple(np.shape(a)), str(np.result_type(a)), True)  # a Python scalar: weak
 
 
 def file_name(sig: tuple) -> str:
-    """The exported module's file name for a signature (:func:`call`'s)."""
+    """The exported module's file name for a signature (:func:`signature`)."""
     st, tdef, leaves, s = sig
     key = repr((st, str(tdef), leaves, s, jax.__version__, jaxlib.__version__,
-                jax.default_backend(), bool(jax.config.jax_enable_x64), source_digest()))
+                jax.export.default_export_platform(), bool(jax.config.jax_enable_x64),
+                source_digest()))
     return hashlib.sha1(key.encode()).hexdigest() + ".jaxexport"
 
 
@@ -78,6 +72,21 @@ def signature(data: SolverData, st: SolverStatic, s) -> tuple:
     return (st, tdef, tuple(_aval(a) for a in leaves), _aval(s))
 
 
+def _write(path: Path, blob: bytes) -> None:
+    """``blob`` into ``path`` atomically (a concurrent reader sees the whole file or none),
+    readable by every user of a shared cache; nothing left behind if it fails."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def load(path: Path, data: SolverData, st: SolverStatic, s):
     """The jitted solver deserialized from ``path`` (a function of the data's leaves and
     ``s``), exported there first if it is not there yet or does not load."""
@@ -86,6 +95,8 @@ def load(path: Path, data: SolverData, st: SolverStatic, s):
     leaves, tdef = jax.tree_util.tree_flatten(data)
     try:
         exp = export.deserialize(bytearray(path.read_bytes()))
+        if jax.export.default_export_platform() not in exp.platforms:
+            exp = None  # another platform's module under this name: export again
     except Exception:  # none yet, or a truncated or foreign file: export (again)
         exp = None
     if exp is None:
@@ -94,14 +105,28 @@ def load(path: Path, data: SolverData, st: SolverStatic, s):
 
         exp = export.export(jax.jit(flat))(leaves, s)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(exp.serialize())
-            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
-        except OSError:  # a read-only or full disk: this process still runs the module
+            _write(path, exp.serialize())
+        except Exception:  # a read-only or full disk: this process still runs the module
             pass
     return jax.jit(exp.call)
+
+
+def _first(sig: tuple, d: Path, data: SolverData, st: SolverStatic, s):
+    """The first call of a signature in this process: load (or export) its module and run
+    it, falling back to ``solve_jit`` (and removing a file that does not run) on any error."""
+    path = d / file_name(sig)
+    try:
+        fn = load(path, data, st, s)
+        out = Solved(*fn(jax.tree_util.tree_leaves(data), s))
+    except Exception:  # not exportable here, or a module that does not run: jit as before
+        _FNS[sig] = None
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        return solve_jit(data, st, s)
+    _FNS[sig] = fn
+    return out
 
 
 def call(data: SolverData, st: SolverStatic, s) -> Solved:
@@ -109,17 +134,18 @@ def call(data: SolverData, st: SolverStatic, s) -> Solved:
     d = export_dir()
     if d is None:
         return solve_jit(data, st, s)
-    sig = signature(data, st, s)
+    try:
+        sig = signature(data, st, s)
+    except Exception:  # a leaf of no array type: the jitted solver takes it as it did
+        return solve_jit(data, st, s)
     fn = _FNS.get(sig, False)
     if fn is False:
         with _LOCK:
+            lock = _LOCKS.setdefault(sig, threading.Lock())
+        with lock:
             fn = _FNS.get(sig, False)
             if fn is False:
-                try:
-                    fn = load(d / file_name(sig), data, st, s)
-                except Exception:  # not exportable here (or no flatbuffers): jit as before
-                    fn = None
-                _FNS[sig] = fn
+                return _first(sig, d, data, st, s)
     if fn is None:
         return solve_jit(data, st, s)
     return Solved(*fn(jax.tree_util.tree_leaves(data), s))

@@ -19,6 +19,14 @@ from jaxlns.qp.batched.options import BatchOptions
 from jaxlns.qp.batched.screen import reach_bounds
 
 
+def to_device(a):
+    """A host value as a device array of the same dtype and weak type: ``jax.device_put`` of a
+    copy (on CPU ``device_put`` may share a numpy array's memory, and callers such as bnb's
+    vocabulary grow theirs in place), not ``jnp.asarray``, whose eager conversion compiles
+    once per new shape (0.35 s of a fresh process's first prepare at T = 20)."""
+    return jax.device_put(np.array(a) if isinstance(a, np.ndarray) else a)
+
+
 def prepare(problem: Problem, options: BatchOptions | None = None):
     """Host precomputation for one problem: ``(SolverData, static)``; reuse it across calls."""
     opts = options or BatchOptions()
@@ -52,9 +60,7 @@ def prepare(problem: Problem, options: BatchOptions | None = None):
                       overlap=overlap_matrix(problem), box_lo=box_lo, box_hi=box_hi,
                       step=np.where(np.isfinite(step), step, 0.0), reach_tol=reach_tol,
                       n_steps=np.array(T, np.int32))
-    # device_put, not jnp.asarray: the same arrays without an eager conversion compiled for
-    # each new shape (0.35 s of a fresh process's first prepare at T = 20)
-    data = jax.tree_util.tree_map(jax.device_put, data)
+    data = jax.tree_util.tree_map(to_device, data)
     box = tuple(int(i) for i in np.nonzero(np.isfinite(hi))[0])
     # the device code never reads ``chunk`` (the host splits batches): one compilation per
     # batch shape whatever chunk a caller passes (batched-lns passes its batch, a map
@@ -101,9 +107,9 @@ def with_regions(data: SolverData, st: SolverStatic, facets_A, facets_b, verts,
     pa_np = jax.tree_util.tree_map(np.asarray, pa)
     step, box_lo, box_hi, reach_tol = reach_bounds(pa_np, int(data.n_steps))
     return data._replace(
-        pa=jax.tree_util.tree_map(jax.device_put, pa),
-        overlap=jax.device_put(np.asarray(overlap, bool)), box_lo=jax.device_put(box_lo),
-        box_hi=jax.device_put(box_hi), reach_tol=jax.device_put(reach_tol))
+        pa=jax.tree_util.tree_map(to_device, pa),
+        overlap=to_device(np.asarray(overlap, bool)), box_lo=to_device(box_lo),
+        box_hi=to_device(box_hi), reach_tol=to_device(reach_tol))
 
 
 
