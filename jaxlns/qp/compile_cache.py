@@ -47,6 +47,12 @@ MIN_LIMIT_CACHED_S = 3.0
 MIN_LIMIT_CACHED_NO_EXPORT_S = 7.0
 
 
+def exports_on() -> bool:
+    """Whether the batched solver's exported modules are used (:mod:`jaxlns.qp.batched.
+    exported`; ``JAXLNS_EXPORT=0`` turns them off)."""
+    return os.environ.get("JAXLNS_EXPORT", "1") != "0"
+
+
 def marker_dir() -> str | None:
     """Where the markers live: beside JAX's persistent cache, None when there is none."""
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
@@ -104,8 +110,7 @@ def worth_compiling(key: tuple, time_limit: float | None) -> bool:
         return force == "always"
     if not EXITS_AFTER_SOLVE or time_limit is None or time_limit >= MIN_LIMIT_S:
         return True
-    cached = MIN_LIMIT_CACHED_S if os.environ.get("JAXLNS_EXPORT", "1") != "0" \
-        else MIN_LIMIT_CACHED_NO_EXPORT_S
+    cached = MIN_LIMIT_CACHED_S if exports_on() else MIN_LIMIT_CACHED_NO_EXPORT_S
     return time_limit >= cached and is_cached(key)
 
 

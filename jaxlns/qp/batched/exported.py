@@ -29,7 +29,7 @@ import numpy as np
 
 from jaxlns.qp.batched.data import SolverData, SolverStatic
 from jaxlns.qp.batched.solver import Solved, solve_device, solve_jit
-from jaxlns.qp.compile_cache import source_digest
+from jaxlns.qp.compile_cache import exports_on, source_digest
 
 #: signature -> the jitted deserialized solver, or None where this process uses solve_jit
 _FNS: dict = {}
@@ -42,7 +42,7 @@ _LOCK = threading.Lock()
 def export_dir() -> Path | None:
     """Where the exported solvers live: ``JAXLNS_EXPORT_DIR`` if set, else
     ``<jax_compilation_cache_dir>-exported``; None when neither is set or ``JAXLNS_EXPORT=0``."""
-    if os.environ.get("JAXLNS_EXPORT", "1") == "0":
+    if not exports_on():
         return None
     if os.environ.get("JAXLNS_EXPORT_DIR"):
         return Path(os.environ["JAXLNS_EXPORT_DIR"])
@@ -69,6 +69,10 @@ def signature(data: SolverData, st: SolverStatic, s) -> tuple:
     """What the exported module of one batch call depends on in this process: the static, the
     data's tree and its leaves' shapes, dtypes and weak types, and those of ``s``."""
     leaves, tdef = jax.tree_util.tree_flatten(data)
+    return _signature(st, tdef, leaves, s)
+
+
+def _signature(st: SolverStatic, tdef, leaves: list, s) -> tuple:
     return (st, tdef, tuple(_aval(a) for a in leaves), _aval(s))
 
 
@@ -95,7 +99,7 @@ def load(path: Path, data: SolverData, st: SolverStatic, s):
     leaves, tdef = jax.tree_util.tree_flatten(data)
     try:
         exp = export.deserialize(bytearray(path.read_bytes()))
-        if jax.export.default_export_platform() not in exp.platforms:
+        if export.default_export_platform() not in exp.platforms:
             exp = None  # another platform's module under this name: export again
     except Exception:  # none yet, or a truncated or foreign file: export (again)
         exp = None
@@ -134,8 +138,9 @@ def call(data: SolverData, st: SolverStatic, s) -> Solved:
     d = export_dir()
     if d is None:
         return solve_jit(data, st, s)
+    leaves, tdef = jax.tree_util.tree_flatten(data)  # once per call: the hot path
     try:
-        sig = signature(data, st, s)
+        sig = _signature(st, tdef, leaves, s)
     except Exception:  # a leaf of no array type: the jitted solver takes it as it did
         return solve_jit(data, st, s)
     fn = _FNS.get(sig, False)
@@ -148,4 +153,4 @@ def call(data: SolverData, st: SolverStatic, s) -> Solved:
                 return _first(sig, d, data, st, s)
     if fn is None:
         return solve_jit(data, st, s)
-    return Solved(*fn(jax.tree_util.tree_leaves(data), s))
+    return Solved(*fn(leaves, s))
