@@ -700,7 +700,7 @@ def test_long_routes_are_planned_with_clarabel_and_bnb_keeps_its_limit(monkeypat
     assert p.extra["route"]["regions"] > 20
     # (the search ends when it has converged, in seconds; the limit bounds a loaded
     # machine's run)
-    plan = jaxlns.solve(p, time_limit=10, certify=False)
+    plan = jaxlns.solve(p, time_limit=10, certify=False, box_ipm=False)
     assert plan.status == "feasible" and plan.stats["evaluator"] == "clarabel"
     assert grid_clearance(m, plan.x).clear
     monkeypatch.setattr(bnb, "MAX_ENTRIES", 100)

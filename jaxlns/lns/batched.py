@@ -43,7 +43,7 @@ from jaxlns.options import MethodOptions, OptionError, assignments, boolean, int
 from jaxlns.options import route as route_check
 from jaxlns.plan import Plan, gap_proven, relative_gap
 from jaxlns.problem import Problem
-from jaxlns.qp import compiled
+from jaxlns.qp import boxes, compiled
 
 if TYPE_CHECKING:
     from jaxlns.options import SolveRequest
@@ -56,8 +56,6 @@ BATCH = 64
 _LEFT_MARGIN_S = 0.3  # kept back from the MIQP's limit (its child's start-up and exit)
 #: the incumbent is re-solved by Clarabel when this many seconds are left (30-40 ms at T=100)
 CLARABEL_MIN_S = 0.1
-#: candidates Clarabel evaluates before the search checks for an improvement (sparse mode)
-SPARSE_CHUNK = 16
 #: the MIQP's certification runs on models of at most this many binaries (entries times
 #: regions): cvxpy and SCIP take minutes to build larger ones
 MIQP_MAX_BINARIES = 40_000
@@ -92,6 +90,9 @@ class BatchedLNSOptions(MethodOptions):
                search moves switch times alone (timed by the route's geometry, then
                neighbourhood moves of its switches); no MIQP (it would leave the route), the
                plan's bound is the relaxation's of the whole problem
+    box_ipm:   on a box map, routes longer than the batched solver's active set holds are
+               evaluated by the interior-point solver of :mod:`jaxlns.qp.ipm`, batches of
+               :data:`jaxlns.qp.boxes.BATCH` (False: by Clarabel, one at a time)
     k_active, rounds, shard: options of the batched solver
                (:class:`jaxlns.qp.batched.BatchOptions`); None leaves its default
     buckets:   the batched solver pads T to its bucket (``BatchOptions.buckets``: the same QPs;
@@ -111,6 +112,7 @@ class BatchedLNSOptions(MethodOptions):
     certify: bool = option(True, check=boolean())
     route: tuple | None = option(None, check=route_check)
     geometric: int = option(4, check=integer(0))
+    box_ipm: bool = option(True, check=boolean())
     k_active: int | None = option(None, check=integer(1, none=True), solver=True)
     rounds: int | None = option(None, check=integer(1, none=True), solver=True)
     shard: bool | None = option(None, check=boolean(none=True), solver=True)
@@ -154,8 +156,20 @@ def check_route(problem: Problem, route) -> tuple[int, ...]:
 
 def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
     """Compile what batched-lns runs on ``problem``'s shape (its batched solver at
-    :data:`BATCH`, with its default solver options: T in its bucket); the batches compiled.
-    RuntimeError if that takes over ``timeout`` s."""
+    :data:`BATCH`, with its default solver options: T in its bucket; on a box map whose
+    route is longer than that solver's active set holds, the interior-point solver the
+    search evaluates it with instead); the batches compiled. RuntimeError if that takes over
+    ``timeout`` s."""
+    finder = CandidateSearch(problem, BATCH, np.random.default_rng(0), {}, time_limit=None)
+    if finder.sparse:
+        if not finder.box_ipm:
+            return []
+        from jaxlns.qp import ipm  # JAX
+
+        solver = ipm.BoxSolver(problem, batch=min(BATCH, boxes.BATCH))
+        if not ipm.ready(solver).wait(timeout):
+            raise RuntimeError(f"the interior-point solver did not compile in {timeout:g} s")
+        return [solver.batch]
     if not compiled.wait_compiled(problem, BATCH, timeout=timeout,
                                   **BatchedLNSOptions().solver_options()):
         raise RuntimeError(f"the batched solver did not compile in {timeout:g} s")
@@ -191,7 +205,7 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
     certify_ = opts.certify and route is None  # the MIQP would leave the route
     finder = CandidateSearch(problem, opts.batch, np.random.default_rng(req.seed),
                              opts.solver_options(), time_limit=req.time_limit,
-                             evaluator=evaluator, route=route)
+                             evaluator=evaluator, route=route, box_ipm=opts.box_ipm)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification where that rest is long enough for it;
     # else at 95% (certification still runs when the search converges early enough)
@@ -342,7 +356,8 @@ def global_search(state: SearchState, stage_sets, certify_: bool) -> dict:
         interrupted = True
     return {"interrupted": interrupted, "qps_evaluated": finder.qps,
             "qps_by_clarabel_while_compiling": finder.clarabel_qps, "rounds": state.rounds,
-            "evaluator": "clarabel" if finder.sparse else "batched",
+            "evaluator": ("box-ipm" if finder.ready.is_set() else "clarabel")
+            if finder.sparse else "batched",
             **({"route": list(finder.route)} if finder.route is not None else {}),
             "search_converged": converged, "search_s": clock.elapsed(), "stages": stage_log,
             "history": list(inc.history)}
@@ -402,10 +417,11 @@ def _sparse_round(state: SearchState, step: int, cursor: list[int]) -> None:
     start = cursor[0] % max(1, len(moves))
     top = inc.objective
     for part, rotate in ((changes, False), (moves[start:] + moves[:start], True)):
-        for i in range(0, len(part), SPARSE_CHUNK):
-            state.evaluate(part[i : i + SPARSE_CHUNK])
+        chunk = finder.chunk
+        for i in range(0, len(part), chunk):
+            state.evaluate(part[i : i + chunk])
             if rotate:
-                cursor[0] = start + i + SPARSE_CHUNK
+                cursor[0] = start + i + chunk
             if inc.objective < top * (1 - 1e-9) or state.out_of_time():
                 break
         if inc.objective < top * (1 - 1e-9) or state.out_of_time():

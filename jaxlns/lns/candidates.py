@@ -33,7 +33,7 @@ from jaxlns.graph import (
     simple_paths,
 )
 from jaxlns.problem import Problem
-from jaxlns.qp import compiled
+from jaxlns.qp import boxes, compiled
 from jaxlns.route import line_graph, refine, shortcut, shortest_routes, timed_routes
 
 #: from this many regions on, a map is searched by routes of least length (the line graph of
@@ -44,6 +44,8 @@ GEOMETRIC_FROM = 64
 #: batched solver's 48 slots (k_active), and with the slots raised to fit (192 for 90 regions
 #: at T = 280) it solves 30-60 QPs/s, as Clarabel does (docs/maps.md)
 SPARSE_ROUTE_REGIONS = 20
+#: candidates Clarabel evaluates before the search checks for an improvement (sparse mode)
+SPARSE_CHUNK = 16
 #: sparse mode: blocks of this many consecutive switches are also moved together
 BLOCKS = (3, 6)
 
@@ -72,7 +74,8 @@ class CandidateSearch:
 
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator,
                  solver_options: dict, time_limit: float | None = None,
-                 evaluator: Evaluator | None = None, route: tuple | None = None):
+                 evaluator: Evaluator | None = None, route: tuple | None = None,
+                 box_ipm: bool = True):
         """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
         search's, for the CLI's short-run compile rule (:func:`jaxlns.qp.compiled.ready`);
         None always compiles. ``evaluator``: another batched evaluator to use instead (the one
@@ -89,6 +92,8 @@ class CandidateSearch:
         self._by_length: dict = {}  # n_routes -> routes_by_length
         self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)
+        self._box_ipm = box_ipm
+        self._start = None  # starts the evaluator's compilation once a plan is found
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
         # is ready, Clarabel evaluates candidates one at a time, so a short time limit holds
@@ -99,6 +104,15 @@ class CandidateSearch:
             and self.route_regions() > SPARSE_ROUTE_REGIONS
         if evaluator is not None:
             self.ready, self._solve_batch = evaluator.ready, evaluator.solve
+        elif self.sparse and self.box_ipm:
+            # a long route on a box map: the interior-point solver, compiled in the background
+            # once Clarabel has a first plan (tracing it holds Python's lock for a second or
+            # two, which would delay that plan); Clarabel evaluates meanwhile
+            from jaxlns.qp import ipm  # JAX: imported when a search needs it
+
+            solver = ipm.BoxSolver(problem, batch=min(batch, boxes.BATCH))
+            self.ready, self._solve_batch = threading.Event(), solver.solve
+            self._start = lambda: setattr(self, "ready", ipm.ready(solver, time_limit))
         elif self.sparse:
             self.ready = threading.Event()  # never set: no compilation, Clarabel throughout
             self._solve_batch = None
@@ -106,6 +120,19 @@ class CandidateSearch:
             self.ready = compiled.ready(problem, batch, self._opts, time_limit)
             self._solve_batch = lambda part: compiled.solve_batch(
                 self.p, part, self.batch, **self._opts)
+
+    @property
+    def box_ipm(self) -> bool:
+        """Long routes are evaluated by :mod:`jaxlns.qp.ipm` (every region a box on the
+        world's axes, and batched-lns's ``box_ipm`` option on), not by Clarabel alone."""
+        return self._box_ipm and boxes.world_boxes(self.p) is not None
+
+    @property
+    def chunk(self) -> int:
+        """Candidates per evaluation in sparse mode: a batch of the interior-point solver
+        once it is compiled, else a few for Clarabel."""
+        live = self._solve_batch is not None and self.ready.is_set()
+        return boxes.BATCH if live else SPARSE_CHUNK
 
     def _evaluate_one(self, a: np.ndarray):
         from jaxlns.qp.reference import solve_fixed  # cvxpy: seconds to import
@@ -144,6 +171,9 @@ class CandidateSearch:
             obj, x, u = self._evaluate_one(arrays[i])
             self.seen[arrays[i].astype(np.int16).tobytes()] = obj
             if np.isfinite(obj):
+                if self._start is not None:
+                    self._start, start = None, self._start
+                    start()
                 out.append((obj, fresh[i], x, u))
                 if on_batch is not None:
                     on_batch(out[-1:])
