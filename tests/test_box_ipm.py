@@ -70,10 +70,10 @@ def test_world_boxes_only_for_axis_aligned_boxes(maze):
 
 @pytest.mark.numeric
 def test_ipm_finds_the_proven_optima(instance):
+    from conftest import KNOWN_OPTIMA
+
     from jaxlns.qp.ipm import BoxSolver
     from jaxlns.qp.reference import solve_fixed
-
-    from conftest import KNOWN_OPTIMA
 
     # simple4-T30 (segment safety): its proven optimum's assignment, two infeasible jumps
     p = instance("simple4-T30")
