@@ -36,7 +36,7 @@ import numpy as np
 from jaxlns.assignment import Candidate, from_regions, to_regions
 from jaxlns.graph import goal_regions, overlap_matrix, start_regions
 from jaxlns.infeasibility import infeasible_plan
-from jaxlns.lns.candidates import CandidateSearch, Evaluator
+from jaxlns.lns.candidates import SPARSE_CHUNK, CandidateSearch, Evaluator
 from jaxlns.lns.incumbent import Clock, Incumbent, Progress
 from jaxlns.miqp import solve_miqp
 from jaxlns.options import MethodOptions, OptionError, assignments, boolean, integer, option
@@ -418,6 +418,8 @@ def _sparse_round(state: SearchState, step: int, cursor: list[int]) -> None:
     top = inc.objective
     for part, rotate in ((changes, False), (moves[start:] + moves[:start], True)):
         chunk = finder.chunk
+        if chunk > SPARSE_CHUNK:  # a batched evaluator: chunks of new candidates fill it
+            part = finder.fresh(part)
         for i in range(0, len(part), chunk):
             state.evaluate(part[i : i + chunk])
             if rotate:
@@ -434,7 +436,9 @@ def _slack_descent(state: SearchState) -> None:
     at a time, while that improves it."""
     while state.best and not state.out_of_time():
         obj, c = state.best[0]
-        moves = state.finder.slack_moves(c, state.traj[c])[-3:]  # all switches together
+        moves = state.finder.slack_moves(c, state.traj[c])
+        # all switches together; a batched evaluator's batch takes the single moves too
+        moves = moves[-3:] if state.finder.chunk <= SPARSE_CHUNK else moves[-state.finder.chunk:]
         state.evaluate(moves)
         if not state.best or state.best[0][0] >= obj * (1 - 1e-9):
             return

@@ -142,11 +142,8 @@ class CandidateSearch:
         self.clarabel_qps += 1
         return (r.objective, r.x, r.u) if r.status == "optimal" else (np.inf, None, None)
 
-    def evaluate(self, cands: list[Candidate], stop=lambda: False, on_batch=None):
-        """Objectives of new candidates (inf where infeasible); already seen ones are skipped.
-        Batches are launched until ``stop()`` says the time is up; ``on_batch(results)`` sees
-        each batch's results as they come. Returns ``[(objective, candidate, x, u)]`` for the
-        feasible ones."""
+    def _fresh(self, cands: list[Candidate]) -> tuple[list[Candidate], list[np.ndarray]]:
+        """The candidates not evaluated yet (valid, once each) and their assignments."""
         fresh, arrays, keys = [], [], set()
         for c in cands:
             if not valid_switches(c.sw, self.K) or len(set(c.path)) != len(c.path) \
@@ -161,6 +158,18 @@ class CandidateSearch:
             keys.add(key)
             fresh.append(c)
             arrays.append(a)
+        return fresh, arrays
+
+    def fresh(self, cands: list[Candidate]) -> list[Candidate]:
+        """:meth:`evaluate`'s new candidates among ``cands``: a chunk of them fills a batch."""
+        return self._fresh(cands)[0]
+
+    def evaluate(self, cands: list[Candidate], stop=lambda: False, on_batch=None):
+        """Objectives of new candidates (inf where infeasible); already seen ones are skipped.
+        Batches are launched until ``stop()`` says the time is up; ``on_batch(results)`` sees
+        each batch's results as they come. Returns ``[(objective, candidate, x, u)]`` for the
+        feasible ones."""
+        fresh, arrays = self._fresh(cands)
         out = []
         i = 0
         # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel

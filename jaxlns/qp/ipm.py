@@ -31,7 +31,6 @@ the bounds of each assignment (:func:`jaxlns.qp.boxes.assignment_bounds`).
 
 from __future__ import annotations
 
-import functools
 import threading
 from typing import NamedTuple
 
@@ -58,9 +57,8 @@ STALL_ITERS = 8
 STALL_LEFT = 1e-2
 #: fraction of the step to the boundary taken
 STEP = 0.99
-FLOOR=0.25
-CENTRED=True
-MU_SCALE=1e4
+#: the starting barrier, times the unconstrained trajectory's energy per bound
+INIT_MU = 1e4
 
 
 class BoxQP(NamedTuple):
@@ -83,93 +81,164 @@ def box_qp(problem: Problem) -> BoxQP:
                  x0=np.asarray(problem.x0, float), xf=np.asarray(problem.xf, float))
 
 
-# -- one QP on the device (vmapped over the batch) ----------------------------------------------
+# -- the batch on the device: every array batch-last, (..., B) ---------------------------------
+# products of tiny matrices as unrolled broadcasts over the batch axis (the layout of
+# jaxlns.qp.batched: XLA's CPU batched dots are slow for 2x4 and 4x4 blocks)
+def _cm(A, X):
+    """Constant A (m, n) times batched X (n, k, B)."""
+    return sum(A[:, j, None, None] * X[None, j] for j in range(A.shape[1]))
+
+
+def _mc(X, A):
+    """Batched X (m, n, B) times constant A (n, k)."""
+    return sum(X[:, j, None, :] * A[None, j, :, None] for j in range(A.shape[0]))
+
+
+def _mm(X, Y):
+    """Batched X (m, n, B) times batched Y (n, k, B)."""
+    return sum(X[:, j, None, :] * Y[None, j] for j in range(X.shape[1]))
+
+
+def _mv(X, v):
+    """Batched X (m, n, B) times batched v (n, B)."""
+    return sum(X[:, j] * v[j] for j in range(X.shape[1]))
+
+
+def _cv(A, v):
+    """Constant A (m, n) times batched v (n, B)."""
+    return sum(A[:, j, None] * v[j] for j in range(A.shape[1]))
+
+
+def _tr(X):
+    return jnp.swapaxes(X, 0, 1)
+
+
+def _diag(w):
+    """(n, B) -> (n, n, B)."""
+    return jnp.eye(w.shape[0], dtype=w.dtype)[:, :, None] * w[None]
+
+
+def _inv_spd(X):
+    """Inverse of symmetric positive definite X (n, n, B), n tiny: Gauss-Jordan unrolled
+    (no pivoting needed)."""
+    n = X.shape[0]
+    a = [[X[i, j] for j in range(n)] for i in range(n)]
+    e = [[jnp.ones_like(X[0, 0]) if i == j else jnp.zeros_like(X[0, 0]) for j in range(n)]
+         for i in range(n)]
+    for k in range(n):
+        piv = 1.0 / a[k][k]
+        a[k] = [v * piv for v in a[k]]
+        e[k] = [v * piv for v in e[k]]
+        for i in range(n):
+            if i != k:
+                f = a[i][k]
+                a[i] = [v - f * w for v, w in zip(a[i], a[k])]
+                e[i] = [v - f * w for v, w in zip(e[i], e[k])]
+    return jnp.stack([jnp.stack(r) for r in e])
+
+
 def _factor(q: BoxQP, W: jnp.ndarray):
-    """Riccati factorization of the LQ problem with diagonal weights ``W`` (T, ny) on
-    ``y_t``: feedback gains K (T-1, nu, nx), inverse control Hessians Qi (T-1, nu, nu) of
-    steps 1..T-1, the stage-0 inverse G0 (nu, nu) and the cost-to-go P_1 (nx, nx)."""
+    """Riccati factorization of the LQ problems with diagonal weights ``W`` (T, ny, B) on
+    ``y_t``: feedback gains K (T-1, nu, nx, B), inverse control Hessians Qi (T-1, nu, nu, B)
+    of steps 1..T-1, the stage-0 inverse G0 (nu, nu, B) and the cost-to-go P_1 (nx, nx, B)."""
     nx = q.M.shape[0]
+    B = W.shape[-1]
+    R2 = q.R2[:, :, None]
 
     def back(P, w):
         wx, wu = w[:nx], w[nx:]
-        BP = q.Bd.T @ P
-        Quz = q.N.T * wx[None, :] + BP @ q.M
-        Quu = (q.N.T * wx[None, :]) @ q.N + jnp.diag(wu) + q.R2 + BP @ q.Bd
-        Qi = jnp.linalg.inv(0.5 * (Quu + Quu.T))
-        K = -Qi @ Quz
-        P = jnp.diag(wx) + q.M.T @ P @ q.M + Quz.T @ K
-        return 0.5 * (P + P.T), (K, Qi)
+        BP = _cm(q.Bd.T, P)
+        NW = q.N.T[:, :, None] * wx[None]  # N' diag(wx)
+        Quz = NW + _mc(BP, q.M)
+        Quu = _mc(NW, q.N) + _diag(wu) + R2 + _mc(BP, q.Bd)
+        Qi = _inv_spd(0.5 * (Quu + _tr(Quu)))
+        K = -_mm(Qi, Quz)
+        P = _diag(wx) + _mc(_cm(q.M.T, P), q.M) + _mm(_tr(Quz), K)
+        return 0.5 * (P + _tr(P)), (K, Qi)
 
-    P1, (K, Qi) = lax.scan(back, jnp.zeros((nx, nx), W.dtype), W[1:], reverse=True)
-    G0 = jnp.linalg.inv(q.R2 + jnp.diag(W[0, nx:]) + q.N.T @ P1 @ q.N)
+    P1, (K, Qi) = lax.scan(back, jnp.zeros((nx, nx, B), W.dtype), W[1:], reverse=True)
+    G0 = _inv_spd(R2 + _diag(W[0, nx:]) + _mc(_cm(q.N.T, P1), q.N))
     return K, Qi, G0, P1
 
 
 def _lq_solve(q: BoxQP, fac, h: jnp.ndarray) -> jnp.ndarray:
-    """The LQ problem ``min sum u'Ru + 1/2 y' diag(W) y + h'y`` (dynamics, ``x_0 = x0``) for
-    linear terms ``h`` (T, ny), on the factorization ``fac`` of ``W``: y (T, ny)."""
+    """The LQ problems ``min sum u'Ru + 1/2 y' diag(W) y + h'y`` (dynamics, ``x_0 = x0``)
+    for linear terms ``h`` (T, ny, B), on the factorization ``fac`` of ``W``: y (T, ny, B)."""
     K, Qi, G0, P1 = fac
     nx = q.M.shape[0]
+    B = h.shape[-1]
     hx = h[:, :nx]
-    hu = hx @ q.N + h[:, nx:]  # h'y = hx'(z + N u) + hu'u
+    hu = sum(q.N[j, None, :, None] * hx[:, j, None, :] for j in range(nx)) + h[:, nx:]
 
-    def back(p, inp):
+    def back(p, inp):  # h'y = hx'(z + N u) + hu'u
         hx_t, hu_t, K_t, Qi_t = inp
-        qu = hu_t + q.Bd.T @ p
-        return hx_t + q.M.T @ p + K_t.T @ qu, -(Qi_t @ qu)
+        qu = hu_t + _cv(q.Bd.T, p)
+        return hx_t + _cv(q.M.T, p) + _mv(_tr(K_t), qu), -_mv(Qi_t, qu)
 
-    p1, ks = lax.scan(back, jnp.zeros(nx, h.dtype), (hx[1:], hu[1:], K, Qi), reverse=True)
-    u0 = -(G0 @ (q.N.T @ (P1 @ (q.M @ q.x0)) + h[0, nx:] + q.N.T @ p1))
-    z0 = q.x0 - q.N @ u0
+    p1, ks = lax.scan(back, jnp.zeros((nx, B), h.dtype), (hx[1:], hu[1:], K, Qi), reverse=True)
+    Mx0 = jnp.broadcast_to((q.M @ q.x0)[:, None], (nx, B))
+    u0 = -_mv(G0, _cv(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + _cv(q.N.T, p1))
+    z0 = q.x0[:, None] - _cv(q.N, u0)
 
     def fwd(carry, inp):
         z, u = carry
         K_t, k_t = inp
-        z = q.M @ z + q.Bd @ u
-        u = K_t @ z + k_t
+        z = _cv(q.M, z) + _cv(q.Bd, u)
+        u = _mv(K_t, z) + k_t
         return (z, u), (z, u)
 
     _, (zs, us) = lax.scan(fwd, (z0, u0), (K, ks))
     z = jnp.concatenate([z0[None], zs])
     u = jnp.concatenate([u0[None], us])
-    return jnp.concatenate([z + u @ q.N.T, u], axis=1)
+    x = z + sum(q.N[None, :, j, None] * u[:, j, None, :] for j in range(u.shape[1]))
+    return jnp.concatenate([x, u], axis=1)
+
+
+def _total(v):
+    """Per-QP sums over (T, ny, B) -> (B,)."""
+    return jnp.sum(v, axis=(0, 1))
 
 
 def _max_step(v: jnp.ndarray, dv: jnp.ndarray, live: jnp.ndarray) -> jnp.ndarray:
-    """The largest ``a <= 1`` keeping ``v + a dv >= 0`` where ``live``."""
+    """Per QP, the largest ``a <= 1`` keeping ``v + a dv >= 0`` where ``live``: (B,)."""
     ratio = jnp.where(live & (dv < 0), -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio))
+    return jnp.minimum(1.0, jnp.min(ratio, axis=(0, 1)))
 
 
-def solve_one(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
-    """One QP by Mehrotra's predictor-corrector: ``(y (T, ny), objective, converged)``."""
-    T, ny = lo.shape
+@jax.jit
+def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
+    """Mehrotra's predictor-corrector on a batch: lo, hi (T, ny, B) bounds (``+-inf`` where
+    none), live (B,) -> y (T, ny, B), objective (B,), converged and within the bounds (B,),
+    iterations (B,), infeasibility left (B,). A QP stops when it converges or stalls; the
+    loop runs while any goes on."""
+    T, ny, B = lo.shape
     nx = q.M.shape[0]
     fl, fu = jnp.isfinite(lo), jnp.isfinite(hi)
-    m = jnp.maximum(fl.sum() + fu.sum(), 1)
+    m = jnp.maximum(_total(fl) + _total(fu), 1)
     lo0, hi0 = jnp.where(fl, lo, 0.0), jnp.where(fu, hi, 0.0)
     # the terminal penalty, scaled to the control weight
     rho = RHO * jnp.max(jnp.abs(q.R2))
-    Wt = jnp.zeros((T, ny), lo.dtype).at[T - 1, :nx].set(rho)
-    ht = jnp.zeros((T, ny), lo.dtype).at[T - 1, :nx].set(-rho * q.xf)
+    Wt = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(rho)
+    ht = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(-rho * q.xf[:, None])
 
     def objective(y):
         u = y[:, nx:]
-        return 0.5 * jnp.sum((u @ q.R2) * u)
+        return 0.5 * _total(sum(q.R2[None, :, j, None] * u[:, j, None, :]
+                                for j in range(u.shape[1])) * u)
 
-    # start: the unconstrained minimum-energy trajectory, slacks pushed into the interior
+    # start: the unconstrained minimum-energy trajectory, the slacks centred in each bound
+    # pair, the duals at a barrier INIT_MU times the energy per bound (bench/box_ipm.py: 11
+    # iterations where the trajectory's own slacks with a small barrier take 30-50)
     y = _lq_solve(q, _factor(q, Wt), ht)
     width = jnp.where(fl & fu, hi0 - lo0, jnp.inf)
-    floor = jnp.clip(FLOOR * width, 1e-6, 1.0)
-    if CENTRED:
-        sl = jnp.where(fl, jnp.where(fu, 0.5 * width, jnp.maximum(y - lo0, 1.0)), 1.0)
-        su = jnp.where(fu, jnp.where(fl, 0.5 * width, jnp.maximum(hi0 - y, 1.0)), 1.0)
-    else:
-        sl = jnp.where(fl, jnp.maximum(y - lo0, floor), 1.0)
-        su = jnp.where(fu, jnp.maximum(hi0 - y, floor), 1.0)
-    mu0 = MU_SCALE * jnp.maximum(objective(y), 1e-6) / m
+    sl = jnp.where(fl, jnp.where(fu, 0.5 * width, jnp.maximum(y - lo0, 1.0)), 1.0)
+    su = jnp.where(fu, jnp.where(fl, 0.5 * width, jnp.maximum(hi0 - y, 1.0)), 1.0)
+    mu0 = INIT_MU * jnp.maximum(objective(y), 1e-6) / m
     zl = jnp.where(fl, mu0 / sl, 0.0)
     zu = jnp.where(fu, mu0 / su, 0.0)
+
+    def gap(sl, su, zl, zu):
+        return _total(sl * zl * fl) + _total(su * zu * fu)
 
     def newton(y, sl, su, zl, zu, fac, rcl, rcu):
         rpl = jnp.where(fl, y - lo0 - sl, 0.0)
@@ -186,45 +255,44 @@ def solve_one(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         return dy, dsl, dsu, dzl, dzu, a
 
     def step(state):
-        y, sl, su, zl, zu, left, it, _ = state
-        mu = (jnp.sum(sl * zl * fl) + jnp.sum(su * zu * fu)) / m
+        y, sl, su, zl, zu, left, it, done = state
+        mu = gap(sl, su, zl, zu) / m
         W = Wt + jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
         fac = _factor(q, W)
         # predictor (affine scaling)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, fac, sl * zl, su * zu)
-        mu_aff = (jnp.sum((sl + a * dsl) * (zl + a * dzl) * fl)
-                  + jnp.sum((su + a * dsu) * (zu + a * dzu) * fu)) / m
+        mu_aff = gap(sl + a * dsl, su + a * dsu, zl + a * dzl, zu + a * dzu) / m
         sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
         # corrector
         rcl = sl * zl + dsl * dzl - sigma * mu
         rcu = su * zu + dsu * dzu - sigma * mu
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, fac, rcl, rcu)
         a = jnp.minimum(1.0, STEP * a)
-        y, sl, su = y + a * dy, jnp.where(fl, sl + a * dsl, 1.0), jnp.where(fu, su + a * dsu, 1.0)
-        zl, zu = zl + a * dzl, zu + a * dzu
-        left = left * (1.0 - a)
-        mu = (jnp.sum(sl * zl * fl) + jnp.sum(su * zu * fu)) / m
-        done = (m * mu <= GAP_TOL * (1.0 + objective(y))) & (left <= INFEAS_TOL)
+
+        def keep(old, new):  # a QP done stays put
+            return jnp.where(done, old, new)
+
+        y = keep(y, y + a * dy)
+        sl = keep(sl, jnp.where(fl, sl + a * dsl, 1.0))
+        su = keep(su, jnp.where(fu, su + a * dsu, 1.0))
+        zl, zu = keep(zl, zl + a * dzl), keep(zu, zu + a * dzu)
+        left = keep(left, left * (1.0 - a))
+        conv = (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y))) & (left <= INFEAS_TOL)
         # an infeasible QP's steps stall: after STALL_ITERS its infeasibility stays near 1
         stalled = (it + 1 >= STALL_ITERS) & (left > STALL_LEFT)
-        return y, sl, su, zl, zu, left, it + 1, done | stalled
+        return y, sl, su, zl, zu, left, it + jnp.where(done, 0, 1), done | conv | stalled
 
     def going(state):
-        return (state[6] < MAX_ITERS) & ~state[7]
+        return jnp.any(~state[7]) & (jnp.max(state[6]) < MAX_ITERS)
 
-    init = (y, sl, su, zl, zu, jnp.ones((), lo.dtype), jnp.zeros((), jnp.int32), ~live)
+    init = (y, sl, su, zl, zu, jnp.ones(B, lo.dtype), jnp.zeros(B, jnp.int32), ~live)
     y, sl, su, zl, zu, left, it, done = lax.while_loop(going, step, init)
-    viol = jnp.maximum(jnp.max(jnp.where(fl, lo0 - y, 0.0)), jnp.max(jnp.where(fu, y - hi0, 0.0)))
-    end = jnp.max(jnp.abs(y[T - 1, :nx] - q.xf))
-    ok = live & done & (left <= INFEAS_TOL) & (viol <= CHECK_TOL) & (end <= CHECK_TOL)
+    viol = jnp.maximum(jnp.max(jnp.where(fl, lo0 - y, 0.0), axis=(0, 1)),
+                       jnp.max(jnp.where(fu, y - hi0, 0.0), axis=(0, 1)))
+    end = jnp.max(jnp.abs(y[T - 1, :nx] - q.xf[:, None]), axis=0)
+    ok = live & (left <= INFEAS_TOL) & (viol <= CHECK_TOL) & (end <= CHECK_TOL) \
+        & (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y)))
     return y, objective(y), ok, it, left
-
-
-@functools.partial(jax.jit)
-def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
-    """:func:`solve_one` over a batch: lo, hi (B, T, ny) -> y (B, T, ny), objective (B,),
-    converged and within the bounds (B,), iterations (B,)."""
-    return jax.vmap(solve_one, in_axes=(None, 0, 0, 0))(q, lo, hi, live)
 
 
 class BoxSolver:
@@ -250,9 +318,10 @@ class BoxSolver:
             if k < self.batch:  # one shape, one compilation
                 part = np.concatenate([part, np.repeat(part[-1:], self.batch - k, axis=0)])
             lo, hi, ok = assignment_bounds(self.problem, self.boxes, part)
-            y, obj, conv, it, left = jax.device_get(solve_batch(
-                self.q, jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(ok)))
-            self.left = left[:k]
+            y, obj, conv, it, _ = jax.device_get(solve_batch(
+                self.q, jnp.asarray(np.moveaxis(lo, 0, -1)),
+                jnp.asarray(np.moveaxis(hi, 0, -1)), jnp.asarray(ok)))
+            y = np.moveaxis(y, -1, 0)  # (B, T, ny)
             objs.append(obj[:k])
             feas.append((conv & ok)[:k])
             xs.append(y[:k, :, :nx])

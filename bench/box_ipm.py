@@ -1,0 +1,92 @@
+"""The interior-point solver of box-region QPs (jaxlns.qp.ipm) against Clarabel on the QPs
+batched-lns's search makes on long routes of a Moving AI maze.
+
+    python bench/box_ipm.py [--map maze-128-128-2] [--queries 0 1 2] [--n 256] [--batch 32]
+
+For each query (bench/maps.py's seeded queries of the map): a plan from a short batched-lns
+run (Clarabel only), then ``--n`` of the search's switch moves from it (slack moves and
+pressed shifts of steps 1 and 4, feasible and infeasible), solved by the interior-point solver
+in batches of ``--batch`` (its compilation timed apart) and the first 32 by Clarabel one at a
+time. Reports ms per QP of each and their ratio (same run), the iteration histogram, and
+whether the two agree on feasibility and objective (rel. 1e-6). Writes
+bench/results/box_ipm.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).parent
+OUT = HERE / "results"
+
+
+def main() -> None:
+    from maps import MAPS, _queries, machine
+
+    import jaxlns
+    from jaxlns.assignment import from_regions, to_regions
+    from jaxlns.lns.candidates import CandidateSearch
+    from jaxlns.maps import import_map
+    from jaxlns.qp.ipm import BoxSolver
+    from jaxlns.qp.reference import solve_fixed
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--map", default="maze-128-128-2")
+    ap.add_argument("--queries", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--maps-dir", default=str(HERE.parent.parent / "shared" / "maps"))
+    args = ap.parse_args()
+    file, radius = MAPS[args.map]
+    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
+    qs = _queries(m, args.map, max(args.queries) + 1, Path(args.maps_dir))
+    rows = []
+    for k in args.queries:
+        p = qs[k][0]
+        rng = np.random.default_rng(k)
+        plan = jaxlns.solve(p, time_limit=5, seed=0, certify=False, box_ipm=False)
+        finder = CandidateSearch(p, 32, rng, {}, time_limit=None, box_ipm=False)
+        c = from_regions(plan.regions)
+        mv = finder.slack_moves(c, plan.x) + finder.pressed_shifts(c, plan.x, 1) \
+            + finder.pressed_shifts(c, plan.x, 4)
+        pick = rng.choice(len(mv), size=min(args.n, len(mv)), replace=False)
+        cands = np.array([to_regions(p, mv[i]) for i in pick])
+        n_ref = min(32, len(cands))
+        t = time.perf_counter()
+        ref = [solve_fixed(p, a) for a in cands[:n_ref]]
+        clarabel_ms = 1e3 * (time.perf_counter() - t) / n_ref
+        solver = BoxSolver(p, batch=args.batch)
+        t = time.perf_counter()
+        solver.solve(cands[:1])
+        compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        res = solver.solve(cands)
+        ipm_ms = 1e3 * (time.perf_counter() - t) / len(cands)
+        feas = [r.status == "optimal" for r in ref]
+        agree = bool(np.array_equal(res.feasible[:n_ref], feas))
+        rel = [abs(res.objective[i] - ref[i].objective) / ref[i].objective
+               for i in range(n_ref) if feas[i] and res.feasible[i]]
+        row = {"query": p.name, "T": p.T, "route_regions": p.extra["route"]["regions"],
+               "candidates": len(cands), "feasible": int(res.feasible.sum()),
+               "ipm_ms_per_qp": ipm_ms, "clarabel_ms_per_qp": clarabel_ms,
+               "ratio": clarabel_ms / ipm_ms, "compile_s": compile_s,
+               "iterations": np.bincount(res.iterations).tolist(),
+               "feasibility_agrees": agree, "max_rel_objective_diff": max(rel) if rel else None}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    doc = {"command": "python bench/box_ipm.py " + " ".join(
+        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+        for k, v in vars(args).items() if k != "maps_dir"),
+        "machine": machine(), "date": time.strftime("%Y-%m-%d"), "batch": args.batch,
+        "rows": rows}
+    OUT.mkdir(exist_ok=True)
+    (OUT / "box_ipm.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
+
+
+if __name__ == "__main__":
+    main()
