@@ -11,6 +11,7 @@ assignment any search may start from (and that compiles a shape).
 from __future__ import annotations
 
 import dataclasses
+import operator
 
 import numpy as np
 
@@ -29,8 +30,16 @@ class Candidate:
 
 
 def to_regions(problem: Problem, c: Candidate) -> np.ndarray:
-    """The assignment (``n_assign`` region indices) of ``c``."""
-    return path_to_assignment(problem, list(c.path), np.array(c.sw, int) if c.sw else None)
+    """The assignment (``n_assign`` region indices) of ``c`` (as
+    :func:`jaxlns.graph.path_to_assignment` with its switch times, without its per-entry
+    checks: the search calls this thousands of times a second on long routes)."""
+    n = problem.n_assign
+    lengths = np.diff(np.r_[0, np.asarray(c.sw, int), n])
+    path = np.asarray(c.path, int)
+    if len(lengths) != len(path) or lengths.min() < 1 or path.min() < 0 \
+            or path.max() >= len(problem.regions):
+        return path_to_assignment(problem, list(c.path), np.array(c.sw, int))  # it says why
+    return np.repeat(path, lengths)
 
 
 def from_regions(regions) -> Candidate | None:
@@ -45,7 +54,9 @@ def from_regions(regions) -> Candidate | None:
 
 def valid_switches(sw, K: int) -> bool:
     """Whether ``sw`` are strictly increasing switch times in ``1..K-1``."""
-    return all(1 <= s <= K - 1 for s in sw) and all(a < b for a, b in zip(sw, sw[1:]))
+    if not sw:
+        return True
+    return 1 <= sw[0] and sw[-1] <= K - 1 and all(map(operator.lt, sw, sw[1:]))
 
 
 def default_switches(problem: Problem, path) -> tuple[int, ...]:

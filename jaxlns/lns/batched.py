@@ -416,18 +416,53 @@ def _sparse_round(state: SearchState, step: int, cursor: list[int]) -> None:
             + finder.pressed_shifts(c, state.traj[c], step)
     start = cursor[0] % max(1, len(moves))
     top = inc.objective
+    base_obj, base = pool[0] if pool else (np.inf, None)
     for part, rotate in ((changes, False), (moves[start:] + moves[:start], True)):
         chunk = finder.chunk
-        if chunk > SPARSE_CHUNK:  # a batched evaluator: chunks of new candidates fill it
+        batched = chunk > SPARSE_CHUNK
+        if batched:  # a batched evaluator: chunks of new candidates fill it
             part = finder.fresh(part)
         for i in range(0, len(part), chunk):
             state.evaluate(part[i : i + chunk])
             if rotate:
                 cursor[0] = start + i + chunk
             if inc.objective < top * (1 - 1e-9) or state.out_of_time():
+                if rotate and batched and base is not None:
+                    _merge(state, base_obj, base, part[: i + chunk])
                 break
         if inc.objective < top * (1 - 1e-9) or state.out_of_time():
             break
+
+
+def _merge(state: SearchState, base_obj: float, base: Candidate, moves: list) -> None:
+    """The improving switch moves of ``base`` among ``moves`` (evaluated) applied together,
+    the best first, each kept apart from the others by at least one untouched switch (far
+    apart, the timing of one corner barely changes another's): one candidate that takes the
+    gains of a whole batch of single moves at once."""
+    finder = state.finder
+    sw0 = np.array(base.sw, int)
+    gains = []
+    for n in moves:
+        if n.path != base.path or len(n.sw) != len(sw0):
+            continue
+        obj = finder.objective_of(n)
+        if obj is None or not obj < base_obj * (1 - 1e-9):
+            continue
+        d = np.array(n.sw, int) - sw0
+        gains.append((base_obj - obj, np.flatnonzero(d), d))
+    if len(gains) < 2:
+        return
+    taken = np.zeros(len(sw0), bool)
+    total = np.zeros(len(sw0), int)
+    merged = 0
+    for _, J, d in sorted(gains, key=lambda g: -g[0]):
+        if taken[max(J.min() - 1, 0) : J.max() + 2].any():
+            continue
+        taken[J] = True
+        total += d
+        merged += 1
+    if merged >= 2:
+        state.evaluate([Candidate(base.path, tuple(int(v) for v in sw0 + total))])
 
 
 def _slack_descent(state: SearchState) -> None:

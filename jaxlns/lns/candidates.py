@@ -108,11 +108,9 @@ class CandidateSearch:
             # a long route on a box map: the interior-point solver, compiled in the background
             # once Clarabel has a first plan (tracing it holds Python's lock for a second or
             # two, which would delay that plan); Clarabel evaluates meanwhile
-            from jaxlns.qp import ipm  # JAX: imported when a search needs it
-
-            solver = ipm.BoxSolver(problem, batch=min(batch, boxes.BATCH))
-            self.ready, self._solve_batch = threading.Event(), solver.solve
-            self._start = lambda: setattr(self, "ready", ipm.ready(solver, time_limit))
+            # (JAX is imported then too: a fresh process's first plan does not wait for it)
+            self.ready, self._solve_batch = threading.Event(), None
+            self._start = lambda: self._start_ipm(min(batch, boxes.BATCH), time_limit)
         elif self.sparse:
             self.ready = threading.Event()  # never set: no compilation, Clarabel throughout
             self._solve_batch = None
@@ -120,6 +118,18 @@ class CandidateSearch:
             self.ready = compiled.ready(problem, batch, self._opts, time_limit)
             self._solve_batch = lambda part: compiled.solve_batch(
                 self.p, part, self.batch, **self._opts)
+
+    def _start_ipm(self, batch: int, time_limit: float | None) -> None:
+        from jaxlns.qp import ipm  # JAX
+
+        solver = ipm.BoxSolver(self.p, batch=batch)
+        self._solve_batch = solver.solve
+        self.ready = ipm.ready(solver, time_limit)
+
+    def objective_of(self, c: Candidate) -> float | None:
+        """The objective :meth:`evaluate` found for ``c`` (inf: infeasible), None if not
+        evaluated."""
+        return self.seen.get(to_regions(self.p, c).astype(np.int16).tobytes())
 
     @property
     def box_ipm(self) -> bool:

@@ -12,10 +12,10 @@ the control in their bounds. The QP is then
 and a primal-dual interior-point method (Mehrotra's predictor-corrector, as HPIPM and the
 MPC literature solve it) reduces each Newton step to an LQ problem whose state and control
 weights are diagonal (the barrier's ``z/s``): one Riccati factorization and two linear passes
-per iteration, ``O(T)`` work however many constraints are active. The active-set solver of
-:mod:`jaxlns.qp.batched` keeps a few dozen active constraints; a route through hundreds of
-boxes holds more, and this method answers there (:mod:`jaxlns.lns.candidates` uses it for
-long routes on box maps).
+per iteration (the first in the factorization's scan), ``O(T)`` work however many constraints
+are active. The active-set solver of :mod:`jaxlns.qp.batched` keeps a few dozen active
+constraints; a route through hundreds of boxes holds more, and this method answers there
+(:mod:`jaxlns.lns.candidates` uses it for long routes on box maps).
 
 The terminal state is held by a penalty ``rho/2 |x_{T-1} - xf|^2`` (:data:`RHO`; its error,
 the terminal multiplier over ``rho``, is far below the plan check's 1e-5); ``x_0`` is fixed in
@@ -137,15 +137,28 @@ def _inv_spd(X):
     return jnp.stack([jnp.stack(r) for r in e])
 
 
-def _factor(q: BoxQP, W: jnp.ndarray):
+def _split_h(q: BoxQP, h: jnp.ndarray):
+    """Linear terms on ``y_t`` as terms on ``(z_t, u_t)``: h'y = hx'(z + N u) + hu'u."""
+    nx = q.M.shape[0]
+    hx = h[:, :nx]
+    hu = sum(q.N[j, None, :, None] * hx[:, j, None, :] for j in range(nx)) + h[:, nx:]
+    return hx, hu
+
+
+def _factor(q: BoxQP, W: jnp.ndarray, h: jnp.ndarray):
     """Riccati factorization of the LQ problems with diagonal weights ``W`` (T, ny, B) on
-    ``y_t``: feedback gains K (T-1, nu, nx, B), inverse control Hessians Qi (T-1, nu, nu, B)
-    of steps 1..T-1, the stage-0 inverse G0 (nu, nu, B) and the cost-to-go P_1 (nx, nx, B)."""
+    ``y_t``, and in the same backward scan the linear pass of the terms ``h`` (T, ny, B):
+    ``(fac, lin)``, fac = (feedback gains K (T-1, nu, nx, B), inverse control Hessians Qi
+    (T-1, nu, nu, B) of steps 1..T-1, the stage-0 inverse G0 (nu, nu, B), the cost-to-go
+    P_1 (nx, nx, B)), lin = :func:`_back`'s for ``h``."""
     nx = q.M.shape[0]
     B = W.shape[-1]
     R2 = q.R2[:, :, None]
+    hx, hu = _split_h(q, h)
 
-    def back(P, w):
+    def back(carry, inp):
+        P, p = carry
+        w, hx_t, hu_t = inp
         wx, wu = w[:nx], w[nx:]
         BP = _cm(q.Bd.T, P)
         NW = q.N.T[:, :, None] * wx[None]  # N' diag(wx)
@@ -154,28 +167,39 @@ def _factor(q: BoxQP, W: jnp.ndarray):
         Qi = _inv_spd(0.5 * (Quu + _tr(Quu)))
         K = -_mm(Qi, Quz)
         P = _diag(wx) + _mc(_cm(q.M.T, P), q.M) + _mm(_tr(Quz), K)
-        return 0.5 * (P + _tr(P)), (K, Qi)
+        qu = hu_t + _cv(q.Bd.T, p)
+        p = hx_t + _cv(q.M.T, p) + _mv(_tr(K), qu)
+        return (0.5 * (P + _tr(P)), p), (K, Qi, -_mv(Qi, qu))
 
-    P1, (K, Qi) = lax.scan(back, jnp.zeros((nx, nx, B), W.dtype), W[1:], reverse=True)
+    zero = (jnp.zeros((nx, nx, B), W.dtype), jnp.zeros((nx, B), W.dtype))
+    (P1, p1), (K, Qi, ks) = lax.scan(back, zero, (W[1:], hx[1:], hu[1:]), reverse=True)
     G0 = _inv_spd(R2 + _diag(W[0, nx:]) + _mc(_cm(q.N.T, P1), q.N))
-    return K, Qi, G0, P1
+    return (K, Qi, G0, P1), (p1, ks)
 
 
-def _lq_solve(q: BoxQP, fac, h: jnp.ndarray) -> jnp.ndarray:
-    """The LQ problems ``min sum u'Ru + 1/2 y' diag(W) y + h'y`` (dynamics, ``x_0 = x0``)
-    for linear terms ``h`` (T, ny, B), on the factorization ``fac`` of ``W``: y (T, ny, B)."""
-    K, Qi, G0, P1 = fac
+def _back(q: BoxQP, fac, h: jnp.ndarray):
+    """The backward linear pass for terms ``h`` on the factorization ``fac``: the costate
+    after stage 0, p_1 (nx, B), and the feedforward terms k (T-1, nu, B)."""
+    K, Qi, _, _ = fac
     nx = q.M.shape[0]
-    B = h.shape[-1]
-    hx = h[:, :nx]
-    hu = sum(q.N[j, None, :, None] * hx[:, j, None, :] for j in range(nx)) + h[:, nx:]
+    hx, hu = _split_h(q, h)
 
-    def back(p, inp):  # h'y = hx'(z + N u) + hu'u
+    def back(p, inp):
         hx_t, hu_t, K_t, Qi_t = inp
         qu = hu_t + _cv(q.Bd.T, p)
         return hx_t + _cv(q.M.T, p) + _mv(_tr(K_t), qu), -_mv(Qi_t, qu)
 
-    p1, ks = lax.scan(back, jnp.zeros((nx, B), h.dtype), (hx[1:], hu[1:], K, Qi), reverse=True)
+    zero = jnp.zeros((nx, h.shape[-1]), h.dtype)
+    return lax.scan(back, zero, (hx[1:], hu[1:], K, Qi), reverse=True)
+
+
+def _forward(q: BoxQP, fac, lin, h: jnp.ndarray) -> jnp.ndarray:
+    """The LQ problems' solution ``y`` (T, ny, B) from the factorization and the linear
+    pass of ``h`` (dynamics exact, ``x_0 = x0``)."""
+    K, _, G0, P1 = fac
+    p1, ks = lin
+    nx = q.M.shape[0]
+    B = h.shape[-1]
     Mx0 = jnp.broadcast_to((q.M @ q.x0)[:, None], (nx, B))
     u0 = -_mv(G0, _cv(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + _cv(q.N.T, p1))
     z0 = q.x0[:, None] - _cv(q.N, u0)
@@ -229,7 +253,8 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     # start: the unconstrained minimum-energy trajectory, the slacks centred in each bound
     # pair, the duals at a barrier INIT_MU times the energy per bound (bench/box_ipm.py: 11
     # iterations where the trajectory's own slacks with a small barrier take 30-50)
-    y = _lq_solve(q, _factor(q, Wt), ht)
+    fac, lin = _factor(q, Wt, ht)
+    y = _forward(q, fac, lin, ht)
     width = jnp.where(fl & fu, hi0 - lo0, jnp.inf)
     sl = jnp.where(fl, jnp.where(fu, 0.5 * width, jnp.maximum(y - lo0, 1.0)), 1.0)
     su = jnp.where(fu, jnp.where(fl, 0.5 * width, jnp.maximum(hi0 - y, 1.0)), 1.0)
@@ -240,12 +265,16 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     def gap(sl, su, zl, zu):
         return _total(sl * zl * fl) + _total(su * zu * fu)
 
-    def newton(y, sl, su, zl, zu, fac, rcl, rcu):
+    def rhs(y, sl, su, zl, zu, rcl, rcu):
+        """The Newton step's LQ terms for complementarity residuals ``rcl``, ``rcu``."""
         rpl = jnp.where(fl, y - lo0 - sl, 0.0)
         rpu = jnp.where(fu, hi0 - y - su, 0.0)
         h = ht - zl + (rcl + zl * rpl) / sl - (zl / sl) * y \
             + zu - (rcu + zu * rpu) / su - (zu / su) * y
-        dy = _lq_solve(q, fac, h) - y
+        return h, rpl, rpu
+
+    def newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu, y_new):
+        dy = y_new - y
         dsl = jnp.where(fl, dy + rpl, 0.0)
         dsu = jnp.where(fu, -dy + rpu, 0.0)
         dzl = jnp.where(fl, -(rcl + zl * dsl) / sl, 0.0)
@@ -258,15 +287,20 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         y, sl, su, zl, zu, left, it, done = state
         mu = gap(sl, su, zl, zu) / m
         W = Wt + jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
-        fac = _factor(q, W)
-        # predictor (affine scaling)
-        dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, fac, sl * zl, su * zu)
+        # predictor (affine scaling): its linear pass rides on the factorization's scan
+        rcl, rcu = sl * zl, su * zu
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, rcl, rcu)
+        fac, lin = _factor(q, W, h)
+        dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
+                                           _forward(q, fac, lin, h))
         mu_aff = gap(sl + a * dsl, su + a * dsu, zl + a * dzl, zu + a * dzu) / m
         sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
         # corrector
         rcl = sl * zl + dsl * dzl - sigma * mu
         rcu = su * zu + dsu * dzu - sigma * mu
-        dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, fac, rcl, rcu)
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, rcl, rcu)
+        dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
+                                           _forward(q, fac, _back(q, fac, h), h))
         a = jnp.minimum(1.0, STEP * a)
 
         def keep(old, new):  # a QP done stays put
