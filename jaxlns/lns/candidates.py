@@ -184,18 +184,20 @@ class CandidateSearch:
         i = 0
         # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel
         # evaluates hundreds of candidates meanwhile (jaxlns.qp.compile_cache)
-        while i < len(fresh) and not self.ready.is_set():  # Clarabel until JAX is compiled
+        # Clarabel until JAX is compiled (and, with the interior-point solver, until a first
+        # plan: one QP answers sooner than a batch of them)
+        while i < len(fresh) and (not self.ready.is_set() or self._start is not None):
             if i > 0 and stop():
                 return out
             obj, x, u = self._evaluate_one(arrays[i])
             self.seen[arrays[i].astype(np.int16).tobytes()] = obj
             if np.isfinite(obj):
-                if self._start is not None:
-                    self._start, start = None, self._start
-                    start()
                 out.append((obj, fresh[i], x, u))
                 if on_batch is not None:
                     on_batch(out[-1:])
+                if self._start is not None:  # after the plan is recorded
+                    self._start, start = None, self._start
+                    start()
             i += 1
         fresh, arrays = fresh[i:], arrays[i:]
         for i in range(0, len(fresh), self.batch):
