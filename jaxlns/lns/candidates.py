@@ -46,6 +46,9 @@ GEOMETRIC_FROM = 64
 SPARSE_ROUTE_REGIONS = 20
 #: candidates Clarabel evaluates before the search checks for an improvement (sparse mode)
 SPARSE_CHUNK = 16
+#: sparse mode with the interior-point solver: this many new candidates or fewer go to
+#: Clarabel (40 ms a QP at T = 512 against 170 ms for a padded batch of 32, 2-core VM)
+FEW_FOR_CLARABEL = 3
 #: sparse mode: blocks of this many consecutive switches are also moved together
 BLOCKS = (3, 6)
 
@@ -185,8 +188,9 @@ class CandidateSearch:
         # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel
         # evaluates hundreds of candidates meanwhile (jaxlns.qp.compile_cache)
         # Clarabel until JAX is compiled (and, with the interior-point solver, until a first
-        # plan: one QP answers sooner than a batch of them)
-        while i < len(fresh) and (not self.ready.is_set() or self._start is not None):
+        # plan, and for a few candidates: one QP answers sooner than a padded batch)
+        few = self.sparse and len(fresh) <= FEW_FOR_CLARABEL
+        while i < len(fresh) and (few or not self.ready.is_set() or self._start is not None):
             if i > 0 and stop():
                 return out
             obj, x, u = self._evaluate_one(arrays[i])
