@@ -50,6 +50,8 @@ RHO = 1e8
 GAP_TOL = 1e-9
 #: and the infeasibility left (the product of ``1 - alpha`` over the steps) below this
 INFEAS_TOL = 1e-10
+#: and the terminal state within this of xf (relative to 1 + |xf|)
+END_TOL = 1e-10
 #: iterations at most
 MAX_ITERS = 40
 #: a QP whose infeasibility left is above STALL_LEFT after STALL_ITERS stops (infeasible)
@@ -262,14 +264,17 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     zl = jnp.where(fl, mu0 / sl, 0.0)
     zu = jnp.where(fu, mu0 / su, 0.0)
 
+    def terminal(nu):  # the multiplier's linear term on x_{T-1}
+        return jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(nu)
+
     def gap(sl, su, zl, zu):
         return _total(sl * zl * fl) + _total(su * zu * fu)
 
-    def rhs(y, sl, su, zl, zu, rcl, rcu):
+    def rhs(y, sl, su, zl, zu, nu, rcl, rcu):
         """The Newton step's LQ terms for complementarity residuals ``rcl``, ``rcu``."""
         rpl = jnp.where(fl, y - lo0 - sl, 0.0)
         rpu = jnp.where(fu, hi0 - y - su, 0.0)
-        h = ht - zl + (rcl + zl * rpl) / sl - (zl / sl) * y \
+        h = ht + terminal(nu) - zl + (rcl + zl * rpl) / sl - (zl / sl) * y \
             + zu - (rcu + zu * rpu) / su - (zu / su) * y
         return h, rpl, rpu
 
@@ -284,12 +289,12 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         return dy, dsl, dsu, dzl, dzu, a
 
     def step(state):
-        y, sl, su, zl, zu, left, it, done = state
+        y, sl, su, zl, zu, nu, left, it, done = state
         mu = gap(sl, su, zl, zu) / m
         W = Wt + jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
         # predictor (affine scaling): its linear pass rides on the factorization's scan
         rcl, rcu = sl * zl, su * zu
-        h, rpl, rpu = rhs(y, sl, su, zl, zu, rcl, rcu)
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, nu, rcl, rcu)
         fac, lin = _factor(q, W, h)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
                                            _forward(q, fac, lin, h))
@@ -298,7 +303,7 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         # corrector
         rcl = sl * zl + dsl * dzl - sigma * mu
         rcu = su * zu + dsu * dzu - sigma * mu
-        h, rpl, rpu = rhs(y, sl, su, zl, zu, rcl, rcu)
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, nu, rcl, rcu)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
                                            _forward(q, fac, _back(q, fac, h), h))
         a = jnp.minimum(1.0, STEP * a)
@@ -311,16 +316,21 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         su = keep(su, jnp.where(fu, su + a * dsu, 1.0))
         zl, zu = keep(zl, zl + a * dzl), keep(zu, zu + a * dzu)
         left = keep(left, left * (1.0 - a))
-        conv = (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y))) & (left <= INFEAS_TOL)
+        # the terminal multiplier's update (the method of multipliers on x_{T-1} = xf)
+        end = y[T - 1, :nx] - q.xf[:, None]
+        nu = keep(nu, nu + rho * end)
+        conv = (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y))) & (left <= INFEAS_TOL) \
+            & (jnp.max(jnp.abs(end), axis=0) <= END_TOL * (1.0 + jnp.max(jnp.abs(q.xf))))
         # an infeasible QP's steps stall: after STALL_ITERS its infeasibility stays near 1
         stalled = (it + 1 >= STALL_ITERS) & (left > STALL_LEFT)
-        return y, sl, su, zl, zu, left, it + jnp.where(done, 0, 1), done | conv | stalled
+        return y, sl, su, zl, zu, nu, left, it + jnp.where(done, 0, 1), done | conv | stalled
 
     def going(state):
-        return jnp.any(~state[7]) & (jnp.max(state[6]) < MAX_ITERS)
+        return jnp.any(~state[8]) & (jnp.max(state[7]) < MAX_ITERS)
 
-    init = (y, sl, su, zl, zu, jnp.ones(B, lo.dtype), jnp.zeros(B, jnp.int32), ~live)
-    y, sl, su, zl, zu, left, it, done = lax.while_loop(going, step, init)
+    nu = jnp.zeros((nx, B), lo.dtype)
+    init = (y, sl, su, zl, zu, nu, jnp.ones(B, lo.dtype), jnp.zeros(B, jnp.int32), ~live)
+    y, sl, su, zl, zu, nu, left, it, done = lax.while_loop(going, step, init)
     viol = jnp.maximum(jnp.max(jnp.where(fl, lo0 - y, 0.0), axis=(0, 1)),
                        jnp.max(jnp.where(fu, y - hi0, 0.0), axis=(0, 1)))
     end = jnp.max(jnp.abs(y[T - 1, :nx] - q.xf[:, None]), axis=0)
