@@ -264,17 +264,14 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     zl = jnp.where(fl, mu0 / sl, 0.0)
     zu = jnp.where(fu, mu0 / su, 0.0)
 
-    def terminal(nu):  # the multiplier's linear term on x_{T-1}
-        return jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(nu)
-
     def gap(sl, su, zl, zu):
         return _total(sl * zl * fl) + _total(su * zu * fu)
 
-    def rhs(y, sl, su, zl, zu, nu, rcl, rcu):
+    def rhs(y, sl, su, zl, zu, htn, rcl, rcu):
         """The Newton step's LQ terms for complementarity residuals ``rcl``, ``rcu``."""
         rpl = jnp.where(fl, y - lo0 - sl, 0.0)
         rpu = jnp.where(fu, hi0 - y - su, 0.0)
-        h = ht + terminal(nu) - zl + (rcl + zl * rpl) / sl - (zl / sl) * y \
+        h = htn - zl + (rcl + zl * rpl) / sl - (zl / sl) * y \
             + zu - (rcu + zu * rpu) / su - (zu / su) * y
         return h, rpl, rpu
 
@@ -291,10 +288,11 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     def step(state):
         y, sl, su, zl, zu, nu, left, it, done = state
         mu = gap(sl, su, zl, zu) / m
+        htn = ht.at[T - 1, :nx].add(nu)  # the terminal multiplier's term on x_{T-1}
         W = Wt + jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
         # predictor (affine scaling): its linear pass rides on the factorization's scan
         rcl, rcu = sl * zl, su * zu
-        h, rpl, rpu = rhs(y, sl, su, zl, zu, nu, rcl, rcu)
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, htn, rcl, rcu)
         fac, lin = _factor(q, W, h)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
                                            _forward(q, fac, lin, h))
@@ -303,7 +301,7 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         # corrector
         rcl = sl * zl + dsl * dzl - sigma * mu
         rcu = su * zu + dsu * dzu - sigma * mu
-        h, rpl, rpu = rhs(y, sl, su, zl, zu, nu, rcl, rcu)
+        h, rpl, rpu = rhs(y, sl, su, zl, zu, htn, rcl, rcu)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
                                            _forward(q, fac, _back(q, fac, h), h))
         a = jnp.minimum(1.0, STEP * a)
