@@ -40,6 +40,7 @@ import numpy as np
 from jax import lax
 
 from jaxlns.problem import Problem, discrete_step
+from jaxlns.qp import compile_cache
 from jaxlns.qp.boxes import CHECK_TOL, assignment_bounds, world_boxes
 
 jax.config.update("jax_enable_x64", True)  # float64, as jaxlns.qp.batched
@@ -383,8 +384,6 @@ def ready(solver: BoxSolver, time_limit: float | None = None) -> threading.Event
     the CLI turns on, keeps it across processes). ``time_limit``: the search's, for the CLI's
     short-run rule (:func:`jaxlns.qp.compile_cache.worth_compiling`: a run too short to gain
     from compiling keeps to Clarabel, and the event is never set); None always compiles."""
-    from jaxlns.qp import compile_cache
-
     p = solver.problem
     key = ("box-ipm", p.T, p.nx, p.nu, solver.batch)
     with _LOCK:
