@@ -135,16 +135,10 @@ def one_map(name: str, args) -> dict:
     eroded = m.eroded()
     rows = []
     for k, (p, octile) in enumerate(qs):
-        from jaxlns.lns.candidates import CandidateSearch
-
         # the evaluator of the search compiled first (the batched solver, or on a long route
         # of a box map the interior-point solver); none for Clarabel alone
-        finder = CandidateSearch(p, 64, np.random.default_rng(0), {}, time_limit=None)
-        compile_s = None
-        if not finder.sparse or finder.box_ipm:
-            t = time.perf_counter()
-            warm_up(p, timeout=900)
-            compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        compile_s = time.perf_counter() - t if warm_up(p, timeout=900) else None
         runs = {}
         for tl in (args.time_limit, args.reference):
             plan = jaxlns.solve(p, time_limit=tl, seed=0)

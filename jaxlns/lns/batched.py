@@ -36,7 +36,13 @@ import numpy as np
 from jaxlns.assignment import Candidate, from_regions, to_regions
 from jaxlns.graph import goal_regions, overlap_matrix, start_regions
 from jaxlns.infeasibility import infeasible_plan
-from jaxlns.lns.candidates import SPARSE_CHUNK, CandidateSearch, Evaluator
+from jaxlns.lns.candidates import (
+    SPARSE_CHUNK,
+    SPARSE_ROUTE_REGIONS,
+    CandidateSearch,
+    Evaluator,
+    shortest_route_regions,
+)
 from jaxlns.lns.incumbent import Clock, Incumbent, Progress
 from jaxlns.miqp import solve_miqp
 from jaxlns.options import MethodOptions, OptionError, assignments, boolean, integer, option
@@ -160,9 +166,10 @@ def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
     route is longer than that solver's active set holds, the interior-point solver the
     search evaluates it with instead); the batches compiled. RuntimeError if that takes over
     ``timeout`` s."""
-    finder = CandidateSearch(problem, BATCH, np.random.default_rng(0), {}, time_limit=None)
-    if finder.sparse:
-        if not finder.box_ipm:
+    # (decided as CandidateSearch decides, without its constructor, which would start a
+    # compilation of its own)
+    if shortest_route_regions(problem) > SPARSE_ROUTE_REGIONS:
+        if boxes.world_boxes(problem) is None:  # Clarabel evaluates: nothing compiles
             return []
         from jaxlns.qp import ipm  # JAX
 

@@ -63,6 +63,16 @@ def _jitter(rng, sw: tuple[int, ...], K: int, scale: float) -> tuple[int, ...] |
     return out if valid_switches(out, K) else None
 
 
+def shortest_route_regions(problem: Problem, line=None) -> int:
+    """Regions of the shortest route by length (0 on a map of at most
+    :data:`SPARSE_ROUTE_REGIONS` regions, or when start and goal are not joined); ``line``:
+    the problem's :func:`jaxlns.route.line_graph`, built here when not given."""
+    if problem.n_regions <= SPARSE_ROUTE_REGIONS:  # no route can be that long
+        return 0
+    routes = shortest_routes(problem, 1, line if line is not None else line_graph(problem))
+    return len(routes[0][0]) if routes else 0
+
+
 class Evaluator(NamedTuple):
     """A batched evaluator for the search: ``solve(regions)`` on an int (batch, n_assign) array
     returns objective, feasible, x, u like :func:`jaxlns.solve_fixed_batch`, once ``ready`` is
@@ -186,9 +196,9 @@ class CandidateSearch:
         out = []
         i = 0
         # a second evaluator (STYLE: one way) while JAX compiles, 5-10 s on 2 cores: Clarabel
-        # evaluates hundreds of candidates meanwhile (jaxlns.qp.compile_cache)
-        # Clarabel until JAX is compiled (and, with the interior-point solver, until a first
-        # plan, and for a few candidates: one QP answers sooner than a padded batch)
+        # evaluates hundreds of candidates meanwhile (jaxlns.qp.compile_cache); with the
+        # interior-point solver also until a first plan, and for a few candidates (one QP
+        # answers sooner than a padded batch)
         few = self.sparse and len(fresh) <= FEW_FOR_CLARABEL
         while i < len(fresh) and (few or not self.ready.is_set() or self._start is not None):
             if i > 0 and stop():
@@ -230,15 +240,12 @@ class CandidateSearch:
         return self.p.n_regions >= GEOMETRIC_FROM
 
     def route_regions(self) -> int:
-        """Regions of the shortest route by length (0 on a map of at most
-        :data:`SPARSE_ROUTE_REGIONS` regions, or when start and goal are not joined)."""
+        """The route's regions (the ``route`` option's, else :func:`shortest_route_regions`)."""
         if self.route is not None:
             return len(self.route)
         if self.p.n_regions <= SPARSE_ROUTE_REGIONS:  # no route can be that long
             return 0
-
-        routes = shortest_routes(self.p, 1, self.line_graph())
-        return len(routes[0][0]) if routes else 0
+        return shortest_route_regions(self.p, self.line_graph())
 
     def line_graph(self):
         if self._line is None:
