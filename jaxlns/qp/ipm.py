@@ -41,6 +41,7 @@ from jax import lax
 
 from jaxlns.problem import Problem, discrete_step
 from jaxlns.qp import compile_cache
+from jaxlns.qp.batched.ops import mat_vec
 from jaxlns.qp.boxes import CHECK_TOL, assignment_bounds, world_boxes
 
 jax.config.update("jax_enable_x64", True)  # float64, as jaxlns.qp.batched
@@ -86,7 +87,8 @@ def box_qp(problem: Problem) -> BoxQP:
 
 # -- the batch on the device: every array batch-last, (..., B) ---------------------------------
 # products of tiny matrices as unrolled broadcasts over the batch axis (the layout of
-# jaxlns.qp.batched: XLA's CPU batched dots are slow for 2x4 and 4x4 blocks)
+# jaxlns.qp.batched, whose ops.mat_vec is the constant-matrix case: XLA's CPU batched dots
+# are slow for 2x4 and 4x4 blocks)
 def _cm(A, X):
     """Constant A (m, n) times batched X (n, k, B)."""
     return sum(A[:, j, None, None] * X[None, j] for j in range(A.shape[1]))
@@ -105,11 +107,6 @@ def _mm(X, Y):
 def _mv(X, v):
     """Batched X (m, n, B) times batched v (n, B)."""
     return sum(X[:, j] * v[j] for j in range(X.shape[1]))
-
-
-def _cv(A, v):
-    """Constant A (m, n) times batched v (n, B)."""
-    return sum(A[:, j, None] * v[j] for j in range(A.shape[1]))
 
 
 def _tr(X):
@@ -144,7 +141,7 @@ def _split_h(q: BoxQP, h: jnp.ndarray):
     """Linear terms on ``y_t`` as terms on ``(z_t, u_t)``: h'y = hx'(z + N u) + hu'u."""
     nx = q.M.shape[0]
     hx = h[:, :nx]
-    hu = sum(q.N[j, None, :, None] * hx[:, j, None, :] for j in range(nx)) + h[:, nx:]
+    hu = mat_vec(q.N.T, hx) + h[:, nx:]
     return hx, hu
 
 
@@ -170,8 +167,8 @@ def _factor(q: BoxQP, W: jnp.ndarray, h: jnp.ndarray):
         Qi = _inv_spd(0.5 * (Quu + _tr(Quu)))
         K = -_mm(Qi, Quz)
         P = _diag(wx) + _mc(_cm(q.M.T, P), q.M) + _mm(_tr(Quz), K)
-        qu = hu_t + _cv(q.Bd.T, p)
-        p = hx_t + _cv(q.M.T, p) + _mv(_tr(K), qu)
+        qu = hu_t + mat_vec(q.Bd.T, p)
+        p = hx_t + mat_vec(q.M.T, p) + _mv(_tr(K), qu)
         return (0.5 * (P + _tr(P)), p), (K, Qi, -_mv(Qi, qu))
 
     zero = (jnp.zeros((nx, nx, B), W.dtype), jnp.zeros((nx, B), W.dtype))
@@ -189,8 +186,8 @@ def _back(q: BoxQP, fac, h: jnp.ndarray):
 
     def back(p, inp):
         hx_t, hu_t, K_t, Qi_t = inp
-        qu = hu_t + _cv(q.Bd.T, p)
-        return hx_t + _cv(q.M.T, p) + _mv(_tr(K_t), qu), -_mv(Qi_t, qu)
+        qu = hu_t + mat_vec(q.Bd.T, p)
+        return hx_t + mat_vec(q.M.T, p) + _mv(_tr(K_t), qu), -_mv(Qi_t, qu)
 
     zero = jnp.zeros((nx, h.shape[-1]), h.dtype)
     return lax.scan(back, zero, (hx[1:], hu[1:], K, Qi), reverse=True)
@@ -204,20 +201,20 @@ def _forward(q: BoxQP, fac, lin, h: jnp.ndarray) -> jnp.ndarray:
     nx = q.M.shape[0]
     B = h.shape[-1]
     Mx0 = jnp.broadcast_to((q.M @ q.x0)[:, None], (nx, B))
-    u0 = -_mv(G0, _cv(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + _cv(q.N.T, p1))
-    z0 = q.x0[:, None] - _cv(q.N, u0)
+    u0 = -_mv(G0, mat_vec(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + mat_vec(q.N.T, p1))
+    z0 = q.x0[:, None] - mat_vec(q.N, u0)
 
     def fwd(carry, inp):
         z, u = carry
         K_t, k_t = inp
-        z = _cv(q.M, z) + _cv(q.Bd, u)
+        z = mat_vec(q.M, z) + mat_vec(q.Bd, u)
         u = _mv(K_t, z) + k_t
         return (z, u), (z, u)
 
     _, (zs, us) = lax.scan(fwd, (z0, u0), (K, ks))
     z = jnp.concatenate([z0[None], zs])
     u = jnp.concatenate([u0[None], us])
-    x = z + sum(q.N[None, :, j, None] * u[:, j, None, :] for j in range(u.shape[1]))
+    x = z + mat_vec(q.N, u)
     return jnp.concatenate([x, u], axis=1)
 
 
@@ -250,8 +247,7 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
 
     def objective(y):
         u = y[:, nx:]
-        return 0.5 * _total(sum(q.R2[None, :, j, None] * u[:, j, None, :]
-                                for j in range(u.shape[1])) * u)
+        return 0.5 * _total(mat_vec(q.R2, u) * u)
 
     # start: the unconstrained minimum-energy trajectory, the slacks centred in each bound
     # pair, the duals at a barrier INIT_MU times the energy per bound (bench/box_ipm.py: 11
