@@ -17,8 +17,9 @@ are active. The active-set solver of :mod:`jaxlns.qp.batched` keeps a few dozen 
 constraints; a route through hundreds of boxes holds more, and this method answers there
 (:mod:`jaxlns.lns.candidates` uses it for long routes on box maps).
 
-The terminal state is held by a penalty ``rho/2 |x_{T-1} - xf|^2`` (:data:`RHO`; its error,
-the terminal multiplier over ``rho``, is far below the plan check's 1e-5); ``x_0`` is fixed in
+The terminal state is held by a penalty ``rho/2 |x_{T-1} - xf|^2`` (:data:`RHO`) with its
+multiplier updated every iteration (the method of multipliers), until ``x_{T-1}`` is within
+:data:`END_TOL` of ``xf``; ``x_0`` is fixed in
 the LQ pass itself. An answer is feasible when the iteration converged (the gap ``m mu``
 within :data:`GAP_TOL` of the objective, the infeasibility left below :data:`INFEAS_TOL`) and
 its trajectory meets every bound and the boundary states within the plan check's tolerance;
