@@ -23,7 +23,8 @@ BAD = {
     BatchedLNSOptions: {"batch": 0, "paths": 2.5, "per_path": "8", "pool": -1,
                         "rescue_per_path": -1, "warm": [[0.5, 1]], "warm_first": 1,
                         "certify": "yes", "k_active": 0, "rounds": 1.0, "shard": "all",
-                        "route": "0,1", "geometric": -1, "buckets": "yes", "box_ipm": "no"},
+                        "route": "0,1", "geometric": -1, "buckets": "yes", "box_ipm": "no",
+                        "windows": "no"},
     GarLNSOptions: {"window": 0, "sub_time_limit": 0.0},
     RandomLNSOptions: {"subset_frac": 0.0, "sub_time_limit": float("nan")},
     MIQPOptions: {"solver": "", "formulation": "hulls", "transitions": "no", "time_limit": -1,
@@ -63,7 +64,8 @@ def test_defaults_are_the_methods_documented_ones():
         "batch": 64, "paths": 32, "per_path": 8, "pool": 4, "rescue_per_path": 256,
         "warm": (), "warm_first": False, "certify": True,
         "k_active": None, "rounds": None, "shard": None,  # None: BatchOptions' own default
-        "route": None, "geometric": 4, "buckets": True, "box_ipm": True}
+        "route": None, "geometric": 4, "buckets": True, "box_ipm": True,
+        "windows": True}
     assert BatchedLNSOptions().solver_options() == {"buckets": True}
     assert BatchedLNSOptions(k_active=96, shard=False, buckets=False).solver_options() == {
         "k_active": 96, "shard": False, "buckets": False}

@@ -36,7 +36,9 @@ import numpy as np
 from jaxlns.assignment import Candidate, from_regions, to_regions
 from jaxlns.graph import goal_regions, overlap_matrix, start_regions
 from jaxlns.infeasibility import infeasible_plan
+from jaxlns.lns import windows
 from jaxlns.lns.candidates import (
+    BLOCKS,
     SPARSE_CHUNK,
     SPARSE_ROUTE_REGIONS,
     CandidateSearch,
@@ -99,6 +101,8 @@ class BatchedLNSOptions(MethodOptions):
     box_ipm:   on a box map, routes longer than the batched solver's active set holds are
                evaluated by the interior-point solver of :mod:`jaxlns.qp.ipm`, batches of
                :data:`jaxlns.qp.boxes.BATCH` (False: by Clarabel, one at a time)
+    windows:   with ``box_ipm``, on such a route of ``T`` >= 144, the local moves are solved
+               on windows of the trajectory first (:mod:`jaxlns.lns.windows`)
     k_active, rounds, shard: options of the batched solver
                (:class:`jaxlns.qp.batched.BatchOptions`); None leaves its default
     buckets:   the batched solver pads T to its bucket (``BatchOptions.buckets``: the same QPs;
@@ -119,6 +123,7 @@ class BatchedLNSOptions(MethodOptions):
     route: tuple | None = option(None, check=route_check)
     geometric: int = option(4, check=integer(0))
     box_ipm: bool = option(True, check=boolean())
+    windows: bool = option(True, check=boolean())
     k_active: int | None = option(None, check=integer(1, none=True), solver=True)
     rounds: int | None = option(None, check=integer(1, none=True), solver=True)
     shard: bool | None = option(None, check=boolean(none=True), solver=True)
@@ -164,7 +169,8 @@ def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
     """Compile what batched-lns runs on ``problem``'s shape (its batched solver at
     :data:`BATCH`, with its default solver options: T in its bucket; on a box map whose
     route is longer than that solver's active set holds, the interior-point solver the
-    search evaluates it with instead); the batches compiled. RuntimeError if that takes over
+    search evaluates it with instead, and its windows from ``T`` >=
+    :data:`jaxlns.lns.windows.MIN_T`); the batches compiled. RuntimeError if that takes over
     ``timeout`` s."""
     # (decided as CandidateSearch decides, without its constructor, which would start a
     # compilation of its own)
@@ -174,7 +180,9 @@ def warm_up(problem: Problem, timeout: float = 1800.0) -> list[int]:
         from jaxlns.qp import ipm  # JAX
 
         solver = ipm.BoxSolver(problem, batch=min(BATCH, boxes.BATCH))
-        if not ipm.ready(solver).wait(timeout):
+        events = [ipm.ready(solver)] + ([ipm.ready(solver, window=windows.WINDOW)]
+                                        if problem.T >= windows.MIN_T else [])
+        if not all(e.wait(timeout) for e in events):
             raise RuntimeError(f"the interior-point solver did not compile in {timeout:g} s")
         return [solver.batch]
     if not compiled.wait_compiled(problem, BATCH, timeout=timeout,
@@ -212,7 +220,8 @@ def search(problem: Problem, req: SolveRequest, evaluator: Evaluator | None = No
     certify_ = opts.certify and route is None  # the MIQP would leave the route
     finder = CandidateSearch(problem, opts.batch, np.random.default_rng(req.seed),
                              opts.solver_options(), time_limit=req.time_limit,
-                             evaluator=evaluator, route=route, box_ipm=opts.box_ipm)
+                             evaluator=evaluator, route=route, box_ipm=opts.box_ipm,
+                             windows=opts.windows)
     # the search stops when it converges (usually within seconds) or at 70% of the limit,
     # leaving the rest to the MIQP's certification where that rest is long enough for it;
     # else at 95% (certification still runs when the search converges early enough)
@@ -246,6 +255,7 @@ class SearchState:
     budget: float
     best: list = dataclasses.field(default_factory=list)  # [(objective, Candidate)], best first
     traj: dict = dataclasses.field(default_factory=dict)  # Candidate -> its trajectory x
+    ctrl: dict = dataclasses.field(default_factory=dict)  # Candidate -> its controls u
     inc_rank: tuple | None = None
     rounds: int = 0
     until: Callable[[], bool] | None = None  # an end besides the budget, once a plan is found
@@ -256,18 +266,24 @@ class SearchState:
 
     def take(self, results) -> None:
         """Record a batch of results ``[(objective, candidate, x, u)]``: the incumbent, the
-        best few (8 per pool slot, at least 32) and their trajectories."""
+        best few (8 per pool slot, at least 32) and their trajectories; a candidate recorded
+        twice (a window move's upper bound, its exact optimum) keeps its better one."""
+        known = {c: o for o, c in self.best}
         for obj, c, x, u in results:
             r = _rank(obj, c)
             if self.inc_rank is None or r < self.inc_rank:
                 self.inc.offer(to_regions(self.problem, c), obj, x, u, force=True)
                 self.inc_rank = r
-            self.best.append((obj, c))
-            self.traj[c] = x
-        self.best = sorted(set(self.best), key=lambda t: _rank(*t))[: max(8 * self.pool_n, 32)]
+            if c in known and known[c] <= obj:
+                continue
+            known[c] = obj
+            self.traj[c], self.ctrl[c] = x, u
+        self.best = sorted(((o, c) for c, o in known.items()),
+                           key=lambda t: _rank(*t))[: max(8 * self.pool_n, 32)]
+        kept = {c for _, c in self.best}
         for c in list(self.traj):
-            if all(c != b for _, b in self.best):
-                del self.traj[c]
+            if c not in kept:
+                del self.traj[c], self.ctrl[c]
         self.bar.update(self.clock.elapsed(), best=self.inc.objective, QPs=self.finder.qps)
 
     def evaluate(self, cands: list[Candidate], stop=None) -> None:
@@ -277,13 +293,14 @@ class SearchState:
         """Evaluate ``cands`` and run :func:`local_search` from them alone, then rank them
         with the rest: routes whose geometric timing is worse than the best few of the
         search so far would never enter its pool, however good they become once timed."""
-        kept, kept_traj = self.best, self.traj
-        self.best, self.traj = [], {}
+        kept, kept_traj, kept_ctrl = self.best, self.traj, self.ctrl
+        self.best, self.traj, self.ctrl = [], {}, {}
         try:
             self.evaluate(cands, stop)
             local_search(self)
         finally:  # rank the union (take keeps the best few and their trajectories)
-            self.best, self.traj = kept + self.best, {**kept_traj, **self.traj}
+            self.best = kept + self.best
+            self.traj, self.ctrl = {**kept_traj, **self.traj}, {**kept_ctrl, **self.ctrl}
             self.take([])
 
     def pool(self) -> list[tuple[float, Candidate]]:
@@ -362,6 +379,7 @@ def global_search(state: SearchState, stage_sets, certify_: bool) -> dict:
     except KeyboardInterrupt:
         interrupted = True
     return {"interrupted": interrupted, "qps_evaluated": finder.qps,
+            "window_qps": finder.window_qps,
             "qps_by_clarabel_while_compiling": finder.clarabel_qps, "rounds": state.rounds,
             "evaluator": ("box-ipm" if finder.ready.is_set() else "clarabel")
             if finder.sparse else "batched",
@@ -379,6 +397,7 @@ def local_search(state: SearchState) -> bool:
     cursor = [0]  # sparse mode: where the switch moves of the next round start
     while not state.out_of_time() and state.best:
         if finder.sparse:
+            _window_descent(state)
             _slack_descent(state)
         before = {c.path: obj for obj, c in state.pool()}
         if finder.sparse:
@@ -470,6 +489,38 @@ def _merge(state: SearchState, base_obj: float, base: Candidate, moves: list) ->
         merged += 1
     if merged >= 2:
         state.evaluate([Candidate(base.path, tuple(int(v) for v in sw0 + total))])
+
+
+def _window_descent(state: SearchState) -> None:
+    """A long route's window moves (:mod:`jaxlns.lns.windows`, once compiled): from the best
+    candidate, its switches shifted by 1 and 2 (alone, in pairs and blocks; those under most
+    pressure first), its slack moves and, off a fixed route, its route changes, each solved
+    on a window around its change; each sweep's improving moves that fit side by side are
+    taken together, recorded with the energy of the trajectory they compose (an upper bound
+    on the assignment's optimum, which the plan's certification re-solves), until a sweep
+    finds none."""
+    finder, p = state.finder, state.problem
+    search = finder.windows
+    while search is not None and state.best and not state.out_of_time():
+        obj, c = state.best[0]
+        x, u = state.traj[c], state.ctrl[c]
+        base = to_regions(p, c)
+        moves = windows.shift_windows(p, c.path, c.sw, finder.pressure(c, x, 2),
+                                      blocks=(1, 2) + BLOCKS)
+        others = finder.slack_moves(c, x) + (finder.route_changes(c, [])
+                                             if finder.route is None else [])
+        moves += windows.assignment_windows(
+            p, base, [to_regions(p, n) for n in finder.fresh(others)])
+        found = search.improving(x, u, moves, state.out_of_time)
+        if not found:
+            return
+        a, x, u, _ = windows.compose(p, base, x, u, found,
+                                     valid=lambda a: from_regions(a) is not None)
+        new, value = from_regions(a), float(windows.energy(p, u).sum())
+        if new is None or finder.objective_of(new) is not None or not value < obj * (1 - 1e-9):
+            return
+        finder.record(new, value)
+        state.take([(value, new, x, u)])
 
 
 def _slack_descent(state: SearchState) -> None:

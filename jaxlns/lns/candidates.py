@@ -32,6 +32,7 @@ from jaxlns.graph import (
     region_graph,
     simple_paths,
 )
+from jaxlns.lns import windows as win
 from jaxlns.problem import Problem
 from jaxlns.qp import boxes, compiled
 from jaxlns.route import line_graph, refine, shortcut, shortest_routes, timed_routes
@@ -88,7 +89,7 @@ class CandidateSearch:
     def __init__(self, problem: Problem, batch: int, rng: np.random.Generator,
                  solver_options: dict, time_limit: float | None = None,
                  evaluator: Evaluator | None = None, route: tuple | None = None,
-                 box_ipm: bool = True):
+                 box_ipm: bool = True, windows: bool = True):
         """``solver_options``: keyword arguments of the batched solver; ``time_limit``: the
         search's, for the CLI's short-run compile rule (:func:`jaxlns.qp.compiled.ready`);
         None always compiles. ``evaluator``: another batched evaluator to use instead (the one
@@ -106,6 +107,9 @@ class CandidateSearch:
         self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)
         self._box_ipm = box_ipm
+        self._windows = windows and problem.T >= win.MIN_T
+        self._window_search: win.WindowSearch | None = None
+        self._window_ready = threading.Event()
         self._start = None  # starts the evaluator's compilation once a plan is found
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
@@ -138,6 +142,26 @@ class CandidateSearch:
         solver = ipm.BoxSolver(self.p, batch=batch)
         self._solve_batch = solver.solve
         self.ready = ipm.ready(solver, time_limit)
+        if self._windows:
+            self._window_search = win.WindowSearch(self.p, solver)
+            self._window_ready = ipm.ready(solver, time_limit, window=win.WINDOW)
+
+    @property
+    def windows(self) -> win.WindowSearch | None:
+        """The window moves of a long route (:mod:`jaxlns.lns.windows`), once their solver
+        is compiled; None before, and where they do not apply (not a long route on a box map,
+        ``T`` below :data:`jaxlns.lns.windows.MIN_T`, or batched-lns's ``windows`` off)."""
+        return self._window_search if self._window_ready.is_set() else None
+
+    @property
+    def window_qps(self) -> int:
+        """Window QPs solved (:attr:`windows`)."""
+        return 0 if self._window_search is None else self._window_search.qps
+
+    def record(self, c: Candidate, objective: float) -> None:
+        """Record ``objective`` as ``c``'s (a trajectory of it found outside
+        :meth:`evaluate`, by window moves): it is not evaluated again."""
+        self.seen[to_regions(self.p, c).astype(np.int16).tobytes()] = float(objective)
 
     def objective_of(self, c: Candidate) -> float | None:
         """The objective :meth:`evaluate` found for ``c`` (inf: infeasible), None if not

@@ -27,16 +27,21 @@ def world_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def assignment_bounds(problem: Problem, boxes, regions: np.ndarray):
+def assignment_bounds(problem: Problem, boxes, regions: np.ndarray, ends=None,
+                      window: bool = False):
     """Bounds ``lo, hi`` (B, T, nx+nu) of the assignments ``regions`` (B, n_assign) on
     ``y_t = (x_t, u_t)``, and ``ok`` (B,): False where a waypoint's boxes do not meet or a
     boundary state lies outside its bounds (the QP is infeasible; its bounds are then
     relaxed so that the solve stays finite, and its answer is discarded). ``boxes``:
-    :func:`world_boxes`."""
+    :func:`world_boxes`. ``T`` follows from the assignments' length (a window of the
+    problem's trajectory has fewer waypoints); ``ends``: the boundary values ``(y0, yf)``
+    (B, ny) of each (default the problem's x0 and xf); ``window``: the controls at both ends
+    are fixed too (no bound on them either)."""
     blo, bhi = boxes
     regions = np.asarray(regions, int)
     B = regions.shape[0]
-    T, nx, nu, d = problem.T, problem.nx, problem.nu, problem.dim
+    nx, nu, d = problem.nx, problem.nu, problem.dim
+    T = regions.shape[1] + (1 if problem.safety == "segment" else 0)
     lo = np.full((B, T, nx + nu), -np.inf)
     hi = np.full((B, T, nx + nu), np.inf)
     if problem.safety == "segment":
@@ -54,10 +59,15 @@ def assignment_bounds(problem: Problem, boxes, regions: np.ndarray):
     if problem.u_max is not None:
         lo[:, :, nx:], hi[:, :, nx:] = -problem.u_max, problem.u_max
     ok = np.all(lo <= hi, axis=(1, 2))
-    x0, xf = np.asarray(problem.x0, float), np.asarray(problem.xf, float)
+    if ends is None:
+        x0 = np.broadcast_to(np.asarray(problem.x0, float), (B, nx))
+        xf = np.broadcast_to(np.asarray(problem.xf, float), (B, nx))
+    else:
+        x0, xf = ends[0][:, :nx], ends[1][:, :nx]
+    fixed = nx + nu if window else nx
     for t, s in ((0, x0), (T - 1, xf)):  # fixed states: checked here, no bound in the solve
         ok &= np.all((lo[:, t, :nx] <= s + CHECK_TOL) & (s - CHECK_TOL <= hi[:, t, :nx]), axis=1)
-        lo[:, t, :nx], hi[:, t, :nx] = -np.inf, np.inf
+        lo[:, t, :fixed], hi[:, t, :fixed] = -np.inf, np.inf
     bad = ~ok
     lo[bad], hi[bad] = -np.inf, np.inf
     return lo, hi, ok

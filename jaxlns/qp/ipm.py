@@ -32,6 +32,7 @@ the bounds of each assignment (:func:`jaxlns.qp.boxes.assignment_bounds`).
 
 from __future__ import annotations
 
+import functools
 import threading
 from typing import NamedTuple
 
@@ -194,16 +195,20 @@ def _back(q: BoxQP, fac, h: jnp.ndarray):
     return lax.scan(back, zero, (hx[1:], hu[1:], K, Qi), reverse=True)
 
 
-def _forward(q: BoxQP, fac, lin, h: jnp.ndarray) -> jnp.ndarray:
+def _forward(q: BoxQP, fac, lin, h: jnp.ndarray, y0: jnp.ndarray, window: bool) -> jnp.ndarray:
     """The LQ problems' solution ``y`` (T, ny, B) from the factorization and the linear
-    pass of ``h`` (dynamics exact, ``x_0 = x0``)."""
+    pass of ``h`` (dynamics exact, ``x_0 = y0[:nx]``; with ``window`` also ``u_0 =
+    y0[nx:]``)."""
     K, _, G0, P1 = fac
     p1, ks = lin
     nx = q.M.shape[0]
-    B = h.shape[-1]
-    Mx0 = jnp.broadcast_to((q.M @ q.x0)[:, None], (nx, B))
-    u0 = -_mv(G0, mat_vec(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + mat_vec(q.N.T, p1))
-    z0 = q.x0[:, None] - mat_vec(q.N, u0)
+    x0 = y0[:nx]
+    if window:
+        u0 = y0[nx:]
+    else:
+        Mx0 = mat_vec(q.M, x0)
+        u0 = -_mv(G0, mat_vec(q.N.T, _mv(P1, Mx0)) + h[0, nx:] + mat_vec(q.N.T, p1))
+    z0 = x0 - mat_vec(q.N, u0)
 
     def fwd(carry, inp):
         z, u = carry
@@ -230,21 +235,26 @@ def _max_step(v: jnp.ndarray, dv: jnp.ndarray, live: jnp.ndarray) -> jnp.ndarray
     return jnp.minimum(1.0, jnp.min(ratio, axis=(0, 1)))
 
 
-@jax.jit
-def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
+@functools.partial(jax.jit, static_argnames="window")
+def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray,
+                y0: jnp.ndarray, yf: jnp.ndarray, window: bool = False):
     """Mehrotra's predictor-corrector on a batch: lo, hi (T, ny, B) bounds (``+-inf`` where
-    none), live (B,) -> y (T, ny, B), objective (B,), converged and within the bounds (B,),
-    iterations (B,), infeasibility left (B,). A QP stops when it converges or stalls; the
-    loop runs while any goes on."""
+    none), live (B,), boundary values y0, yf (ny, B): ``x_0 = y0[:nx]``, ``x_{T-1} =
+    yf[:nx]``, and with ``window`` also ``u_0 = y0[nx:]`` and ``u_{T-1} = yf[nx:]`` (a window
+    of a longer trajectory whose ends stay put, :meth:`BoxSolver.solve_windows`) -> y (T, ny,
+    B), objective (B,), converged and within the bounds (B,), iterations (B,), infeasibility
+    left (B,). A QP stops when it converges or stalls; the loop runs while any goes on."""
     T, ny, B = lo.shape
     nx = q.M.shape[0]
+    ne = ny if window else nx  # the fixed terminal values
     fl, fu = jnp.isfinite(lo), jnp.isfinite(hi)
     m = jnp.maximum(_total(fl) + _total(fu), 1)
     lo0, hi0 = jnp.where(fl, lo, 0.0), jnp.where(fu, hi, 0.0)
     # the terminal penalty, scaled to the control weight
     rho = RHO * jnp.max(jnp.abs(q.R2))
-    Wt = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(rho)
-    ht = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :nx].set(-rho * q.xf[:, None])
+    end_scale = 1.0 + jnp.max(jnp.abs(yf[:ne]), axis=0)
+    Wt = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :ne].set(rho)
+    ht = jnp.zeros((T, ny, B), lo.dtype).at[T - 1, :ne].set(-rho * yf[:ne])
 
     def objective(y):
         u = y[:, nx:]
@@ -254,7 +264,7 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     # pair, the duals at a barrier INIT_MU times the energy per bound (bench/box_ipm.py: 11
     # iterations where the trajectory's own slacks with a small barrier take 30-50)
     fac, lin = _factor(q, Wt, ht)
-    y = _forward(q, fac, lin, ht)
+    y = _forward(q, fac, lin, ht, y0, window)
     width = jnp.where(fl & fu, hi0 - lo0, jnp.inf)
     sl = jnp.where(fl, jnp.where(fu, 0.5 * width, jnp.maximum(y - lo0, 1.0)), 1.0)
     su = jnp.where(fu, jnp.where(fl, 0.5 * width, jnp.maximum(hi0 - y, 1.0)), 1.0)
@@ -286,14 +296,14 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     def step(state):
         y, sl, su, zl, zu, nu, left, it, done = state
         mu = gap(sl, su, zl, zu) / m
-        htn = ht.at[T - 1, :nx].add(nu)  # the terminal multiplier's term on x_{T-1}
+        htn = ht.at[T - 1, :ne].add(nu)  # the terminal multiplier's term on x_{T-1}
         W = Wt + jnp.where(fl, zl / sl, 0.0) + jnp.where(fu, zu / su, 0.0)
         # predictor (affine scaling): its linear pass rides on the factorization's scan
         rcl, rcu = sl * zl, su * zu
         h, rpl, rpu = rhs(y, sl, su, zl, zu, htn, rcl, rcu)
         fac, lin = _factor(q, W, h)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
-                                           _forward(q, fac, lin, h))
+                                           _forward(q, fac, lin, h, y0, window))
         mu_aff = gap(sl + a * dsl, su + a * dsu, zl + a * dzl, zu + a * dzu) / m
         sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
         # corrector
@@ -301,7 +311,8 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         rcu = su * zu + dsu * dzu - sigma * mu
         h, rpl, rpu = rhs(y, sl, su, zl, zu, htn, rcl, rcu)
         dy, dsl, dsu, dzl, dzu, a = newton(y, sl, su, zl, zu, rcl, rcu, rpl, rpu,
-                                           _forward(q, fac, _back(q, fac, h), h))
+                                           _forward(q, fac, _back(q, fac, h), h, y0,
+                                                    window))
         a = jnp.minimum(1.0, STEP * a)
 
         def keep(old, new):  # a QP done stays put
@@ -313,10 +324,10 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
         zl, zu = keep(zl, zl + a * dzl), keep(zu, zu + a * dzu)
         left = keep(left, left * (1.0 - a))
         # the terminal multiplier's update (the method of multipliers on x_{T-1} = xf)
-        end = y[T - 1, :nx] - q.xf[:, None]
+        end = y[T - 1, :ne] - yf[:ne]
         nu = keep(nu, nu + rho * end)
         conv = (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y))) & (left <= INFEAS_TOL) \
-            & (jnp.max(jnp.abs(end), axis=0) <= END_TOL * (1.0 + jnp.max(jnp.abs(q.xf))))
+            & (jnp.max(jnp.abs(end), axis=0) <= END_TOL * end_scale)
         # an infeasible QP's steps stall: after STALL_ITERS its infeasibility stays near 1
         stalled = (it + 1 >= STALL_ITERS) & (left > STALL_LEFT)
         return y, sl, su, zl, zu, nu, left, it + jnp.where(done, 0, 1), done | conv | stalled
@@ -324,12 +335,12 @@ def solve_batch(q: BoxQP, lo: jnp.ndarray, hi: jnp.ndarray, live: jnp.ndarray):
     def going(state):
         return jnp.any(~state[8]) & (jnp.max(state[7]) < MAX_ITERS)
 
-    nu = jnp.zeros((nx, B), lo.dtype)
+    nu = jnp.zeros((ne, B), lo.dtype)
     init = (y, sl, su, zl, zu, nu, jnp.ones(B, lo.dtype), jnp.zeros(B, jnp.int32), ~live)
     y, sl, su, zl, zu, nu, left, it, done = lax.while_loop(going, step, init)
     viol = jnp.maximum(jnp.max(jnp.where(fl, lo0 - y, 0.0), axis=(0, 1)),
                        jnp.max(jnp.where(fu, y - hi0, 0.0), axis=(0, 1)))
-    end = jnp.max(jnp.abs(y[T - 1, :nx] - q.xf[:, None]), axis=0)
+    end = jnp.max(jnp.abs(y[T - 1, :ne] - yf[:ne]), axis=0)
     ok = live & (left <= INFEAS_TOL) & (viol <= CHECK_TOL) & (end <= CHECK_TOL) \
         & (gap(sl, su, zl, zu) <= GAP_TOL * (1.0 + objective(y)))
     return y, objective(y), ok, it, left
@@ -348,19 +359,39 @@ class BoxSolver:
         self.q = BoxQP(*(jnp.asarray(a) for a in box_qp(problem)))
 
     def solve(self, regions: np.ndarray):
+        """The fixed-assignment QPs of ``regions`` (n, n_assign)."""
         regions = np.atleast_2d(np.asarray(regions, int))
+        p = self.problem
+        y0, yf = np.zeros((2, len(regions), p.nx + p.nu))
+        y0[:, : p.nx], yf[:, : p.nx] = p.x0, p.xf
+        return self._run(regions, y0, yf, window=False)
+
+    def solve_windows(self, regions: np.ndarray, y0: np.ndarray, yf: np.ndarray):
+        """Windows of a longer trajectory, each with its ends held: the QPs over ``W``
+        waypoints whose first and last ``y = (x, u)`` are ``y0``, ``yf`` (n, ny) and whose
+        segments (or waypoints) lie in ``regions`` (n, W-1 or W). Their objectives are the
+        windows' energies, ends included: where two windows do not overlap, their changes
+        to a trajectory add up."""
+        return self._run(np.atleast_2d(np.asarray(regions, int)), np.atleast_2d(y0),
+                         np.atleast_2d(yf), window=True)
+
+    def _run(self, regions: np.ndarray, y0: np.ndarray, yf: np.ndarray, window: bool):
         n = len(regions)
         nx = self.problem.nx
         objs, feas, xs, us, its = [], [], [], [], []
         for i in range(0, n, self.batch):
-            part = regions[i : i + self.batch]
+            part, a, b = regions[i : i + self.batch], y0[i : i + self.batch], \
+                yf[i : i + self.batch]
             k = len(part)
             if k < self.batch:  # one shape, one compilation
-                part = np.concatenate([part, np.repeat(part[-1:], self.batch - k, axis=0)])
-            lo, hi, ok = assignment_bounds(self.problem, self.boxes, part)
+                pad = self.batch - k
+                part, a, b = (np.concatenate([v, np.repeat(v[-1:], pad, axis=0)])
+                              for v in (part, a, b))
+            lo, hi, ok = assignment_bounds(self.problem, self.boxes, part, (a, b), window)
             y, obj, conv, it, _ = jax.device_get(solve_batch(
                 self.q, jnp.asarray(np.moveaxis(lo, 0, -1)),
-                jnp.asarray(np.moveaxis(hi, 0, -1)), jnp.asarray(ok)))
+                jnp.asarray(np.moveaxis(hi, 0, -1)), jnp.asarray(ok),
+                jnp.asarray(a.T), jnp.asarray(b.T), window=window))
             y = np.moveaxis(y, -1, 0)  # (B, T, ny)
             objs.append(obj[:k])
             feas.append((conv & ok)[:k])
@@ -375,14 +406,18 @@ _LOCK = threading.Lock()
 _READY: dict[tuple, threading.Event] = {}
 
 
-def ready(solver: BoxSolver, time_limit: float | None = None) -> threading.Event:
+def ready(solver: BoxSolver, time_limit: float | None = None,
+          window: int | None = None) -> threading.Event:
     """The event set once :func:`solve_batch` is compiled for ``solver``'s shape (compiled
     in a thread on first request, once per shape and process; JAX's persistent cache, which
-    the CLI turns on, keeps it across processes). ``time_limit``: the search's, for the CLI's
-    short-run rule (:func:`jaxlns.qp.compile_cache.worth_compiling`: a run too short to gain
-    from compiling keeps to Clarabel, and the event is never set); None always compiles."""
+    the CLI turns on, keeps it across processes); with ``window``, for its windows of that
+    many waypoints (:meth:`BoxSolver.solve_windows`). ``time_limit``: the search's, for the
+    CLI's short-run rule (:func:`jaxlns.qp.compile_cache.worth_compiling`: a run too short
+    to gain from compiling keeps to Clarabel, and the event is never set); None always
+    compiles."""
     p = solver.problem
-    key = ("box-ipm", p.T, p.nx, p.nu, solver.batch)
+    key = ("box-ipm", p.T, p.nx, p.nu, solver.batch) if window is None else \
+        ("box-ipm-window", int(window), p.nx, p.nu, solver.batch)
     with _LOCK:
         if key in _READY:
             return _READY[key]
@@ -392,7 +427,12 @@ def ready(solver: BoxSolver, time_limit: float | None = None) -> threading.Event
 
     def compile_() -> None:
         try:
-            solver.solve(np.zeros((1, p.n_assign), int))
+            if window is None:
+                solver.solve(np.zeros((1, p.n_assign), int))
+            else:
+                n = window - 1 if p.safety == "segment" else window
+                ends = np.zeros((1, p.nx + p.nu))
+                solver.solve_windows(np.zeros((1, n), int), ends, ends)
         except Exception:  # never set: the search keeps to Clarabel
             with _LOCK:
                 _READY.pop(key, None)
