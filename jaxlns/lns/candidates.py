@@ -102,6 +102,7 @@ class CandidateSearch:
         self.qps = 0
         self.G = region_graph(problem)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
+        self._rows = None  # the regions' rows, padded (pressure)
         self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
         self._by_length: dict = {}  # n_routes -> routes_by_length
         self.route = None if route is None else tuple(int(r) for r in route)
@@ -438,15 +439,26 @@ class CandidateSearch:
         """For each switch of ``c``, the region rows its trajectory ``x`` (T, nx) presses on
         (within 1e-6 of the boundary) at the waypoints within ``width`` of the switch: where
         the timing binds, and a move of that switch is most likely to pay. (n_switches,)."""
-        p = x[:, : self.p.dim]
+        pts = x[:, : self.p.dim]
         a = to_regions(self.p, c)
-        tight = np.zeros(self.p.T)
-        for r in set(c.path):
-            reg = self.p.regions[r]
-            act = (p @ reg.A.T - reg.b > -1e-6).sum(axis=1)
-            ent = np.flatnonzero(a == r)
-            pts = np.unique(np.r_[ent, ent + 1]) if self.p.safety == "segment" else ent
-            tight[pts[pts < self.p.T]] += act[pts[pts < self.p.T]]
+        if self._rows is None:  # every region's rows, padded to one count (never tight)
+            m = max(len(r.b) for r in self.p.regions)
+            A = np.zeros((self.p.n_regions, m, self.p.dim))
+            b = np.ones((self.p.n_regions, m))
+            for i, r in enumerate(self.p.regions):
+                A[i, : len(r.b)], b[i, : len(r.b)] = r.A, r.b
+            self._rows = A, b
+        A, b = self._rows
+
+        def tight_rows(reg, at):  # rows of region reg[k] tight at point at[k]
+            return (np.einsum("kmd,kd->km", A[reg], at) - b[reg] > -1e-6).sum(axis=1)
+
+        if self.p.safety == "segment":  # a waypoint's regions: its two segments', once each
+            tight = np.zeros(self.p.T)
+            tight[:-1] += tight_rows(a, pts[:-1])
+            tight[1:] += np.where(a != np.r_[a[1:], -1], tight_rows(a, pts[1:]), 0)
+        else:
+            tight = tight_rows(a, pts).astype(float)
         cum = np.r_[0.0, np.cumsum(tight)]
         sw = np.array(c.sw, int)
         lo = np.clip(sw - width, 0, self.p.T)

@@ -131,12 +131,17 @@ def shift_windows(problem: Problem, path, sw, pressure: np.ndarray, steps=(1, 2)
     lo = np.where(d > 0, sw[j0], sw[j0] + d)
     hi = np.where(d > 0, sw[j1 - 1] + d, sw[j1 - 1])
     t0, fits = _starts(problem, lo, hi - 1, W)
-    out, t = [], np.arange(n_win)
-    for i in np.flatnonzero(fits)[np.argsort(key[fits], kind="stable")]:
-        new = sw.copy()
-        new[j0[i] : j1[i]] += d[i]
-        out.append((int(t0[i]), path[np.searchsorted(new, t0[i] + t, side="right")]))
-    return out
+    order = np.flatnonzero(fits)[np.argsort(key[fits], kind="stable")]
+    t0, j0, j1, d = t0[order], j0[order], j1[order], d[order]
+    # each window's entries: the region of entry t is path[#{switches <= t}], and shifting
+    # the block j0..j1-1 by d changes that count by #{j in block: sw_j <= t - d} - #{j in
+    # block: sw_j <= t}
+    t = t0[:, None] + np.arange(n_win)[None]
+    count = np.searchsorted(sw, t, side="right")
+    moved = np.searchsorted(sw, t - d[:, None], side="right")
+    lo_j, hi_j = j0[:, None], j1[:, None]
+    count += np.clip(moved, lo_j, hi_j) - np.clip(count, lo_j, hi_j)
+    return list(zip(t0.tolist(), path[count]))
 
 
 class WindowSearch:
