@@ -2,8 +2,8 @@
 
     python bench/windows.py [--map maze-128-128-2] [--queries 0 1 2] [--windows 24 32 48 64]
 
-For each query (bench/maps.py's seeded queries of the map): a plan from a 5 s batched-lns run
-(Clarabel's optimum of its assignment), then every switch of its route shifted by +-1 and +-2
+For each query (bench/maps.py's seeded queries of the map): a plan from a 5 s batched-lns run,
+its assignment's optimum (Clarabel) the base, then every switch of its route shifted by +-1 and +-2
 (the first ``--n`` such moves), each solved whole by the interior-point solver
 (jaxlns.qp.ipm, batches of 32) and on a window of each size around its change, its ends held
 at the plan's trajectory. Reports ms per QP of each (same run), how many windows are
@@ -40,6 +40,7 @@ def main() -> None:
     from jaxlns.lns.windows import energy, window_start
     from jaxlns.maps import import_map
     from jaxlns.qp.ipm import BoxSolver
+    from jaxlns.qp.reference import solve_fixed
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--map", default="maze-128-128-2")
@@ -55,7 +56,9 @@ def main() -> None:
     for k in args.queries:
         p = qs[k][0]
         plan = jaxlns.solve(p, time_limit=5, seed=0, certify=False)
-        a0, x, u = np.asarray(plan.regions), np.asarray(plan.x), np.asarray(plan.u)
+        a0 = np.asarray(plan.regions)
+        base = solve_fixed(p, a0)  # the assignment's optimum, whatever the search ended on
+        x, u = np.asarray(base.x), np.asarray(base.u)
         c = from_regions(a0)
         sw = np.array(c.sw)
         cands = []

@@ -340,6 +340,8 @@ def stages(state: SearchState, opts: BatchedLNSOptions, warm: list[Candidate]):
         refined = finder.refined(opts.geometric, stop=state.out_of_time)
         if refined:
             yield "refined", refined
+    if state.out_of_time():  # the sample below takes a second to draw on a large map
+        return
     defaults, jitters = finder.initial(opts.paths, opts.per_path)
     if finder.large or finder.route is not None:
         yield "global", defaults
@@ -497,8 +499,9 @@ def _window_descent(state: SearchState) -> None:
     pressure first), its slack moves and, off a fixed route, its route changes, each solved
     on a window around its change; each sweep's improving moves that fit side by side are
     taken together, recorded with the energy of the trajectory they compose (an upper bound
-    on the assignment's optimum, which the plan's certification re-solves), until a sweep
-    finds none."""
+    on the assignment's optimum), until a sweep finds none; then the best is solved whole
+    (its optimum lies below what the windows composed, often by tenths of a percent) and,
+    when that moved it, the sweeps go on from there."""
     finder, p = state.finder, state.problem
     search = finder.windows
     while search is not None and state.best and not state.out_of_time():
@@ -513,7 +516,10 @@ def _window_descent(state: SearchState) -> None:
             p, base, [to_regions(p, n) for n in finder.fresh(others)])
         found = search.improving(x, u, moves, state.out_of_time)
         if not found:
-            return
+            if finder.exact(c):
+                return
+            state.evaluate([c])  # its optimum: Clarabel, one QP
+            continue
         a, x, u, _ = windows.compose(p, base, x, u, found,
                                      valid=lambda a: from_regions(a) is not None)
         new, value = from_regions(a), float(windows.energy(p, u).sum())

@@ -111,6 +111,7 @@ class CandidateSearch:
         self._windows = windows and problem.T >= win.MIN_T
         self._window_search: win.WindowSearch | None = None
         self._window_ready = threading.Event()
+        self._bounded: set[bytes] = set()  # recorded upper bounds (record)
         self._start = None  # starts the evaluator's compilation once a plan is found
         # JAX compiles the batched solver for this shape in the background (seconds, once per
         # shape and process; the CLI's persistent cache makes it once per machine); until it
@@ -160,9 +161,22 @@ class CandidateSearch:
         return 0 if self._window_search is None else self._window_search.qps
 
     def record(self, c: Candidate, objective: float) -> None:
-        """Record ``objective`` as ``c``'s (a trajectory of it found outside
-        :meth:`evaluate`, by window moves): it is not evaluated again."""
-        self.seen[to_regions(self.p, c).astype(np.int16).tobytes()] = float(objective)
+        """Record ``objective``, an upper bound on ``c``'s optimum (the energy of a trajectory
+        of it that window moves composed): it is not evaluated again until :meth:`exact`."""
+        key = to_regions(self.p, c).astype(np.int16).tobytes()
+        self.seen[key] = float(objective)
+        self._bounded.add(key)
+
+    def exact(self, c: Candidate) -> bool:
+        """Whether ``c``'s recorded objective is its optimum (False for an upper bound that
+        :meth:`record` recorded); an upper bound is dropped, so that :meth:`evaluate` solves
+        ``c`` again."""
+        key = to_regions(self.p, c).astype(np.int16).tobytes()
+        if key not in self._bounded:
+            return True
+        self._bounded.discard(key)
+        self.seen.pop(key, None)
+        return False
 
     def objective_of(self, c: Candidate) -> float | None:
         """The objective :meth:`evaluate` found for ``c`` (inf: infeasible), None if not
