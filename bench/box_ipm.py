@@ -29,12 +29,11 @@ OUT = HERE / "results"
 
 
 def main() -> None:
-    from maps import MAPS, _queries, machine
+    from maps import machine, seeded_queries
 
     import jaxlns
     from jaxlns.assignment import from_regions, to_regions
     from jaxlns.lns.candidates import CandidateSearch
-    from jaxlns.maps import import_map
     from jaxlns.qp.ipm import BoxSolver
     from jaxlns.qp.reference import solve_fixed
 
@@ -46,12 +45,8 @@ def main() -> None:
     ap.add_argument("--short", action="store_true")
     ap.add_argument("--maps-dir", default=str(HERE.parent.parent / "shared" / "maps"))
     args = ap.parse_args()
-    file, radius = MAPS[args.map]
-    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
-    qs = _queries(m, args.map, max(args.queries) + 1, Path(args.maps_dir))
     rows = []
-    for k in args.queries:
-        p = qs[k][0]
+    for k, p in zip(args.queries, seeded_queries(args.map, args.maps_dir, args.queries)):
         rng = np.random.default_rng(k)
         plan = jaxlns.solve(p, time_limit=5, seed=0, certify=False, box_ipm=False)
         finder = CandidateSearch(p, 32, rng, {}, time_limit=None, box_ipm=False)

@@ -94,6 +94,17 @@ def _queries(m, name: str, n: int, maps_dir: Path, seed: int = 0):
     return out
 
 
+def seeded_queries(name: str, maps_dir: str, ks) -> list:
+    """The problems of queries ``ks`` (indices) of map ``name`` (:data:`MAPS`), as this
+    benchmark draws them (bench/box_ipm.py and bench/windows.py measure on the same)."""
+    from jaxlns.maps import import_map
+
+    file, radius = MAPS[name]
+    m = import_map(Path(maps_dir) / file, robot_radius=radius)
+    qs = _queries(m, name, max(ks) + 1, Path(maps_dir))
+    return [qs[k][0] for k in ks]
+
+
 def _at(history, t: float) -> float:
     """The incumbent's objective at ``t`` seconds (inf before the first)."""
     v = np.inf

@@ -33,12 +33,11 @@ def _timed(f, *args):
 
 
 def main() -> None:
-    from maps import MAPS, _queries, machine
+    from maps import machine, seeded_queries
 
     import jaxlns
     from jaxlns.assignment import Candidate, from_regions, to_regions
     from jaxlns.lns.windows import energy, window_start
-    from jaxlns.maps import import_map
     from jaxlns.qp.ipm import BoxSolver
     from jaxlns.qp.reference import solve_fixed
 
@@ -49,12 +48,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=128)
     ap.add_argument("--maps-dir", default=str(HERE.parent.parent / "shared" / "maps"))
     args = ap.parse_args()
-    file, radius = MAPS[args.map]
-    m = import_map(Path(args.maps_dir) / file, robot_radius=radius)
-    qs = _queries(m, args.map, max(args.queries) + 1, Path(args.maps_dir))
     rows = []
-    for k in args.queries:
-        p = qs[k][0]
+    for k, p in zip(args.queries, seeded_queries(args.map, args.maps_dir, args.queries)):
         plan = jaxlns.solve(p, time_limit=5, seed=0, certify=False)
         a0 = np.asarray(plan.regions)
         base = solve_fixed(p, a0)  # the assignment's optimum, whatever the search ended on
