@@ -147,6 +147,8 @@ def _spread(anchors, verts, min_frac: float = 0.04) -> list[np.ndarray]:
 LABELS_UP_TO = 40
 #: ... and above this many region-graph edges, the graph
 EDGES_UP_TO = 60
+#: a map figure shows its known cells and this many cells around them
+GRID_MARGIN = 4
 _GRID_COLOURS = {"occupied": "#3b3b3b", "unknown": "#b4b4b4", "margin": "#f2c4bf",
                  "free": "#ffffff"}
 
@@ -177,7 +179,8 @@ def _grid_image(problem: Problem):
 
 def _draw_grid(ax, problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     """Draw the problem's map grid (:func:`_grid_image`) under everything; returns the world
-    box it covers, ``(lo, hi)``, or None without a grid."""
+    box to show, ``(lo, hi)``: the known cells' (a ROS map's unknown border left out) with a
+    margin of :data:`GRID_MARGIN` cells, within the grid's; None without a grid."""
     got = _grid_image(problem)
     if got is None:
         return None
@@ -186,7 +189,14 @@ def _draw_grid(ax, problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
     h, w = rgb.shape[:2]
     im = ax.imshow(rgb, origin="upper", extent=(ox, ox + w * res, oy, oy + h * res),
                    interpolation="nearest", zorder=0)
-    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], float) * res
+    known = np.argwhere(np.any(rgb != to_rgb(_GRID_COLOURS["unknown"]), axis=2))
+    if len(known):  # cells (row from the top, column) -> the map frame's x, y
+        r0, c0 = np.maximum(known.min(axis=0) - GRID_MARGIN, 0)
+        r1, c1 = np.minimum(known.max(axis=0) + 1 + GRID_MARGIN, [h, w])
+        x0, x1, y0, y1 = c0, c1, h - r1, h - r0
+    else:
+        x0, x1, y0, y1 = 0, w, 0, h
+    corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]], float) * res
     if yaw:
         im.set_transform(Affine2D().rotate_around(ox, oy, yaw) + ax.transData)
         c, s = math.cos(yaw), math.sin(yaw)
@@ -211,7 +221,8 @@ def plot_problem(
 
     - The obstacles: the polygons of ``obstacles``, or the map grid of a problem written by
       :func:`jaxlns.maps.query` (occupied cells dark, unknown grey, the robot radius's margin
-      light red), drawn as an image; nothing is drawn outside the map's extent.
+      light red), drawn as an image, the view on its known cells (a ROS map's unknown border
+      left out); nothing is drawn outside the map's extent.
     - ``show_labels`` (region indices) and ``show_graph`` (the region graph, dashed between
       region centres): None (the default) draws them up to :data:`LABELS_UP_TO` regions (the
       graph up to :data:`EDGES_UP_TO` edges too) and leaves them out above; True or False

@@ -437,6 +437,17 @@ def test_map_figure_leaves_labels_out_and_keeps_to_the_map(tmp_path):
     assert ax.get_xlim() == (0.0, 32.0) and ax.get_ylim() == (0.0, 32.0)
     fig = plot_problem(p, show_labels=True)
     assert len(fig.axes[0].texts) == m.n_regions
+    # a ROS map's unknown border is left out of the view: the known cells and a margin
+    m = import_map(MAPS / "turtlebot3_world.yaml", robot_radius=0.1)
+    g = m.grid
+    known = np.argwhere(g.state != UNKNOWN)  # (x, y) cell indices
+    lo = np.asarray(g.origin[:2]) + (known.min(axis=0) - 4) * g.resolution
+    hi = np.asarray(g.origin[:2]) + (known.max(axis=0) + 5) * g.resolution
+    free = np.argwhere(m.eroded())
+    a, b = (to_world((free[i] + 0.5) * g.resolution, g.origin) for i in (0, -1))
+    ax = plot_problem(query(m, a, b)).axes[0]
+    assert np.allclose([ax.get_xlim(), ax.get_ylim()], np.c_[lo, hi])
+    assert hi[0] - lo[0] < 0.5 * g.state.shape[0] * g.resolution  # the border: most of it
 
 
 # ---------------------------------------------------------------------------------------------
