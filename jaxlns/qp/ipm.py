@@ -19,12 +19,14 @@ constraints; a route through hundreds of boxes holds more, and this method answe
 
 The terminal state is held by a penalty ``rho/2 |x_{T-1} - xf|^2`` (:data:`RHO`) with its
 multiplier updated every iteration (the method of multipliers), until ``x_{T-1}`` is within
-:data:`END_TOL` of ``xf``; ``x_0`` is fixed in
-the LQ pass itself. An answer is feasible when the iteration converged (the gap ``m mu``
-within :data:`GAP_TOL` of the objective, the infeasibility left below :data:`INFEAS_TOL`) and
-its trajectory meets every bound and the boundary states within the plan check's tolerance;
-anything else is reported not feasible (an infeasible QP never converges). Callers that keep
-a plan re-solve it with Clarabel (batched-lns's certification does).
+:data:`END_TOL` of ``xf``; ``x_0`` is fixed in the LQ pass itself. A window of a longer
+trajectory (:meth:`BoxSolver.solve_windows`, :mod:`jaxlns.lns.windows`) holds ``u_0`` the
+same way as ``x_0`` and the last ``(x, u)`` by the same penalty. An answer is feasible when
+the iteration converged (the gap ``m mu`` within :data:`GAP_TOL` of the objective, the
+infeasibility left below :data:`INFEAS_TOL`) and its trajectory meets every bound and the
+boundary states within the plan check's tolerance; anything else is reported not feasible
+(an infeasible QP never converges). Callers that keep a plan re-solve it with Clarabel
+(batched-lns's certification does).
 
 Everything on the device is a pure function of named arrays (:class:`BoxQP`); the host builds
 the bounds of each assignment (:func:`jaxlns.qp.boxes.assignment_bounds`).
@@ -70,21 +72,18 @@ INIT_MU = 1e4
 class BoxQP(NamedTuple):
     """One problem's dynamics in the coordinates of :class:`jaxlns.qp.batched.lq.Gains`
     (``z_t = x_t - N u_t``, ``z_{t+1} = M z_t + Bd u_t``): M (nx, nx), N, Bd (nx, nu),
-    R2 = 2R (nu, nu), x0, xf (nx,)."""
+    R2 = 2R (nu, nu). The boundary values are the batch's (:func:`solve_batch`)."""
 
     M: jnp.ndarray
     N: jnp.ndarray
     Bd: jnp.ndarray
     R2: jnp.ndarray
-    x0: jnp.ndarray
-    xf: jnp.ndarray
 
 
 def box_qp(problem: Problem) -> BoxQP:
     M, N = discrete_step(problem)
     nx = M.shape[0]
-    return BoxQP(M=M, N=N, Bd=(M + np.eye(nx)) @ N, R2=2.0 * np.asarray(problem.R, float),
-                 x0=np.asarray(problem.x0, float), xf=np.asarray(problem.xf, float))
+    return BoxQP(M=M, N=N, Bd=(M + np.eye(nx)) @ N, R2=2.0 * np.asarray(problem.R, float))
 
 
 # -- the batch on the device: every array batch-last, (..., B) ---------------------------------
