@@ -530,28 +530,38 @@ def _estimate(n: int) -> float:
     return RELAX_S_PER_ELEMENT * n * max(1.0, n / RELAX_LINEAR_UP_TO) ** 2
 
 
+def _better(best: tuple, value: float | None, source: str) -> tuple:
+    if value is not None and np.isfinite(value) and (best[0] is None or value > best[0]):
+        return float(value), source
+    return best
+
+
 def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | None]:
-    """The best sound bound that fits in ``time_left`` seconds: the relaxation when its
-    estimated time does, never below the minimum energy; ``(value, source)`` with source
-    "relaxation" or "energy", ``(None, None)`` when neither gives one."""
+    """The best sound bound that fits in ``time_left`` seconds: the minimum energy, the
+    length bound (:func:`jaxlns.length_bound.length_bound`) and the relaxation, each where its
+    expected time fits; ``(value, source)`` with source "relaxation", "length" or "energy",
+    ``(None, None)`` when none gives one."""
+    from jaxlns.length_bound import length_bound  # networkx and Clarabel
+
     t0 = time.perf_counter()
-    eb = energy_bound(problem, sound=True)
+    best = _better((None, None), energy_bound(problem, sound=True), "energy")
     if time_left > 0.05:
+        best = _better(best, length_bound(problem, time_limit=time_left), "length")
+        left = time_left - (time.perf_counter() - t0)
         mask = allowed_mask(problem)
         vertices = int(mask.sum())
         # the vertices alone take longer than the time left: the edges need not be built (on
         # a map of 1,000 regions at T = 800 that alone takes seconds)
-        if _estimate(vertices) > time_left:
-            return (eb, "energy") if eb is not None else (None, None)
+        if _estimate(vertices) > left:
+            return best
         g = region_graph_layers(problem, mask)
-        if relax_seconds(problem, g) <= time_left:
+        if relax_seconds(problem, g) <= left:
             # an estimate, not a promise: Clarabel is also told to stop in time
             rel = relax(problem, g, time_limit=time_left - (time.perf_counter() - t0))
             if rel.solver_status != "MaxTime":
                 _RELAX_SECONDS[_size(problem, g)] = rel.solve_time
-            if np.isfinite(rel.lower_bound) and (eb is None or rel.lower_bound > eb):
-                return float(rel.lower_bound), "relaxation"
-    return (eb, "energy") if eb is not None else (None, None)
+            best = _better(best, rel.lower_bound, "relaxation")
+    return best
 
 
 @dataclasses.dataclass(frozen=True)
@@ -564,6 +574,7 @@ class BoundResult:
     vertices: int
     edges: int
     status: str
+    source: str | None = None  # which bound is the highest: "relaxation", "length", "energy"
 
     def to_dict(self) -> dict:
         lb = self.lower_bound
@@ -571,33 +582,38 @@ class BoundResult:
                 "lower_bound": float(lb) if np.isfinite(lb) else None,
                 "runtime_s": float(self.runtime_s),
                 "graph": {"vertices": int(self.vertices), "edges": int(self.edges)},
-                "status": self.status}
+                "status": self.status, "source": self.source}
 
 
 def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResult:
     """The relaxation's sound lower bound on the MIQP optimum of ``problem``, never below the
-    closed-form minimum energy of the boundary states (:func:`jaxlns.dynamics.energy_bound`).
+    closed-form minimum energy of the boundary states (:func:`jaxlns.dynamics.energy_bound`)
+    nor the length bound (:func:`jaxlns.length_bound.length_bound`, where it applies).
 
     ``time_limit``: seconds for the relaxation; when its expected time
-    (:func:`relax_seconds`) exceeds them it is not started (status "too large": the minimum
-    energy alone), else Clarabel stops at the limit (its multipliers still give a sound
-    bound). None: no limit."""
+    (:func:`relax_seconds`) exceeds them it is not started (status "too large": the higher of
+    the other two bounds), else Clarabel stops at the limit (its multipliers still give a
+    sound bound). None: no limit."""
+    from jaxlns.length_bound import length_bound  # networkx and Clarabel
+
     t0 = time.perf_counter()
     mask = allowed_mask(problem)
-    eb = energy_bound(problem, sound=True)
-    if time_limit is not None and _estimate(int(mask.sum())) > time_limit:
-        lb = eb if eb is not None else -np.inf
-        return BoundResult(problem.label(), float(lb), time.perf_counter() - t0,
-                           int(mask.sum()), 0, "too large")
+    best = _better((None, None), energy_bound(problem, sound=True), "energy")
+    best = _better(best, length_bound(problem, time_limit=time_limit), "length")
+
+    def result(vertices: int, edges: int, status: str) -> BoundResult:
+        lb = best[0] if best[0] is not None else -np.inf
+        return BoundResult(problem.label(), float(lb), time.perf_counter() - t0, vertices,
+                           edges, status, best[1])
+
+    def left() -> float:
+        return np.inf if time_limit is None else time_limit - (time.perf_counter() - t0)
+
+    if _estimate(int(mask.sum())) > left():
+        return result(int(mask.sum()), 0, "too large")
     g = region_graph_layers(problem, mask)
-    if time_limit is not None and relax_seconds(problem, g) > time_limit:
-        lb = eb if eb is not None else -np.inf
-        return BoundResult(problem.label(), float(lb), time.perf_counter() - t0,
-                           g.n_vertices, g.n_edges, "too large")
-    left = None if time_limit is None else time_limit - (time.perf_counter() - t0)
-    rel = relax(problem, g, time_limit=left)
-    lb = rel.lower_bound
-    if eb is not None:
-        lb = max(lb, eb)
-    return BoundResult(problem.label(), float(lb), time.perf_counter() - t0, g.n_vertices,
-                       g.n_edges, rel.status)
+    if relax_seconds(problem, g) > left():
+        return result(g.n_vertices, g.n_edges, "too large")
+    rel = relax(problem, g, time_limit=None if time_limit is None else left())
+    best = _better(best, rel.lower_bound, "relaxation")
+    return result(g.n_vertices, g.n_edges, rel.status)

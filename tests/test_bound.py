@@ -13,6 +13,7 @@ import pytest
 import jaxlns
 from jaxlns import bound
 from jaxlns.cli import main
+from jaxlns.length_bound import length_bound
 from jaxlns.problem import box, make_problem, save_problem
 from jaxlns.qp.reference import solve_fixed
 from tests.conftest import KNOWN_OPTIMA
@@ -45,7 +46,11 @@ def test_relaxation_stopped_by_its_time_limit_is_still_sound(instance):
     assert cut.lower_bound <= full.lower_bound * (1 + 1e-9) + 1e-12
     assert cut.lower_bound <= KNOWN_OPTIMA["simple4-T30"]
     lb, source = bound.plan_bound(p, 60.0)
-    assert source == "relaxation" and lb == pytest.approx(full.lower_bound, rel=1e-6)
+    # the higher of the relaxation and the length bound (here the length bound: the
+    # relaxation's hulls let the trajectory cut the corner)
+    length = length_bound(p)
+    assert lb == pytest.approx(max(full.lower_bound, length), rel=1e-6)
+    assert source == ("relaxation" if full.lower_bound > length else "length")
     g = bound.region_graph_layers(p)
     assert bound.relax_seconds(p, g) < 60.0  # now the measured time of this graph's solve
     lb0, source0 = bound.plan_bound(p, 0.0)  # no time: the closed-form energy bound only
@@ -161,13 +166,14 @@ def test_cli_bound(tmp_path, instance, capsys):
 
 @pytest.mark.parametrize("method,kw", [("qp", {}), ("random-lns", {"time_limit": 3.0})])
 def test_every_feasible_plan_carries_a_sound_bound(instance, method, kw):
-    """jaxlns.solve adds the relaxation's bound (where the time left allows) or the minimum
-    energy to a plan whose method has none: never above the proven optimum nor the objective."""
+    """jaxlns.solve adds the relaxation's bound (where the time left allows), the length bound
+    or the minimum energy to a plan whose method has none: never above the proven optimum nor
+    the objective."""
     p = instance("simple4-T30")
     plan = jaxlns.solve(p, method, **kw)
     assert plan.status == "feasible"
     assert plan.lower_bound is not None and plan.stats["lower_bound_source"] in (
-        "relaxation", "energy")
+        "relaxation", "length", "energy")
     best = KNOWN_OPTIMA["simple4-T30"]  # proven to a relative 1e-6
     assert plan.lower_bound <= best * (1 + 1e-6) and plan.objective >= best * (1 - 1e-6)
     assert plan.gap is not None and 0 <= plan.gap < 1

@@ -21,7 +21,8 @@ LAYERS = {
     "jaxlns.maps": 1,
     # 2. the solvers: fixed-assignment QPs (Clarabel, batched JAX), the MIQP, the bound;
     #    the problem generators, which check their problems with Clarabel
-    "jaxlns.qp": 2, "jaxlns.miqp": 2, "jaxlns.bound": 2, "jaxlns.envs": 2, "jaxlns.envs3d": 2,
+    "jaxlns.qp": 2, "jaxlns.miqp": 2, "jaxlns.bound": 2, "jaxlns.length_bound": 2,
+    "jaxlns.envs": 2, "jaxlns.envs3d": 2,
     # 3. the search
     "jaxlns.lns": 3, "jaxlns.bnb": 3,
     # 4. one entry point for every method (methods are registered by name, imported on first

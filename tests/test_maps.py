@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxlns.dynamics import energy_bound
+from jaxlns.length_bound import length_bound
 from jaxlns.maps import MapError, import_map, load_map, query, read_scen, save_map
 from jaxlns.maps.boxes import cover, erode
 from jaxlns.maps.check import grid_clearance, octile_length
@@ -389,6 +391,7 @@ def test_tiny_grid_plan_is_the_brute_force_optimum(monkeypatch):
     p = query(m, [0.5, 0.5], [4.5, 0.5], T=6)
     best = _brute_force(p)
     assert np.isfinite(best)
+    assert energy_bound(p, sound=True) < length_bound(p) <= best * (1 + 1e-9)
     plan = jaxlns.solve(p, time_limit=8, certify=False)
     assert plan.objective == pytest.approx(best, rel=1e-6)
     r = solve_miqp(p, time_limit=60, isolate=False, mip_gap=1e-7)

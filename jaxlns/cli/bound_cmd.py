@@ -27,10 +27,13 @@ def cmd_bound(args) -> int:
         atomic_write_text(out, json.dumps(d, indent=1) + "\n")
     lb = "none" if d["lower_bound"] is None else f"{d['lower_bound']:.6g}"
     if res.status == "too large":
+        alone = {"length": "the length bound", "energy": "the minimum energy"}.get(
+            res.source, "none")
         print(f"jaxlns: warning: the relaxation ({res.vertices} vertices) would take longer "
-              f"than --time-limit {args.time_limit:g} s: the bound is the minimum energy alone",
+              f"than --time-limit {args.time_limit:g} s: the bound is {alone} alone",
               file=sys.stderr)
-    print(f"lower bound {lb} ({res.status}), {res.vertices} vertices, {res.edges} edges, "
+    print(f"lower bound {lb} ({res.status}, from the {res.source or 'no'} bound), "
+          f"{res.vertices} vertices, {res.edges} edges, "
           f"{res.runtime_s:.2f} s" + (f" -> {out}" if out is not None else ""))
     return EXIT_OK
 
@@ -42,13 +45,15 @@ def add_parser(sub) -> None:
                        "the solver's accuracy: the convex relaxation on the time-expanded region "
                        "graph (each entry's regions convexified, joined by flows), solved by "
                        "Clarabel and evaluated as its exact Lagrangian dual, never below the "
-                       "closed-form minimum energy. Writes jaxlns.bound/1 with --out. Exit 0, "
+                       "closed-form minimum energy nor, with the default dynamics and a speed "
+                       "bound, the least energy that covers the shortest way through the "
+                       "regions (the length bound). Writes jaxlns.bound/1 with --out. Exit 0, "
                        "2 on bad input.")
     b.add_argument("problem", help="problem file (jaxlns.problem/1)")
     b.add_argument("--time-limit", type=positive_float("--time-limit"), default=300.0,
                    help="seconds for the relaxation (default 300); a relaxation expected to "
-                   "take longer is not started and the bound is the minimum energy alone "
-                   "(status 'too large')")
+                   "take longer is not started and the bound is the higher of the minimum "
+                   "energy and the length bound (status 'too large')")
     b.add_argument("--out", default=None, help="bound file to write (JSON, jaxlns.bound/1)")
     b.add_argument("--quiet", action="store_true", help="no progress output")
     b.set_defaults(func=cmd_bound)
