@@ -1,6 +1,7 @@
 """The lower bounds on public maps' queries: the minimum energy, the length bound (its
 shortest way through the regions against the shortest route's polyline) and the relaxation,
-each with its time, and each one's gap against the best known objective of the query.
+each with its time, and each one's gap against the best known objective of the query (the
+length bound's own, given ``--relax-limit`` seconds, whether or not it beats the energy).
 
     python bench/map_bounds.py [--maps maze-128-128-2 ...] [--queries 6] [--relax-limit 10]
                                [--plan-time 1] [--maps-dir ../shared/maps]
@@ -55,8 +56,8 @@ def one_map(name: str, args, best: dict) -> dict:
     rows = []
     for p, _ in _queries(m, name, args.queries, Path(args.maps_dir)):
         e, e_s = _timed(energy_bound, p, sound=True)
-        L, L_s = _timed(length_bound.shortest_length, p)
-        lb, lb_s = _timed(length_bound.length_bound, p)
+        L, L_s = _timed(length_bound.shortest_length, p, args.relax_limit)
+        lb, lb_s = _timed(length_bound.length_bound, p, args.relax_limit)
         rl = route.route_length(p)
         full, full_s = _timed(bound.lower_bound, p, time_limit=args.relax_limit)
         (pb, source), pb_s = _timed(bound.plan_bound, p, args.plan_time)

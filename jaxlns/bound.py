@@ -546,7 +546,8 @@ def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | 
     t0 = time.perf_counter()
     best = _better((None, None), energy_bound(problem, sound=True), "energy")
     if time_left > 0.05:
-        best = _better(best, length_bound(problem, time_limit=time_left), "length")
+        best = _better(best, length_bound(problem, time_limit=time_left, floor=best[0]),
+                       "length")
         left = time_left - (time.perf_counter() - t0)
         mask = allowed_mask(problem)
         vertices = int(mask.sum())
@@ -599,7 +600,8 @@ def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResul
     t0 = time.perf_counter()
     mask = allowed_mask(problem)
     best = _better((None, None), energy_bound(problem, sound=True), "energy")
-    best = _better(best, length_bound(problem, time_limit=time_limit), "length")
+    best = _better(best, length_bound(problem, time_limit=time_limit, floor=best[0]),
+                   "length")
 
     def result(vertices: int, edges: int, status: str) -> BoundResult:
         lb = best[0] if best[0] is not None else -np.inf

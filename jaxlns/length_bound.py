@@ -52,12 +52,23 @@ from scipy.sparse.csgraph import dijkstra
 
 from jaxlns.graph import bounding_boxes, facet_stack, region_geometry, regions_holding
 from jaxlns.problem import Problem
+from jaxlns.route import route_length
 
 #: relative allowance for the rounding of the dual function's evaluation
 EVAL_MARGIN = 1e-9
-#: expected seconds of the length's relaxation per edge of its graph (0.2-0.4 ms measured on
-#: a maze's queries of 178-612 edges, 2-core AMD EPYC VM), with a margin
-LENGTH_S_PER_EDGE = 6e-4
+#: expected seconds of the length's relaxation per edge of its graph: 0.1-0.3 ms measured on
+#: the queries of public maps (178-11,644 edges, 2-core AMD EPYC VM), with a margin; Clarabel
+#: is also told to stop in time (its multipliers then still give a sound bound)
+LENGTH_S_PER_EDGE = 3e-4
+#: edges beyond which the relaxation's time grows faster than their number (Clarabel's
+#: factorization: 1.8 ms per edge at 326,000 edges, nav2's depot)
+LENGTH_LINEAR_UP_TO = 20_000
+#: graphs of more candidate edges (the sum of the squared overlap counts of the regions) are
+#: not built: the bound is then the straight distance's
+MAX_EDGES = 2_000_000
+#: the relative gain over the bound in hand (``floor``) below which the relaxation is not
+#: solved: the shortest route's polyline, an upper bound on the length, cannot give more
+MIN_GAIN = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,7 +140,9 @@ def _solve(prog: _Conic, time_limit: float | None) -> float:
     s.verbose = False
     if time_limit is not None:
         s.time_limit = max(float(time_limit), 1e-3)
-    s.direct_solve_method = "faer"  # 1.7x qdldl on a maze's graph (2,351 edges)
+    # Clarabel's "auto" takes faer on graphs this large: 2-8x slower than qdldl on the
+    # public maps' queries (2.5 s against 21 s on one of random-32-32-10's, 11,000 edges)
+    s.direct_solve_method = "qdldl"
     P = sp.diags(prog.p).tocsc()
     sol = clarabel.DefaultSolver(P, prog.q, prog.A, prog.b, prog.cones(), s).solve()
     if str(sol.status) not in ("Solved", "AlmostSolved", "MaxTime", "MaxIterations",
@@ -207,11 +220,14 @@ def _through(problem: Problem, pairs: np.ndarray, starts, goals) -> np.ndarray:
     return keep
 
 
-def _edges(problem: Problem, pairs, lo, hi, p0, pf):
-    """The directed edges ``(u, v)`` of the graph of convex sets (overlap nodes ``0..M-1``,
-    the start ``M``, the goal ``M + 1``) that a shortest path may use: those within the
-    regions of :func:`_through`, and of those the ones whose lower bound through them
-    (Dijkstra over the distances of the nodes' boxes) is within the length of a known path."""
+def _edges(problem: Problem, pairs, lo, hi, p0, pf, upper: float = np.inf):
+    """``(uv, lower)``: the directed edges ``(u, v)`` of the graph of convex sets (overlap
+    nodes ``0..M-1``, the start ``M``, the goal ``M + 1``) that a shortest path may use, those
+    within the regions of :func:`_through` whose lower bound through them (Dijkstra over the
+    distances of the nodes' boxes) is within the length of a known path (``upper``, or the
+    polyline through the overlaps' centres), and ``lower``, that Dijkstra's length from the
+    start to the goal: at most the length of every polyline the regions allow. None when no
+    region holds the start or the goal, or the graph would exceed ``MAX_EDGES``."""
     starts, goals = regions_holding(problem, p0), regions_holding(problem, pf)
     if len(starts) == 0 or len(goals) == 0:
         return None
@@ -228,6 +244,8 @@ def _edges(problem: Problem, pairs, lo, hi, p0, pf):
         members[r].append(s_node)
     for r in goals:
         members[r].append(g_node)
+    if sum(len(m) ** 2 for m in members) > MAX_EDGES:
+        return None
     us, vs = [], []
     for m in members:
         if len(m) > 1:
@@ -250,21 +268,50 @@ def _edges(problem: Problem, pairs, lo, hi, p0, pf):
     up = np.linalg.norm(c[uv[:, 0]] - c[uv[:, 1]], axis=1)
     U = dijkstra(sp.csr_matrix((up + 1e-300, (uv[:, 0], uv[:, 1])), shape=(M + 2,) * 2),
                  indices=[s_node])[0, g_node]
+    U = min(U, upper)
     keep = ds[uv[:, 0]] + w + dg[uv[:, 1]] <= U * (1 + 1e-6) + 1e-6
-    return uv[keep]
+    return uv[keep], float(ds[g_node])
 
 
-def _length_program(problem: Problem) -> _Conic | None:
-    """The shortest-path relaxation of :func:`shortest_length` as a conic program, or None
-    when no region holds the start or the goal."""
+@dataclasses.dataclass(frozen=True)
+class _Way:
+    """The graph of convex sets of a problem: its overlap nodes (``pairs``, facets ``F``,
+    ``f``) and the edges a shortest path may use (``uv``), with Dijkstra's lower bound on the
+    length (``lower``)."""
+
+    pairs: np.ndarray
+    F: np.ndarray
+    f: np.ndarray
+    uv: np.ndarray
+    lower: float
+
+
+def _way(problem: Problem, upper: float = np.inf) -> _Way | None:
     d = problem.dim
     p0, pf = np.asarray(problem.x0[:d], float), np.asarray(problem.xf[:d], float)
     pairs, F, f, lo, hi = _overlap_nodes(problem)
+    found = _edges(problem, pairs, lo, hi, p0, pf, upper)
+    if found is None or len(found[0]) == 0:
+        return None
+    return _Way(pairs, F, f, *found)
+
+
+def _seconds(edges: int) -> float:
+    """The relaxation's expected time on a graph of ``edges`` edges."""
+    return LENGTH_S_PER_EDGE * edges * max(1.0, edges / LENGTH_LINEAR_UP_TO) ** 0.7
+
+
+def _length_program(problem: Problem, way: _Way | None = None) -> _Conic | None:
+    """The shortest-path relaxation of :func:`shortest_length` on the graph ``way`` (by
+    default :func:`_way`'s) as a conic program, or None when there is no graph."""
+    way = _way(problem) if way is None else way
+    if way is None:
+        return None
+    d = problem.dim
+    p0, pf = np.asarray(problem.x0[:d], float), np.asarray(problem.xf[:d], float)
+    pairs, F, f, uv = way.pairs, way.F, way.f, way.uv
     M = len(pairs)
     s_node, g_node = M, M + 1
-    uv = _edges(problem, pairs, lo, hi, p0, pf)
-    if uv is None or len(uv) == 0:
-        return None
     eu, ev = uv[:, 0], uv[:, 1]
     E = len(eu)
     n = E * (2 + 2 * d)
@@ -348,22 +395,29 @@ def _length_program(problem: Problem) -> _Conic | None:
                   hi_x)
 
 
-def shortest_length(problem: Problem, time_limit: float | None = None) -> float | None:
+def shortest_length(problem: Problem, time_limit: float | None = None,
+                    upper: float = np.inf) -> float | None:
     """A sound lower bound on the length of every polyline from the start to the goal whose
-    segments each lie in one region (the relaxation above), at least the straight distance;
-    None when no region holds the start or the goal, or when the relaxation's expected time
-    (``LENGTH_S_PER_EDGE`` per edge) exceeds ``time_limit`` seconds."""
+    segments each lie in one region: the relaxation above where its expected time fits in
+    ``time_limit`` seconds (Clarabel is also told to stop in time), and never below the
+    straight distance nor Dijkstra's over the boxes of the overlaps. ``upper``: the length of
+    a known such polyline, which prunes the graph. None when no region holds the start or the
+    goal."""
     t0 = time.perf_counter()
     d = problem.dim
-    straight = float(np.linalg.norm(problem.xf[:d] - problem.x0[:d]))
-    prog = _length_program(problem)
-    if prog is None:
+    straight = float(np.linalg.norm(problem.xf[:d] - problem.x0[:d])) * (1 - EVAL_MARGIN)
+    if len(regions_holding(problem, problem.x0[:d])) == 0 \
+            or len(regions_holding(problem, problem.xf[:d])) == 0:
         return None
+    way = _way(problem, upper)
+    if way is None:  # too large a graph, or none: the straight distance
+        return straight
+    lower = max(straight, way.lower * (1 - EVAL_MARGIN))
     left = None if time_limit is None else time_limit - (time.perf_counter() - t0)
-    if left is not None and prog.n_soc * LENGTH_S_PER_EDGE > left:
-        return None
-    value = _solve(prog, left)
-    return max(straight * (1 - EVAL_MARGIN), value if np.isfinite(value) else 0.0)
+    if left is not None and _seconds(len(way.uv)) > left:
+        return lower
+    value = _solve(_length_program(problem, way), left)
+    return max(lower, value if np.isfinite(value) else 0.0)
 
 
 def speed_model(problem: Problem) -> tuple[float, float] | None:
@@ -443,19 +497,32 @@ def applies(problem: Problem) -> bool:
             and bool(np.all(np.linalg.eigvalsh(np.asarray(problem.R, float)) > 0)))
 
 
-def length_bound(problem: Problem, time_limit: float | None = None) -> float | None:
+def length_bound(problem: Problem, time_limit: float | None = None,
+                 floor: float | None = None) -> float | None:
     """:func:`length_energy` of :func:`shortest_length`: the least energy of a plan that
-    covers the shortest way through the regions. None where it does not apply or does not
-    fit in ``time_limit`` seconds."""
+    covers the shortest way through the regions. None where it does not apply, or where it
+    could not exceed ``floor`` (a bound in hand) by ``MIN_GAIN``: the energy of the shortest
+    route's polyline (:func:`jaxlns.route.route_length`), a length no shorter than the
+    shortest, is not that much above it. ``time_limit``: seconds for the whole."""
     if not applies(problem):
         return None
     t0 = time.perf_counter()
-    L = shortest_length(problem, time_limit)
+
+    def left() -> float | None:
+        return None if time_limit is None else max(time_limit - (time.perf_counter() - t0),
+                                                   1e-3)
+
+    known = route_length(problem)
+    upper = np.inf if known is None else known[1]
+    if floor is not None and np.isfinite(upper):
+        top = length_energy(problem, upper, left())
+        if top is None or top <= floor * (1 + MIN_GAIN):
+            return None
+    L = shortest_length(problem, left(), upper)
     if L is None:
         return None
-    left = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 1e-3)
-    return length_energy(problem, L, left)
+    return length_energy(problem, L, left())
 
 
-__all__ = ["LENGTH_S_PER_EDGE", "applies", "length_bound", "length_energy", "shortest_length",
-           "speed_model"]
+__all__ = ["LENGTH_LINEAR_UP_TO", "LENGTH_S_PER_EDGE", "MAX_EDGES", "MIN_GAIN", "applies",
+           "length_bound", "length_energy", "shortest_length", "speed_model"]

@@ -124,8 +124,21 @@ def test_where_the_length_bound_does_not_apply(instance):
     A[0, 1] = 0.5  # not the default double integrator
     assert length_bound.speed_model(p.replace(A=A)) is None
     assert length_bound.length_bound(p.replace(A=A)) is None
-    # no time for it: None, not a late answer
-    assert length_bound.shortest_length(generate("hard", 0, T=30), time_limit=1e-6) is None
+
+def test_without_time_for_the_relaxation_dijkstra_bounds_the_length():
+    """No time for the relaxation: Dijkstra over the overlaps' boxes, between the straight
+    distance and the relaxation; below every region path."""
+    p = generate("hard", 0, T=30)
+    quick = length_bound.shortest_length(p, time_limit=1e-6)
+    full = length_bound.shortest_length(p)
+    straight = float(np.linalg.norm(p.xf[:2] - p.x0[:2]))
+    assert straight * (1 - 1e-8) <= quick <= full * (1 + 1e-9)
+    # a bound in hand that the energy of the route's polyline does not beat by 1%: nothing
+    lb = length_bound.length_bound(p)
+    top = length_bound.length_energy(p, route.route_length(p)[1])
+    assert lb <= top
+    assert length_bound.length_bound(p, floor=top / 1.005) is None
+    assert length_bound.length_bound(p, floor=0.5 * lb) == pytest.approx(lb, rel=1e-9)
 
 
 def test_plan_bound_on_a_map_query_is_the_length_bound(maze_queries):
