@@ -754,6 +754,8 @@ def _timed(pol, monkeypatch, solver_seconds: dict, **seconds) -> list:
     monkeypatch.setattr(pol.solver, "seconds", solver_seconds)
     for key, v in seconds.items():
         monkeypatch.setitem(pol.seconds, key, v)
+    if "beam" in seconds:  # the beam's estimate relaxes back towards its measured time
+        monkeypatch.setattr(pol, "_beam_measured", seconds["beam"])
     return calls
 
 
