@@ -155,7 +155,10 @@ def test_cli_bound(tmp_path, instance, capsys):
     assert d["format"] == "jaxlns.bound/1" and d["problem"] == "simple4-T30"
     assert 0 < d["lower_bound"] <= KNOWN_OPTIMA["simple4-T30"]
     assert d["graph"]["vertices"] > 0 and d["graph"]["edges"] > 0 and d["runtime_s"] >= 0
-    capsys.readouterr()
+    # the relaxation's hulls cut the corner here: the length bound is the higher
+    assert d["source"] == "length" and d["lower_bound"] == pytest.approx(
+        length_bound(instance("simple4-T30")), rel=1e-9)
+    assert "from the length bound" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     assert main(["bound", str(bad), "--out", str(tmp_path / "C.json")]) == 2

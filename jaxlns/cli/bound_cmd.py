@@ -26,13 +26,13 @@ def cmd_bound(args) -> int:
     if out is not None:
         atomic_write_text(out, json.dumps(d, indent=1) + "\n")
     lb = "none" if d["lower_bound"] is None else f"{d['lower_bound']:.6g}"
+    source = {"relaxation": "the relaxation", "length": "the length bound",
+              "energy": "the minimum energy"}.get(res.source, "none")
     if res.status == "too large":
-        alone = {"length": "the length bound", "energy": "the minimum energy"}.get(
-            res.source, "none")
         print(f"jaxlns: warning: the relaxation ({res.vertices} vertices) would take longer "
-              f"than --time-limit {args.time_limit:g} s: the bound is {alone} alone",
+              f"than --time-limit {args.time_limit:g} s: the bound is {source} alone",
               file=sys.stderr)
-    print(f"lower bound {lb} ({res.status}, from the {res.source or 'no'} bound), "
+    print(f"lower bound {lb} ({res.status}; from {source}), "
           f"{res.vertices} vertices, {res.edges} edges, "
           f"{res.runtime_s:.2f} s" + (f" -> {out}" if out is not None else ""))
     return EXIT_OK
