@@ -546,6 +546,8 @@ def plan_bound(problem: Problem, time_left: float) -> tuple[float | None, str | 
     t0 = time.perf_counter()
     best = _better((None, None), energy_bound(problem, sound=True), "energy")
     if time_left > 0.05:
+        # (milliseconds where the relaxation fits a plan's time left; on a map, where it
+        # does not, the time left is the length bound's)
         best = _better(best, length_bound(problem, time_limit=time_left, floor=best[0]),
                        "length")
         left = time_left - (time.perf_counter() - t0)
@@ -591,16 +593,17 @@ def lower_bound(problem: Problem, time_limit: float | None = None) -> BoundResul
     closed-form minimum energy of the boundary states (:func:`jaxlns.dynamics.energy_bound`)
     nor the length bound (:func:`jaxlns.length_bound.length_bound`, where it applies).
 
-    ``time_limit``: seconds for the relaxation; when its expected time
-    (:func:`relax_seconds`) exceeds them it is not started (status "too large": the higher of
-    the other two bounds), else Clarabel stops at the limit (its multipliers still give a
-    sound bound). None: no limit."""
+    ``time_limit``: seconds for the whole, at most half of them the length bound's; when the
+    relaxation's expected time (:func:`relax_seconds`) exceeds the time left it is not
+    started (status "too large": the higher of the other two bounds), else Clarabel stops at
+    the limit (its multipliers still give a sound bound). None: no limit."""
     from jaxlns.length_bound import length_bound  # networkx and Clarabel
 
     t0 = time.perf_counter()
     mask = allowed_mask(problem)
     best = _better((None, None), energy_bound(problem, sound=True), "energy")
-    best = _better(best, length_bound(problem, time_limit=time_limit, floor=best[0]),
+    best = _better(best, length_bound(problem, floor=best[0],
+                                      time_limit=None if time_limit is None else time_limit / 2),
                    "length")
 
     def result(vertices: int, edges: int, status: str) -> BoundResult:

@@ -340,12 +340,32 @@ def overlap_points(problem: Problem) -> dict[tuple[int, int], np.ndarray]:
     return {k: np.array(v, float) for k, v in region_geometry(problem).pair_centres.items()}
 
 
+def _lp_box(region: Region) -> tuple[np.ndarray, np.ndarray]:
+    """A region's bounding box by ``2 d`` LPs, widened by a relative ``1e-7`` for their
+    tolerance (where its vertices could not be enumerated)."""
+    d = region.A.shape[1]
+    lo, hi = np.empty(d), np.empty(d)
+    for k in range(d):
+        e = np.zeros(d)
+        e[k] = 1.0
+        for sign, out in ((1.0, lo), (-1.0, hi)):
+            r = linprog(sign * e, A_ub=region.A, b_ub=region.b, bounds=[(None, None)] * d,
+                        method="highs")
+            out[k] = sign * r.fun if r.status == 0 else -sign * np.inf
+    pad = 1e-7 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    return lo - pad, hi + pad
+
+
 def bounding_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)``, (N, d) each: every region's axis-aligned bounding box."""
+    """``(lo, hi)``, (N, d) each: every region's axis-aligned bounding box (each holds its
+    region: by LPs where its vertices could not be enumerated)."""
     g = region_geometry(problem)
-    lo = np.array([v.min(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
-    hi = np.array([v.max(axis=0) if len(v) else c for v, c in zip(g.vertices, g.centres)])
-    return lo, hi
+    lo, hi = [], []
+    for reg, v in zip(problem.regions, g.vertices):
+        a, b = (v.min(axis=0), v.max(axis=0)) if len(v) else _lp_box(reg)
+        lo.append(a)
+        hi.append(b)
+    return np.array(lo), np.array(hi)
 
 
 def overlap_matrix(problem: Problem) -> np.ndarray:

@@ -144,7 +144,10 @@ def _solve(prog: _Conic, time_limit: float | None) -> float:
     # public maps' queries (2.5 s against 21 s on one of random-32-32-10's, 11,000 edges)
     s.direct_solve_method = "qdldl"
     P = sp.diags(prog.p).tocsc()
-    sol = clarabel.DefaultSolver(P, prog.q, prog.A, prog.b, prog.cones(), s).solve()
+    try:
+        sol = clarabel.DefaultSolver(P, prog.q, prog.A, prog.b, prog.cones(), s).solve()
+    except Exception:  # noqa: BLE001 - a failed solve gives no bound, never an error
+        return -np.inf
     if str(sol.status) not in ("Solved", "AlmostSolved", "MaxTime", "MaxIterations",
                                "InsufficientProgress", "AlmostInsufficientProgress"):
         return -np.inf
@@ -512,12 +515,21 @@ def length_bound(problem: Problem, time_limit: float | None = None,
         return None if time_limit is None else max(time_limit - (time.perf_counter() - t0),
                                                    1e-3)
 
+    def spent() -> bool:
+        return time_limit is not None and time.perf_counter() - t0 >= time_limit
+
     known = route_length(problem)
-    upper = np.inf if known is None else known[1]
+    # the route's polyline, Clarabel's points: within its feasibility tolerance (1e-4 where
+    # it stops at "AlmostSolved") of the overlaps, so a margin per point
+    upper = np.inf if known is None else known[1] * (1 + 1e-3) + 1e-3 * (len(known[0]) + 1)
+    if spent():
+        return None
     if floor is not None and np.isfinite(upper):
-        top = length_energy(problem, upper, left())
+        top = length_energy(problem, known[1])
         if top is None or top <= floor * (1 + MIN_GAIN):
             return None
+    if spent():
+        return None
     L = shortest_length(problem, left(), upper)
     if L is None:
         return None

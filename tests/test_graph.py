@@ -212,3 +212,16 @@ def test_regions_holding_is_each_regions_contains():
         assert regions_holding(p, q).tolist() == want, q
         want = [i for i, r in enumerate(p.regions) if r.contains(q, 0.1)]
         assert regions_holding(p, q, 0.1).tolist() == want, q
+
+
+def test_bounding_boxes_by_lps_hold_their_regions():
+    """A region whose vertices could not be enumerated gets its box from LPs: the vertices'
+    box, widened by no more than the LPs' allowance."""
+    from jaxlns.envs import generate
+
+    p = generate("hard", 0, T=30)  # rotated polygons
+    lo, hi = graph.bounding_boxes(p)
+    for k, reg in enumerate(p.regions):
+        a, b = graph._lp_box(reg)
+        assert np.all(a <= lo[k] + 1e-9) and np.all(b >= hi[k] - 1e-9)
+        assert np.allclose(a, lo[k], atol=1e-5) and np.allclose(b, hi[k], atol=1e-5)
