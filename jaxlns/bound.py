@@ -45,11 +45,9 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
 from jaxlns.dynamics import bound_rows, dynamics_rows, energy_bound
-from jaxlns.problem import Problem
+from jaxlns.problem import EVAL_MARGIN, Problem
 
 FORMAT = "jaxlns.bound/1"
-#: relative allowance for the rounding of the dual function's evaluation
-EVAL_MARGIN = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,28 +137,28 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
             or np.any(problem.A[: problem.dim, : problem.dim]):
         return None
 
-    from jaxlns.graph import bounding_boxes, goal_regions, overlap_points, start_regions
+    from jaxlns.graph import (
+        bounding_boxes,
+        goal_regions,
+        overlap_boxes,
+        overlaps_by_region,
+        start_regions,
+    )
 
     d = problem.dim
     N = problem.n_regions
     lo, hi = bounding_boxes(problem)
-    pairs = sorted(overlap_points(problem))
-    if not pairs:
+    pairs, olo, ohi = overlap_boxes(problem)
+    n = len(pairs)
+    if n == 0:
         return None
-    P = np.array(pairs, int)
-    olo = np.maximum(lo[P[:, 0]], lo[P[:, 1]])  # each overlap's bounding box
-    ohi = np.minimum(hi[P[:, 0]], hi[P[:, 1]])
-    n = len(P)
 
     def gap(alo, ahi, blo, bhi):  # max-norm distance between boxes
         return np.max(np.maximum(0.0, np.maximum(alo - bhi, blo - ahi)), axis=-1)
 
     rows, cols, w = [], [], []
-    by_region: dict[int, list[int]] = {}
-    for k, (i, j) in enumerate(pairs):
-        by_region.setdefault(i, []).append(k)
-        by_region.setdefault(j, []).append(k)
-    for nodes in by_region.values():
+    by_region = overlaps_by_region(pairs, N)
+    for nodes in filter(None, by_region):
         a = np.array(nodes)
         ia, ib = np.triu_indices(len(a), k=1)
         rows.append(a[ia])
@@ -179,7 +177,7 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
         holding ``point`` (at its distance to each)."""
         first = np.full(n, np.inf)
         for r in ends:
-            for k in by_region.get(r, []):
+            for k in by_region[r]:
                 first[k] = min(first[k], float(gap(point, point, olo[k], ohi[k])))
         src = np.flatnonzero(np.isfinite(first))
         G = sp.csr_matrix((np.r_[np.maximum(w, 1e-300), np.maximum(first[src], 1e-300)],
@@ -187,8 +185,9 @@ def _steps_needed(problem: Problem) -> tuple[np.ndarray, np.ndarray] | None:
                           shape=(n + 1, n + 1))
         dist = dijkstra(G, directed=False, indices=n)[:n]
         reach = np.full(N, np.inf)
-        for r, ks in by_region.items():  # a region is entered at one of its overlaps
-            reach[r] = float(np.min(dist[ks]))
+        for r, ks in enumerate(by_region):  # a region is entered at one of its overlaps
+            if ks:
+                reach[r] = float(np.min(dist[ks]))
         for r in ends:
             reach[r] = 0.0
         # the chain skips across a long overlap for nothing; the straight max-norm distance

@@ -368,6 +368,26 @@ def bounding_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     return np.array(lo), np.array(hi)
 
 
+def overlap_boxes(problem: Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pairs, lo, hi)``: every overlapping pair of regions ``i < j``, (M, 2) in order, and a
+    box holding each overlap, (M, d) each: the meet of the two regions' bounding boxes."""
+    I, J = np.nonzero(np.triu(region_geometry(problem).overlap, k=1))
+    blo, bhi = bounding_boxes(problem)
+    return np.stack([I, J], 1), np.maximum(blo[I], blo[J]), np.minimum(bhi[I], bhi[J])
+
+
+def overlaps_by_region(pairs: np.ndarray, n: int, keep: np.ndarray | None = None
+                       ) -> list[list[int]]:
+    """For each of ``n`` regions, the indices into ``pairs`` (:func:`overlap_boxes`) of its
+    overlaps; with ``keep`` ((n,) bool), only the overlaps of two kept regions."""
+    members: list[list[int]] = [[] for _ in range(n)]
+    for k, (i, j) in enumerate(np.asarray(pairs).tolist()):
+        if keep is None or (keep[i] and keep[j]):
+            members[i].append(k)
+            members[j].append(k)
+    return members
+
+
 def overlap_matrix(problem: Problem) -> np.ndarray:
     """``(N, N)`` bool: True where regions ``i`` and ``j`` intersect (touching counts);
     the diagonal is True. Decided by one LP per pair whose bounding boxes meet."""

@@ -50,12 +50,17 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from jaxlns.graph import bounding_boxes, facet_stack, region_geometry, regions_holding
-from jaxlns.problem import Problem
+from jaxlns.graph import (
+    bounding_boxes,
+    facet_stack,
+    overlap_boxes,
+    overlaps_by_region,
+    region_geometry,
+    regions_holding,
+)
+from jaxlns.problem import EVAL_MARGIN, Problem
 from jaxlns.route import route_length
 
-#: relative allowance for the rounding of the dual function's evaluation
-EVAL_MARGIN = 1e-9
 #: expected seconds of the length's relaxation per edge of its graph: 0.1-0.3 ms measured on
 #: the queries of public maps (178-11,644 edges, 2-core AMD EPYC VM), with a margin; Clarabel
 #: is also told to stop in time (its multipliers then still give a sound bound)
@@ -158,14 +163,12 @@ def _overlap_nodes(problem: Problem):
     """The overlaps: their region pairs ``(M, 2)``, facets ``F`` (M, m, d) and ``f`` (M, m)
     (``F p <= f``, both regions' facets; zero rows pad), and bounding boxes ``lo, hi``
     (M, d) (each holds its overlap)."""
-    ov = region_geometry(problem).overlap
-    I, J = np.nonzero(np.triu(ov, k=1))
+    pairs, lo, hi = overlap_boxes(problem)
+    I, J = pairs[:, 0], pairs[:, 1]
     A, b = facet_stack(problem)
     b = np.where(np.isfinite(b), b, 0.0)  # padding rows: 0 p <= 0
-    blo, bhi = bounding_boxes(problem)
-    return (np.stack([I, J], 1), np.concatenate([A[I], A[J]], axis=1),
-            np.concatenate([b[I], b[J]], axis=1), np.maximum(blo[I], blo[J]),
-            np.minimum(bhi[I], bhi[J]))
+    return pairs, np.concatenate([A[I], A[J]], axis=1), np.concatenate([b[I], b[J]], axis=1), \
+        lo, hi
 
 
 def _live_facets(F: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -223,26 +226,20 @@ def _through(problem: Problem, pairs: np.ndarray, starts, goals) -> np.ndarray:
     return keep
 
 
-def _edges(problem: Problem, pairs, lo, hi, p0, pf, upper: float = np.inf):
+def _edges(problem: Problem, pairs, lo, hi, p0, pf, starts, goals, upper: float = np.inf):
     """``(uv, lower)``: the directed edges ``(u, v)`` of the graph of convex sets (overlap
     nodes ``0..M-1``, the start ``M``, the goal ``M + 1``) that a shortest path may use, those
     within the regions of :func:`_through` whose lower bound through them (Dijkstra over the
     distances of the nodes' boxes) is within the length of a known path (``upper``, or the
     polyline through the overlaps' centres), and ``lower``, that Dijkstra's length from the
-    start to the goal: at most the length of every polyline the regions allow. None when no
-    region holds the start or the goal, or the graph would exceed ``MAX_EDGES``."""
-    starts, goals = regions_holding(problem, p0), regions_holding(problem, pf)
-    if len(starts) == 0 or len(goals) == 0:
-        return None
+    start to the goal: at most the length of every polyline the regions allow. ``starts``,
+    ``goals``: the regions holding ``p0`` and ``pf`` (int arrays). None when the graph would
+    exceed ``MAX_EDGES``."""
     keep = _through(problem, pairs, starts, goals)
     starts, goals = starts[keep[starts]], goals[keep[goals]]
     M = len(pairs)
     s_node, g_node = M, M + 1
-    members: list[list[int]] = [[] for _ in range(problem.n_regions)]
-    for k, (i, j) in enumerate(pairs):
-        if keep[i] and keep[j]:
-            members[i].append(k)
-            members[j].append(k)
+    members = overlaps_by_region(pairs, problem.n_regions, keep)
     for r in starts:
         members[r].append(s_node)
     for r in goals:
@@ -289,11 +286,16 @@ class _Way:
     lower: float
 
 
-def _way(problem: Problem, upper: float = np.inf) -> _Way | None:
+def _way(problem: Problem, upper: float = np.inf, ends=None) -> _Way | None:
+    """The graph of :func:`_edges`, or None when no region holds the start or the goal, or
+    there is no graph. ``ends``: the regions holding the start and the goal, when known."""
     d = problem.dim
     p0, pf = np.asarray(problem.x0[:d], float), np.asarray(problem.xf[:d], float)
+    starts, goals = ends or (regions_holding(problem, p0), regions_holding(problem, pf))
+    if len(starts) == 0 or len(goals) == 0:
+        return None
     pairs, F, f, lo, hi = _overlap_nodes(problem)
-    found = _edges(problem, pairs, lo, hi, p0, pf, upper)
+    found = _edges(problem, pairs, lo, hi, p0, pf, starts, goals, upper)
     if found is None or len(found[0]) == 0:
         return None
     return _Way(pairs, F, f, *found)
@@ -409,10 +411,10 @@ def shortest_length(problem: Problem, time_limit: float | None = None,
     t0 = time.perf_counter()
     d = problem.dim
     straight = float(np.linalg.norm(problem.xf[:d] - problem.x0[:d])) * (1 - EVAL_MARGIN)
-    if len(regions_holding(problem, problem.x0[:d])) == 0 \
-            or len(regions_holding(problem, problem.xf[:d])) == 0:
+    ends = regions_holding(problem, problem.x0[:d]), regions_holding(problem, problem.xf[:d])
+    if len(ends[0]) == 0 or len(ends[1]) == 0:
         return None
-    way = _way(problem, upper)
+    way = _way(problem, upper, ends)
     if way is None:  # too large a graph, or none: the straight distance
         return straight
     lower = max(straight, way.lower * (1 - EVAL_MARGIN))

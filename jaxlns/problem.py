@@ -36,6 +36,8 @@ FORMAT = "jaxlns.problem/1"
 SAFETY_MODES = ("segment", "waypoint")
 #: positions of x0/xf may lie this far outside a region and still count as inside it
 INSIDE_TOL = 1e-7
+#: relative allowance for the rounding of a dual function's evaluation (the bounds' dual values)
+EVAL_MARGIN = 1e-9
 #: largest magnitude accepted for any number of a problem file
 MAX_ABS = 1e8
 #: position dimensions a problem may have (its regions' column count)

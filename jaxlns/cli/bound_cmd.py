@@ -52,9 +52,9 @@ def add_parser(sub) -> None:
     b.add_argument("problem", help="problem file (jaxlns.problem/1)")
     b.add_argument("--time-limit", type=positive_float("--time-limit"), default=300.0,
                    help="seconds for the bound (default 300; the length bound takes at most "
-                   "half); a relaxation expected to "
-                   "take longer is not started and the bound is the higher of the minimum "
-                   "energy and the length bound (status 'too large')")
+                   "half); a relaxation expected to take longer is not started and the bound "
+                   "is the higher of the minimum energy and the length bound (status 'too "
+                   "large')")
     b.add_argument("--out", default=None, help="bound file to write (JSON, jaxlns.bound/1)")
     b.add_argument("--quiet", action="store_true", help="no progress output")
     b.set_defaults(func=cmd_bound)
