@@ -22,6 +22,8 @@ from jaxlns.plan import Plan, check_plan, relative_gap
 from jaxlns.problem import Problem
 
 Method = Callable[[Problem, SolveRequest], Plan]
+#: seconds the bound of an interrupted plan may take (the relaxation only where it fits)
+INTERRUPTED_BOUND_S = 1.0
 #: name -> method, or "module:function" imported on first use (keeps `import jaxlns` light)
 METHODS: dict[str, Method | str] = {
     "random-lns": "jaxlns.lns.random_lns:solve",
@@ -122,7 +124,10 @@ def _with_bound(problem: Problem, plan: Plan, time_left: float) -> Plan:
     from jaxlns.bound import plan_bound
 
     t = time.perf_counter()
-    lb, source = plan_bound(problem, time_left)
+    try:
+        lb, source = plan_bound(problem, time_left)
+    except KeyboardInterrupt:  # the plan stands with the method's bound, and says it was stopped
+        return plan.replace(stats=dict(plan.stats, interrupted=True))
     if lb is None or (plan.lower_bound is not None and plan.lower_bound >= lb):
         return plan
     lb = min(lb, plan.objective)
@@ -183,7 +188,10 @@ def solve(
             stats = dict(plan.stats, error="plan failed the check: " + "; ".join(report.failures))
             plan = plan.replace(status="error", stats=stats)
     if plan.status == "feasible":  # an optimal plan's bound is its proof already
-        plan = _with_bound(problem, plan, float(time_limit) - (time.perf_counter() - t0))
+        left = float(time_limit) - (time.perf_counter() - t0)
+        if plan.stats.get("interrupted"):  # stopped by its user: a bound in a moment
+            left = min(left, INTERRUPTED_BOUND_S)
+        plan = _with_bound(problem, plan, left)
         plan = plan.replace(runtime_s=time.perf_counter() - t0)
     if plan.status not in ("optimal", "feasible"):
         keep_regions = plan.regions if plan.status == "infeasible" else None

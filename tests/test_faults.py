@@ -301,6 +301,95 @@ def test_interrupt_inside_gc_callback_is_not_lost(monkeypatch):
     report("faults: interrupt inside a gc callback is re-delivered, not lost", 1)
 
 
+def test_interrupt_swallowed_elsewhere_is_redelivered(monkeypatch, capsys):
+    """Where Python ignores an exception that _unraisable cannot see (here a weakref callback),
+    the CLI's unraisable hook re-delivers the interrupt as its signal and prints nothing;
+    other ignored exceptions still reach the previous hook."""
+    import sys
+    import weakref
+
+    from jaxlns import cli as c
+
+    sent, passed = [], []
+    done = threading.Event()
+
+    def fake_kill(pid, sig):
+        sent.append((pid, sig))
+        done.set()
+
+    monkeypatch.setattr(os, "kill", fake_kill)
+    monkeypatch.setattr(c, "_raised", [])
+    monkeypatch.setattr(sys, "unraisablehook", c._lost_interrupts(passed.append))
+
+    class Node:
+        pass
+
+    def dying(_ref):
+        c._on_interrupt(signal.SIGTERM, None)  # raises: nothing on the stack says "ignored"
+
+    node = Node()
+    ref = weakref.ref(node, dying)
+    del node
+    assert ref() is None
+    assert done.wait(5.0), "the interrupt was lost"
+    assert sent == [(os.getpid(), signal.SIGTERM)]
+    assert passed == [] and capsys.readouterr().err == ""
+
+    def failing(_ref):
+        raise ValueError("not an interrupt")
+
+    node = Node()
+    ref = weakref.ref(node, failing)
+    del node
+    assert [u.exc_type for u in passed] == [ValueError] and len(sent) == 1
+    import subprocess  # the CLI's main() installs the hook
+
+    code = ("import contextlib, io, sys; from jaxlns.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()): main(['--help'])\n"
+            "print(getattr(sys.unraisablehook, 'jaxlns_lost_interrupts', False))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.stdout.strip() == "True", out.stderr[-500:]
+    report("faults: interrupt swallowed in a weakref callback is re-delivered, not lost", 1)
+
+
+def test_interrupted_plan_bound_is_quick(simple4, monkeypatch):
+    """An interrupted run's bound gets at most INTERRUPTED_BOUND_S of the time left, and an
+    interrupt during it keeps the plan (feasible, marked interrupted)."""
+    import importlib
+
+    import jaxlns.bound
+
+    solve_mod = importlib.import_module("jaxlns.solve")  # (jaxlns.solve is the function)
+
+    qp = reference.solve_fixed(simple4, OPT)
+
+    def stopped(problem, req):
+        return Plan.found("stopped", qp.objective, OPT, qp.x, qp.u, stats={"interrupted": True})
+
+    monkeypatch.setitem(solve_mod.METHODS, "stopped", stopped)
+    given = []
+
+    def recording(problem, time_left):
+        given.append(time_left)
+        return jaxlns.bound.energy_bound(problem, sound=True), "energy"
+
+    monkeypatch.setattr(jaxlns.bound, "plan_bound", recording)
+    plan = jaxlns.solve(simple4, method="stopped", time_limit=300.0)
+    assert plan.status == "feasible" and len(given) == 1
+    assert 0 < given[0] <= solve_mod.INTERRUPTED_BOUND_S
+    assert plan.lower_bound is not None and plan.lower_bound <= plan.objective
+
+    def interrupting(problem, time_left):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jaxlns.bound, "plan_bound", interrupting)
+    plan = jaxlns.solve(simple4, method="stopped", time_limit=300.0)
+    assert plan.status == "feasible" and plan.stats["interrupted"]
+    assert check_plan(simple4, plan).valid
+    report("faults: an interrupted plan's bound is quick, a second interrupt keeps the plan", 2)
+
+
 # -- atomic writes -------------------------------------------------------------------------------
 def test_bad_input_leaves_prior_output_intact(tmp_path):
     out = tmp_path / "r.json"

@@ -79,15 +79,41 @@ def _unraisable(frame) -> bool:
     return False
 
 
+#: the signals :func:`_on_interrupt` turned into KeyboardInterrupt, the last one last
+_raised: list[int] = []
+
+
+def _redeliver(signum: int) -> None:
+    """The signal again, 50 ms later, as a real signal (it also wakes a blocking sleep)."""
+    threading.Timer(0.05, os.kill, args=(os.getpid(), signum)).start()
+
+
 def _on_interrupt(signum, frame):
     """SIGINT/SIGTERM end a run like Ctrl-C: KeyboardInterrupt, which the solvers turn into
     their incumbent. Never raised inside a gc callback or ``__del__`` (it would be swallowed
     and the run would go on to its time limit): re-delivered 50 ms later instead."""
     if _unraisable(frame):
-        # a real signal again, 50 ms later (it also wakes a blocking sleep)
-        threading.Timer(0.05, os.kill, args=(os.getpid(), signum)).start()
+        _redeliver(signum)
         return
+    _raised.append(signum)
     raise KeyboardInterrupt
+
+
+def _lost_interrupts(previous):
+    """A ``sys.unraisablehook`` that catches what :func:`_unraisable` cannot see: a
+    KeyboardInterrupt of :func:`_on_interrupt` swallowed where Python ignores exceptions (a
+    weakref callback, an extension's callback) is re-delivered as its signal, not printed;
+    everything else goes to ``previous``."""
+
+    def hook(unraisable):
+        if _raised and unraisable.exc_type is not None \
+                and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            _redeliver(_raised[-1])
+            return
+        previous(unraisable)
+
+    hook.jaxlns_lost_interrupts = True
+    return hook
 
 
 #: set by :func:`entry` (the ``jaxlns`` command): the process ends with its command
@@ -114,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, _on_interrupt)  # SIGTERM ends a run like Ctrl-C
         if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             signal.signal(signal.SIGINT, _on_interrupt)
+        if not getattr(sys.unraisablehook, "jaxlns_lost_interrupts", False):
+            sys.unraisablehook = _lost_interrupts(sys.unraisablehook)
     except ValueError:  # not the main thread (e.g. called from a worker)
         pass
     parser = build_parser()
