@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import jaxlns
+from jaxlns.graph import overlap_matrix
 from jaxlns.lns.incumbent import Clock
 from jaxlns.problem import box, make_problem
 from jaxlns.rl import learning, route_mdp
@@ -909,7 +910,15 @@ def test_calls_around_the_best_reach_its_routes_best_switch_time(policy, monkeyp
     more, n_slack = pol._moves(q, first, tried, 64)
     assert len(more) and not any(np.array_equal(m, tried[0]) for m in more)
     assert len(MP.first_of_each(more)) == len(more)
-    assert all(set(np.unique(m)) <= {0, 1} and np.all(np.diff(m) >= 0) for m in more)
+    same = [set(np.unique(m)) <= {0, 1} and np.all(np.diff(m) >= 0) for m in more]
+    assert all(same[:n_slack]) and sum(same) > n_slack  # the slack moves, the switch moves
+    # the route changes: other region paths between the same ends, each region's waypoints
+    # in one run, consecutive regions overlapping
+    ov = overlap_matrix(q)
+    for m in np.asarray(more)[~np.array(same)]:
+        path = m[np.r_[True, np.diff(m) != 0]]
+        assert path[0] == 0 and path[-1] == 1 and len(set(path)) == len(path), m
+        assert all(ov[a, b] for a, b in zip(path[:-1], path[1:])), m
     if n_slack:
         obj = pol.solver.solve(q.x0, q.xf, np.concatenate(
             [more[:n_slack], np.repeat(more[:1], 8 - n_slack, 0)])[:8], record=False)[0]

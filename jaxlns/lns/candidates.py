@@ -83,6 +83,76 @@ class Evaluator(NamedTuple):
     solve: Callable[[np.ndarray], Any]
 
 
+class RouteChanges:
+    """Moves that change a candidate's route (host side, on the region graph ``G``; each pair
+    of regions' alternative paths found once and kept): a region dropped where its neighbours
+    overlap, a window of up to ``span`` regions re-routed by one of the ``alts`` next shortest
+    paths between its ends, a splice onto each of ``others`` where it meets their route. The
+    switch times around a change stay; those inside it are spread evenly."""
+
+    def __init__(self, G: nx.Graph, K: int):
+        self.G = G
+        self.K = K
+        self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
+
+    def __call__(self, c: Candidate, others: list[Candidate] = ()) -> list[Candidate]:
+        K, out = self.K, []
+        sw = list(c.sw)
+        for i in range(1, len(c.path) - 1):
+            if self.G.has_edge(c.path[i - 1], c.path[i + 1]):
+                s = sw[: i - 1] + [int(round((sw[i - 1] + sw[i]) / 2))] + sw[i + 1 :]
+                out.append(Candidate(c.path[:i] + c.path[i + 1 :], tuple(s)))
+        out += self.reroutes(c)
+        for o in others:
+            out += self.splices(c, o)
+        return [n for n in out if valid_switches(n.sw, K) and len(set(n.path)) == len(n.path)]
+
+    def reroutes(self, c: Candidate, span: int = 3, alts: int = 3) -> list[Candidate]:
+        out = []
+        path, sw = c.path, list(c.sw)
+        for i, j in itertools.combinations(range(len(path)), 2):
+            if j - i > span:
+                continue
+            a, b = path[i], path[j]
+            key = (a, b, alts)
+            subs = self._subpaths.get(key)
+            if subs is None:  # the graph does not change: each pair's alternatives once
+                try:
+                    gen = nx.shortest_simple_paths(self.G, a, b)
+                    subs = [tuple(s) for s in itertools.islice(gen, alts + 1)]
+                except nx.NetworkXNoPath:
+                    subs = []
+                self._subpaths[key] = subs
+            for sub in subs:
+                if sub == path[i : j + 1]:
+                    continue
+                new = path[:i] + sub + path[j + 1 :]
+                if len(new) > self.K or len(set(new)) != len(new):
+                    continue
+                lo = sw[i - 1] if i > 0 else 0
+                hi = sw[j] if j < len(sw) else self.K
+                inner = np.linspace(lo, hi, len(sub) + 1)[1:-1]
+                left = sw[:i] if i > 0 else []
+                mid = [int(round(v)) for v in inner]  # switches into sub[1:]
+                right = sw[j:] if j < len(sw) else []
+                out.append(Candidate(new, tuple(left + mid + right)))
+        return out
+
+    @staticmethod
+    def splices(c: Candidate, o: Candidate) -> list[Candidate]:
+        out = []
+        for a, r in enumerate(c.path):
+            if r not in o.path:
+                continue
+            b = o.path.index(r)
+            new = c.path[: a + 1] + o.path[b + 1 :]
+            if new == c.path or len(set(new)) != len(new):
+                continue
+            sw = tuple(c.sw[:a]) + tuple(o.sw[b:])
+            out.append(Candidate(new, sw))
+        return out
+
+
 class CandidateSearch:
     """The host side of the search: candidate bookkeeping around a batched evaluator."""
 
@@ -101,6 +171,7 @@ class CandidateSearch:
         self.seen: dict[bytes, float] = {}
         self.qps = 0
         self.G = region_graph(problem)
+        self._changes = RouteChanges(self.G, self.K)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
         self._rows = None  # the regions' rows, padded (pressure)
         self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
@@ -504,17 +575,8 @@ class CandidateSearch:
         return sorted(moves, key=key)
 
     def route_changes(self, c: Candidate, others: list[Candidate]) -> list[Candidate]:
-        K, out = self.K, []
-        sw = list(c.sw)
-        # drop a region whose neighbours overlap
-        for i in range(1, len(c.path) - 1):
-            if self.G.has_edge(c.path[i - 1], c.path[i + 1]):
-                s = sw[: i - 1] + [int(round((sw[i - 1] + sw[i]) / 2))] + sw[i + 1 :]
-                out.append(Candidate(c.path[:i] + c.path[i + 1 :], tuple(s)))
-        out += self._reroutes(c)
-        for o in others:
-            out += self._splices(c, o)
-        return [n for n in out if valid_switches(n.sw, K) and len(set(n.path)) == len(n.path)]
+        """:class:`RouteChanges` of ``c`` (and splices with ``others``)."""
+        return self._changes(c, others)
 
     def slack_moves(self, c: Candidate, x: np.ndarray) -> list[Candidate]:
         """:func:`slack_moves` of ``c`` and its trajectory ``x``."""
@@ -527,47 +589,3 @@ class CandidateSearch:
         sw = np.array(c.sw)
         d = self.rng.integers(-step, step + 1, size=(n, len(sw)))
         return [Candidate(c.path, tuple(int(v) for v in np.sort(sw + di))) for di in d]
-
-    def _reroutes(self, c: Candidate, span: int = 3, alts: int = 3) -> list[Candidate]:
-        out = []
-        path, sw = c.path, list(c.sw)
-        for i, j in itertools.combinations(range(len(path)), 2):
-            if j - i > span:
-                continue
-            a, b = path[i], path[j]
-            key = (a, b, alts)
-            subs = self._subpaths.get(key)
-            if subs is None:  # the graph does not change: each pair's alternatives once
-                try:
-                    gen = nx.shortest_simple_paths(self.G, a, b)
-                    subs = [tuple(s) for s in itertools.islice(gen, alts + 1)]
-                except nx.NetworkXNoPath:
-                    subs = []
-                self._subpaths[key] = subs
-            for sub in subs:
-                if sub == path[i : j + 1]:
-                    continue
-                new = path[:i] + sub + path[j + 1 :]
-                if len(new) > self.K or len(set(new)) != len(new):
-                    continue
-                lo = sw[i - 1] if i > 0 else 0
-                hi = sw[j] if j < len(sw) else self.K
-                inner = np.linspace(lo, hi, len(sub) + 1)[1:-1]
-                left = sw[:i] if i > 0 else []
-                mid = [int(round(v)) for v in inner]  # switches into sub[1:]
-                right = sw[j:] if j < len(sw) else []
-                out.append(Candidate(new, tuple(left + mid + right)))
-        return out
-
-    def _splices(self, c: Candidate, o: Candidate) -> list[Candidate]:
-        out = []
-        for a, r in enumerate(c.path):
-            if r not in o.path:
-                continue
-            b = o.path.index(r)
-            new = c.path[: a + 1] + o.path[b + 1 :]
-            if new == c.path or len(set(new)) != len(new):
-                continue
-            sw = tuple(c.sw[:a]) + tuple(o.sw[b:])
-            out.append(Candidate(new, sw))
-        return out

@@ -53,8 +53,9 @@ from jaxlns.assignment import (
     to_regions,
 )
 from jaxlns.bound import plan_bound
-from jaxlns.graph import path_to_assignment
+from jaxlns.graph import path_to_assignment, region_graph
 from jaxlns.lns.batched import solve as batched_lns
+from jaxlns.lns.candidates import RouteChanges
 from jaxlns.lns.incumbent import Clock
 from jaxlns.options import SolveRequest
 from jaxlns.plan import Plan, check_plan
@@ -138,6 +139,10 @@ class MapPolicy:
                                                   source=source)
         self.geo = MapGeometry.of(self.problem)
         self._paths = region_paths(self.geo.adj, self.geo.centres, self.geo.points)
+        self._changes = RouteChanges(region_graph(self.problem), self.geo.K)
+        #: the calls around the best also change its route, as batched-lns's moves do (a
+        #: region dropped, a few re-routed: :class:`jaxlns.lns.candidates.RouteChanges`)
+        self.route_changes = True
         self.geo.successors()  # what a query's routes follow, built before the first query
         self._solver: MapSolver | None = None
         self.rcfg = route_mdp.RouteConfig(N=self.geo.n, K=self.geo.K, L=int(meta["L"]),
@@ -532,9 +537,11 @@ class MapPolicy:
         """At most ``k`` assignments near ``best``'s not in ``tried``: first the switch times
         its trajectory already allows (batched-lns's never-uphill slack moves), then its
         switches moved (:func:`switch_moves`: each by ±1, ±2, all together, neighbouring
-        pairs, each by ±3, ±4). ``(candidates, how many of them are slack moves)``. A
-        library strategy retimed to the query keeps its route exactly; what it misses is most
-        often a switch a few waypoints off (measured in docs/policies.md)."""
+        pairs, each by ±3, ±4) in turn with changes of its route (:attr:`route_changes`).
+        ``(candidates, how many of them are slack moves)``. A library strategy retimed to the
+        query keeps its route exactly; what it misses is most often a switch a few waypoints
+        off, and on maps of a hundred boxes a region or two of the route (measured in
+        docs/policies.md)."""
 
         K = self.rcfg.K
         none = np.zeros((0, K), int), 0
@@ -546,11 +553,20 @@ class MapPolicy:
         moves = switch_moves(sw, np.stack([sw, sw], axis=1), K)
         route = np.asarray(c.path, int)
         shifted = route[(moves[:, None, :] <= np.arange(K)[None, :, None]).sum(axis=2)]
+        changed = np.array([to_regions(problem, m) for m in
+                            (self._changes(c) if self.route_changes else ())], int
+                           ).reshape(-1, K)
+        # the switch moves and the route changes taken in turn
+        n = max(len(shifted), len(changed))
+        both = np.full((2 * n, K), -1, int)
+        both[0: 2 * len(shifted): 2] = shifted
+        both[1: 2 * len(changed): 2] = changed
+        both = both[both[:, 0] >= 0]
         # the new rows in order, each once (``tried`` is distinct: the calls' candidates)
         tried = np.asarray(tried, int).reshape(-1, K)
         slack = np.concatenate([tried, np.array(slack, int).reshape(-1, K)])
         n_slack = len(first_of_each(slack)) - len(tried)
-        fresh = first_of_each(np.concatenate([slack, shifted]))[len(tried):]
+        fresh = first_of_each(np.concatenate([slack, both]))[len(tried):]
         return fresh[:k], min(n_slack, k)
 
     def _refine(self, problem, clock, best, b: Beam | None, cands: np.ndarray, stats, seed,
