@@ -28,26 +28,12 @@ from pathlib import Path
 
 import numpy as np
 from maps import machine  # bench/ is on sys.path when run as a script
+from policy_map import test_queries
 
 import jaxlns
 import jaxlns.rl
-from jaxlns.maps import import_map, read_scen
-from jaxlns.maps.query import cell_centre
-from jaxlns.rl.map import query, rest_state
 
 OUT = Path(__file__).parent / "results"
-MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
-
-
-def scen_queries(p: jaxlns.Problem, name: str, n: int) -> list[jaxlns.Problem]:
-    """``n`` of the map's Moving AI scenarios spread over its .scen files, as queries of the
-    policy's own map ``p`` (rest to rest)."""
-    m = import_map(MAPS_DIR / f"{name}.map")
-    scen = [s for f in sorted(MAPS_DIR.glob(f"{name}-*.scen")) for s in read_scen(f)]
-    pick = [scen[i] for i in np.linspace(0, len(scen) - 1, n).round().astype(int)]
-    return [query(p, rest_state(p, cell_centre(m, s.start, s.height)),
-                  rest_state(p, cell_centre(m, s.goal, s.height)), name=f"{name}-{s.line}")
-            for s in pick]
 
 
 def main() -> None:
@@ -62,7 +48,7 @@ def main() -> None:
     t0 = time.perf_counter()
     pol = jaxlns.rl.load_policy(args.policy)
     jaxlns.compile(pol.problem, policy=pol)
-    tests = scen_queries(pol.problem, args.map, args.test)
+    tests = test_queries(f"scen:{args.map}", pol.problem, args.test)
     ref = [jaxlns.solve(q, "batched-lns", time_limit=args.ref_limit, certify=False).objective
            for q in tests]
     rows = []
