@@ -302,7 +302,10 @@ class MapGeometry:
         elsewhere), and the shortest length left to the goal along the line graph."""
         _, lb, pts = self.link_arrays()
         end = np.where(goal[lb], np.linalg.norm(pts - pf, axis=1), np.inf)  # stop in b
-        return end, np.minimum(np.min(self.link_dist + end[None, :], axis=1), end)
+        last = np.flatnonzero(np.isfinite(end))  # the links into a goal region: a few
+        if not len(last):
+            return end, end.copy()
+        return end, np.minimum(np.min(self.link_dist[:, last] + end[None, last], axis=1), end)
 
     def successors(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """For each link ``(a, b)``: the links ``(b, c)``, ``c != a``, and their lengths

@@ -320,7 +320,7 @@ def graft_table(tab: Switches, rows: np.ndarray, x0, xf, K: int, start: np.ndarr
             if not (ok_a[q] and ok_b[q]):
                 continue
             rt = [int(v) for v in tab.route[r, : n[pos]]]
-            pts = [tab.point[r, t] for t in range(n[pos] - 1)]
+            pts = list(tab.point[r, : n[pos] - 1])
             i0, j0 = (0, n[pos] - 1) if start[rt[0]] else (int(i[q]), None)
             j0 = n[pos] - 1 if goal[rt[-1]] else int(j[q])
             if i0 > j0:  # the ends join the route in the wrong order: nothing of it is kept
