@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import jaxlns
+from jaxlns.assignment import default_assignment
 from jaxlns.graph import overlap_matrix
 from jaxlns.lns.incumbent import Clock
 from jaxlns.problem import box, make_problem
@@ -933,6 +934,30 @@ def test_calls_around_the_best_reach_its_routes_best_switch_time(policy, monkeyp
     assert plan.status == "feasible" and jaxlns.check_plan(q, plan).valid
     assert st["move_calls"] >= 1 and st["source"] in ("slack", "moves"), st
     assert plan.objective <= exact.min() * (1 + 1e-6), (plan.objective, exact.min())
+
+
+def test_batch_estimates_never_rank_a_smaller_batch_slower(policy):
+    """MapSolver's per-size estimates: a small batch timed beside a compilation (or met by a
+    load spike) is never estimated slower than a larger one, which answers it padded; the
+    ladder re-timed is in order too."""
+    s = policy.solver
+    saved = dict(s.seconds), dict(s.measured)
+    try:
+        small, large = s.ladder[0], s.ladder[-1]
+        s.seconds[small] = 10.0
+        s.relax()
+        assert s.seconds[small] <= s.seconds[large] < 10.0
+        s.seconds[small] = s.measured[small] = 10.0
+        s.solve(policy.problem.x0, policy.problem.xf,
+                np.repeat(default_assignment(policy.problem)[None], small, 0))
+        assert s.seconds[small] <= s.seconds[large]
+        s.time_ladder(calls=1)
+        for est in (s.seconds, s.measured):
+            assert all(est[a] <= est[b] for a, b in zip(s.ladder, s.ladder[1:])), est
+            assert est[small] < 10.0
+    finally:
+        s.seconds.clear(), s.measured.clear()
+        s.seconds.update(saved[0]), s.measured.update(saved[1])
 
 
 def test_fast_path_honours_a_20ms_limit_warm(policy):

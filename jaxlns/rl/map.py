@@ -369,18 +369,34 @@ class MapSolver:
 
     def compile(self, timeout: float = 1800.0) -> None:
         """Compile every batch size of the ladder (in this thread; a shape this process has
-        compiled is not compiled again) and time each: the median of three warm calls."""
+        compiled is not compiled again), then time each (:meth:`time_ladder`)."""
 
-        a = default_assignment(self.problem)
         for k in self.ladder:
             wait_compiled(self.problem, k, timeout=timeout, **SEARCH_OPTIONS)
+        self.time_ladder()
+
+    def time_ladder(self, calls: int = 5) -> None:
+        """Time every batch size of the ladder (all compiled: :meth:`compile`): the median of
+        ``calls`` warm calls, taken once all are compiled (a compilation beside a timing
+        inflates it for good: only a call of that size moves its estimate, and an inflated one
+        is never called), and a smaller batch never estimated slower than a larger one
+        (padded, the larger call answers it)."""
+        a = default_assignment(self.problem)
+        for k in self.ladder:
             regions = np.repeat(a[None], k, axis=0)
             times = []
-            for _ in range(3):
+            for _ in range(calls):
                 t = time.perf_counter()
                 self.solve(self.problem.x0, self.problem.xf, regions, record=False)
                 times.append(time.perf_counter() - t)
             self.seconds[k] = self.measured[k] = float(np.median(times))
+        self._monotone(self.measured)
+        self._monotone(self.seconds)
+
+    def _monotone(self, est: dict[int, float]) -> None:
+        low = np.inf
+        for k in sorted(est, reverse=True):
+            low = est[k] = min(est[k], low)
 
     def fit(self, budget: float) -> int | None:
         """The largest compiled batch size whose measured time is within ``budget`` seconds;
@@ -395,6 +411,7 @@ class MapSolver:
         for k, ref in self.measured.items():
             if k in self.seconds:
                 self.seconds[k] = max(ref, 0.5 * (self.seconds[k] + ref))
+        self._monotone(self.seconds)
 
     def solve(self, x0, xf, regions: np.ndarray, record: bool = True):
         """Solve the QPs of ``regions`` (k, n_assign), k a ladder size, for the query
@@ -410,4 +427,5 @@ class MapSolver:
         x, u = np.moveaxis(res.x, 0, -1), np.moveaxis(res.u, 0, -1)
         if record and k in self.seconds:  # an estimate that follows the machine's load
             self.seconds[k] = 0.7 * self.seconds[k] + 0.3 * (time.perf_counter() - t)
+            self._monotone(self.seconds)
         return obj, x, u

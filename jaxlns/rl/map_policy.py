@@ -305,6 +305,7 @@ class MapPolicy:
             self.first_candidates(q, k, None)
             host_lib.append(time.perf_counter() - t)
         self.seconds["beam"] = self._beam_measured = float(np.median(times[1:]))
+        self.solver.time_ladder()  # again, with nothing compiling beside it
         self.seconds["host"] = max(HOST_S, 1.25 * float(np.median(host[1:])))
         self.seconds["host_library"] = max(HOST_S, 1.25 * float(np.median(host_lib[1:])))
         a = default_assignment(q)
