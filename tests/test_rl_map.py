@@ -539,6 +539,14 @@ def test_checkpoint_without_library_loads_empty_and_a_bad_one_is_refused(trained
         f.write_bytes(serialization.msgpack_serialize(dict(blob, library=broken)))
         with pytest.raises(PolicyError, match="library"):
             load_map_checkpoint(f)
+    # the observation's layout (taken from shapes alone) must be the recorded one
+    meta = json.loads(blob["meta"])
+    n_reg, n_glob = meta["features"]
+    for wrong in ([n_reg + 1, n_glob], [n_reg, n_glob - 1]):
+        f.write_bytes(serialization.msgpack_serialize(
+            dict(blob, meta=json.dumps(dict(meta, features=wrong)))))
+        with pytest.raises(PolicyError, match="features"):
+            load_map_checkpoint(f)
 
 
 def test_retime_moves_switches_with_the_legs():

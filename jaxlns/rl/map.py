@@ -23,8 +23,9 @@ import json
 import time
 from typing import NamedTuple
 
-import networkx as nx
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra, shortest_path
 
 from jaxlns.assignment import default_assignment
 from jaxlns.graph import region_geometry, region_graph, sample_points, union_box
@@ -197,10 +198,10 @@ class MapGeometry:
         n, d = problem.n_regions, dim(problem)
         adj = np.asarray(geo.overlap, bool).copy()
         np.fill_diagonal(adj, False)
-        hops = np.full((n, n), FAR, int)
-        for a, row in nx.all_pairs_shortest_path_length(G):
-            for b, h in row.items():
-                hops[a, b] = h
+        # scipy's C searches: networkx's all-pairs Dijkstra on the line graph of a map of 100
+        # boxes (1,008 links) took 7 s of a policy's load
+        hop = shortest_path(sp.csr_matrix(adj.astype(float)), unweighted=True)
+        hops = np.where(np.isfinite(hop), hop, FAR).astype(int)
         points = np.zeros((n, n, d))
         for (i, j), c in geo.pair_centres.items():
             points[i, j] = points[j, i] = c
@@ -212,17 +213,17 @@ class MapGeometry:
         scale = float(max(np.max(hi - lo), 1e-9))
         links = tuple((int(a), int(b)) for a, b in zip(*np.nonzero(adj)))
         index = {e: k for k, e in enumerate(links)}
-        L = nx.DiGraph()
-        L.add_nodes_from(range(len(links)))
+        src, dst, w = [], [], []
         for k, (a, b) in enumerate(links):
             for c in np.flatnonzero(adj[b]):
                 if c != a:
-                    L.add_edge(k, index[(b, int(c))],
-                               w=float(np.linalg.norm(points[a, b] - points[b, c])))
-        dist = np.full((len(links), len(links)), np.inf)
-        for k, row in nx.all_pairs_dijkstra_path_length(L, weight="w"):
-            for j, v in row.items():
-                dist[k, j] = v
+                    src.append(k)
+                    dst.append(index[(b, int(c))])
+                    w.append(float(np.linalg.norm(points[a, b] - points[b, c])))
+        E = len(links)
+        # (a tiny weight keeps a zero-length step between overlaps that share a point an edge)
+        dist = dijkstra(sp.csr_matrix((np.asarray(w) + 1e-300, (src, dst)), shape=(E, E)),
+                        directed=True) if E else np.zeros((0, 0))
         verts = geo.vertices
         static = np.zeros((n, N_STATIC(d)))
         for i in range(n):

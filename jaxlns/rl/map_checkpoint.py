@@ -92,7 +92,10 @@ def load_map_checkpoint(path) -> MapPolicy:
         raise PolicyError(src, "fingerprint", "does not match the recorded map")
     q = jax.tree_util.tree_map(jnp.asarray, route_mdp.params_of(pol.geo, pol.problem.x0,
                                                         pol.problem.xf))
-    obs = route_mdp.observe(pol.rcfg, pol.shared, q, route_mdp.reset(pol.rcfg, q))
+    # shapes only: run eagerly, the observation's ops took 2.7 s of one-off compilations in a
+    # fresh process (a map of 100 boxes)
+    obs = jax.eval_shape(lambda q: route_mdp.observe(pol.rcfg, pol.shared, q,
+                                                     route_mdp.reset(pol.rcfg, q)), q)
     if list(meta.get("features", [])) != [obs.regions.shape[-1], obs.glob.shape[-1]]:
         raise PolicyError(src, "features", "feature layout of another jaxlns version")
     want = jax.eval_shape(functools.partial(init_params, net, K=pol.rcfg.K),
