@@ -155,6 +155,28 @@ def test_sub_budget_starts_no_sub_miqp_its_overhead_would_overrun():
     assert not b.fits() and b.grant() is None
 
 
+def test_first_sub_miqp_overhead_follows_the_model_size(instance):
+    """Before any sub-MIQP is measured, its overhead is estimated from its model's region rows
+    (cvxpy and SCIP build them one by one): the least on simple4, over a second for 9 free
+    entries on a map of 100 boxes, where a 1 s limit then starts no sub-MIQP; gar-lns and
+    random-lns still hand back their first assignment's QP, within the limit's logic."""
+    from jaxlns.lns.incumbent import SubBudget
+    from jaxlns.maps import import_map, query
+
+    small = SubBudget.first_overhead(instance("simple4-T30"), 6)
+    assert small <= SubBudget.FIRST_OVERHEAD_S + SubBudget.CVXPY_IMPORT_S
+    m = import_map(DATA / "maps" / "random-32-32-10.map")
+    p = query(m, [1.5, 1.5], [30.5, 29.5], T=48)
+    rows = sum(len(r.b) for r in p.regions)
+    est = SubBudget.first_overhead(p, 9)
+    base = SubBudget.OVERHEAD_S_PER_ROW * 2 * (9 * rows + (p.n_assign - 9) * rows / p.n_regions)
+    assert est >= base > 1.0
+    for method in ("gar-lns", "random-lns"):
+        plan = jaxlns.solve(p, method=method, time_limit=1.0, seed=0)
+        assert plan.stats["sub_miqps"] == 0, (method, plan.stats)
+        assert plan.status == "feasible" and jaxlns.check_plan(p, plan).valid
+
+
 def test_one_compilation_serves_every_T_of_a_bucket():
     """batched-lns pads T to its bucket: once the shape of T = 30 (bucket 32) is compiled, a
     problem of T = 29 on the same world is searched by the batched solver from its first

@@ -54,10 +54,10 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """``req.options``: the fields of :class:`GarLNSOptions`."""
     opts = GarLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
-    budget = SubBudget(clock, opts.sub_time_limit)
-    rng = np.random.default_rng(req.seed)
     K = problem.n_assign
     window = opts.window_for(K)
+    budget = SubBudget(clock, opts.sub_time_limit, problem, free=window)
+    rng = np.random.default_rng(req.seed)
     G = region_graph(problem)
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "gar-lns", interrupted=False)
@@ -68,7 +68,7 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     interrupted = False
     S = None
     try:
-        while budget.fits():
+        while budget.fits() or restarts == 0:  # the first path's QP, even with no sub-MIQP
             if restarts == 0 and req.regions is not None:
                 S = np.asarray(req.regions, int)
             else:

@@ -62,19 +62,43 @@ class SubBudget:
     against the limit it is given, but SCIP cannot start with less than nothing: given less
     time than that overhead, a sub-MIQP overruns it. ``grant`` therefore starts a sub-MIQP only
     when the time left exceeds the overhead last measured (``record``: wall time less SCIP's
-    own) by ``MIN_SOLVE_S``; otherwise the planner stops, within its limit."""
+    own) by ``MIN_SOLVE_S``; otherwise the planner stops, within its limit. Before the first
+    is measured, the overhead is estimated from the size of its model (``problem`` and
+    ``free`` entries given: :meth:`first_overhead`)."""
 
     #: seconds of solver time below which a sub-MIQP is not started
     MIN_SOLVE_S = 0.3
-    #: overhead assumed before the first sub-MIQP is measured (seconds)
+    #: the least overhead assumed before the first sub-MIQP is measured (seconds)
     FIRST_OVERHEAD_S = 0.2
+    #: seconds of overhead per region row of a sub-MIQP's model (cvxpy's compilation and its
+    #: SCIP model, built row by row): 1.77 s for about 7,500 rows measured (a random-32-32-10
+    #: query, 100 boxes, T = 48, 9 free entries; 2-core AMD EPYC VM), with a margin
+    OVERHEAD_S_PER_ROW = 2.5e-4
+    #: importing cvxpy, which the first sub-MIQP of a process does (1.6 s measured there)
+    CVXPY_IMPORT_S = 1.5
     #: seconds kept back for the hand-back after the last sub-MIQP
     MARGIN_S = 0.1
 
-    def __init__(self, clock: Clock, sub_limit: float):
+    def __init__(self, clock: Clock, sub_limit: float, problem=None, free: int = 0):
         self.clock, self.sub_limit = clock, float(sub_limit)
-        self.overhead = self.FIRST_OVERHEAD_S
+        self.overhead = self.FIRST_OVERHEAD_S if problem is None else \
+            self.first_overhead(problem, free)
         self._start = None
+
+    @classmethod
+    def first_overhead(cls, problem, free: int) -> float:
+        """The expected overhead of a sub-MIQP of ``problem`` with ``free`` entries free: its
+        region rows (every region's for a free entry, one region's for a fixed one; twice in
+        segment mode, where both ends of a segment lie in its region) at
+        ``OVERHEAD_S_PER_ROW``, at least ``FIRST_OVERHEAD_S``, and cvxpy's import where this
+        process has not imported it yet."""
+        rows = np.array([len(r.b) for r in problem.regions], float)
+        K = problem.n_assign
+        free = min(max(int(free), 0), K)
+        n = free * rows.sum() + (K - free) * rows.mean()
+        n *= 2 if problem.safety == "segment" else 1
+        est = max(cls.FIRST_OVERHEAD_S, cls.OVERHEAD_S_PER_ROW * n)
+        return est + (cls.CVXPY_IMPORT_S if "cvxpy" not in sys.modules else 0.0)
 
     def fits(self) -> bool:
         """Whether a sub-MIQP still fits the time left."""

@@ -45,10 +45,11 @@ def solve(problem: Problem, req: SolveRequest) -> Plan:
     """``req.options``: the fields of :class:`RandomLNSOptions`."""
     opts = RandomLNSOptions.from_options(req.options)
     clock = Clock(req.time_limit)
-    budget = SubBudget(clock, opts.sub_time_limit)
     rng = np.random.default_rng(req.seed)
     frac = opts.subset_frac
     K = problem.n_assign
+    budget = SubBudget(clock, opts.sub_time_limit, problem,
+                       free=max(1, int(round(frac * K))))
     inc = Incumbent(t0=clock.t0)
     proof = infeasible_plan(problem, "random-lns", interrupted=False)
     if proof is not None:  # no assignment can be feasible (segment mode, region graph)
