@@ -301,6 +301,39 @@ def test_interrupt_inside_gc_callback_is_not_lost(monkeypatch):
     report("faults: interrupt inside a gc callback is re-delivered, not lost", 1)
 
 
+def test_interrupt_inside_an_import_is_redelivered(monkeypatch, tmp_path):
+    """An interrupt that lands while a module is being imported is not raised there (an
+    extension's initialisation calling Python from C++ would end the process with
+    std::terminate): it is sent again 50 ms later, and raised once the import is done."""
+    import importlib
+    import sys
+
+    from jaxlns import cli as c
+
+    sent = []
+    done = threading.Event()
+
+    def fake_kill(pid, sig):
+        sent.append((pid, sig))
+        done.set()
+
+    monkeypatch.setattr(os, "kill", fake_kill)
+    monkeypatch.setattr(c, "_raised", [])
+    (tmp_path / "jaxlns_probe_import.py").write_text(
+        "import signal, sys\nfrom jaxlns import cli\n"
+        "cli._on_interrupt(signal.SIGINT, sys._getframe())\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        importlib.import_module("jaxlns_probe_import")  # must not raise in the module's body
+    finally:
+        sys.modules.pop("jaxlns_probe_import", None)
+    assert done.wait(5.0), "the interrupt was not sent again"
+    assert sent == [(os.getpid(), signal.SIGINT)]
+    with pytest.raises(KeyboardInterrupt):
+        c._on_interrupt(signal.SIGINT, sys._getframe())
+    report("faults: interrupt inside an import is re-delivered, not raised there", 1)
+
+
 def test_interrupt_swallowed_elsewhere_is_redelivered(monkeypatch, capsys):
     """Where Python ignores an exception that _unraisable cannot see (here a weakref callback),
     the CLI's unraisable hook re-delivers the interrupt as its signal and prints nothing;

@@ -67,13 +67,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: the file names of the import system's frames
+_IMPORTING = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
+
+
 def _unraisable(frame) -> bool:
-    """True when ``frame`` runs where Python ignores exceptions ("Exception ignored in"): a gc
-    callback (JAX registers one) or a ``__del__``. A KeyboardInterrupt raised there is lost."""
+    """True when ``frame`` runs where a KeyboardInterrupt must not be raised: where Python
+    ignores exceptions ("Exception ignored in": a gc callback, JAX registers one, or a
+    ``__del__``), where it would be lost; or inside an import, where an extension module's
+    initialisation may be calling Python from C++ (nanobind's enums set their attributes
+    so), and an exception there ends the process (``std::terminate``: exit -6)."""
 
     codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
     while frame is not None:
-        if frame.f_code in codes or frame.f_code.co_name == "__del__":
+        code = frame.f_code
+        if code in codes or code.co_name == "__del__" or code.co_filename in _IMPORTING:
             return True
         frame = frame.f_back
     return False
@@ -91,7 +99,8 @@ def _redeliver(signum: int) -> None:
 def _on_interrupt(signum, frame):
     """SIGINT/SIGTERM end a run like Ctrl-C: KeyboardInterrupt, which the solvers turn into
     their incumbent. Never raised inside a gc callback or ``__del__`` (it would be swallowed
-    and the run would go on to its time limit): re-delivered 50 ms later instead."""
+    and the run would go on to its time limit) nor inside an import (:func:`_unraisable`):
+    re-delivered 50 ms later instead."""
     if _unraisable(frame):
         _redeliver(signum)
         return
