@@ -329,9 +329,22 @@ def test_interrupt_inside_an_import_is_redelivered(monkeypatch, tmp_path):
         sys.modules.pop("jaxlns_probe_import", None)
     assert done.wait(5.0), "the interrupt was not sent again"
     assert sent == [(os.getpid(), signal.SIGINT)]
+    import enum  # nor inside enum's machinery (nanobind's enums run it from C++)
+
+    class Colour(enum.Enum):
+        RED = 1
+
+        @classmethod
+        def _missing_(cls, value):
+            c._on_interrupt(signal.SIGTERM, sys._getframe())
+            return cls.RED
+
+    done.clear()
+    assert Colour(7) is Colour.RED and done.wait(5.0)
+    assert sent[-1] == (os.getpid(), signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
         c._on_interrupt(signal.SIGINT, sys._getframe())
-    report("faults: interrupt inside an import is re-delivered, not raised there", 1)
+    report("faults: interrupt inside an import is re-delivered, not raised there", 2)
 
 
 def test_interrupt_swallowed_elsewhere_is_redelivered(monkeypatch, capsys):

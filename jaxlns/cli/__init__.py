@@ -9,6 +9,7 @@ line; set JAXLNS_DEBUG=1 for the traceback); 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import enum
 import gc
 import os
 import signal
@@ -67,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: the file names of the import system's frames
-_IMPORTING = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
+#: the file names of the import system's frames, and of enum's, which nanobind's enums call
+#: from C++
+_IMPORTING = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>",
+              enum.__file__)
 
 
 def _unraisable(frame) -> bool:
