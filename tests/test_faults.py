@@ -260,26 +260,41 @@ def test_sigint_sigterm_mid_solve(tmp_path):
            "; ".join(seen))
 
 
-def test_interrupt_inside_gc_callback_is_not_lost(monkeypatch):
+class _Kills:
+    """``os.kill`` replaced: what it was asked to send (``sent``) and an event set on each."""
+
+    def __init__(self):
+        self.sent: list = []
+        self.done = threading.Event()
+
+    def __call__(self, pid, sig):
+        self.sent.append((pid, sig))
+        self.done.set()
+
+
+@pytest.fixture
+def kills(monkeypatch):
+    """The CLI's re-delivered signals caught instead of sent (and its record of raised
+    interrupts emptied)."""
+    from jaxlns import cli as c
+
+    k = _Kills()
+    monkeypatch.setattr(os, "kill", k)
+    monkeypatch.setattr(c, "_raised", [])
+    return k
+
+
+def test_interrupt_inside_gc_callback_is_not_lost(kills):
     """Python ignores exceptions raised in gc callbacks (JAX registers one): a Ctrl-C landing
     there used to vanish and the solve ran on to its time limit. The CLI's handler must not
     raise there, and must send the signal again shortly after; outside, it raises at once.
     (Checked without real signals: their delivery timing made this test flaky in CI.)"""
     import gc
-    import os
     import sys
-    import threading
 
     from jaxlns import cli as c
 
-    sent, raised = [], []
-    done = threading.Event()
-
-    def fake_kill(pid, sig):
-        sent.append((pid, sig))
-        done.set()
-
-    monkeypatch.setattr(os, "kill", fake_kill)
+    sent, done, raised = kills.sent, kills.done, []
 
     def cb(phase, info):
         if phase == "start" and not raised and not sent:
@@ -301,7 +316,7 @@ def test_interrupt_inside_gc_callback_is_not_lost(monkeypatch):
     report("faults: interrupt inside a gc callback is re-delivered, not lost", 1)
 
 
-def test_interrupt_inside_an_import_is_redelivered(monkeypatch, tmp_path):
+def test_interrupt_inside_an_import_is_redelivered(kills, monkeypatch, tmp_path):
     """An interrupt that lands while a module is being imported is not raised there (an
     extension's initialisation calling Python from C++ would end the process with
     std::terminate): it is sent again 50 ms later, and raised once the import is done."""
@@ -310,15 +325,7 @@ def test_interrupt_inside_an_import_is_redelivered(monkeypatch, tmp_path):
 
     from jaxlns import cli as c
 
-    sent = []
-    done = threading.Event()
-
-    def fake_kill(pid, sig):
-        sent.append((pid, sig))
-        done.set()
-
-    monkeypatch.setattr(os, "kill", fake_kill)
-    monkeypatch.setattr(c, "_raised", [])
+    sent, done = kills.sent, kills.done
     (tmp_path / "jaxlns_probe_import.py").write_text(
         "import signal, sys\nfrom jaxlns import cli\n"
         "cli._on_interrupt(signal.SIGINT, sys._getframe())\n")
@@ -347,7 +354,7 @@ def test_interrupt_inside_an_import_is_redelivered(monkeypatch, tmp_path):
     report("faults: interrupt inside an import is re-delivered, not raised there", 2)
 
 
-def test_interrupt_swallowed_elsewhere_is_redelivered(monkeypatch, capsys):
+def test_interrupt_swallowed_elsewhere_is_redelivered(kills, monkeypatch, capsys):
     """Where Python ignores an exception that _unraisable cannot see (here a weakref callback),
     the CLI's unraisable hook re-delivers the interrupt as its signal and prints nothing;
     other ignored exceptions still reach the previous hook."""
@@ -356,15 +363,7 @@ def test_interrupt_swallowed_elsewhere_is_redelivered(monkeypatch, capsys):
 
     from jaxlns import cli as c
 
-    sent, passed = [], []
-    done = threading.Event()
-
-    def fake_kill(pid, sig):
-        sent.append((pid, sig))
-        done.set()
-
-    monkeypatch.setattr(os, "kill", fake_kill)
-    monkeypatch.setattr(c, "_raised", [])
+    sent, done, passed = kills.sent, kills.done, []
     monkeypatch.setattr(sys, "unraisablehook", c._lost_interrupts(passed.append))
 
     class Node:
