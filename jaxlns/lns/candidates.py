@@ -174,7 +174,6 @@ class CandidateSearch:
         self._changes = RouteChanges(self.G, self.K)
         self._line = None  # jaxlns.route.line_graph, built when first asked for
         self._rows = None  # the regions' rows, padded (pressure)
-        self._subpaths: dict = {}  # (a, b, alts) -> the shortest region paths from a to b
         self._by_length: dict = {}  # n_routes -> routes_by_length
         self.route = None if route is None else tuple(int(r) for r in route)
         self._opts = dict(solver_options)

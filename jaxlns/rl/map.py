@@ -368,22 +368,26 @@ class MapSolver:
         self.seconds: dict[int, float] = {}  # batch size -> recent warm time of one call
         self.measured: dict[int, float] = {}  # batch size -> its time measured by compile
 
-    def compile(self, timeout: float = 1800.0) -> None:
+    def compile(self, timeout: float = 1800.0, timed: bool = True) -> None:
         """Compile every batch size of the ladder (in this thread; a shape this process has
-        compiled is not compiled again), then time each (:meth:`time_ladder`)."""
+        compiled is not compiled again), each timed once compiled so that it serves at once,
+        then, when ``timed``, all timed again (:meth:`time_ladder`; a caller that compiles
+        more after this times them after that)."""
 
         for k in self.ladder:
             wait_compiled(self.problem, k, timeout=timeout, **SEARCH_OPTIONS)
-        self.time_ladder()
+            self.time_ladder((k,))
+        if timed:
+            self.time_ladder()
 
-    def time_ladder(self, calls: int = 5) -> None:
-        """Time every batch size of the ladder (all compiled: :meth:`compile`): the median of
-        ``calls`` warm calls, taken once all are compiled (a compilation beside a timing
-        inflates it for good: only a call of that size moves its estimate, and an inflated one
-        is never called), and a smaller batch never estimated slower than a larger one
-        (padded, the larger call answers it)."""
+    def time_ladder(self, sizes=None, calls: int = 5) -> None:
+        """Time the batch sizes ``sizes`` (default the whole ladder; compiled: :meth:`compile`):
+        the median of ``calls`` warm calls, taken again once all are compiled (a compilation
+        beside a timing inflates it for good: only a call of that size moves its estimate,
+        and an inflated one is never called), and a smaller batch never estimated slower than
+        a larger one (padded, the larger call answers it)."""
         a = default_assignment(self.problem)
-        for k in self.ladder:
+        for k in self.ladder if sizes is None else sizes:
             regions = np.repeat(a[None], k, axis=0)
             times = []
             for _ in range(calls):

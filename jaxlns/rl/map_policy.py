@@ -290,7 +290,7 @@ class MapPolicy:
     def _compile(self) -> None:
         import jaxlns.qp.reference  # noqa: F401 (cvxpy: the cold path's, before it needs it)
 
-        self.solver.compile()
+        self.solver.compile(timed=False)  # timed below, once the beam is compiled too
         q = self.problem
         times, host, host_lib = [], [], []
         k = self.solver.ladder[0]  # the batch of the shortest limits, where the time counts
